@@ -1,0 +1,105 @@
+//! `neft`: the NeFT-Net pipeline, one subcommand per stage, and `all`.
+
+use clap::{Parser, Subcommand};
+
+mod all;
+mod anchors_cmd;
+mod bench_data;
+mod check_bvh;
+mod comfy;
+mod config;
+mod data_cmds;
+mod eval;
+mod export_cmd;
+mod model_cmds;
+mod render;
+mod sheets;
+mod train;
+
+#[derive(Parser)]
+#[command(name = "neft", version, about = "NeFT-Net: rhythmic human-motion prediction from retimed walking")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write a synthetic walking dataset in the Human3.6M layout, with its anchor CSV.
+    Synth(data_cmds::SynthArgs),
+    /// Retime every sequence so that each right-foot cycle lasts exactly one period.
+    Retime(data_cmds::RetimeArgs),
+    /// Right-foot anchors: detect them, or compare detection with an annotated CSV.
+    #[command(subcommand)]
+    Anchors(anchors_cmd::AnchorsCommand),
+    /// Forward kinematics of one file: one CSV row of 96 values (32 joints × xyz, mm) per frame.
+    Fk(data_cmds::FkArgs),
+    /// Train a predictor.
+    Train(train::TrainArgs),
+    /// Evaluate a checkpoint (MPJPE per future frame), or compare evaluated runs.
+    Eval(eval::EvalArgs),
+    /// Streaming prediction: read frames on stdin, write the next 10 frames for each.
+    Predict(model_cmds::PredictArgs),
+    /// Export ground truth and predictions as BVH and glTF.
+    Export(export_cmd::ExportArgs),
+    /// Compare a BVH, through its own forward kinematics, with ground truth.
+    CheckBvh(check_bvh::CheckBvhArgs),
+    /// Render depth maps (Blender, or the built-in renderer).
+    Render(render::RenderArgs),
+    /// Compose ControlNet depth-conditioning sheets and their ComfyUI workflows.
+    Sheets(sheets::SheetsArgs),
+    /// ComfyUI: submit workflows to a running server.
+    #[command(subcommand)]
+    Comfy(comfy::ComfyCommand),
+    /// Benchmarks (throughput and latency; not tests).
+    #[command(subcommand)]
+    Bench(BenchCommand),
+    /// Run the whole pipeline with caching.
+    All(all::AllArgs),
+    /// The pipeline configuration.
+    #[command(subcommand)]
+    Config(config::ConfigCommand),
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Reading and retiming speed of a data folder.
+    Data(bench_data::BenchDataArgs),
+    /// Training throughput and prediction latency of the models.
+    Model(model_cmds::BenchModelArgs),
+    /// Rendering speed (built-in and Blender).
+    Render(render::BenchRenderArgs),
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("NEFT_LOG").unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Synth(a) => data_cmds::synth(&a),
+        Command::Retime(a) => data_cmds::retime(&a),
+        Command::Anchors(c) => anchors_cmd::run(&c),
+        Command::Fk(a) => data_cmds::fk(&a),
+        Command::Train(a) => train::run(&a),
+        Command::Eval(a) => eval::run(&a),
+        Command::Predict(a) => model_cmds::predict(&a),
+        Command::Export(a) => export_cmd::run(&a),
+        Command::CheckBvh(a) => check_bvh::run(&a),
+        Command::Render(a) => render::run(&a),
+        Command::Sheets(a) => sheets::run(&a),
+        Command::Comfy(c) => comfy::run(&c),
+        Command::Bench(BenchCommand::Data(a)) => bench_data::run(&a),
+        Command::Bench(BenchCommand::Model(a)) => model_cmds::bench(&a),
+        Command::Bench(BenchCommand::Render(a)) => render::bench(&a),
+        Command::All(a) => all::run(&a),
+        Command::Config(c) => config::run(&c),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
