@@ -112,8 +112,9 @@ pub fn slerp(a: DQuat, b: DQuat, u: f64) -> DQuat {
 
 /// Angle between two rotations (radians, in `[0, π]`).
 pub fn angle_between(a: DQuat, b: DQuat) -> f64 {
-    let d = a.dot(b).abs().min(1.0);
-    2.0 * d.acos()
+    // atan2 of the relative rotation stays accurate near zero, unlike acos(a·b).
+    let r = a.conjugate() * b;
+    2.0 * DVec3::new(r.x, r.y, r.z).length().atan2(r.w.abs())
 }
 
 #[cfg(test)]

@@ -1,0 +1,58 @@
+# NeFT-Net pipeline. `just all` reproduces the default run on the built-in synthetic
+# data; `just data=/path/to/h36m all` runs it on real Human3.6M walking.
+
+set shell := ["bash", "-euo", "pipefail", "-c"]
+
+# Real data folder for `all` (empty: the built-in synthetic walking).
+data := ""
+# Anchor CSV for real data (empty: the authors' CSV beside the data, else detected anchors).
+anchors := ""
+# Run name: outputs go to runs/<name>/<stage>/.
+name := ""
+# Pipeline configuration file.
+config := "neft.toml"
+# Extra flags for `neft all`, e.g. "--force".
+flags := ""
+
+neft := justfile_directory() / "target/release/neft"
+shared_h36m := justfile_directory() / "../shared/data/h36m"
+
+default:
+    @just --list
+
+# Release build of the `neft` binary.
+build:
+    cargo build --release --locked -p pipeline
+
+# The whole pipeline: synth/real data → retime → train → eval → export → render → sheets.
+all: build
+    {{neft}} all --config {{config}} {{ if data != "" { "--data " + data } else { "" } }} {{ if anchors != "" { "--anchors " + anchors } else { "" } }} {{ if name != "" { "--name " + name } else { "" } }} {{flags}}
+
+# Every test. Tests that need Human3.6M read NEFT_H36M (default: ../shared/data/h36m when present).
+test:
+    #!/usr/bin/env bash
+    set -euo pipefail
+    if [ -z "${NEFT_H36M:-}" ] && [ -d "{{shared_h36m}}" ]; then export NEFT_H36M="$(cd "{{shared_h36m}}" && pwd)"; fi
+    cargo test --workspace --locked -- --test-threads=2
+
+# Benchmarks (throughput and latency), printed; not tests.
+bench: build
+    #!/usr/bin/env bash
+    set -euo pipefail
+    h36m="${NEFT_H36M:-{{shared_h36m}}}"
+    if [ -d "$h36m" ]; then
+      {{neft}} bench data --data "$h36m" --anchors "$h36m/../annotations/human3.6_retimed_interpolation_NeFT_net.csv"
+    else
+      tmp=$(mktemp -d); {{neft}} synth --out "$tmp/synth"; {{neft}} bench data --data "$tmp/synth" --anchors "$tmp/synth/anchors.csv"; rm -rf "$tmp"
+    fi
+    {{neft}} bench model
+    {{neft}} bench render
+
+# Check formatting and lints.
+lint:
+    cargo fmt --all -- --check
+    cargo clippy --workspace --all-targets -- -D warnings
+
+# Print the effective configuration.
+config-show: build
+    {{neft}} config show --config {{config}}
