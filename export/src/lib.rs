@@ -1,2 +1,15 @@
 //! Export of ground truth and predictions: BVH, glTF binary, depth rendering,
 //! ControlNet depth-conditioning sheets and ComfyUI workflows.
+
+pub mod blender;
+pub mod body;
+pub mod bvh;
+pub mod check;
+pub mod comfy;
+pub mod gltf;
+pub mod ik;
+pub mod render;
+pub mod scene;
+pub mod sequence;
+pub mod sheets;
+pub mod skeletal;

@@ -1,1 +1,106 @@
-//! (in progress)
+//! The NeFT-Net predictor: the History Repeats Itself baseline (attention over
+//! sliding sub-sequences + a residual GCN in the DCT domain) and its N-window
+//! fusions (`stack`, `attend`), with the protocol's dataset, training,
+//! evaluation and plots.
+
+pub mod checkpoint;
+pub mod config;
+pub mod data;
+pub mod eval;
+pub mod mt;
+pub mod net;
+pub mod ops;
+pub mod plot;
+pub mod rng;
+pub mod train;
+
+pub use config::{Fusion, ModelConfig};
+pub use glam;
+pub use net::{Mode, Net};
+pub use train::TrainConfig;
+
+use candle_core::Tensor;
+use retime::fk::Pose;
+use std::path::Path;
+
+/// A trained model ready to predict from 32-joint poses.
+pub struct Predictor {
+    net: Net,
+}
+
+impl Predictor {
+    /// Load a checkpoint folder (config.json + model.safetensors).
+    pub fn load(checkpoint_dir: &Path) -> anyhow::Result<Predictor> {
+        Ok(Predictor {
+            net: checkpoint::load_model(checkpoint_dir)?,
+        })
+    }
+
+    pub fn from_net(net: Net) -> Predictor {
+        Predictor { net }
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.net.cfg
+    }
+
+    pub fn net(&self) -> &Net {
+        &self.net
+    }
+
+    /// 25 Hz frames of history needed, including older windows (the period is
+    /// rounded to whole 25 Hz frames, see [`ModelConfig::shift`]).
+    pub fn history_frames(&self, period_25hz: f64) -> usize {
+        self.net.cfg.history_frames(period_25hz)
+    }
+
+    /// Frames predicted per call (10).
+    pub fn future_frames(&self) -> usize {
+        self.net.cfg.future
+    }
+
+    /// history: 32-joint poses (mm, root zeroed, 25 Hz), oldest first, len >= history_frames(period).
+    /// Returns the next future_frames() 32-joint poses (22 predicted, JOINTS_COPIED filled, others as in the last observed frame).
+    pub fn predict(&self, history: &[Pose], period_25hz: f64) -> anyhow::Result<Vec<Pose>> {
+        let cfg = &self.net.cfg;
+        let need = self.history_frames(period_25hz);
+        anyhow::ensure!(
+            history.len() >= need,
+            "history has {} frames, the {} model needs {need} (period {period_25hz} frames at 25 Hz)",
+            history.len(),
+            cfg.name()
+        );
+        anyhow::ensure!(
+            cfg.windows == 1 || (period_25hz.is_finite() && period_25hz > 0.0),
+            "a {}-window model needs a positive cycle period, got {period_25hz}",
+            cfg.windows
+        );
+        let shift = if cfg.windows > 1 {
+            cfg.shift(period_25hz)
+        } else {
+            0
+        };
+        let end = history.len();
+        let mut windows = Vec::with_capacity(cfg.windows);
+        for i in 0..cfg.windows {
+            let first = end - cfg.history - i * shift;
+            let mut buf = Vec::with_capacity(cfg.history * 66);
+            for p in &history[first..first + cfg.history] {
+                buf.extend_from_slice(&data::used_values(p));
+            }
+            windows.push(Tensor::from_vec(
+                buf,
+                (1, cfg.history, 66),
+                self.net.device(),
+            )?);
+        }
+        let fwd = self.net.forward(&windows, Mode::Eval, true)?;
+        let v = fwd.frames.flatten_all()?.to_vec1::<f32>()?;
+        Ok(eval::fill_poses(
+            &v,
+            cfg.kernel,
+            cfg.future,
+            &history[end - 1],
+        ))
+    }
+}

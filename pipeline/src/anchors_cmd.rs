@@ -7,9 +7,7 @@ use std::path::PathBuf;
 #[derive(clap::Subcommand, Clone, Debug)]
 pub enum AnchorsCommand {
     /// Print the right-foot placements detected in one file (50 Hz frames).
-    Detect {
-        file: PathBuf,
-    },
+    Detect { file: PathBuf },
     /// Per file, how many annotated anchors a detected one matches within ±tolerance frames.
     Compare {
         #[arg(long)]
@@ -27,7 +25,13 @@ pub fn run(c: &AnchorsCommand) -> Result<()> {
         AnchorsCommand::Detect { file } => {
             let m = retime::format::read_motion(file)?;
             let a = detect(&m, DetectOptions::default());
-            println!("{}", a.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(","));
+            println!(
+                "{}",
+                a.iter()
+                    .map(|x| x.to_string())
+                    .collect::<Vec<_>>()
+                    .join(",")
+            );
             Ok(())
         }
         AnchorsCommand::Compare {
@@ -37,7 +41,10 @@ pub fn run(c: &AnchorsCommand) -> Result<()> {
         } => {
             let table = read_csv(anchors)?;
             let (mut hit, mut total) = (0, 0);
-            println!("{:<24} {:>8} {:>8} {:>8} {:>7}", "sequence", "csv", "detected", "matched", "%");
+            println!(
+                "{:<24} {:>8} {:>8} {:>8} {:>7}",
+                "sequence", "csv", "detected", "matched", "%"
+            );
             for e in &table.entries {
                 let path = e.id.path_in(data);
                 let m = retime::format::read_motion(&path)?;

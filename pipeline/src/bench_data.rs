@@ -60,7 +60,11 @@ pub fn run(a: &BenchDataArgs) -> Result<()> {
         bytes as f64 / 1e6,
         rayon::current_num_threads()
     );
-    println!("read only:            {:.3} s  ({:.0} MB/s)", r, bytes as f64 / 1e6 / r);
+    println!(
+        "read only:            {:.3} s  ({:.0} MB/s)",
+        r,
+        bytes as f64 / 1e6 / r
+    );
     println!(
         "read + detect + retime + write: {:.3} s wall  ({:.0} MB/s), median of {}",
         w,

@@ -1,4 +1,244 @@
-//! (in progress)
+//! The pipeline configuration (`neft.toml`) and `neft config show`.
+//!
+//! One TOML file: a `[run]` table (where outputs go, the seed, the data) and one
+//! table per stage whose keys are that stage's command-line flags. The effective
+//! configuration of a stage is every flag of the stage with its built-in default,
+//! overridden by the file.
+
+use anyhow::{bail, Context, Result};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// The configuration shipped with the project (also the defaults of `neft all`).
+pub const DEFAULT_CONFIG: &str = include_str!("../../neft.toml");
+
+/// Flags the orchestrator sets itself (paths between stages).
+pub const MANAGED: &[&str] = &[
+    "data",
+    "out",
+    "checkpoint",
+    "input",
+    "render",
+    "anchors",
+    "detect",
+    "resume",
+];
+
+/// Parsed configuration.
+#[derive(Clone, Debug)]
+pub struct Config {
+    pub run: RunConfig,
+    /// Per stage: flag → value (as text).
+    pub stages: BTreeMap<String, BTreeMap<String, String>>,
+    pub source: String,
+}
+
+#[derive(Clone, Debug)]
+pub struct RunConfig {
+    pub runs: PathBuf,
+    pub name: String,
+    pub seed: u64,
+    pub data: String,
+    pub anchors: String,
+}
+
+fn value_text(v: &toml::Value) -> Option<String> {
+    Some(match v {
+        toml::Value::String(s) => s.clone(),
+        toml::Value::Integer(i) => i.to_string(),
+        toml::Value::Float(f) => f.to_string(),
+        toml::Value::Boolean(b) => b.to_string(),
+        toml::Value::Array(a) => a
+            .iter()
+            .map(value_text)
+            .collect::<Option<Vec<_>>>()?
+            .join(","),
+        _ => return None,
+    })
+}
+
+impl Config {
+    /// Parse a configuration; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Config> {
+        let doc: toml::Table = text.parse().map_err(|e: toml::de::Error| {
+            anyhow::anyhow!("{origin}: {}", e.to_string().trim_end())
+        })?;
+        let mut stages = BTreeMap::new();
+        let mut run = RunConfig {
+            runs: PathBuf::from("runs"),
+            name: "default".into(),
+            seed: 0,
+            data: "synth".into(),
+            anchors: String::new(),
+        };
+        for (section, v) in &doc {
+            let toml::Value::Table(t) = v else {
+                bail!("{origin}: `{section}` must be a table like [{section}]");
+            };
+            if section == "run" {
+                for (k, v) in t {
+                    let s = value_text(v)
+                        .with_context(|| format!("{origin}: [run] {k}: unsupported value"))?;
+                    match k.as_str() {
+                        "runs" => run.runs = PathBuf::from(s),
+                        "name" => run.name = s,
+                        "seed" => {
+                            run.seed = s
+                                .parse()
+                                .map_err(|_| anyhow::anyhow!("{origin}: [run] seed: expected a whole number, found {s:?}"))?
+                        }
+                        "data" => run.data = s,
+                        "anchors" => run.anchors = s,
+                        _ => bail!("{origin}: [run] {k}: unknown key (expected runs, name, seed, data, anchors)"),
+                    }
+                }
+                continue;
+            }
+            if !crate::all::STAGES.contains(&section.as_str()) {
+                bail!(
+                    "{origin}: [{section}]: unknown stage (expected one of {})",
+                    crate::all::STAGES.join(", ")
+                );
+            }
+            let mut flags = BTreeMap::new();
+            for (k, v) in t {
+                if MANAGED.contains(&k.as_str()) {
+                    bail!("{origin}: [{section}] {k}: set by the pipeline itself, not by the configuration");
+                }
+                let s = value_text(v)
+                    .with_context(|| format!("{origin}: [{section}] {k}: unsupported value"))?;
+                flags.insert(k.clone(), s);
+            }
+            stages.insert(section.clone(), flags);
+        }
+        let cfg = Config {
+            run,
+            stages,
+            source: origin.to_string(),
+        };
+        cfg.check_flags()?;
+        Ok(cfg)
+    }
+
+    /// Load `path` if it exists, else the built-in defaults.
+    pub fn load(path: &Path) -> Result<Config> {
+        if path.exists() {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            Config::parse(&text, &path.display().to_string())
+        } else {
+            Config::parse(DEFAULT_CONFIG, "built-in neft.toml")
+        }
+    }
+
+    /// Every configured flag must exist on its stage.
+    fn check_flags(&self) -> Result<()> {
+        for (stage, flags) in &self.stages {
+            let known = crate::all::stage_flags(stage);
+            for k in flags.keys() {
+                if !known.iter().any(|(name, _, _)| name == k) {
+                    bail!(
+                        "{}: [{stage}] {k}: `neft {stage}` has no flag --{k} (see `neft {stage} --help`)",
+                        self.source
+                    );
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Override one value: `section.key=value`.
+    pub fn set(&mut self, assignment: &str) -> Result<()> {
+        let (key, value) = assignment
+            .split_once('=')
+            .with_context(|| format!("--set {assignment:?}: expected section.key=value"))?;
+        let (section, k) = key
+            .split_once('.')
+            .with_context(|| format!("--set {assignment:?}: expected section.key=value"))?;
+        let mut doc = String::new();
+        let quoted = toml::Value::String(value.to_string()).to_string();
+        doc.push_str(&format!("[{section}]\n{k} = {quoted}\n"));
+        let one = Config::parse(&doc, &format!("--set {assignment}"))?;
+        if section == "run" {
+            match k {
+                "runs" => self.run.runs = one.run.runs,
+                "name" => self.run.name = one.run.name,
+                "seed" => self.run.seed = one.run.seed,
+                "data" => self.run.data = one.run.data,
+                "anchors" => self.run.anchors = one.run.anchors,
+                _ => unreachable!("checked by parse"),
+            }
+        } else {
+            self.stages
+                .entry(section.to_string())
+                .or_default()
+                .insert(k.to_string(), value.to_string());
+        }
+        Ok(())
+    }
+
+    /// Flags of a stage as command-line arguments.
+    pub fn stage_args(&self, stage: &str) -> Vec<String> {
+        let mut out = Vec::new();
+        if let Some(flags) = self.stages.get(stage) {
+            let known = crate::all::stage_flags(stage);
+            for (k, v) in flags {
+                let is_switch = known.iter().any(|(n, _, takes)| n == k && !takes);
+                if is_switch {
+                    if v == "true" {
+                        out.push(format!("--{k}"));
+                    }
+                } else {
+                    out.push(format!("--{k}"));
+                    out.push(v.clone());
+                }
+            }
+        }
+        out
+    }
+}
+
 #[derive(clap::Subcommand, Clone, Debug)]
-pub enum ConfigCommand { Show {} }
-pub fn run(_a: &ConfigCommand) -> anyhow::Result<()> { anyhow::bail!("not built yet") }
+pub enum ConfigCommand {
+    /// Print the effective configuration: every stage parameter with its value.
+    Show {
+        /// Configuration file (default: ./neft.toml, else the built-in one).
+        #[arg(long, default_value = "neft.toml")]
+        config: PathBuf,
+        /// Override a value: section.key=value (repeatable).
+        #[arg(long = "set")]
+        set: Vec<String>,
+    },
+}
+
+pub fn run(c: &ConfigCommand) -> Result<()> {
+    let ConfigCommand::Show { config, set } = c;
+    let mut cfg = Config::load(config)?;
+    for s in set {
+        cfg.set(s)?;
+    }
+    println!("# effective configuration (from {})", cfg.source);
+    println!("[run]");
+    println!("runs = {:?}", cfg.run.runs.display().to_string());
+    println!("name = {:?}", cfg.run.name);
+    println!("seed = {}", cfg.run.seed);
+    println!("data = {:?}", cfg.run.data);
+    println!("anchors = {:?}", cfg.run.anchors);
+    for stage in crate::all::STAGES {
+        println!("\n[{stage}]");
+        let set_here = cfg.stages.get(*stage);
+        for (name, default, _) in crate::all::stage_flags(stage) {
+            if MANAGED.contains(&name.as_str()) || name == "help" {
+                continue;
+            }
+            match set_here.and_then(|m| m.get(&name)) {
+                Some(v) => println!("{name} = {v:?}"),
+                None => match default {
+                    Some(d) => println!("{name} = {d:?}  # default"),
+                    None => println!("# {name}: unset  # default"),
+                },
+            }
+        }
+    }
+    Ok(())
+}

@@ -71,8 +71,10 @@ pub fn retime_options(a: &RetimeArgs) -> RetimeOptions {
 pub fn retime(a: &RetimeArgs) -> Result<()> {
     let n = retime::dataset::discover(&a.data)?.len();
     let bar = ProgressBar::new(n as u64).with_style(
-        ProgressStyle::with_template("retime {bar:30} {pos}/{len} files  {elapsed} (eta {eta})  {msg}")
-            .unwrap(),
+        ProgressStyle::with_template(
+            "retime {bar:30} {pos}/{len} files  {elapsed} (eta {eta})  {msg}",
+        )
+        .unwrap(),
     );
     let manifest = retime::warp::retime_dataset(&a.data, &a.out, &retime_options(a), &|id| {
         bar.set_message(id.to_string());

@@ -1,4 +1,84 @@
-//! (in progress)
+//! `neft eval`: MPJPE per future frame of a checkpoint on the test subject, or a
+//! side-by-side comparison of evaluated runs.
+
+use anyhow::Context;
+use model::eval::{self, Protocol};
+use std::path::PathBuf;
+
 #[derive(clap::Args, Clone, Debug)]
-pub struct EvalArgs {}
-pub fn run(_a: &EvalArgs) -> anyhow::Result<()> { anyhow::bail!("not built yet") }
+pub struct EvalArgs {
+    /// Checkpoint folder (config.json + model.safetensors).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Data folder (raw or retimed) holding the test subject S5.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Output folder (mpjpe.json, mpjpe.csv, mpjpe.md, predictions.csv, mpjpe.png).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Anchor CSV giving the cycle periods when the folder has no manifest.json.
+    #[arg(long)]
+    pub anchors: Option<PathBuf>,
+    /// srnn256 (the benchmark) or dense.
+    #[arg(long, default_value = "srnn256")]
+    pub protocol: String,
+    /// Start-frame step of the dense protocol.
+    #[arg(long, default_value_t = 5)]
+    pub dense_step: usize,
+    /// Compare evaluated runs (folders with mpjpe.json) instead.
+    #[arg(long, num_args = 1..)]
+    pub compare: Vec<PathBuf>,
+    /// With --compare: also plot MPJPE per future frame to this PNG.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+}
+
+pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
+    crate::train::single_threaded_kernels();
+    if !a.compare.is_empty() {
+        let mut runs = Vec::new();
+        for r in &a.compare {
+            let name = r
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_else(|| r.display().to_string());
+            runs.push((name, eval::read_report(r)?));
+        }
+        print!("{}", eval::compare_table(&runs));
+        if let Some(p) = &a.plot {
+            let series: Vec<(String, Vec<f64>)> = runs
+                .iter()
+                .map(|(n, r)| (n.clone(), r.average.clone()))
+                .collect();
+            let tmp = p.with_extension("tmp.png");
+            model::plot::mpjpe_per_frame(
+                &tmp,
+                "MPJPE per future frame (S5, average)",
+                &runs[0].1.frames_ms,
+                &series,
+            )?;
+            std::fs::rename(&tmp, p).with_context(|| format!("writing {}", p.display()))?;
+        }
+        return Ok(());
+    }
+    let ckpt = a
+        .checkpoint
+        .as_ref()
+        .context("--checkpoint is required (or --compare RUN...)")?;
+    let data_dir = a.data.as_ref().context("--data is required")?;
+    let out = a.out.as_ref().context("--out is required")?;
+    let protocol = match a.protocol.as_str() {
+        "srnn256" => Protocol::Srnn256,
+        "dense" => Protocol::Dense { step: a.dense_step },
+        p => anyhow::bail!("unknown --protocol `{p}` (expected srnn256 or dense)"),
+    };
+    let net = model::checkpoint::load_model(ckpt)?;
+    let periods = model::data::PeriodSource::for_folder(data_dir, a.anchors.as_deref())?;
+    let seqs = model::data::load(data_dir, &retime::skeleton::TEST_SUBJECTS, &periods)?;
+    let mut ev = eval::evaluate(&net, &seqs, protocol)?;
+    ev.report.checkpoint = ckpt.display().to_string();
+    ev.report.data = data_dir.display().to_string();
+    eval::write_evaluation(out, &ev)?;
+    print!("{}", eval::markdown_table(&ev.report));
+    Ok(())
+}

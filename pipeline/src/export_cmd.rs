@@ -1,4 +1,412 @@
-//! (in progress)
+//! `neft export`: one sequence's ground truth and, with a checkpoint, the model's
+//! rolling prediction, as BVH and glTF binary, in a folder that appears atomically.
+//!
+//! Layout of `--out O`: `O/S5/walking_1/gt.{bvh,glb}`, `O/S5/walking_1/pred.{bvh,glb}`
+//! and `O/manifest.json` (inputs with SHA-256, parameters, version, files written,
+//! how well the prediction's rotations reproduce its positions).
+//!
+//! Both files are at the protocol's 25 Hz (every 2nd frame from frame 0) with the
+//! root zeroed, frame for frame aligned; `--keep-root` keeps the ground truth's
+//! integrated root trajectory and places each predicted pose on the ground truth's
+//! root at that frame (the model predicts poses in the root's frame only).
+//! `--rate 50` exports ground truth only, at the release's 50 Hz.
+//!
+//! The prediction covers the whole sequence: from frame H (the model's history
+//! length) on, blocks of F future frames (10) are each predicted from the H
+//! observed ground-truth frames before the block (rolling; the last block is cut to
+//! the sequence). Frames 0..H have no prediction: they are the ground truth copied,
+//! which the manifest records (`prediction.copied_frames`).
+
+use anyhow::{bail, Context, Result};
+use export::sequence::{export_ground_truth, export_prediction, rolling_prediction, Format};
+use indicatif::{ProgressBar, ProgressStyle};
+use retime::dataset::SequenceId;
+use retime::fk::{positions, root_trajectory, FkOptions, Pose};
+use retime::manifest::{sha256_file, RetimeManifest, MANIFEST_FILE};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
 #[derive(clap::Args, Clone, Debug)]
-pub struct ExportArgs {}
-pub fn run(_a: &ExportArgs) -> anyhow::Result<()> { anyhow::bail!("not built yet") }
+pub struct ExportArgs {
+    /// Data folder in the Human3.6M layout (raw or retimed).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// The sequence, e.g. S5/walking_1.
+    #[arg(long)]
+    pub sequence: SequenceId,
+    /// A trained checkpoint folder: also export its rolling prediction.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Formats, comma-separated: bvh, glb.
+    #[arg(long, value_delimiter = ',', default_value = "bvh,glb")]
+    pub format: Vec<Format>,
+    /// Output folder; it appears atomically.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Frame rate of the files: 25 (the protocol) or 50 (ground truth only).
+    #[arg(long, default_value_t = 25)]
+    pub rate: u32,
+    /// The sequence's cycle period in 25 Hz frames, when the data folder has no
+    /// retiming manifest (needed by multi-window models).
+    #[arg(long)]
+    pub period: Option<f64>,
+    /// Keep the root trajectory instead of zeroing it.
+    #[arg(long)]
+    pub keep_root: bool,
+}
+
+/// What the export needs from a trained model.
+pub trait PosePredictor {
+    /// Observed frames (25 Hz) one prediction needs.
+    fn history_frames(&self, period_25hz: f64) -> usize;
+    /// Frames predicted at once.
+    fn future_frames(&self) -> usize;
+    /// Whether the cycle period matters (more than one window).
+    fn needs_period(&self) -> bool;
+    /// The next `future_frames()` poses (root zeroed, mm) after `history`.
+    fn predict(&self, history: &[Pose], period_25hz: f64) -> Result<Vec<Pose>>;
+}
+
+/// Load a checkpoint as a predictor.
+pub fn load_predictor(checkpoint: &Path) -> Result<Box<dyn PosePredictor>> {
+    let p = model::Predictor::load(checkpoint)
+        .with_context(|| format!("{}: cannot load the checkpoint", checkpoint.display()))?;
+    Ok(Box::new(p))
+}
+
+impl PosePredictor for model::Predictor {
+    fn history_frames(&self, period_25hz: f64) -> usize {
+        model::Predictor::history_frames(self, period_25hz)
+    }
+    fn future_frames(&self) -> usize {
+        model::Predictor::future_frames(self)
+    }
+    fn needs_period(&self) -> bool {
+        self.config().windows > 1
+    }
+    fn predict(&self, history: &[Pose], period_25hz: f64) -> Result<Vec<Pose>> {
+        model::Predictor::predict(self, history, period_25hz)
+    }
+}
+
+/// The sequence's period (25 Hz frames) and where it came from: the data folder's
+/// retiming manifest, else `--period`; `None` when neither gives one.
+fn period_for(a: &ExportArgs) -> Result<Option<(f64, String)>> {
+    if a.data.join(MANIFEST_FILE).is_file() {
+        let m = RetimeManifest::read(&a.data)?;
+        if let Some(s) = m.sequence(&a.sequence) {
+            if a.period.is_some() {
+                eprintln!(
+                    "warning: --period ignored: {} gives the period",
+                    a.data.join(MANIFEST_FILE).display()
+                );
+            }
+            return Ok(Some((s.period_25hz(), "retiming manifest".into())));
+        }
+    }
+    match a.period {
+        Some(p) if p.is_finite() && p > 0.0 => Ok(Some((p, "--period".into()))),
+        Some(p) => bail!("--period {p}: must be a positive number of 25 Hz frames"),
+        None => Ok(None),
+    }
+}
+
+/// The period a predictor is called with: required by multi-window models.
+fn model_period(a: &ExportArgs, model: &dyn PosePredictor) -> Result<(f64, String)> {
+    match period_for(a)? {
+        Some(p) => Ok(p),
+        None if !model.needs_period() => Ok((0.0, "not needed (one window)".into())),
+        None => bail!(
+            "{}: no retiming manifest with {} and no --period: this model's older windows need the cycle period (25 Hz frames)",
+            a.data.display(),
+            a.sequence
+        ),
+    }
+}
+
+fn file_entry(root: &Path, path: &Path, frames: usize) -> Result<serde_json::Value> {
+    let rel = path.strip_prefix(root).unwrap_or(path);
+    Ok(json!({"path": rel, "sha256": sha256_file(path)?, "frames": frames}))
+}
+
+/// Hashes of the files of a checkpoint folder (or of the file itself).
+fn checkpoint_inputs(dir: &Path) -> Result<Vec<serde_json::Value>> {
+    let mut out = Vec::new();
+    if dir.is_file() {
+        out.push(json!({"path": dir, "sha256": sha256_file(dir)?}));
+        return Ok(out);
+    }
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("{}: cannot read the checkpoint folder", dir.display()))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_file())
+        .collect();
+    files.sort();
+    for f in files {
+        out.push(json!({"path": f, "sha256": sha256_file(&f)?}));
+    }
+    Ok(out)
+}
+
+pub fn run(a: &ExportArgs) -> Result<()> {
+    let t0 = Instant::now();
+    anyhow::ensure!(!a.format.is_empty(), "--format: nothing to write");
+    let every = match a.rate {
+        25 => 2,
+        50 => 1,
+        r => bail!("--rate {r}: expected 25 (the protocol) or 50 (the release)"),
+    };
+    if every == 1 && a.checkpoint.is_some() {
+        bail!("--rate 50 exports ground truth only (the model predicts at 25 Hz): drop --checkpoint or use --rate 25");
+    }
+    let mut formats: Vec<Format> = Vec::new();
+    for f in &a.format {
+        if !formats.contains(f) {
+            formats.push(*f);
+        }
+    }
+    let src = a.sequence.path_in(&a.data);
+    let motion = retime::format::read_motion(&src)?;
+    anyhow::ensure!(!motion.is_empty(), "{}: no frames", src.display());
+    // Load the model and its period before writing anything.
+    let predictor = match &a.checkpoint {
+        Some(c) => {
+            let model = load_predictor(c)?;
+            let period = model_period(a, model.as_ref())?;
+            Some((model, period))
+        }
+        None => None,
+    };
+
+    let staging = retime::atomic::StagingDir::new(&a.out)
+        .with_context(|| format!("{}: cannot create the output folder", a.out.display()))?;
+    let root = staging.path().to_path_buf();
+    let seq_dir = root.join(a.sequence.relative_path().with_extension(""));
+    std::fs::create_dir_all(&seq_dir)?;
+    let (gt, gt_files) =
+        export_ground_truth(&motion, every, a.keep_root, &seq_dir.join("gt"), &formats)?;
+    let mut files = Vec::new();
+    for f in &gt_files {
+        files.push(file_entry(&root, f, gt.len())?);
+    }
+    let mut inputs = vec![json!({"path": src, "sha256": sha256_file(&src)?, "kind": "sequence"})];
+    if a.data.join(MANIFEST_FILE).is_file() {
+        let p = a.data.join(MANIFEST_FILE);
+        inputs.push(json!({"path": p, "sha256": sha256_file(&p)?, "kind": "retiming manifest"}));
+    }
+    let mut prediction = serde_json::Value::Null;
+    if let (Some((model, (period, period_source))), Some(ckpt)) = (&predictor, &a.checkpoint) {
+        inputs.extend(checkpoint_inputs(ckpt)?);
+        let observed = positions(
+            &motion,
+            FkOptions {
+                every: 2,
+                keep_root: false,
+            },
+        );
+        let history = model.history_frames(*period);
+        let future = model.future_frames();
+        let calls = observed
+            .len()
+            .saturating_sub(history)
+            .div_ceil(future.max(1));
+        let bar = ProgressBar::new(calls as u64).with_style(
+            ProgressStyle::with_template(
+                "predict {bar:30} {pos}/{len} blocks  {elapsed} (eta {eta})",
+            )
+            .unwrap(),
+        );
+        let rolled = rolling_prediction(&observed, history, future, |h| {
+            bar.inc(1);
+            model.predict(h, *period)
+        })?;
+        bar.finish_and_clear();
+        let mut poses = rolled.poses;
+        if a.keep_root {
+            // Place every root-frame pose on the ground truth's root at that frame.
+            let traj = root_trajectory(&motion);
+            for (i, p) in poses.iter_mut().enumerate() {
+                let r = &traj[2 * i];
+                let g = r.rotation.transpose();
+                for v in p.iter_mut() {
+                    *v = g * *v + r.translation;
+                }
+            }
+        }
+        let (solved, pred_files) =
+            export_prediction(&poses, 0.04, &seq_dir.join("pred"), &formats)?;
+        for f in &pred_files {
+            files.push(file_entry(&root, f, poses.len())?);
+        }
+        let copied = rolled.horizon.iter().take_while(|h| **h == 0).count();
+        eprintln!(
+            "prediction: {} frames ({} copied from ground truth), rotations reproduce the predicted positions to {:.3} mm mean, {:.3} mm max",
+            poses.len(),
+            copied,
+            solved.fit.mean,
+            solved.fit.max
+        );
+        prediction = json!({
+            "checkpoint": ckpt,
+            "period_25hz": period,
+            "period_source": period_source,
+            "history_frames": history,
+            "future_frames": future,
+            "copied_frames": copied,
+            "copied_note": "frames before the first full history are the ground truth copied",
+            "horizon": rolled.horizon,
+            "fit_mean_mm": solved.fit.mean,
+            "fit_max_mm": solved.fit.max,
+            "fit_note": "skeleton FK of the solved rotations vs the predicted positions (bone lengths fixed)",
+        });
+    }
+    let manifest = json!({
+        "stage": "export",
+        "version": env!("CARGO_PKG_VERSION"),
+        "inputs": inputs,
+        "parameters": {
+            "sequence": a.sequence.to_string(),
+            "rate_hz": a.rate,
+            "frame_time_s": gt.frame_time,
+            "formats": formats.iter().map(|f| f.extension()).collect::<Vec<_>>(),
+            "keep_root": a.keep_root,
+            "units": "mm, Y up (BVH); m, Y up (glTF)",
+            "bvh_rotation_order": "ZXY (Zrotation Xrotation Yrotation, R = Rz·Rx·Ry)",
+        },
+        "files": files,
+        "prediction": prediction,
+        "seconds": t0.elapsed().as_secs_f64(),
+    });
+    retime::atomic::write_file(
+        &root.join(MANIFEST_FILE),
+        serde_json::to_string_pretty(&manifest)?.as_bytes(),
+    )?;
+    let out = staging.commit()?;
+    eprintln!(
+        "exported {} ({} frames at {} Hz) to {}",
+        a.sequence,
+        gt.len(),
+        a.rate,
+        out.display()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use export::bvh::Bvh;
+    use glam::DVec3;
+
+    /// A predictor that repeats the last observed pose, moved by a constant offset
+    /// per step so that its output is not bone-length consistent.
+    struct Repeat;
+    impl PosePredictor for Repeat {
+        fn history_frames(&self, _: f64) -> usize {
+            50
+        }
+        fn future_frames(&self) -> usize {
+            10
+        }
+        fn needs_period(&self) -> bool {
+            false
+        }
+        fn predict(&self, h: &[Pose], _: f64) -> Result<Vec<Pose>> {
+            let last = *h.last().unwrap();
+            Ok((1..=10)
+                .map(|k| {
+                    let mut p = last;
+                    p[19] += DVec3::splat(k as f64);
+                    p
+                })
+                .collect())
+        }
+    }
+
+    fn args(data: &Path, out: &Path) -> ExportArgs {
+        ExportArgs {
+            data: data.into(),
+            sequence: "S5/walking_1".parse().unwrap(),
+            checkpoint: None,
+            format: vec![Format::Bvh, Format::Glb],
+            out: out.into(),
+            rate: 25,
+            period: None,
+            keep_root: false,
+        }
+    }
+
+    #[test]
+    fn ground_truth_export_writes_files_and_manifest() {
+        let Some(data) = retime::testdata::h36m_dir() else {
+            return;
+        };
+        let tmp = tempfile::tempdir().unwrap();
+        let out = tmp.path().join("out");
+        run(&args(&data, &out)).unwrap();
+        let bvh = Bvh::read(&out.join("S5/walking_1/gt.bvh")).unwrap();
+        let m = retime::format::read_motion(&data.join("S5/walking_1.txt")).unwrap();
+        assert_eq!(bvh.frames.len(), m.len().div_ceil(2));
+        assert!(out.join("S5/walking_1/gt.glb").is_file());
+        let man: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join(MANIFEST_FILE)).unwrap())
+                .unwrap();
+        assert_eq!(man["files"].as_array().unwrap().len(), 2);
+        assert_eq!(man["inputs"][0]["sha256"].as_str().unwrap().len(), 64);
+        // Failure leaves the previous output untouched and no staging folder.
+        let mut bad = args(&data, &out);
+        bad.sequence = "S5/walking_9".parse().unwrap();
+        assert!(run(&bad).is_err());
+        assert!(out.join("S5/walking_1/gt.bvh").is_file());
+        let mut r50 = args(&data, &tmp.path().join("o50"));
+        r50.checkpoint = Some(tmp.path().into());
+        r50.rate = 50;
+        assert!(run(&r50)
+            .unwrap_err()
+            .to_string()
+            .contains("ground truth only"));
+        assert_eq!(
+            std::fs::read_dir(tmp.path()).unwrap().count(),
+            1,
+            "only the committed folder"
+        );
+    }
+
+    #[test]
+    fn rolling_prediction_files_are_aligned_with_ground_truth() {
+        let Some(data) = retime::testdata::h36m_dir() else {
+            return;
+        };
+        let m = retime::format::read_motion(&data.join("S5/walking_1.txt")).unwrap();
+        let observed = positions(
+            &m,
+            FkOptions {
+                every: 2,
+                keep_root: false,
+            },
+        );
+        let model = Repeat;
+        let rolled = rolling_prediction(&observed, 50, 10, |h| model.predict(h, 0.0)).unwrap();
+        assert_eq!(rolled.poses.len(), observed.len());
+        let tmp = tempfile::tempdir().unwrap();
+        let (solved, files) = export_prediction(
+            &rolled.poses,
+            0.04,
+            &tmp.path().join("pred"),
+            &[Format::Bvh],
+        )
+        .unwrap();
+        let back = Bvh::read(&files[0]).unwrap().h36m_positions().unwrap();
+        assert_eq!(back.len(), observed.len());
+        // Copied frames are the ground truth; predicted ones are the repeated pose.
+        assert!((back[10][3] - observed[10][3]).length() < 1e-3);
+        assert!((back[55][3] - observed[49][3]).length() < 1e-3);
+        eprintln!(
+            "repeat-last predictor (hand displaced): fit mean {:.3} mm, max {:.3} mm",
+            solved.fit.mean, solved.fit.max
+        );
+        assert!(solved.fit.mean < 1.0);
+    }
+}

@@ -17,7 +17,11 @@ mod sheets;
 mod train;
 
 #[derive(Parser)]
-#[command(name = "neft", version, about = "NeFT-Net: rhythmic human-motion prediction from retimed walking")]
+#[command(
+    name = "neft",
+    version,
+    about = "NeFT-Net: rhythmic human-motion prediction from retimed walking"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -74,7 +78,8 @@ enum BenchCommand {
 fn main() {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("NEFT_LOG").unwrap_or_else(|_| "warn".into()),
+            tracing_subscriber::EnvFilter::try_from_env("NEFT_LOG")
+                .unwrap_or_else(|_| "warn".into()),
         )
         .with_writer(std::io::stderr)
         .init();

@@ -1,7 +1,272 @@
-//! (in progress)
+//! `neft predict` (streaming prediction from stdin) and `neft bench model`
+//! (training throughput and batch-1 latency).
+
+use anyhow::Context;
+use model::data::{Sample, Sequence};
+use model::{Fusion, ModelConfig, Predictor};
+use retime::fk::Pose;
+use std::io::{BufRead, Write};
+use std::path::PathBuf;
+use std::time::Instant;
+
 #[derive(clap::Args, Clone, Debug)]
-pub struct PredictArgs {}
+pub struct PredictArgs {
+    /// Checkpoint folder (config.json + model.safetensors).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Cycle period in 25 Hz frames (needed by multi-window models).
+    #[arg(long)]
+    pub period: Option<f64>,
+}
+
 #[derive(clap::Args, Clone, Debug)]
-pub struct BenchModelArgs {}
-pub fn predict(_a: &PredictArgs) -> anyhow::Result<()> { anyhow::bail!("not built yet") }
-pub fn bench(_a: &BenchModelArgs) -> anyhow::Result<()> { anyhow::bail!("not built yet") }
+pub struct BenchModelArgs {
+    /// Timed training steps per model (after warm-up).
+    #[arg(long, default_value_t = 10)]
+    pub steps: usize,
+    /// Warm-up steps per model.
+    #[arg(long, default_value_t = 2)]
+    pub warmup: usize,
+    /// Batch-1 predictions timed per model.
+    #[arg(long, default_value_t = 50)]
+    pub predictions: usize,
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// Data-parallel training workers.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i]
+}
+
+/// One stdin line: 99 expmap values (converted by forward kinematics, root
+/// zeroed) or 96 joint positions (mm).
+fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
+    let vals: Vec<f64> = line
+        .split(|c: char| c == ',' || c.is_whitespace())
+        .filter(|s| !s.is_empty())
+        .enumerate()
+        .map(|(i, s)| {
+            s.parse::<f64>().map_err(|_| {
+                anyhow::anyhow!("stdin:{lineno}: field {}: `{s}` is not a number", i + 1)
+            })
+        })
+        .collect::<anyhow::Result<_>>()?;
+    match vals.len() {
+        99 => {
+            let mut f = [0.0; 99];
+            f.copy_from_slice(&vals);
+            Ok(retime::fk::frame_positions(&f, None))
+        }
+        96 => {
+            let mut p = [model::glam::DVec3::ZERO; 32];
+            for (j, q) in p.iter_mut().enumerate() {
+                *q = model::glam::DVec3::new(vals[3 * j], vals[3 * j + 1], vals[3 * j + 2]);
+            }
+            Ok(p)
+        }
+        n => anyhow::bail!("stdin:{lineno}: {n} values, expected 99 (expmap) or 96 (positions)"),
+    }
+}
+
+pub fn predict(a: &PredictArgs) -> anyhow::Result<()> {
+    crate::train::single_threaded_kernels();
+    let pred = Predictor::load(&a.checkpoint)?;
+    let period = match a.period {
+        Some(p) => p,
+        None if pred.config().windows == 1 => 0.0,
+        None => anyhow::bail!(
+            "{}: a {}-window model needs --period (cycle period in 25 Hz frames)",
+            a.checkpoint.display(),
+            pred.config().windows
+        ),
+    };
+    let need = pred.history_frames(period);
+    eprintln!(
+        "{}: reading frames (25 Hz) from stdin; predictions start after {need} frames",
+        pred.config().name()
+    );
+    let stdin = std::io::stdin();
+    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    let mut history: std::collections::VecDeque<Pose> =
+        std::collections::VecDeque::with_capacity(need + 1);
+    let mut lat = Vec::new();
+    for (i, line) in stdin.lock().lines().enumerate() {
+        let line = line.context("reading stdin")?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        history.push_back(parse_frame(&line, i + 1)?);
+        if history.len() > need {
+            history.pop_front();
+        }
+        if history.len() == need {
+            let h: Vec<Pose> = history.iter().copied().collect();
+            let t0 = Instant::now();
+            let future = pred.predict(&h, period)?;
+            lat.push(t0.elapsed().as_secs_f64() * 1e3);
+            for p in &future {
+                let flat = retime::fk::flatten(p);
+                let s: Vec<String> = flat.iter().map(|v| format!("{v:.3}")).collect();
+                writeln!(out, "{}", s.join(","))?;
+            }
+            writeln!(out)?;
+        }
+    }
+    out.flush()?;
+    lat.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    eprintln!(
+        "{} predictions, latency per frame: median {:.2} ms, p90 {:.2} ms",
+        lat.len(),
+        percentile(&lat, 0.5),
+        percentile(&lat, 0.9)
+    );
+    Ok(())
+}
+
+/// Random-walk sequences standing in for data (speed does not depend on values).
+fn bench_sequences(frames: usize) -> Vec<Sequence> {
+    let mut rng = model::rng::Rng::new(3);
+    (0..2)
+        .map(|k| {
+            let mut v = vec![0f32; frames * 66];
+            for t in 1..frames {
+                for j in 0..66 {
+                    v[t * 66 + j] = v[(t - 1) * 66 + j] + (rng.next_f64() as f32 - 0.5) * 20.0;
+                }
+            }
+            Sequence {
+                id: retime::dataset::SequenceId::new(1, "walking", k + 1),
+                path: PathBuf::from("bench"),
+                poses: vec![[model::glam::DVec3::ZERO; 32]; frames],
+                frames: v,
+                period_25hz: Some(40.0),
+            }
+        })
+        .collect()
+}
+
+struct BenchRow {
+    name: String,
+    params: usize,
+    train_sps: f64,
+    median_ms: f64,
+    p90_ms: f64,
+}
+
+fn bench_one(cfg: &ModelConfig, a: &BenchModelArgs, seqs: &[Sequence]) -> anyhow::Result<BenchRow> {
+    let net = model::Net::new(cfg, 1)?;
+    let mut adam = model::train::Adam::new(&net);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(a.workers.max(1))
+        .build()?;
+    let back = cfg.history_frames(40.0) - cfg.history;
+    let batch: Vec<Sample> = (0..a.batch)
+        .map(|i| Sample {
+            seq: i % 2,
+            start: back + 7 * i,
+        })
+        .collect();
+    let mut times = Vec::new();
+    for s in 0..(a.warmup + a.steps) {
+        let t0 = Instant::now();
+        let (_, mut g, stats) =
+            model::train::batch_gradients(&net, seqs, &batch, s as u64, a.workers, Some(&pool))?;
+        model::train::clip_global_norm(&mut g, 1.0);
+        adam.update(&net, &g, 1e-5)?;
+        net.update_running(&stats);
+        if s >= a.warmup {
+            times.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    times.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    let train_sps = a.batch as f64 / percentile(&times, 0.5);
+    let pred = Predictor::from_net(net);
+    let hist: Vec<Pose> = (0..pred.history_frames(40.0))
+        .map(|t| {
+            let mut p = [model::glam::DVec3::ZERO; 32];
+            for (j, q) in p.iter_mut().enumerate() {
+                *q = model::glam::DVec3::splat((t * 3 + j) as f64);
+            }
+            p
+        })
+        .collect();
+    let mut lat = Vec::new();
+    for i in 0..(a.predictions + 5) {
+        let t0 = Instant::now();
+        let out = pred.predict(&hist, 40.0)?;
+        std::hint::black_box(out);
+        if i >= 5 {
+            lat.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    lat.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    Ok(BenchRow {
+        name: cfg.name(),
+        params: pred.net().parameter_count(),
+        train_sps,
+        median_ms: percentile(&lat, 0.5),
+        p90_ms: percentile(&lat, 0.9),
+    })
+}
+
+pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
+    crate::train::single_threaded_kernels();
+    let seqs = bench_sequences(400);
+    let configs = [
+        ModelConfig::default(),
+        ModelConfig {
+            windows: 3,
+            fusion: Fusion::Stack,
+            ..ModelConfig::default()
+        },
+        ModelConfig {
+            windows: 3,
+            fusion: Fusion::Attend,
+            ..ModelConfig::default()
+        },
+    ];
+    println!(
+        "neft bench model: batch {}, {} workers, RAYON_NUM_THREADS={}, median of {} steps after {} warm-up",
+        a.batch,
+        a.workers,
+        std::env::var("RAYON_NUM_THREADS").unwrap_or_default(),
+        a.steps,
+        a.warmup
+    );
+    println!("| model | parameters | train samples/s | batch-1 predict median ms | p90 ms |");
+    println!("|---|---|---|---|---|");
+    let mut rows = Vec::new();
+    for cfg in &configs {
+        let r = bench_one(cfg, a, &seqs)?;
+        println!(
+            "| {} | {} | {:.1} | {:.2} | {:.2} |",
+            r.name, r.params, r.train_sps, r.median_ms, r.p90_ms
+        );
+        rows.push(r);
+    }
+    let torch = std::process::Command::new("python3")
+        .args(["-c", "import torch"])
+        .stderr(std::process::Stdio::null())
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    if torch && std::path::Path::new("bench/torch_bench.py").is_file() {
+        let out = std::process::Command::new("python3")
+            .arg("bench/torch_bench.py")
+            .output()?;
+        println!(
+            "PyTorch reference (bench/torch_bench.py):\n{}",
+            String::from_utf8_lossy(&out.stdout)
+        );
+    } else {
+        println!("(PyTorch not available: no reference ratios)");
+    }
+    Ok(())
+}

@@ -1,7 +1,639 @@
-//! (in progress)
+//! `neft render`: depth maps of ground truth (and predictions) per sequence, with
+//! Blender (`bpy`) or the built-in ray caster; `neft bench render`.
+//!
+//! Output: `OUT/<sequence>/<gt|pred>/frame_NNNN.png` (16-bit, near = bright,
+//! background 0), `OUT/<sequence>/scene.json` (camera, depth range, body) and
+//! `OUT/manifest.json`, written last. Every frame is written atomically; a rerun
+//! with the same scene renders only the frames that are missing, and a changed
+//! scene (size, body, inputs, engine) starts its sequence afresh.
+
+use anyhow::{bail, Context, Result};
+use export::blender;
+use export::body::BodySpec;
+use export::bvh::Bvh;
+use export::render::render_pose;
+use export::scene::Scene;
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use retime::dataset::SequenceId;
+use retime::fk::Pose;
+use retime::manifest::{sha256_file, sha256_hex, MANIFEST_FILE};
+use serde_json::json;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Engine {
+    /// Blender if its Python module is installed, else built-in.
+    Auto,
+    Builtin,
+    Blender,
+}
+
 #[derive(clap::Args, Clone, Debug)]
-pub struct RenderArgs {}
+pub struct RenderArgs {
+    /// An export folder (BVH files of ground truth and predictions, from `neft export`).
+    #[arg(long, conflicts_with = "data", required_unless_present = "data")]
+    pub input: Option<PathBuf>,
+    /// A data folder in the Human3.6M layout (ground truth only); needs --sequence.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Sequences to render, e.g. S5/walking_1 (repeatable); with --input, a filter.
+    #[arg(long)]
+    pub sequence: Vec<String>,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value_t = Engine::Auto)]
+    pub engine: Engine,
+    /// Image side in pixels (square images).
+    #[arg(long, default_value_t = 512)]
+    pub size: u32,
+    /// Frames to render (25 Hz indices): a..b (b excluded), a..=b or a single index.
+    /// Camera and depth range always cover the whole sequence.
+    #[arg(long)]
+    pub frames: Option<String>,
+    /// Keep the root trajectory (default: root zeroed, the walker stays in place
+    /// facing one way, as in the benchmark protocol and the predictions).
+    #[arg(long)]
+    pub keep_root: bool,
+    /// Render threads (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+}
+
 #[derive(clap::Args, Clone, Debug)]
-pub struct BenchRenderArgs {}
-pub fn run(_a: &RenderArgs) -> anyhow::Result<()> { anyhow::bail!("not built yet") }
-pub fn bench(_a: &BenchRenderArgs) -> anyhow::Result<()> { anyhow::bail!("not built yet") }
+pub struct BenchRenderArgs {
+    /// Data folder (default: a generated synthetic sequence).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    #[arg(long, default_value = "S5/walking_1")]
+    pub sequence: String,
+    #[arg(long, default_value_t = 512)]
+    pub size: u32,
+    /// Frames rendered per engine.
+    #[arg(long, default_value_t = 48)]
+    pub frames: usize,
+    /// Skip Blender even if it is installed.
+    #[arg(long)]
+    pub no_blender: bool,
+}
+
+/// One animation to render: its poses (file units, mm) and, for Blender, a BVH.
+pub struct Source {
+    pub kind: &'static str,
+    pub poses: Vec<Pose>,
+    pub bvh: Option<PathBuf>,
+    /// The file it came from (hashed into the manifest).
+    pub file: PathBuf,
+    pub zero_root: bool,
+}
+
+/// A sequence: ground truth and, if exported, the prediction.
+pub struct Clip {
+    pub name: String,
+    pub sources: Vec<Source>,
+}
+
+/// Parse `a..b`, `a..=b` or `a` into a half-open range.
+pub fn parse_frames(spec: &str) -> Result<std::ops::Range<usize>> {
+    let bad = || format!("--frames {spec:?}: expected a..b, a..=b or a single frame index");
+    let s = spec.trim();
+    let r = if let Some((a, b)) = s.split_once("..=") {
+        let (a, b): (usize, usize) = (
+            a.trim().parse().with_context(bad)?,
+            b.trim().parse().with_context(bad)?,
+        );
+        a..b + 1
+    } else if let Some((a, b)) = s.split_once("..") {
+        let a: usize = if a.trim().is_empty() {
+            0
+        } else {
+            a.trim().parse().with_context(bad)?
+        };
+        let b: usize = b.trim().parse().with_context(bad)?;
+        a..b
+    } else {
+        let a: usize = s.parse().with_context(bad)?;
+        a..a + 1
+    };
+    anyhow::ensure!(r.start < r.end, "--frames {spec:?} is empty");
+    Ok(r)
+}
+
+/// Which of ground truth / prediction a BVH file of an export folder is, and the
+/// sequence name left when that marker is removed from its relative path
+/// (`S5/walking_1/gt.bvh`, `S5/walking_1_pred.bvh`, `pred/S5/walking_1.bvh` …).
+pub fn classify(rel: &Path) -> (String, &'static str) {
+    let mut parts: Vec<String> = rel
+        .with_extension("")
+        .components()
+        .map(|c| c.as_os_str().to_string_lossy().into_owned())
+        .collect();
+    let markers: [(&str, &[&str]); 2] = [
+        ("pred", &["pred", "prediction", "predicted"]),
+        ("gt", &["gt", "ground_truth", "groundtruth", "truth"]),
+    ];
+    for (kind, names) in markers {
+        if let Some(i) = parts
+            .iter()
+            .position(|p| names.contains(&p.to_ascii_lowercase().as_str()))
+        {
+            parts.remove(i);
+            return (parts.join("/"), kind);
+        }
+        if let Some(last) = parts.last_mut() {
+            for n in names {
+                for sep in ['_', '.', '-'] {
+                    let suffix = format!("{sep}{n}");
+                    if last.to_ascii_lowercase().ends_with(&suffix) {
+                        last.truncate(last.len() - suffix.len());
+                        return (parts.join("/"), kind);
+                    }
+                }
+            }
+        }
+    }
+    (parts.join("/"), "gt")
+}
+
+fn find_bvh(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    let mut entries: Vec<_> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .flatten()
+        .collect();
+    entries.sort_by_key(|e| e.file_name());
+    for e in entries {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.starts_with('.') {
+            continue;
+        }
+        let p = e.path();
+        if p.is_dir() {
+            find_bvh(&p, out)?;
+        } else if p.extension().is_some_and(|x| x.eq_ignore_ascii_case("bvh")) {
+            out.push(p);
+        }
+    }
+    Ok(())
+}
+
+/// Poses of a BVH file, with the root zeroed unless `keep_root`.
+fn bvh_poses(path: &Path, keep_root: bool) -> Result<Vec<Pose>> {
+    let mut bvh = Bvh::read(path)?;
+    if !keep_root {
+        // The root's channels (position and rotation) are what the protocol zeroes.
+        if let Some(root) = bvh.joints.iter().find(|j| j.parent.is_none()) {
+            let (a, n) = (root.first_channel, root.channels.len());
+            for f in &mut bvh.frames {
+                for v in &mut f[a..a + n] {
+                    *v = 0.0;
+                }
+            }
+        }
+    }
+    Ok(bvh.h36m_positions()?)
+}
+
+/// The clips of an export folder or of a data folder.
+pub fn load_clips(a: &RenderArgs, work: &Path) -> Result<Vec<Clip>> {
+    if let Some(input) = &a.input {
+        anyhow::ensure!(input.is_dir(), "--input {}: not a folder", input.display());
+        let mut files = Vec::new();
+        find_bvh(input, &mut files)?;
+        anyhow::ensure!(
+            !files.is_empty(),
+            "{}: no .bvh files (is it a `neft export` folder?)",
+            input.display()
+        );
+        let mut by_name: BTreeMap<String, Vec<Source>> = BTreeMap::new();
+        for f in files {
+            let rel = f.strip_prefix(input).unwrap_or(&f);
+            let (name, kind) = classify(rel);
+            if !a.sequence.is_empty() && !a.sequence.contains(&name) {
+                continue;
+            }
+            let poses = bvh_poses(&f, a.keep_root)?;
+            let list = by_name.entry(name.clone()).or_default();
+            if list.iter().any(|s| s.kind == kind) {
+                bail!(
+                    "{}: a second {kind} file for sequence {name:?}",
+                    f.display()
+                );
+            }
+            list.push(Source {
+                kind,
+                poses,
+                bvh: Some(f.clone()),
+                file: f,
+                zero_root: !a.keep_root,
+            });
+        }
+        for s in &a.sequence {
+            anyhow::ensure!(
+                by_name.contains_key(s),
+                "{}: no BVH files for sequence {s:?}",
+                input.display()
+            );
+        }
+        let mut clips = Vec::new();
+        for (name, mut sources) in by_name {
+            anyhow::ensure!(
+                sources.iter().any(|s| s.kind == "gt"),
+                "{}: sequence {name:?} has a prediction but no ground truth",
+                input.display()
+            );
+            sources.sort_by_key(|s| if s.kind == "gt" { 0 } else { 1 });
+            clips.push(Clip { name, sources });
+        }
+        return Ok(clips);
+    }
+    let data = a
+        .data
+        .as_ref()
+        .context("give --input EXPORT_DIR or --data DIR")?;
+    anyhow::ensure!(
+        !a.sequence.is_empty(),
+        "--data needs --sequence (e.g. S5/walking_1)"
+    );
+    let mut clips = Vec::new();
+    for s in &a.sequence {
+        let id: SequenceId = s
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--sequence {s:?}: {e}"))?;
+        let path = id.path_in(data);
+        let motion = retime::format::read_motion(&path)?;
+        anyhow::ensure!(
+            !motion.is_empty(),
+            "{}: the sequence has no frames",
+            path.display()
+        );
+        let sk = export::skeletal::from_motion(&motion, 2, a.keep_root);
+        let bvh = work.join(format!("{}.gt.bvh", id.to_string().replace('/', "_")));
+        export::bvh::write_bvh(&bvh, &sk).with_context(|| format!("writing {}", bvh.display()))?;
+        clips.push(Clip {
+            name: id.to_string(),
+            sources: vec![Source {
+                kind: "gt",
+                poses: sk.positions(),
+                bvh: Some(bvh),
+                file: path,
+                zero_root: false,
+            }],
+        });
+    }
+    Ok(clips)
+}
+
+fn bar(total: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(total);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{msg:30} [{bar:30}] {pos}/{len} frames, {per_sec}, ETA {eta}",
+        )
+        .unwrap()
+        .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
+fn frame_file(dir: &Path, f: usize) -> PathBuf {
+    dir.join(format!("frame_{f:04}.png"))
+}
+
+pub fn run(a: &RenderArgs) -> Result<()> {
+    let t0 = Instant::now();
+    let engine = match a.engine {
+        Engine::Auto => {
+            if blender::available() {
+                Engine::Blender
+            } else {
+                Engine::Builtin
+            }
+        }
+        e => e,
+    };
+    if engine == Engine::Blender {
+        blender::find_python()?;
+    }
+    let engine_name = if engine == Engine::Blender {
+        "blender"
+    } else {
+        "builtin"
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let work = a.out.join(".work");
+    std::fs::create_dir_all(&work)?;
+    let clips = load_clips(a, &work)?;
+    let range = a.frames.as_deref().map(parse_frames).transpose()?;
+    let body = BodySpec::h36m_default();
+
+    let mut inputs = Vec::new();
+    let mut seq_entries = Vec::new();
+    let mut rendered_total = 0usize;
+    let mut render_secs = 0.0;
+    for clip in &clips {
+        let all: Vec<&[Pose]> = clip.sources.iter().map(|s| s.poses.as_slice()).collect();
+        for s in &clip.sources {
+            anyhow::ensure!(
+                !s.poses.is_empty(),
+                "{}: the sequence has no frames",
+                s.file.display()
+            );
+        }
+        let scene =
+            Scene::frame(&body, &all, a.size).with_context(|| format!("sequence {}", clip.name))?;
+        let seq_dir = a.out.join(&clip.name);
+        std::fs::create_dir_all(&seq_dir)?;
+        let mut hashes = BTreeMap::new();
+        for s in &clip.sources {
+            let h =
+                sha256_file(&s.file).with_context(|| format!("hashing {}", s.file.display()))?;
+            inputs
+                .push(json!({"path": s.file, "sha256": h, "sequence": clip.name, "kind": s.kind}));
+            hashes.insert(s.kind, h);
+        }
+        // Frames on disk are valid only for the very same scene, inputs and engine.
+        let scene_doc = json!({
+            "engine": engine_name,
+            "scene": scene,
+            "inputs": hashes,
+            "keep_root": a.keep_root,
+            "script_sha256": if engine == Engine::Blender { Some(sha256_hex(blender::SCRIPT.as_bytes())) } else { None },
+        });
+        let scene_text = serde_json::to_string_pretty(&scene_doc)?;
+        let scene_path = seq_dir.join("scene.json");
+        let same = std::fs::read_to_string(&scene_path)
+            .map(|t| t == scene_text)
+            .unwrap_or(false);
+        if !same {
+            for s in &clip.sources {
+                let d = seq_dir.join(s.kind);
+                if d.exists() {
+                    std::fs::remove_dir_all(&d)
+                        .with_context(|| format!("removing stale {}", d.display()))?;
+                }
+            }
+            retime::atomic::write_file(&scene_path, scene_text.as_bytes())?;
+        }
+        let mut kinds = serde_json::Map::new();
+        for s in &clip.sources {
+            let n = s.poses.len();
+            let r = match &range {
+                Some(r) => {
+                    anyhow::ensure!(
+                        r.end <= n,
+                        "--frames {}..{}: sequence {} ({}) has only {n} frames",
+                        r.start,
+                        r.end,
+                        clip.name,
+                        s.kind
+                    );
+                    r.clone()
+                }
+                None => 0..n,
+            };
+            let dir = seq_dir.join(s.kind);
+            std::fs::create_dir_all(&dir)?;
+            let frames: Vec<usize> = r.clone().collect();
+            let todo: Vec<usize> = frames
+                .iter()
+                .copied()
+                .filter(|&f| !frame_file(&dir, f).exists())
+                .collect();
+            let pb = bar(frames.len() as u64, &format!("{} {}", clip.name, s.kind));
+            pb.set_position((frames.len() - todo.len()) as u64);
+            let t = Instant::now();
+            match engine {
+                Engine::Blender => {
+                    let bvh = s.bvh.as_ref().context("Blender needs a BVH file")?;
+                    let check = [0, n / 2, n - 1]
+                        .into_iter()
+                        .map(|f| (f, s.poses[f]))
+                        .collect();
+                    let job = blender::Job {
+                        scene: &scene,
+                        bvh,
+                        frames: &frames,
+                        out_dir: &dir,
+                        zero_root: s.zero_root,
+                        check,
+                        check_tolerance: 1.0,
+                        threads: a.threads,
+                    };
+                    blender::render(&job, |e| {
+                        if let blender::Event::Frame { done, .. } = e {
+                            pb.set_position(*done as u64);
+                        }
+                    })?;
+                }
+                _ => {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(a.threads)
+                        .build()?;
+                    pool.install(|| {
+                        todo.par_iter().try_for_each(|&f| -> Result<()> {
+                            render_pose(&scene, &s.poses[f]).write_png(&frame_file(&dir, f))?;
+                            pb.inc(1);
+                            Ok(())
+                        })
+                    })?;
+                }
+            }
+            render_secs += t.elapsed().as_secs_f64();
+            rendered_total += todo.len();
+            pb.finish_and_clear();
+            kinds.insert(
+                s.kind.to_string(),
+                json!({"frames": [r.start, r.end], "total_frames": n, "rendered_now": todo.len(), "dir": format!("{}/{}", clip.name, s.kind)}),
+            );
+        }
+        seq_entries.push(json!({
+            "name": clip.name,
+            "kinds": kinds,
+            "near": scene.near,
+            "far": scene.far,
+            "camera": scene.camera,
+        }));
+    }
+    let _ = std::fs::remove_dir_all(&work);
+    let model = a.input.as_ref().and_then(|d| export_model_name(d));
+    let manifest = json!({
+        "stage": "render",
+        "version": env!("CARGO_PKG_VERSION"),
+        "engine": engine_name,
+        "params": {"size": a.size, "frames": a.frames, "keep_root": a.keep_root,
+                   "projection": "orthographic", "depth": "near = bright, 16-bit, background 0"},
+        "model": model,
+        "inputs": inputs,
+        "sequences": seq_entries,
+        "timings": {"total_s": t0.elapsed().as_secs_f64(), "render_s": render_secs,
+                    "frames_rendered": rendered_total,
+                    "frames_per_s": if render_secs > 0.0 { rendered_total as f64 / render_secs } else { 0.0 }},
+    });
+    retime::atomic::write_file(
+        &a.out.join(MANIFEST_FILE),
+        serde_json::to_string_pretty(&manifest)?.as_bytes(),
+    )?;
+    eprintln!(
+        "rendered {rendered_total} frames of {} sequence(s) with the {engine_name} renderer in {:.1} s into {}",
+        clips.len(),
+        t0.elapsed().as_secs_f64(),
+        a.out.display()
+    );
+    Ok(())
+}
+
+/// The model named by an export folder's manifest, if it says.
+fn export_model_name(dir: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    for key in ["model", "run", "checkpoint"] {
+        match v
+            .get(key)
+            .or_else(|| v.get("params").and_then(|p| p.get(key)))
+        {
+            Some(serde_json::Value::String(s)) => return Some(s.clone()),
+            Some(serde_json::Value::Object(o)) => {
+                if let Some(s) = o.get("name").and_then(|n| n.as_str()) {
+                    return Some(s.to_string());
+                }
+            }
+            _ => {}
+        }
+    }
+    None
+}
+
+pub fn bench(a: &BenchRenderArgs) -> Result<()> {
+    let id: SequenceId = a
+        .sequence
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--sequence {:?}: {e}", a.sequence))?;
+    let motion = match &a.data {
+        Some(d) => retime::format::read_motion(&id.path_in(d))?,
+        None => {
+            let opts = retime::synth::SynthOptions {
+                min_frames: 800,
+                max_frames: 800,
+                ..Default::default()
+            };
+            retime::synth::generate_sequence(&id, &opts).motion
+        }
+    };
+    let sk = export::skeletal::from_motion(&motion, 2, false);
+    let poses = sk.positions();
+    anyhow::ensure!(
+        poses.len() >= a.frames,
+        "the sequence has only {} frames at 25 Hz",
+        poses.len()
+    );
+    let scene = Scene::frame(&BodySpec::h36m_default(), &[&poses], a.size)?;
+    let frames: Vec<usize> = (0..a.frames).collect();
+    let threads = rayon::current_num_threads();
+
+    let t = Instant::now();
+    let covered: usize = frames
+        .par_iter()
+        .map(|&f| render_pose(&scene, &poses[f]).coverage())
+        .sum();
+    let secs = t.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    for &f in frames.iter().take(8) {
+        std::hint::black_box(render_pose(&scene, &poses[f]));
+    }
+    let single = 8.min(frames.len()) as f64 / t1.elapsed().as_secs_f64();
+    println!(
+        "builtin  {}x{}: {:.1} frames/s on {threads} threads ({:.1} frames/s on one thread), {:.0} body pixels/frame",
+        a.size,
+        a.size,
+        frames.len() as f64 / secs,
+        single,
+        covered as f64 / frames.len() as f64
+    );
+    if a.no_blender {
+        return Ok(());
+    }
+    match blender::find_python() {
+        Err(e) => println!("blender: not measured ({e:#})"),
+        Ok(_) => {
+            let dir =
+                std::env::temp_dir().join(format!("neft-bench-render-{}", std::process::id()));
+            std::fs::create_dir_all(&dir)?;
+            let result = (|| -> Result<(f64, f64)> {
+                let bvh = dir.join("bench.bvh");
+                export::bvh::write_bvh(&bvh, &sk)?;
+                let mut first: Option<Instant> = None;
+                let t = Instant::now();
+                let job = blender::Job {
+                    scene: &scene,
+                    bvh: &bvh,
+                    frames: &frames,
+                    out_dir: &dir.join("frames"),
+                    zero_root: false,
+                    check: BTreeMap::new(),
+                    check_tolerance: 1.0,
+                    threads: 0,
+                };
+                blender::render(&job, |e| {
+                    if let blender::Event::Frame { done: 1, .. } = e {
+                        first = Some(Instant::now());
+                    }
+                })?;
+                let total = t.elapsed().as_secs_f64();
+                let steady = first.map(|f| f.elapsed().as_secs_f64()).unwrap_or(total);
+                Ok((
+                    frames.len() as f64 / total,
+                    (frames.len() - 1).max(1) as f64 / steady,
+                ))
+            })();
+            let _ = std::fs::remove_dir_all(&dir);
+            let (overall, steady) = result?;
+            println!(
+                "blender  {}x{}: {overall:.2} frames/s including start-up, {steady:.2} frames/s after the first frame (Cycles, CPU)",
+                a.size, a.size
+            );
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn classifies_export_files() {
+        assert_eq!(
+            classify(Path::new("S5/walking_1/gt.bvh")),
+            ("S5/walking_1".into(), "gt")
+        );
+        assert_eq!(
+            classify(Path::new("S5/walking_1/pred.bvh")),
+            ("S5/walking_1".into(), "pred")
+        );
+        assert_eq!(
+            classify(Path::new("S5_walking_1_pred.bvh")),
+            ("S5_walking_1".into(), "pred")
+        );
+        assert_eq!(
+            classify(Path::new("pred/S5/walking_1.bvh")),
+            ("S5/walking_1".into(), "pred")
+        );
+        assert_eq!(
+            classify(Path::new("S5/walking_1.bvh")),
+            ("S5/walking_1".into(), "gt")
+        );
+    }
+
+    #[test]
+    fn parses_frame_ranges() {
+        assert_eq!(parse_frames("2..5").unwrap(), 2..5);
+        assert_eq!(parse_frames("2..=5").unwrap(), 2..6);
+        assert_eq!(parse_frames("7").unwrap(), 7..8);
+        assert!(parse_frames("5..5").is_err());
+        assert!(parse_frames("a..b").is_err());
+    }
+}

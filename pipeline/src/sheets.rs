@@ -1,4 +1,309 @@
-//! (in progress)
+//! `neft sheets`: ControlNet depth-conditioning sheets from a render folder, each
+//! with its ComfyUI workflow.
+//!
+//! For every sequence and every window of K consecutive frames: `sheet_NNNN.png`
+//! (8-bit grayscale, sides multiples of 64, ground-truth row above the prediction
+//! row when there is one), `sheet_NNNN.json` (sequence, frames, model, cell
+//! placement, seeds, which workflow inputs take the seed and the image) and
+//! `sheet_NNNN.workflow.json` (API format, filled with the first seed). The whole
+//! folder is built aside and renamed into place.
+
+use anyhow::{bail, Context, Result};
+use export::comfy::{Template, NEGATIVE_PROMPT, POSITIVE_PROMPT};
+use export::render::DepthImage;
+use export::sheets::{compose, windows};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use retime::manifest::{sha256_file, sha256_hex, MANIFEST_FILE};
+use serde_json::{json, Value};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The template shipped with the project, used unless --template names another.
+pub const DEFAULT_TEMPLATE: &str = include_str!("../../comfy_workflows/depth_sheet.json");
+
 #[derive(clap::Args, Clone, Debug)]
-pub struct SheetsArgs {}
-pub fn run(_a: &SheetsArgs) -> anyhow::Result<()> { anyhow::bail!("not built yet") }
+pub struct SheetsArgs {
+    /// A render folder (from `neft render`).
+    #[arg(long)]
+    pub render: PathBuf,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Frames per sheet.
+    #[arg(long, default_value_t = 4)]
+    pub k: usize,
+    /// Workflow template (ComfyUI API format with {{placeholders}}); default: the
+    /// project's comfy_workflows/depth_sheet.json.
+    #[arg(long)]
+    pub template: Option<PathBuf>,
+    /// Seeds to sample each sheet with (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3,4")]
+    pub seeds: Vec<u64>,
+    #[arg(long, default_value = "v1-5-pruned-emaonly.safetensors")]
+    pub checkpoint: String,
+    #[arg(long, default_value = "control_v11f1p_sd15_depth.pth")]
+    pub controlnet: String,
+    #[arg(long, default_value_t = 1.0)]
+    pub strength: f64,
+    #[arg(long, default_value_t = 25)]
+    pub steps: u32,
+    #[arg(long, default_value_t = 7.0)]
+    pub cfg: f64,
+    #[arg(long, default_value = POSITIVE_PROMPT)]
+    pub positive: String,
+    #[arg(long, default_value = NEGATIVE_PROMPT)]
+    pub negative: String,
+}
+
+struct Job {
+    sequence: String,
+    index: usize,
+    frames: Vec<usize>,
+    rows: Vec<(String, PathBuf)>,
+}
+
+fn load_template(a: &SheetsArgs) -> Result<Template> {
+    match &a.template {
+        Some(p) => Template::load(p),
+        None => {
+            let value: Value = serde_json::from_str(DEFAULT_TEMPLATE)?;
+            let t = Template {
+                path: PathBuf::from("comfy_workflows/depth_sheet.json"),
+                text: DEFAULT_TEMPLATE.to_string(),
+                value,
+            };
+            t.check_placeholders()?;
+            Ok(t)
+        }
+    }
+}
+
+/// Frames present in a render sub-folder (frame_NNNN.png), sorted.
+fn frames_in(dir: &Path) -> Result<Vec<usize>> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let name = e?.file_name().to_string_lossy().into_owned();
+        if let Some(n) = name
+            .strip_prefix("frame_")
+            .and_then(|s| s.strip_suffix(".png"))
+        {
+            if let Ok(f) = n.parse::<usize>() {
+                out.push(f);
+            }
+        }
+    }
+    out.sort_unstable();
+    Ok(out)
+}
+
+pub fn run(a: &SheetsArgs) -> Result<()> {
+    let t0 = Instant::now();
+    anyhow::ensure!(a.k >= 1, "--k must be at least 1");
+    anyhow::ensure!(!a.seeds.is_empty(), "--seeds: give at least one seed");
+    let template = load_template(a)?;
+    let manifest_path = a.render.join(MANIFEST_FILE);
+    let text = std::fs::read_to_string(&manifest_path).with_context(|| {
+        format!(
+            "{}: no render manifest (run `neft render` first)",
+            manifest_path.display()
+        )
+    })?;
+    let manifest: Value = serde_json::from_str(&text).map_err(|e| {
+        anyhow::anyhow!(
+            "{}:{}: not valid JSON: {e}",
+            manifest_path.display(),
+            e.line()
+        )
+    })?;
+    let sequences = manifest
+        .get("sequences")
+        .and_then(Value::as_array)
+        .with_context(|| format!("{}: field \"sequences\" missing", manifest_path.display()))?;
+    anyhow::ensure!(
+        !sequences.is_empty(),
+        "{}: no sequences were rendered",
+        manifest_path.display()
+    );
+    let model = manifest.get("model").cloned().unwrap_or(Value::Null);
+
+    let mut jobs = Vec::new();
+    for (si, seq) in sequences.iter().enumerate() {
+        let name = seq
+            .get("name")
+            .and_then(Value::as_str)
+            .with_context(|| format!("{}: sequences[{si}].name missing", manifest_path.display()))?
+            .to_string();
+        let kinds = seq
+            .get("kinds")
+            .and_then(Value::as_object)
+            .with_context(|| {
+                format!("{}: sequences[{si}].kinds missing", manifest_path.display())
+            })?;
+        let mut rows = Vec::new();
+        let mut common: Option<Vec<usize>> = None;
+        for kind in ["gt", "pred"] {
+            let Some(info) = kinds.get(kind) else {
+                continue;
+            };
+            let range = info
+                .get("frames")
+                .and_then(Value::as_array)
+                .and_then(|r| Some((r.first()?.as_u64()? as usize, r.get(1)?.as_u64()? as usize)))
+                .with_context(|| {
+                    format!(
+                        "{}: sequences[{si}].kinds.{kind}.frames missing",
+                        manifest_path.display()
+                    )
+                })?;
+            let dir = a.render.join(&name).join(kind);
+            let present = frames_in(&dir)?;
+            // The manifest promises these frames; a missing one is an error, not a gap.
+            if let Some(m) = (range.0..range.1).find(|f| present.binary_search(f).is_err()) {
+                bail!(
+                    "{}: frame {m} of {name} ({kind}) is missing (the render manifest lists frames {}..{}); rerun `neft render`",
+                    dir.join(format!("frame_{m:04}.png")).display(),
+                    range.0,
+                    range.1
+                );
+            }
+            let listed: Vec<usize> = (range.0..range.1).collect();
+            common = Some(match common {
+                None => listed,
+                Some(c) => c
+                    .into_iter()
+                    .filter(|f| listed.binary_search(f).is_ok())
+                    .collect(),
+            });
+            rows.push((kind.to_string(), dir));
+        }
+        anyhow::ensure!(
+            !rows.is_empty(),
+            "{}: sequence {name} has no rendered frames",
+            manifest_path.display()
+        );
+        let frames = common.unwrap_or_default();
+        let wins = windows(&frames, a.k);
+        anyhow::ensure!(
+            !wins.is_empty(),
+            "sequence {name}: {} rendered frame(s) in common, fewer than one window of --k {}",
+            frames.len(),
+            a.k
+        );
+        for (index, w) in wins.into_iter().enumerate() {
+            jobs.push(Job {
+                sequence: name.clone(),
+                index,
+                frames: w,
+                rows: rows.clone(),
+            });
+        }
+    }
+
+    let staging = retime::atomic::StagingDir::new(&a.out)?;
+    let root = staging.path().to_path_buf();
+    let pb = ProgressBar::new(jobs.len() as u64);
+    pb.set_style(
+        ProgressStyle::with_template("sheets [{bar:30}] {pos}/{len}, ETA {eta}")
+            .unwrap()
+            .progress_chars("=> "),
+    );
+    let render_manifest_sha = sha256_file(&manifest_path)?;
+    let entries: Vec<Value> = jobs
+        .par_iter()
+        .map(|job| -> Result<Value> {
+            let mut images: Vec<Vec<DepthImage>> = Vec::new();
+            for (_, dir) in &job.rows {
+                let imgs = job
+                    .frames
+                    .iter()
+                    .map(|f| DepthImage::read_png(&dir.join(format!("frame_{f:04}.png"))))
+                    .collect::<Result<Vec<_>>>()?;
+                images.push(imgs);
+            }
+            let rows: Vec<(&str, &[usize], &[DepthImage])> = job
+                .rows
+                .iter()
+                .zip(&images)
+                .map(|((k, _), imgs)| (k.as_str(), job.frames.as_slice(), imgs.as_slice()))
+                .collect();
+            let sheet = compose(&rows).with_context(|| format!("sequence {} sheet {}", job.sequence, job.index))?;
+            let dir = root.join(&job.sequence);
+            std::fs::create_dir_all(&dir)?;
+            let stem = format!("sheet_{:04}", job.index);
+            let png = sheet.to_png()?;
+            retime::atomic::write_file(&dir.join(format!("{stem}.png")), &png)?;
+            let upload_name = format!("{}_{stem}.png", job.sequence.replace('/', "_"));
+            let values: BTreeMap<String, Value> = [
+                ("sheet", json!(upload_name)),
+                ("seed", json!(a.seeds[0])),
+                ("width", json!(sheet.image.width())),
+                ("height", json!(sheet.image.height())),
+                ("positive", json!(a.positive)),
+                ("negative", json!(a.negative)),
+                ("checkpoint", json!(a.checkpoint)),
+                ("controlnet", json!(a.controlnet)),
+                ("strength", json!(a.strength)),
+                ("steps", json!(a.steps)),
+                ("cfg", json!(a.cfg)),
+                ("sampler", json!("euler")),
+                ("scheduler", json!("normal")),
+                ("prefix", json!(format!("{}_{stem}", job.sequence.replace('/', "_")))),
+            ]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
+            let filled = template.fill(&values)?;
+            let wf_text = serde_json::to_string_pretty(&filled.workflow)?;
+            retime::atomic::write_file(&dir.join(format!("{stem}.workflow.json")), wf_text.as_bytes())?;
+            let info = json!({
+                "sequence": job.sequence,
+                "index": job.index,
+                "frames": job.frames,
+                "rows": job.rows.iter().map(|(k, _)| k.clone()).collect::<Vec<_>>(),
+                "model": model,
+                "width": sheet.image.width(),
+                "height": sheet.image.height(),
+                "cells": sheet.cells,
+                "sheet": format!("{stem}.png"),
+                "sheet_sha256": sha256_hex(&png),
+                "upload_name": upload_name,
+                "workflow": format!("{stem}.workflow.json"),
+                "seeds": a.seeds,
+                "seed_inputs": filled.inputs_of("seed"),
+                "image_inputs": filled.inputs_of("sheet"),
+            });
+            retime::atomic::write_file(
+                &dir.join(format!("{stem}.json")),
+                serde_json::to_string_pretty(&info)?.as_bytes(),
+            )?;
+            pb.inc(1);
+            Ok(json!({"sequence": job.sequence, "index": job.index, "json": format!("{}/{stem}.json", job.sequence)}))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    pb.finish_and_clear();
+    let manifest = json!({
+        "stage": "sheets",
+        "version": env!("CARGO_PKG_VERSION"),
+        "inputs": [{"path": manifest_path, "sha256": render_manifest_sha}],
+        "template": {"path": template.path, "sha256": sha256_hex(template.text.as_bytes())},
+        "params": {"k": a.k, "seeds": a.seeds, "checkpoint": a.checkpoint, "controlnet": a.controlnet,
+                   "strength": a.strength, "steps": a.steps, "cfg": a.cfg,
+                   "positive": a.positive, "negative": a.negative},
+        "model": model,
+        "sheets": entries,
+        "timings": {"total_s": t0.elapsed().as_secs_f64()},
+    });
+    retime::atomic::write_file(
+        &root.join(MANIFEST_FILE),
+        serde_json::to_string_pretty(&manifest)?.as_bytes(),
+    )?;
+    staging.commit()?;
+    eprintln!(
+        "wrote {} sheet(s) with workflows to {}",
+        jobs.len(),
+        a.out.display()
+    );
+    Ok(())
+}

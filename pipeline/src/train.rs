@@ -1,4 +1,161 @@
-//! (in progress)
+//! `neft train`: train a predictor on a data folder (raw or retimed).
+
+use anyhow::Context;
+use model::{data, Fusion, ModelConfig, TrainConfig};
+use std::path::PathBuf;
+
 #[derive(clap::Args, Clone, Debug)]
-pub struct TrainArgs {}
-pub fn run(_a: &TrainArgs) -> anyhow::Result<()> { anyhow::bail!("not built yet") }
+pub struct TrainArgs {
+    /// Data folder (raw H3.6M layout or `neft retime` output).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Checkpoint folder to write (rewritten atomically after every epoch).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Anchor CSV giving the cycle periods when the folder has no manifest.json.
+    #[arg(long)]
+    pub anchors: Option<PathBuf>,
+    /// `quick` (a few minutes) or `paper` (50 epochs, every start frame).
+    #[arg(long, default_value = "quick")]
+    pub preset: String,
+    /// Number of windows N.
+    #[arg(long, default_value_t = 1)]
+    pub windows: usize,
+    /// Fusion of N >= 2 windows: stack or attend.
+    #[arg(long, default_value = "stack")]
+    pub fusion: String,
+    /// Extra shift (25 Hz frames) of each older window beyond the period.
+    #[arg(long, default_value_t = 0, allow_hyphen_values = true)]
+    pub offset: i64,
+    /// Gate scale τ (mm) of the stack fusion.
+    #[arg(long, default_value_t = 1.0)]
+    pub tau: f64,
+    /// Stack control: older windows replaced by zeros.
+    #[arg(long)]
+    pub zero_older: bool,
+    /// GCN hidden features (256 in the paper).
+    #[arg(long)]
+    pub hidden: Option<usize>,
+    /// Residual GCN blocks (12 in the paper).
+    #[arg(long)]
+    pub stages: Option<usize>,
+    /// Key/query convolution channels (256 in the paper).
+    #[arg(long)]
+    pub conv_channels: Option<usize>,
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    #[arg(long)]
+    pub skip: Option<usize>,
+    #[arg(long)]
+    pub val_skip: Option<usize>,
+    #[arg(long)]
+    pub batch: Option<usize>,
+    #[arg(long)]
+    pub lr: Option<f64>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Data-parallel workers (one per core).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Stop after this many epochs in total (checkpointed; continue with --resume).
+    #[arg(long)]
+    pub stop_after: Option<usize>,
+    /// Continue the run stored in --out exactly.
+    #[arg(long)]
+    pub resume: bool,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl TrainArgs {
+    pub fn model_config(&self) -> anyhow::Result<ModelConfig> {
+        let d = ModelConfig::default();
+        let cfg = ModelConfig {
+            windows: self.windows,
+            fusion: self.fusion.parse::<Fusion>()?,
+            offset: self.offset,
+            tau: self.tau,
+            zero_older: self.zero_older,
+            hidden: self.hidden.unwrap_or(d.hidden),
+            stages: self.stages.unwrap_or(d.stages),
+            conv_channels: self.conv_channels.unwrap_or(d.conv_channels),
+            ..d
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn train_config(&self) -> anyhow::Result<TrainConfig> {
+        let p = TrainConfig::preset(&self.preset)?;
+        Ok(TrainConfig {
+            epochs: self.epochs.unwrap_or(p.epochs),
+            skip: self.skip.unwrap_or(p.skip),
+            val_skip: self.val_skip.unwrap_or(p.val_skip),
+            batch: self.batch.unwrap_or(p.batch),
+            lr: self.lr.unwrap_or(p.lr),
+            seed: self.seed.unwrap_or(p.seed),
+            workers: self.workers.unwrap_or(p.workers),
+            ..p
+        })
+    }
+}
+
+/// candle's matmul and elementwise pools fight on two cores; one thread per worker
+/// is the fast setting, so it is the default unless the caller chose otherwise.
+pub fn single_threaded_kernels() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+}
+
+pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
+    single_threaded_kernels();
+    let cfg = a.model_config()?;
+    let tc = a.train_config()?;
+    anyhow::ensure!(
+        tc.epochs >= 1 && tc.batch >= 1,
+        "--epochs and --batch must be >= 1"
+    );
+    let periods = data::PeriodSource::for_folder(&a.data, a.anchors.as_deref())?;
+    if cfg.windows > 1 {
+        anyhow::ensure!(
+            !matches!(periods, data::PeriodSource::None),
+            "{}: a {}-window model needs cycle periods: the folder has no manifest.json, give --anchors CSV",
+            a.data.display(),
+            cfg.windows
+        );
+    }
+    let train_seqs = data::load(&a.data, &retime::skeleton::TRAIN_SUBJECTS, &periods)
+        .with_context(|| format!("loading training subjects from {}", a.data.display()))?;
+    let val_seqs = data::load(&a.data, &retime::skeleton::VALIDATION_SUBJECTS, &periods)
+        .with_context(|| format!("loading validation subject from {}", a.data.display()))?;
+    let inputs = model::train::TrainInputs {
+        model: cfg.clone(),
+        train: tc.clone(),
+        train_seqs: &train_seqs,
+        val_seqs: &val_seqs,
+        data_desc: a.data.display().to_string(),
+        stop_after: a.stop_after,
+    };
+    let net_params = model::Net::new(&cfg, 0)?.parameter_count();
+    eprintln!(
+        "training {} ({} parameters) on {}: {} epochs, skip {}, batch {}, {} workers",
+        cfg.name(),
+        net_params,
+        a.data.display(),
+        tc.epochs,
+        tc.skip,
+        tc.batch,
+        tc.workers
+    );
+    let state = model::train::train(&inputs, &a.out, a.resume, !a.quiet)?;
+    eprintln!(
+        "done: {} epochs, last train loss {:.2} mm, val MPJPE {:.2} mm -> {}",
+        state.epoch,
+        state.train_loss.last().copied().unwrap_or(f64::NAN),
+        state.val_mpjpe.last().copied().unwrap_or(f64::NAN),
+        a.out.display()
+    );
+    Ok(())
+}

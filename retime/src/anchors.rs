@@ -54,7 +54,12 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<AnchorTable, DataError> {
         match lines.next() {
             Some((_, l)) if l.trim().is_empty() => continue,
             Some((i, l)) => break (i + 1, l),
-            None => return Err(DataError::invalid(path, "empty anchor CSV (expected a header line)")),
+            None => {
+                return Err(DataError::invalid(
+                    path,
+                    "empty anchor CSV (expected a header line)",
+                ))
+            }
         }
     };
     let cols: Vec<&str> = header.1.split(',').map(str::trim).collect();
@@ -92,7 +97,12 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<AnchorTable, DataError> {
         }
         let period_text = fields.get(1).copied().unwrap_or("");
         let period: f64 = period_text.parse().map_err(|_| {
-            DataError::field(path, line_no, "Period", format!("expected a number, found {period_text:?}"))
+            DataError::field(
+                path,
+                line_no,
+                "Period",
+                format!("expected a number, found {period_text:?}"),
+            )
         })?;
         if !(period.is_finite() && period > 0.0) {
             return Err(DataError::field(
@@ -132,7 +142,10 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<AnchorTable, DataError> {
                 path,
                 line_no,
                 "Start Frame",
-                format!("expected the start frame and at least two anchors, found {} entries", frames.len()),
+                format!(
+                    "expected the start frame and at least two anchors, found {} entries",
+                    frames.len()
+                ),
             ));
         }
         entries.push(AnnotatedSequence {
@@ -144,7 +157,10 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<AnchorTable, DataError> {
         });
     }
     if entries.is_empty() {
-        return Err(DataError::invalid(path, "anchor CSV has a header but no sequences"));
+        return Err(DataError::invalid(
+            path,
+            "anchor CSV has a header but no sequences",
+        ));
     }
     Ok(AnchorTable {
         path: path.to_path_buf(),
@@ -155,15 +171,25 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<AnchorTable, DataError> {
 /// Check an annotated row against its sequence's length: anchors must not decrease
 /// and must lie inside the sequence. Repeated frames are reported by `strict`
 /// validation; otherwise [`repair`] removes them and records it.
-pub fn validate(entry: &AnnotatedSequence, frames: usize, csv: &Path, strict: bool) -> Result<(), DataError> {
-    let all: Vec<usize> = std::iter::once(entry.start).chain(entry.anchors.iter().copied()).collect();
+pub fn validate(
+    entry: &AnnotatedSequence,
+    frames: usize,
+    csv: &Path,
+    strict: bool,
+) -> Result<(), DataError> {
+    let all: Vec<usize> = std::iter::once(entry.start)
+        .chain(entry.anchors.iter().copied())
+        .collect();
     for (k, w) in all.windows(2).enumerate() {
         if w[1] < w[0] {
             return Err(DataError::field(
                 csv,
                 entry.line,
                 format!("column {}", k + 6),
-                format!("{}: anchors not sorted: {} comes after {}", entry.id, w[1], w[0]),
+                format!(
+                    "{}: anchors not sorted: {} comes after {}",
+                    entry.id, w[1], w[0]
+                ),
             ));
         }
         if strict && w[1] == w[0] {
@@ -181,11 +207,36 @@ pub fn validate(entry: &AnnotatedSequence, frames: usize, csv: &Path, strict: bo
                 csv,
                 entry.line,
                 format!("column {}", k + 5),
-                format!("{}: anchor {a} is out of range (the sequence has {frames} frames)", entry.id),
+                format!(
+                    "{}: anchor {a} is out of range (the sequence has {frames} frames)",
+                    entry.id
+                ),
             ));
         }
     }
     Ok(())
+}
+
+/// Like the start entry 0, some rows end with the sequence's last frame or its
+/// frame count (`walkingtogether1_s11.txt`: 1793 of 1793 frames): an end marker,
+/// not a placement. Returns the row without it, and the correction made.
+pub fn strip_end_marker(
+    entry: &AnnotatedSequence,
+    frames: usize,
+) -> (AnnotatedSequence, Option<Correction>) {
+    let mut e = entry.clone();
+    match e.anchors.last() {
+        Some(&last) if last + 1 == frames || last == frames => {
+            e.anchors.pop();
+            let c = Correction {
+                kind: "end".into(),
+                frames: vec![last],
+                detail: format!("last entry {last} marks the end of the {frames}-frame sequence, not a placement; dropped"),
+            };
+            (e, Some(c))
+        }
+        _ => (e, None),
+    }
 }
 
 /// Thresholds of [`repair`], as fractions of the median cycle length.
@@ -256,7 +307,10 @@ pub fn repair(anchors: &[usize], landings: &[usize], opts: RepairOptions) -> Rep
         }
     }
     if a.len() < 3 {
-        return Repaired { anchors: a, corrections };
+        return Repaired {
+            anchors: a,
+            corrections,
+        };
     }
     let m = median_cycle(&a);
     // Spurious anchors: merge the shortest too-short cycle first, dropping whichever
@@ -288,7 +342,10 @@ pub fn repair(anchors: &[usize], landings: &[usize], opts: RepairOptions) -> Rep
         });
         a.remove(drop);
         if a.len() < 3 {
-            return Repaired { anchors: a, corrections };
+            return Repaired {
+                anchors: a,
+                corrections,
+            };
         }
     }
     // Misplaced anchors: neighbouring cycles too long and too short that together
@@ -298,7 +355,12 @@ pub fn repair(anchors: &[usize], landings: &[usize], opts: RepairOptions) -> Rep
             .iter()
             .copied()
             .filter(|&l| (l as f64 - target).abs() <= radius)
-            .min_by(|&p, &q| (p as f64 - target).abs().partial_cmp(&(q as f64 - target).abs()).unwrap())
+            .min_by(|&p, &q| {
+                (p as f64 - target)
+                    .abs()
+                    .partial_cmp(&(q as f64 - target).abs())
+                    .unwrap()
+            })
     };
     for i in 1..a.len() - 1 {
         let l1 = (a[i] - a[i - 1]) as f64;
@@ -310,7 +372,9 @@ pub fn repair(anchors: &[usize], landings: &[usize], opts: RepairOptions) -> Rep
         {
             let mid = 0.5 * (a[i - 1] + a[i + 1]) as f64;
             let to = near(mid, 0.3 * m).unwrap_or(mid.round() as usize);
-            if to > a[i - 1] && to < a[i + 1] && to != a[i] {
+            // A landing within a few frames of the anchor means the anchor is right
+            // and the cycles are really uneven (a stop, a turn): leave it.
+            if to > a[i - 1] && to < a[i + 1] && to.abs_diff(a[i]) > 3 {
                 corrections.push(Correction {
                     kind: "moved".into(),
                     frames: vec![a[i], to],
@@ -379,7 +443,7 @@ pub struct DetectOptions {
 impl Default for DetectOptions {
     fn default() -> Self {
         DetectOptions {
-            smooth: 5,
+            smooth: 3,
             speed_fraction: 0.25,
             shift: 0,
         }
@@ -469,7 +533,12 @@ pub fn detect_from_signals(sig: &FootSignals, opts: DetectOptions) -> Vec<usize>
     for (k, &p) in peaks.iter().enumerate() {
         let limit = peaks.get(k + 1).copied().unwrap_or(n);
         let thr = opts.speed_fraction * v[p];
-        if let Some(t) = (p..limit).find(|&t| v[t] < thr) {
+        // Where the foot pivots or slides (turns), the speed may never drop that far:
+        // then the slowest frame before the next swing is the landing.
+        let landing = (p..limit)
+            .find(|&t| v[t] < thr)
+            .or_else(|| (p + 1..limit).min_by(|&x, &y| v[x].partial_cmp(&v[y]).unwrap()));
+        if let Some(t) = landing {
             let t = (t as i64 + opts.shift).clamp(0, n as i64 - 1) as usize;
             if out.last().is_none_or(|&l| t > l) {
                 out.push(t);
@@ -514,23 +583,44 @@ mod tests {
     fn bad_rows_name_line_and_field() {
         let cases = [
             ("running1_s5,72,mp4,mp4,0,1,2\n", "a.csv:2: Dataset:"),
-            ("walking1_s5.txt,abc,mp4,mp4,0,1,2\n", "a.csv:2: Period: expected a number"),
-            ("walking1_s5.txt,0,mp4,mp4,0,1,2\n", "a.csv:2: Period: period must be a positive"),
-            ("walking1_s5.txt,-3,mp4,mp4,0,1,2\n", "a.csv:2: Period: period must be a positive"),
-            ("walking1_s5.txt,72,mp4,mp4,0,1,x2\n", "a.csv:2: column 7: expected a frame number"),
-            ("walking1_s5.txt,72,mp4,mp4,0,1,,5\n", "a.csv:2: column 8: anchor after an empty field"),
+            (
+                "walking1_s5.txt,abc,mp4,mp4,0,1,2\n",
+                "a.csv:2: Period: expected a number",
+            ),
+            (
+                "walking1_s5.txt,0,mp4,mp4,0,1,2\n",
+                "a.csv:2: Period: period must be a positive",
+            ),
+            (
+                "walking1_s5.txt,-3,mp4,mp4,0,1,2\n",
+                "a.csv:2: Period: period must be a positive",
+            ),
+            (
+                "walking1_s5.txt,72,mp4,mp4,0,1,x2\n",
+                "a.csv:2: column 7: expected a frame number",
+            ),
+            (
+                "walking1_s5.txt,72,mp4,mp4,0,1,,5\n",
+                "a.csv:2: column 8: anchor after an empty field",
+            ),
             ("walking1_s5.txt,72,mp4,mp4,0\n", "a.csv:2: Start Frame:"),
         ];
         for (row, want) in cases {
-            let e = parse_csv(&format!("{HEADER}{row}"), &p()).unwrap_err().to_string();
+            let e = parse_csv(&format!("{HEADER}{row}"), &p())
+                .unwrap_err()
+                .to_string();
             assert!(e.starts_with(want), "{row}: {e}");
         }
         let e = parse_csv("", &p()).unwrap_err().to_string();
         assert!(e.contains("empty anchor CSV"), "{e}");
         let e = parse_csv("a,b\n", &p()).unwrap_err().to_string();
         assert!(e.contains("header"), "{e}");
-        let dup = format!("{HEADER}walking1_s5.txt,72,mp4,mp4,0,1,2\nwalking1_s5.txt,72,mp4,mp4,0,1,2\n");
-        assert!(parse_csv(&dup, &p()).unwrap_err().to_string().contains("appears twice"));
+        let dup =
+            format!("{HEADER}walking1_s5.txt,72,mp4,mp4,0,1,2\nwalking1_s5.txt,72,mp4,mp4,0,1,2\n");
+        assert!(parse_csv(&dup, &p())
+            .unwrap_err()
+            .to_string()
+            .contains("appears twice"));
     }
 
     fn entry(anchors: Vec<usize>) -> AnnotatedSequence {
@@ -545,12 +635,24 @@ mod tests {
 
     #[test]
     fn validation_errors() {
-        let e = validate(&entry(vec![10, 80, 70]), 1000, &p(), false).unwrap_err().to_string();
-        assert!(e.contains("a.csv:4:") && e.contains("not sorted: 70 comes after 80"), "{e}");
-        let e = validate(&entry(vec![10, 80, 1000]), 1000, &p(), false).unwrap_err().to_string();
-        assert!(e.contains("anchor 1000 is out of range (the sequence has 1000 frames)"), "{e}");
+        let e = validate(&entry(vec![10, 80, 70]), 1000, &p(), false)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("a.csv:4:") && e.contains("not sorted: 70 comes after 80"),
+            "{e}"
+        );
+        let e = validate(&entry(vec![10, 80, 1000]), 1000, &p(), false)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("anchor 1000 is out of range (the sequence has 1000 frames)"),
+            "{e}"
+        );
         assert!(validate(&entry(vec![10, 80, 80, 150]), 1000, &p(), false).is_ok());
-        let e = validate(&entry(vec![10, 80, 80, 150]), 1000, &p(), true).unwrap_err().to_string();
+        let e = validate(&entry(vec![10, 80, 80, 150]), 1000, &p(), true)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("anchor 80 is repeated"), "{e}");
     }
 
@@ -569,7 +671,12 @@ mod tests {
         let landings: Vec<usize> = truth.iter().map(|&x| x + 1).collect();
         let r = repair(&a, &landings, RepairOptions::default());
         let kinds: Vec<&str> = r.corrections.iter().map(|c| c.kind.as_str()).collect();
-        assert_eq!(kinds, ["duplicate", "spurious", "moved", "missed"], "{:?}", r.corrections);
+        assert_eq!(
+            kinds,
+            ["duplicate", "spurious", "moved", "missed"],
+            "{:?}",
+            r.corrections
+        );
         assert_eq!(r.corrections[2].frames, vec![truth[16] + 25, truth[16] + 1]);
         assert_eq!(r.corrections[3].frames, vec![missed + 1]);
         assert_eq!(r.anchors.len(), truth.len());
@@ -608,10 +715,9 @@ mod tests {
         for (name, kind, frames) in expect {
             let e = table.get(&name.parse().unwrap()).unwrap();
             let r = repair(&e.anchors, &[], RepairOptions::default());
-            let hit = r
-                .corrections
-                .iter()
-                .any(|c| c.kind == kind && (frames.is_empty() || frames.iter().any(|f| c.frames.contains(f))));
+            let hit = r.corrections.iter().any(|c| {
+                c.kind == kind && (frames.is_empty() || frames.iter().any(|f| c.frames.contains(f)))
+            });
             assert!(hit, "{name}: {:?}", r.corrections);
             // After repair no cycle is far from the median.
             let m = median_cycle(&r.anchors);

@@ -5,7 +5,9 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 /// One sequence of the release, e.g. `S5/walking_1`.
-#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize,
+)]
 #[serde(try_from = "String", into = "String")]
 pub struct SequenceId {
     pub subject: u32,
@@ -23,7 +25,8 @@ impl SequenceId {
     }
     /// Path of the sequence's file relative to the data folder.
     pub fn relative_path(&self) -> PathBuf {
-        PathBuf::from(format!("S{}", self.subject)).join(format!("{}_{}.txt", self.action, self.subaction))
+        PathBuf::from(format!("S{}", self.subject))
+            .join(format!("{}_{}.txt", self.action, self.subaction))
     }
     /// The file inside a data folder.
     pub fn path_in(&self, dir: &Path) -> PathBuf {
@@ -38,7 +41,11 @@ impl SequenceId {
         let stem = name.trim().strip_suffix(".txt")?;
         let (left, subject) = stem.rsplit_once("_s")?;
         let subject: u32 = subject.parse().ok()?;
-        let digits = left.chars().rev().take_while(|c| c.is_ascii_digit()).count();
+        let digits = left
+            .chars()
+            .rev()
+            .take_while(|c| c.is_ascii_digit())
+            .count();
         if digits == 0 || digits == left.len() {
             return None;
         }
@@ -59,12 +66,20 @@ impl std::str::FromStr for SequenceId {
         let bad = || format!("{s:?} is not a sequence name like S5/walking_1");
         let s2 = s.strip_suffix(".txt").unwrap_or(s);
         let (subj, rest) = s2.split_once('/').ok_or_else(bad)?;
-        let subject: u32 = subj.strip_prefix('S').ok_or_else(bad)?.parse().map_err(|_| bad())?;
+        let subject: u32 = subj
+            .strip_prefix('S')
+            .ok_or_else(bad)?
+            .parse()
+            .map_err(|_| bad())?;
         let (action, sub) = rest.rsplit_once('_').ok_or_else(bad)?;
         if action.is_empty() {
             return Err(bad());
         }
-        Ok(SequenceId::new(subject, action, sub.parse().map_err(|_| bad())?))
+        Ok(SequenceId::new(
+            subject,
+            action,
+            sub.parse().map_err(|_| bad())?,
+        ))
     }
 }
 
@@ -94,7 +109,8 @@ pub fn discover(dir: &Path) -> Result<Vec<(SequenceId, PathBuf)>, DataError> {
         if !e.path().is_dir() {
             continue;
         }
-        let sub_entries = std::fs::read_dir(e.path()).map_err(|err| DataError::io(e.path(), err))?;
+        let sub_entries =
+            std::fs::read_dir(e.path()).map_err(|err| DataError::io(e.path(), err))?;
         for f in sub_entries {
             let f = f.map_err(|err| DataError::io(e.path(), err))?;
             let fname = f.file_name().to_string_lossy().into_owned();
@@ -126,11 +142,17 @@ mod tests {
         assert_eq!(id, SequenceId::new(11, "walkingtogether", 2));
         assert_eq!(id.to_string(), "S11/walkingtogether_2");
         assert_eq!(id.csv_name(), "walkingtogether2_s11.txt");
-        assert_eq!("S5/walking_1".parse::<SequenceId>().unwrap(), SequenceId::new(5, "walking", 1));
+        assert_eq!(
+            "S5/walking_1".parse::<SequenceId>().unwrap(),
+            SequenceId::new(5, "walking", 1)
+        );
         assert!("S5walking_1".parse::<SequenceId>().is_err());
         assert!(SequenceId::from_csv_name("walking_s5.txt").is_none());
         assert!(SequenceId::from_csv_name("walking1_s5.csv").is_none());
-        assert_eq!(id.relative_path(), PathBuf::from("S11/walkingtogether_2.txt"));
+        assert_eq!(
+            id.relative_path(),
+            PathBuf::from("S11/walkingtogether_2.txt")
+        );
     }
 
     #[test]

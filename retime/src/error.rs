@@ -11,6 +11,12 @@ pub enum DataError {
         #[source]
         source: std::io::Error,
     },
+    #[error("{}: cannot write: {source}", path.display())]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("{}: empty file (expected frames of {expected} comma-separated numbers)", path.display())]
     Empty { path: PathBuf, expected: usize },
     #[error("{}:{line}: expected {expected} columns, found {found}", path.display())]
@@ -48,6 +54,12 @@ pub enum DataError {
 impl DataError {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         DataError::Io {
+            path: path.into(),
+            source,
+        }
+    }
+    pub fn write(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        DataError::Write {
             path: path.into(),
             source,
         }

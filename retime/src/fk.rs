@@ -141,7 +141,9 @@ mod tests {
             let mut out = [[0.0; 3]; 3];
             for i in 0..3 {
                 for j in 0..3 {
-                    out[i][j] = if i == j { 1.0 } else { 0.0 } + t.sin() * k[i][j] + (1.0 - t.cos()) * kk[i][j];
+                    out[i][j] = if i == j { 1.0 } else { 0.0 }
+                        + t.sin() * k[i][j]
+                        + (1.0 - t.cos()) * kk[i][j];
                 }
             }
             out
@@ -168,7 +170,10 @@ mod tests {
         }
         let mut rots: Vec<M> = vec![[[0.0; 3]; 3]; 32];
         let mut pos: Vec<[f64; 3]> = vec![[0.0; 3]; 32];
-        let (r0, t0) = root.unwrap_or(([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], [0.0; 3]));
+        let (r0, t0) = root.unwrap_or((
+            [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            [0.0; 3],
+        ));
         rots[0] = r0;
         pos[0] = t0;
         for j in 1..32 {
@@ -246,7 +251,11 @@ mod tests {
         let rp = traj[t];
         let r = rp.rotation.to_cols_array_2d();
         // glam is column-major: element [row][col] = r[col][row].
-        let rows = [[r[0][0], r[1][0], r[2][0]], [r[0][1], r[1][1], r[2][1]], [r[0][2], r[1][2], r[2][2]]];
+        let rows = [
+            [r[0][0], r[1][0], r[2][0]],
+            [r[0][1], r[1][1], r[2][1]],
+            [r[0][2], r[1][2], r[2][2]],
+        ];
         let ours = frame_positions(&m.frames[t], Some(&rp));
         let theirs = reference_fk(&m.frames[t], Some((rows, rp.translation.to_array())));
         for j in 0..32 {

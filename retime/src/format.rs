@@ -38,7 +38,11 @@ pub fn read_motion(path: &Path) -> Result<Motion, DataError> {
 /// Parse the expmap format from bytes; `path` only names the source in errors.
 pub fn parse_motion(bytes: &[u8], path: &Path) -> Result<Motion, DataError> {
     let text = std::str::from_utf8(bytes).map_err(|e| {
-        let line = bytes[..e.valid_up_to()].iter().filter(|&&b| b == b'\n').count() + 1;
+        let line = bytes[..e.valid_up_to()]
+            .iter()
+            .filter(|&&b| b == b'\n')
+            .count()
+            + 1;
         DataError::field(path, line, "text", "not valid UTF-8")
     })?;
     let mut frames = Vec::with_capacity(text.len() / 900 + 1);
@@ -120,7 +124,7 @@ pub fn format_motion(motion: &Motion) -> String {
 /// Write a motion atomically (temporary file in the same folder, then rename).
 pub fn write_motion(path: &Path, motion: &Motion) -> Result<(), DataError> {
     crate::atomic::write_file(path, format_motion(motion).as_bytes())
-        .map_err(|e| DataError::io(path, e))
+        .map_err(|e| DataError::write(path, e))
 }
 
 /// Write to any writer (used for streaming to stdout).
@@ -177,11 +181,31 @@ mod tests {
     fn wrong_column_count_names_line() {
         let text = format!("{}\n{}\n", line(&zeros(99)), line(&zeros(98)));
         let e = parse_motion(text.as_bytes(), &p()).unwrap_err();
-        assert!(matches!(e, DataError::ColumnCount { line: 2, found: 98, .. }), "{e}");
+        assert!(
+            matches!(
+                e,
+                DataError::ColumnCount {
+                    line: 2,
+                    found: 98,
+                    ..
+                }
+            ),
+            "{e}"
+        );
         assert_eq!(e.to_string(), "test.txt:2: expected 99 columns, found 98");
         let text = format!("{}\n", line(&zeros(100)));
         let e = parse_motion(text.as_bytes(), &p()).unwrap_err();
-        assert!(matches!(e, DataError::ColumnCount { line: 1, found: 100, .. }), "{e}");
+        assert!(
+            matches!(
+                e,
+                DataError::ColumnCount {
+                    line: 1,
+                    found: 100,
+                    ..
+                }
+            ),
+            "{e}"
+        );
     }
 
     #[test]
@@ -214,7 +238,17 @@ mod tests {
             let mut vals = zeros(99);
             vals[10] = bad;
             let e = parse_motion(line(&vals).as_bytes(), &p()).unwrap_err();
-            assert!(matches!(e, DataError::NotFinite { line: 1, column: 11, .. }), "{bad}: {e}");
+            assert!(
+                matches!(
+                    e,
+                    DataError::NotFinite {
+                        line: 1,
+                        column: 11,
+                        ..
+                    }
+                ),
+                "{bad}: {e}"
+            );
         }
     }
 
@@ -226,7 +260,14 @@ mod tests {
         }
         let text = format!("{}\n\n{}\n", line(&zeros(99)), line(&zeros(99)));
         let e = parse_motion(text.as_bytes(), &p()).unwrap_err();
-        assert!(matches!(e, DataError::ColumnCount { line: 2, found: 0, .. }));
+        assert!(matches!(
+            e,
+            DataError::ColumnCount {
+                line: 2,
+                found: 0,
+                ..
+            }
+        ));
     }
 
     #[test]

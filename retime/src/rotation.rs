@@ -171,9 +171,18 @@ mod tests {
         for r in random_expmaps(500) {
             let q = expmap_to_quat(r);
             assert!((q.length() - 1.0).abs() < 1e-12);
-            assert!((quat_to_expmap(q) - r).length() < 1e-10, "expmap→quat→expmap");
-            assert!(mat_close(quat_to_matrix(q), expmap_to_matrix(r), 1e-12), "quat vs matrix");
-            assert!((matrix_to_expmap(expmap_to_matrix(r)) - r).length() < 1e-9, "matrix→expmap");
+            assert!(
+                (quat_to_expmap(q) - r).length() < 1e-10,
+                "expmap→quat→expmap"
+            );
+            assert!(
+                mat_close(quat_to_matrix(q), expmap_to_matrix(r), 1e-12),
+                "quat vs matrix"
+            );
+            assert!(
+                (matrix_to_expmap(expmap_to_matrix(r)) - r).length() < 1e-9,
+                "matrix→expmap"
+            );
             let q2 = matrix_to_quat(expmap_to_matrix(r));
             assert!(angle_between(q, q2) < 1e-9);
         }

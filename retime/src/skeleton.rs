@@ -119,13 +119,16 @@ pub const OFFSETS_MM: [[f64; 3]; NUM_JOINTS] = [
 ];
 
 /// The 22 joints whose xyz (66 values) are the model's input and output.
-pub const JOINTS_USED_22: [usize; 22] = [2, 3, 4, 5, 7, 8, 9, 10, 12, 13, 14, 15, 17, 18, 19, 21, 22, 25, 26, 27, 29, 30];
+pub const JOINTS_USED_22: [usize; 22] = [
+    2, 3, 4, 5, 7, 8, 9, 10, 12, 13, 14, 15, 17, 18, 19, 21, 22, 25, 26, 27, 29, 30,
+];
 
 /// Joints the benchmark ignores (fixed or coinciding with another joint).
 pub const JOINTS_IGNORED: [usize; 10] = [0, 1, 6, 11, 16, 20, 23, 24, 28, 31];
 
 /// After prediction, joint `.0` takes the position of joint `.1` (they coincide).
-pub const JOINTS_COPIED: [(usize, usize); 6] = [(16, 13), (20, 19), (23, 22), (24, 13), (28, 27), (31, 30)];
+pub const JOINTS_COPIED: [(usize, usize); 6] =
+    [(16, 13), (20, 19), (23, 22), (24, 13), (28, 27), (31, 30)];
 
 /// Subjects of the benchmark split.
 pub const TRAIN_SUBJECTS: [u32; 5] = [1, 6, 7, 8, 9];
@@ -144,7 +147,9 @@ pub const LEFT_FOOT: usize = 8;
 
 /// Children of each joint, in index order.
 pub fn children(joint: usize) -> Vec<usize> {
-    (0..NUM_JOINTS).filter(|&j| PARENTS[j] == Some(joint)).collect()
+    (0..NUM_JOINTS)
+        .filter(|&j| PARENTS[j] == Some(joint))
+        .collect()
 }
 
 /// Joint id by name.
@@ -179,7 +184,11 @@ mod tests {
         }
         for (j, o) in v["offsets_mm"].as_array().unwrap().iter().enumerate() {
             for k in 0..3 {
-                assert_eq!(o[k].as_f64().unwrap(), OFFSETS_MM[j][k], "joint {j} axis {k}");
+                assert_eq!(
+                    o[k].as_f64().unwrap(),
+                    OFFSETS_MM[j][k],
+                    "joint {j} axis {k}"
+                );
             }
         }
         let b = &v["benchmark"];

@@ -13,7 +13,9 @@ use std::path::PathBuf;
 pub const DATA_ENV: &str = "NEFT_H36M";
 
 fn require(what: &str) -> Option<PathBuf> {
-    let ci = std::env::var("CI").map(|v| v == "true" || v == "1").unwrap_or(false);
+    let ci = std::env::var("CI")
+        .map(|v| v == "true" || v == "1")
+        .unwrap_or(false);
     if ci {
         panic!("CI=true but {what} is not available: set {DATA_ENV} to the Human3.6M folder (e.g. ../shared/data/h36m)");
     }

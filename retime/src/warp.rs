@@ -16,7 +16,7 @@ use crate::atomic::StagingDir;
 use crate::dataset::{discover, SequenceId};
 use crate::error::DataError;
 use crate::fk::{root_delta, root_trajectory, RootPose};
-use crate::format::{read_motion, Frame, Motion};
+use crate::format::{Frame, Motion};
 use crate::manifest::{sha256_hex, RetimeManifest, RetimedSequence, MANIFEST_FILE};
 use crate::rotation::{expmap_to_quat, matrix_to_quat, quat_to_expmap, quat_to_matrix, slerp};
 use crate::skeleton::{COLUMNS, NUM_JOINTS};
@@ -55,7 +55,9 @@ impl std::str::FromStr for PeriodRounding {
         match s {
             "even" => Ok(PeriodRounding::Even),
             "none" => Ok(PeriodRounding::None),
-            _ => Err(format!("unknown period rounding {s:?} (expected even or none)")),
+            _ => Err(format!(
+                "unknown period rounding {s:?} (expected even or none)"
+            )),
         }
     }
 }
@@ -181,9 +183,12 @@ pub fn retime_sequence(
     opts: &RetimeOptions,
 ) -> Result<(RetimedSequence, Motion), DataError> {
     let landings = anchors::detect(motion, opts.detect);
+    let mut end_marker = None;
     let (input, requested) = match annotated {
         Some((entry, csv)) => {
-            anchors::validate(entry, motion.len(), csv, opts.strict)?;
+            let (entry, end) = anchors::strip_end_marker(entry, motion.len());
+            end_marker = end;
+            anchors::validate(&entry, motion.len(), csv, opts.strict)?;
             (entry.anchors.clone(), entry.period)
         }
         None => {
@@ -191,7 +196,10 @@ pub fn retime_sequence(
             (landings.clone(), m)
         }
     };
-    let repaired = anchors::repair(&input, &landings, opts.repair);
+    let mut repaired = anchors::repair(&input, &landings, opts.repair);
+    if let Some(c) = end_marker {
+        repaired.corrections.insert(0, c);
+    }
     if repaired.anchors.len() < 2 {
         return Err(DataError::invalid(
             source,
@@ -202,7 +210,10 @@ pub fn retime_sequence(
         ));
     }
     if requested <= 0.0 || !requested.is_finite() {
-        return Err(DataError::invalid(source, format!("{id}: no period could be estimated")));
+        return Err(DataError::invalid(
+            source,
+            format!("{id}: no period could be estimated"),
+        ));
     }
     let period = opts.rounding.apply(requested);
     let out = warp(motion, &repaired.anchors, period);
@@ -274,7 +285,7 @@ pub fn retime_dataset(
             }
         }
     }
-    let staging = StagingDir::new(out).map_err(|e| DataError::io(out, e))?;
+    let staging = StagingDir::new(out).map_err(|e| DataError::write(out, e))?;
     let results: Result<Vec<RetimedSequence>, DataError> = files
         .par_iter()
         .map(|(id, path)| {
@@ -285,7 +296,8 @@ pub fn retime_dataset(
                 .map(|t| (t.get(id).expect("checked above"), t.path.as_path()));
             let (info, warped) = retime_sequence(id, path, &bytes, &motion, annotated, opts)?;
             let target = id.path_in(staging.path());
-            std::fs::create_dir_all(target.parent().unwrap()).map_err(|e| DataError::io(&target, e))?;
+            std::fs::create_dir_all(target.parent().unwrap())
+                .map_err(|e| DataError::write(&target, e))?;
             crate::format::write_motion(&target, &warped)?;
             progress(id);
             Ok(info)
@@ -310,8 +322,8 @@ pub fn retime_dataset(
     };
     let json = serde_json::to_string_pretty(&manifest).expect("manifest serialises");
     let mpath = staging.path().join(MANIFEST_FILE);
-    crate::atomic::write_file(&mpath, json.as_bytes()).map_err(|e| DataError::io(&mpath, e))?;
-    staging.commit().map_err(|e| DataError::io(out, e))?;
+    crate::atomic::write_file(&mpath, json.as_bytes()).map_err(|e| DataError::write(&mpath, e))?;
+    staging.commit().map_err(|e| DataError::write(out, e))?;
     Ok(manifest)
 }
 
@@ -376,7 +388,10 @@ mod tests {
         // Same global pose at the anchors: the distance walked is unchanged.
         for (c, &a) in anchors.iter().enumerate() {
             let k = c * 150;
-            assert!((src[a].translation - dst[k].translation).length() < 1e-6, "anchor {c}");
+            assert!(
+                (src[a].translation - dst[k].translation).length() < 1e-6,
+                "anchor {c}"
+            );
             let qa = matrix_to_quat(src[a].rotation);
             let qb = matrix_to_quat(dst[k].rotation);
             assert!(angle_between(qa, qb) < 1e-9);
@@ -403,7 +418,8 @@ mod tests {
     /// the poses at anchor frames equal the source's.
     #[test]
     fn real_s5_walking_1() {
-        let (Some(dir), Some(csv)) = (crate::testdata::h36m_dir(), crate::testdata::anchors_csv()) else {
+        let (Some(dir), Some(csv)) = (crate::testdata::h36m_dir(), crate::testdata::anchors_csv())
+        else {
             return;
         };
         let id: SequenceId = "S5/walking_1".parse().unwrap();
@@ -416,7 +432,8 @@ mod tests {
             anchors: AnchorSource::Csv(csv.clone()),
             ..Default::default()
         };
-        let (info, out) = retime_sequence(&id, &path, &bytes, &m, Some((entry, &csv)), &opts).unwrap();
+        let (info, out) =
+            retime_sequence(&id, &path, &bytes, &m, Some((entry, &csv)), &opts).unwrap();
         assert_eq!(info.period_requested, 72.5);
         assert_eq!(info.period, 72.0);
         assert_eq!(info.frames_out, info.cycles * 72 + 1);
@@ -428,7 +445,10 @@ mod tests {
             let p_src = frame_positions(&m.frames[a], Some(&src[a]));
             let p_dst = frame_positions(&out.frames[k], Some(&dst[k]));
             for j in 0..NUM_JOINTS {
-                assert!((p_src[j] - p_dst[j]).length() < 1e-3, "anchor {c} joint {j}");
+                assert!(
+                    (p_src[j] - p_dst[j]).length() < 1e-3,
+                    "anchor {c} joint {j}"
+                );
             }
         }
         // Detected placements in the output fall one period apart.

@@ -1,0 +1,134 @@
+//! Depth-conditioning sheets: K consecutive frames side by side, the ground-truth
+//! row above the prediction row, every cell at the same scale (the frames share
+//! one camera and depth range), on a canvas whose sides are multiples of 64 (what
+//! Stable Diffusion's latent space needs), as an 8-bit grayscale PNG for ControlNet.
+
+use crate::render::DepthImage;
+use image::{GrayImage, Luma};
+use serde::{Deserialize, Serialize};
+
+/// Sheet sides are rounded up to a multiple of this.
+pub const ALIGN: u32 = 64;
+
+pub fn round_up(x: u32, to: u32) -> u32 {
+    x.div_ceil(to) * to
+}
+
+/// Where one frame sits on a sheet.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Cell {
+    /// "gt" or "pred".
+    pub row: String,
+    pub column: usize,
+    pub frame: usize,
+    pub x: u32,
+    pub y: u32,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// A composed sheet and its layout.
+pub struct Sheet {
+    pub image: GrayImage,
+    pub cells: Vec<Cell>,
+}
+
+/// 16-bit depth to 8-bit, keeping every hit above the background's 0.
+pub fn to_8bit(v: u16) -> u8 {
+    if v == 0 {
+        0
+    } else {
+        (((v as u32) + 128) / 257).clamp(1, 255) as u8
+    }
+}
+
+/// Compose `rows` (name, frames, images), each with the same number of images of
+/// the same size, into one sheet; the grid is centred on the 64-aligned canvas.
+pub fn compose(rows: &[(&str, &[usize], &[DepthImage])]) -> anyhow::Result<Sheet> {
+    anyhow::ensure!(!rows.is_empty(), "a sheet needs at least one row");
+    let k = rows[0].2.len();
+    anyhow::ensure!(k > 0, "a sheet needs at least one frame per row");
+    let (cw, ch) = (rows[0].2[0].width, rows[0].2[0].height);
+    for (name, frames, imgs) in rows {
+        anyhow::ensure!(
+            imgs.len() == k && frames.len() == k,
+            "row {name:?} has {} frames, the first row has {k}",
+            imgs.len()
+        );
+        for (f, img) in frames.iter().zip(imgs.iter()) {
+            anyhow::ensure!(
+                (img.width, img.height) == (cw, ch),
+                "row {name:?} frame {f}: image is {}×{}, the others are {cw}×{ch}",
+                img.width,
+                img.height
+            );
+        }
+    }
+    let grid_w = cw * k as u32;
+    let grid_h = ch * rows.len() as u32;
+    let (w, h) = (round_up(grid_w, ALIGN), round_up(grid_h, ALIGN));
+    let (ox, oy) = ((w - grid_w) / 2, (h - grid_h) / 2);
+    let mut image = GrayImage::new(w, h);
+    let mut cells = Vec::new();
+    for (r, (name, frames, imgs)) in rows.iter().enumerate() {
+        for (c, (f, img)) in frames.iter().zip(imgs.iter()).enumerate() {
+            let (x0, y0) = (ox + c as u32 * cw, oy + r as u32 * ch);
+            for j in 0..ch {
+                for i in 0..cw {
+                    image.put_pixel(x0 + i, y0 + j, Luma([to_8bit(img.get(i, j))]));
+                }
+            }
+            cells.push(Cell {
+                row: name.to_string(),
+                column: c,
+                frame: *f,
+                x: x0,
+                y: y0,
+                width: cw,
+                height: ch,
+            });
+        }
+    }
+    Ok(Sheet { image, cells })
+}
+
+/// The windows of `k` consecutive frames among `frames` (sorted): only complete
+/// windows of consecutive indices.
+pub fn windows(frames: &[usize], k: usize) -> Vec<Vec<usize>> {
+    if k == 0 {
+        return Vec::new();
+    }
+    frames
+        .chunks(k)
+        .filter(|w| w.len() == k && w.windows(2).all(|p| p[1] == p[0] + 1))
+        .map(|w| w.to_vec())
+        .collect()
+}
+
+impl Sheet {
+    pub fn to_png(&self) -> anyhow::Result<Vec<u8>> {
+        let mut out = std::io::Cursor::new(Vec::new());
+        self.image.write_to(&mut out, image::ImageFormat::Png)?;
+        Ok(out.into_inner())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn eight_bit_keeps_hits_visible() {
+        assert_eq!(to_8bit(0), 0);
+        assert_eq!(to_8bit(1), 1);
+        assert_eq!(to_8bit(65535), 255);
+        assert_eq!(to_8bit(32896), 128);
+    }
+
+    #[test]
+    fn windows_are_complete_and_consecutive() {
+        let f: Vec<usize> = (0..10).collect();
+        assert_eq!(windows(&f, 4), vec![vec![0, 1, 2, 3], vec![4, 5, 6, 7]]);
+        assert!(windows(&[0, 1, 3, 4], 4).is_empty());
+    }
+}

@@ -1,0 +1,639 @@
+//! The network: attention over sliding sub-sequences (History Repeats Itself), its
+//! N-window fusions, and the residual graph convolution network in the DCT domain.
+//!
+//! Two implementations of the same function share the parameters:
+//! the *fast* path (node-major activations `[nodes, batch, features]`, A·X as one
+//! matmul over `[N, B·F]`, biases via a ones-column matmul, fused batch
+//! norm + tanh + dropout, attention applied before the DCT by linearity) and the
+//! *plain* path, an op-for-op transcription of the reference (batch-major, one DCT
+//! per sub-sequence, stock candle ops). Tests check they agree.
+
+use crate::config::{Fusion, ModelConfig, CONV_K1, CONV_K2};
+use crate::ops::{AffineTanh, BatchStats, BnTanhDropout, Dropout, BN_EPS};
+use crate::rng::Rng;
+use anyhow::Context;
+use candle_core::{DType, Device, Tensor, Var, D};
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+
+/// Orthonormal DCT-II matrix of size n: D[k, i] = w_k cos(π (i + ½) k / n).
+pub fn dct_matrix(n: usize) -> Vec<f64> {
+    let mut d = vec![0.0; n * n];
+    for k in 0..n {
+        let w = if k == 0 {
+            (1.0 / n as f64).sqrt()
+        } else {
+            (2.0 / n as f64).sqrt()
+        };
+        for i in 0..n {
+            d[k * n + i] =
+                w * (std::f64::consts::PI * (i as f64 + 0.5) * k as f64 / n as f64).cos();
+        }
+    }
+    d
+}
+
+/// Forward mode.
+#[derive(Clone, Copy, Debug)]
+pub enum Mode {
+    /// Batch statistics and dropout; masks from `seed`, indexed as if this batch
+    /// started at sample `batch_offset` of a larger one.
+    Train { seed: u64, batch_offset: usize },
+    /// Running statistics, no dropout.
+    Eval,
+}
+
+pub struct Forward {
+    /// Predicted M + future frames [B, M + future, features] (last M observed, then the future).
+    pub frames: Tensor,
+    /// Batch statistics per batch-norm layer (training mode only), in layer order.
+    pub stats: Vec<BatchStats>,
+}
+
+pub struct Net {
+    pub cfg: ModelConfig,
+    /// Trainable parameters by name (ordered).
+    pub vars: BTreeMap<String, Var>,
+    /// Batch-norm running statistics by name (`<layer>.running_mean|running_var`), not trained.
+    pub buffers: Mutex<BTreeMap<String, Vec<f32>>>,
+    dct: Tensor,
+    idct: Tensor,
+    device: Device,
+}
+
+/// Names of the GCN's graph-convolution layers followed by batch norm, in order.
+fn bn_layers(stages: usize) -> Vec<String> {
+    let mut v = vec!["gcn.in".to_string()];
+    for s in 0..stages {
+        v.push(format!("gcn.b{s}.1"));
+        v.push(format!("gcn.b{s}.2"));
+    }
+    v
+}
+
+impl Net {
+    /// A freshly initialised network (PyTorch's default initialisations: graph
+    /// convolutions uniform ±1/√out, convolutions uniform ±1/√fan_in, BN γ=1, β=0).
+    pub fn new(cfg: &ModelConfig, seed: u64) -> anyhow::Result<Net> {
+        cfg.validate()?;
+        let mut rng = Rng::new(seed ^ 0x5eed_0f_9e7);
+        let dev = Device::Cpu;
+        let mut vars = BTreeMap::new();
+        let mut uniform =
+            |name: &str, shape: &[usize], bound: f64, rng: &mut Rng| -> anyhow::Result<()> {
+                let n: usize = shape.iter().product();
+                let v: Vec<f32> = (0..n)
+                    .map(|_| ((rng.next_f64() * 2.0 - 1.0) * bound) as f32)
+                    .collect();
+                vars.insert(
+                    name.to_string(),
+                    Var::from_tensor(&Tensor::from_vec(v, shape, &dev)?)?,
+                );
+                Ok(())
+            };
+        let (c, h, f) = (cfg.conv_channels, cfg.hidden, cfg.features);
+        for part in ["key", "query"] {
+            let fan1 = f * CONV_K1;
+            uniform(
+                &format!("att.{part}.w1"),
+                &[fan1, c],
+                1.0 / (fan1 as f64).sqrt(),
+                &mut rng,
+            )?;
+            let fan2 = c * CONV_K2;
+            uniform(
+                &format!("att.{part}.w2"),
+                &[fan2, c],
+                1.0 / (fan2 as f64).sqrt(),
+                &mut rng,
+            )?;
+        }
+        let nodes = cfg.nodes();
+        let fin = 2 * cfg.dct_n;
+        let mut gc = |name: &str, i: usize, o: usize, rng: &mut Rng| -> anyhow::Result<()> {
+            let s = 1.0 / (o as f64).sqrt();
+            uniform(&format!("{name}.w"), &[i, o], s, rng)?;
+            uniform(&format!("{name}.a"), &[nodes, nodes], s, rng)?;
+            uniform(&format!("{name}.b"), &[1, o], s, rng)
+        };
+        gc("gcn.in", fin, h, &mut rng)?;
+        for s in 0..cfg.stages {
+            gc(&format!("gcn.b{s}.1"), h, h, &mut rng)?;
+            gc(&format!("gcn.b{s}.2"), h, h, &mut rng)?;
+        }
+        gc("gcn.out", h, fin, &mut rng)?;
+        let mut buffers = BTreeMap::new();
+        for l in bn_layers(cfg.stages) {
+            let n = nodes * h;
+            vars.insert(
+                format!("{l}.bn.gamma"),
+                Var::from_tensor(&Tensor::ones((nodes, h), DType::F32, &dev)?)?,
+            );
+            vars.insert(
+                format!("{l}.bn.beta"),
+                Var::from_tensor(&Tensor::zeros((nodes, h), DType::F32, &dev)?)?,
+            );
+            buffers.insert(format!("{l}.bn.running_mean"), vec![0f32; n]);
+            buffers.insert(format!("{l}.bn.running_var"), vec![1f32; n]);
+        }
+        if cfg.fusion == Fusion::Attend && cfg.windows > 1 {
+            vars.insert(
+                "att.alpha".into(),
+                Var::from_tensor(&Tensor::zeros(cfg.windows, DType::F32, &dev)?)?,
+            );
+        }
+        Self::assemble(cfg.clone(), vars, buffers)
+    }
+
+    fn assemble(
+        cfg: ModelConfig,
+        vars: BTreeMap<String, Var>,
+        buffers: BTreeMap<String, Vec<f32>>,
+    ) -> anyhow::Result<Net> {
+        let dev = Device::Cpu;
+        let t = cfg.subseq();
+        let full = dct_matrix(t);
+        let dct: Vec<f32> = full[..cfg.dct_n * t].iter().map(|&x| x as f32).collect();
+        // Inverse of the orthonormal DCT = its transpose; keep the first dct_n columns.
+        let mut idct = vec![0f32; t * cfg.dct_n];
+        for i in 0..t {
+            for k in 0..cfg.dct_n {
+                idct[i * cfg.dct_n + k] = full[k * t + i] as f32;
+            }
+        }
+        Ok(Net {
+            dct: Tensor::from_vec(dct, (cfg.dct_n, t), &dev)?,
+            idct: Tensor::from_vec(idct, (t, cfg.dct_n), &dev)?,
+            cfg,
+            vars,
+            buffers: Mutex::new(buffers),
+            device: dev,
+        })
+    }
+
+    /// Rebuild from named tensors (weights and running statistics), checking every
+    /// name and shape against the configuration.
+    pub fn from_tensors(
+        cfg: &ModelConfig,
+        tensors: &BTreeMap<String, Tensor>,
+    ) -> anyhow::Result<Net> {
+        let template = Net::new(cfg, 0)?;
+        let mut vars = BTreeMap::new();
+        for (name, v) in &template.vars {
+            let t = tensors
+                .get(name)
+                .with_context(|| format!("weights lack tensor `{name}` required by the config"))?;
+            anyhow::ensure!(
+                t.dims() == v.dims(),
+                "tensor `{name}` has shape {:?} but the config needs {:?}",
+                t.dims(),
+                v.dims()
+            );
+            vars.insert(name.clone(), Var::from_tensor(&t.to_dtype(DType::F32)?)?);
+        }
+        let mut buffers = BTreeMap::new();
+        for (name, b) in template.buffers.lock().unwrap().iter() {
+            let t = tensors
+                .get(name)
+                .with_context(|| format!("weights lack tensor `{name}` required by the config"))?;
+            anyhow::ensure!(
+                t.elem_count() == b.len(),
+                "tensor `{name}` has {} values but the config needs {}",
+                t.elem_count(),
+                b.len()
+            );
+            buffers.insert(
+                name.clone(),
+                t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?,
+            );
+        }
+        for name in tensors.keys() {
+            anyhow::ensure!(
+                vars.contains_key(name) || buffers.contains_key(name),
+                "weights hold tensor `{name}` that the config does not use"
+            );
+        }
+        Self::assemble(cfg.clone(), vars, buffers)
+    }
+
+    /// All tensors to save: parameters and running statistics.
+    pub fn tensors(&self) -> anyhow::Result<BTreeMap<String, Tensor>> {
+        let mut out: BTreeMap<String, Tensor> = self
+            .vars
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        let nodes = self.cfg.nodes();
+        for (k, b) in self.buffers.lock().unwrap().iter() {
+            out.insert(
+                k.clone(),
+                Tensor::from_vec(b.clone(), (nodes, self.cfg.hidden), &self.device)?,
+            );
+        }
+        Ok(out)
+    }
+
+    /// Trainable parameter count (batch-norm running statistics excluded).
+    pub fn parameter_count(&self) -> usize {
+        self.vars.values().map(|v| v.elem_count()).sum()
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    fn var(&self, name: &str) -> &Tensor {
+        self.vars
+            .get(name)
+            .unwrap_or_else(|| panic!("parameter {name}"))
+            .as_tensor()
+    }
+
+    /// Update running statistics from the batch statistics of one step (PyTorch's
+    /// rule: momentum 0.1, unbiased variance). With data-parallel workers each
+    /// worker normalises by its own part's statistics; the parts' statistics are
+    /// averaged here.
+    pub fn update_running(&self, parts: &[Vec<BatchStats>]) {
+        let mut buf = self.buffers.lock().unwrap();
+        for (li, l) in bn_layers(self.cfg.stages).iter().enumerate() {
+            let k = parts.len() as f32;
+            let mut mean = vec![0f32; parts[0][li].mean.len()];
+            let mut var = vec![0f32; mean.len()];
+            for p in parts {
+                let s = &p[li];
+                let unbias = s.count as f32 / (s.count.max(2) - 1) as f32;
+                for i in 0..mean.len() {
+                    mean[i] += s.mean[i] / k;
+                    var[i] += s.var[i] * unbias / k;
+                }
+            }
+            let rm = buf.get_mut(&format!("{l}.bn.running_mean")).unwrap();
+            rm.iter_mut()
+                .zip(&mean)
+                .for_each(|(r, m)| *r = 0.9 * *r + 0.1 * m);
+            let rv = buf.get_mut(&format!("{l}.bn.running_var")).unwrap();
+            rv.iter_mut()
+                .zip(&var)
+                .for_each(|(r, v)| *r = 0.9 * *r + 0.1 * v);
+        }
+    }
+
+    /// Frames of the older windows as the fusion sees them (`stack`: gated by
+    /// exp(−‖Δ‖/τ) per frame, Δ = difference to the next newer window, and
+    /// weighted 0.95, 0.8, …; or zeroed in the control). No gradient flows here.
+    fn prepared_windows(&self, windows: &[Tensor]) -> anyhow::Result<Vec<Tensor>> {
+        let h = self.cfg.history;
+        let raw: Vec<Tensor> = windows
+            .iter()
+            .map(|w| -> anyhow::Result<Tensor> {
+                let l = w.dim(1)?;
+                anyhow::ensure!(l >= h, "window has {l} frames, needs {h}");
+                Ok(w.narrow(1, 0, h)?.contiguous()?)
+            })
+            .collect::<anyhow::Result<_>>()?;
+        if self.cfg.fusion != Fusion::Stack || raw.len() == 1 {
+            return Ok(raw);
+        }
+        let mut out = vec![raw[0].clone()];
+        for i in 1..raw.len() {
+            if self.cfg.zero_older {
+                out.push(raw[i].zeros_like()?);
+                continue;
+            }
+            let dist = (&raw[i] - &raw[i - 1])?.sqr()?.sum_keepdim(2)?.sqrt()?;
+            let gate = (dist * (-1.0 / self.cfg.tau))?.exp()?;
+            let w = ModelConfig::stack_weight(i);
+            out.push((raw[i].broadcast_mul(&gate)? * w)?);
+        }
+        Ok(out)
+    }
+
+    /// Two convolutions (k6, k5, no bias) + ReLU over time-major frames [B, L, C]
+    /// as im2col matmuls; returns [B, L − 9, channels].
+    fn conv_stack(&self, x: &Tensor, part: &str) -> anyhow::Result<Tensor> {
+        let mut h = x.clone();
+        for (k, w) in [(CONV_K1, "w1"), (CONV_K2, "w2")] {
+            let (b, l, c) = h.dims3()?;
+            let lo = l + 1 - k;
+            let cols: Vec<Tensor> = (0..k)
+                .map(|j| h.narrow(1, j, lo))
+                .collect::<candle_core::Result<_>>()?;
+            let col = Tensor::cat(&cols, 2)?.reshape((b * lo, k * c))?;
+            let wt = self.var(&format!("att.{part}.{w}"));
+            h = col.matmul(wt)?.relu()?.reshape((b, lo, wt.dim(1)?))?;
+        }
+        Ok(h)
+    }
+
+    /// DCT along the frame axis: [B, T, C] → [B, dct_n, C].
+    fn dct_frames(&self, x: &Tensor) -> anyhow::Result<Tensor> {
+        let b = x.dim(0)?;
+        Ok(self.dct.broadcast_left(b)?.matmul(&x.contiguous()?)?)
+    }
+
+    /// The DCT of the last M frames padded by repeating the last frame `future` times.
+    fn dct_last(&self, x: &Tensor) -> anyhow::Result<Tensor> {
+        let (_, l, _) = x.dims3()?;
+        let m = self.cfg.kernel;
+        let last = x.narrow(1, l - 1, 1)?;
+        let mut parts = vec![x.narrow(1, l - m, m)?];
+        for _ in 0..self.cfg.future {
+            parts.push(last.clone());
+        }
+        self.dct_frames(&Tensor::cat(&parts, 1)?)
+    }
+
+    /// Attention of `query` [B, 1, C] over the window `x` [B, L, 66]: weights
+    /// (qᵀk + 1e-15)/Σ over the sliding sub-sequences, and the weighted sum of the
+    /// sub-sequences' DCTs [B, dct_n, 66]. Returns (weights [B, P, 1], sum).
+    pub fn attend(
+        &self,
+        x: &Tensor,
+        query: &Tensor,
+        fast: bool,
+    ) -> anyhow::Result<(Tensor, Tensor)> {
+        let cfg = &self.cfg;
+        let key = self.conv_stack(&x.narrow(1, 0, cfg.history - cfg.future)?, "key")?;
+        let score = (key.matmul(&query.transpose(1, 2)?)? + 1e-15)?;
+        let att = score.broadcast_div(&score.sum_keepdim(1)?)?;
+        let (b, _, c) = x.dims3()?;
+        let (p, t) = (cfg.positions(), cfg.subseq());
+        let subs: Vec<Tensor> = (0..p)
+            .map(|s| x.narrow(1, s, t))
+            .collect::<candle_core::Result<_>>()?;
+        let subs = Tensor::stack(&subs, 1)?; // [B, P, T, C]
+        let att_t = att.transpose(1, 2)?; // [B, 1, P]
+        let sum = if fast {
+            // Σ_s a_s·DCT(x_s) = DCT(Σ_s a_s·x_s): one DCT instead of P.
+            let w = att_t
+                .matmul(&subs.reshape((b, p, t * c))?)?
+                .reshape((b, t, c))?;
+            self.dct_frames(&w)?
+        } else {
+            let vals = self.dct_frames(&subs.reshape((b * p, t, c))?)?; // [B·P, dct_n, C]
+            let vals = vals.reshape((b, p, cfg.dct_n * c))?;
+            att_t.matmul(&vals)?.reshape((b, cfg.dct_n, c))?
+        };
+        Ok((att, sum))
+    }
+
+    /// GCN input [B, 2·dct_n, nodes] (batch-major, features then nodes).
+    fn gcn_input(&self, windows: &[Tensor], fast: bool) -> anyhow::Result<Tensor> {
+        let cfg = &self.cfg;
+        let w = self.prepared_windows(windows)?;
+        anyhow::ensure!(
+            w.len() == cfg.windows,
+            "model expects {} windows, got {}",
+            cfg.windows,
+            w.len()
+        );
+        let h = cfg.history;
+        let query_of =
+            |x: &Tensor| self.conv_stack(&x.narrow(1, h - cfg.kernel, cfg.kernel)?, "query");
+        let per_window = |x: &Tensor, q: &Tensor| -> anyhow::Result<Tensor> {
+            let (_, s) = self.attend(x, q, fast)?;
+            Ok(s)
+        };
+        let input = if cfg.fusion == Fusion::Stack || cfg.windows == 1 {
+            let mut blocks = Vec::new();
+            for x in &w {
+                let q = query_of(x)?;
+                blocks.push(Tensor::cat(&[self.dct_last(x)?, per_window(x, &q)?], 1)?);
+            }
+            Tensor::cat(&blocks, 2)? // nodes: window 0's 66 first
+        } else {
+            let q = query_of(&w[0])?;
+            let alpha = candle_nn::ops::softmax(self.var("att.alpha"), 0)?;
+            let mut mixed: Option<Tensor> = None;
+            for (i, x) in w.iter().enumerate() {
+                let s = per_window(x, &q)?.broadcast_mul(&alpha.narrow(0, i, 1)?)?;
+                mixed = Some(match mixed {
+                    None => s,
+                    Some(m) => (m + s)?,
+                });
+            }
+            Tensor::cat(&[self.dct_last(&w[0])?, mixed.unwrap()], 1)?
+        };
+        Ok(input)
+    }
+
+    fn layer_dropout(&self, mode: Mode, layer: usize) -> Option<Dropout> {
+        match mode {
+            Mode::Train { seed, batch_offset } => Some(Dropout {
+                p: self.cfg.dropout as f32,
+                seed: crate::rng::mix(seed, layer as u64) as u32,
+                batch_offset,
+            }),
+            Mode::Eval => None,
+        }
+    }
+
+    fn eval_affine(&self, layer: &str) -> anyhow::Result<(Tensor, Tensor)> {
+        let buf = self.buffers.lock().unwrap();
+        let rm = &buf[&format!("{layer}.bn.running_mean")];
+        let rv = &buf[&format!("{layer}.bn.running_var")];
+        let g = self
+            .var(&format!("{layer}.bn.gamma"))
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let be = self
+            .var(&format!("{layer}.bn.beta"))
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let sc: Vec<f32> = g
+            .iter()
+            .zip(rv)
+            .map(|(g, v)| g / (v + BN_EPS).sqrt())
+            .collect();
+        let sh: Vec<f32> = be
+            .iter()
+            .zip(rm)
+            .zip(&sc)
+            .map(|((b, m), s)| b - m * s)
+            .collect();
+        let shape = (self.cfg.nodes(), self.cfg.hidden);
+        Ok((
+            Tensor::from_vec(sc, shape, &self.device)?,
+            Tensor::from_vec(sh, shape, &self.device)?,
+        ))
+    }
+
+    /// Fast graph convolution on node-major h [N, B, F].
+    fn gc_fast(&self, h: &Tensor, name: &str, ones: &Tensor) -> anyhow::Result<Tensor> {
+        let (n, b, f) = h.dims3()?;
+        let w = self.var(&format!("{name}.w"));
+        let fo = w.dim(1)?;
+        let s = h.reshape((n * b, f))?.matmul(w)?;
+        let s = self
+            .var(&format!("{name}.a"))
+            .matmul(&s.reshape((n, b * fo))?)?;
+        let s = (s.reshape((n * b, fo))? + ones.matmul(self.var(&format!("{name}.b")))?)?;
+        Ok(s.reshape((n, b, fo))?)
+    }
+
+    fn bn_act_fast(
+        &self,
+        y: &Tensor,
+        layer: usize,
+        name: &str,
+        mode: Mode,
+        stats: &mut Vec<BatchStats>,
+    ) -> anyhow::Result<Tensor> {
+        match self.layer_dropout(mode, layer) {
+            Some(d) => {
+                let slot = Arc::new(Mutex::new(None));
+                let op = BnTanhDropout {
+                    dropout: d,
+                    stats_out: slot.clone(),
+                };
+                let out = y.apply_op3(
+                    self.var(&format!("{name}.bn.gamma")),
+                    self.var(&format!("{name}.bn.beta")),
+                    op,
+                )?;
+                stats.push(slot.lock().unwrap().take().expect("batch statistics"));
+                Ok(out)
+            }
+            None => {
+                let (sc, sh) = self.eval_affine(name)?;
+                Ok(y.apply_op3_no_bwd(&sc, &sh, &AffineTanh)?)
+            }
+        }
+    }
+
+    fn gcn_fast(
+        &self,
+        x: &Tensor,
+        mode: Mode,
+        stats: &mut Vec<BatchStats>,
+    ) -> anyhow::Result<Tensor> {
+        // x: [B, F, N] → node-major [N, B, F].
+        let x = x.permute((2, 0, 1))?.contiguous()?;
+        let (n, b, _) = x.dims3()?;
+        let ones = Tensor::ones((n * b, 1), DType::F32, &self.device)?;
+        let mut layer = 0;
+        let y = self.gc_fast(&x, "gcn.in", &ones)?;
+        let mut y = self.bn_act_fast(&y, layer, "gcn.in", mode, stats)?;
+        for s in 0..self.cfg.stages {
+            let mut z = y.clone();
+            for part in 1..=2 {
+                layer += 1;
+                let name = format!("gcn.b{s}.{part}");
+                z = self.gc_fast(&z, &name, &ones)?;
+                z = self.bn_act_fast(&z, layer, &name, mode, stats)?;
+            }
+            y = (z + y)?;
+        }
+        let out = (self.gc_fast(&y, "gcn.out", &ones)? + x)?;
+        // First 66 nodes, first dct_n features → [B, dct_n, 66].
+        Ok(out
+            .narrow(0, 0, self.cfg.features)?
+            .narrow(2, 0, self.cfg.dct_n)?
+            .permute((1, 2, 0))?
+            .contiguous()?)
+    }
+
+    /// Reference graph convolution on batch-major h [B, N, F]: X·W, then A·, plus bias.
+    fn gc_plain(&self, h: &Tensor, name: &str) -> anyhow::Result<Tensor> {
+        let s = h.broadcast_matmul(self.var(&format!("{name}.w")))?;
+        let s = self.var(&format!("{name}.a")).broadcast_matmul(&s)?;
+        Ok(s.broadcast_add(self.var(&format!("{name}.b")))?)
+    }
+
+    fn bn_act_plain(
+        &self,
+        y: &Tensor,
+        layer: usize,
+        name: &str,
+        mode: Mode,
+        stats: &mut Vec<BatchStats>,
+    ) -> anyhow::Result<Tensor> {
+        let g = self.var(&format!("{name}.bn.gamma"));
+        let be = self.var(&format!("{name}.bn.beta"));
+        let (b, n, f) = y.dims3()?;
+        match self.layer_dropout(mode, layer) {
+            Some(d) => {
+                let mean = y.mean_keepdim(0)?;
+                let c = y.broadcast_sub(&mean)?;
+                let var = c.sqr()?.mean_keepdim(0)?;
+                let xh = c.broadcast_div(&(&var + BN_EPS as f64)?.sqrt()?)?;
+                let z = xh.broadcast_mul(g)?.broadcast_add(be)?;
+                let mask = Tensor::from_vec(d.mask_bnf(b, n, f), (b, n, f), &self.device)?;
+                stats.push(BatchStats {
+                    mean: mean.flatten_all()?.to_vec1()?,
+                    var: var.flatten_all()?.to_vec1()?,
+                    count: b,
+                });
+                Ok((z.tanh()? * mask)?)
+            }
+            None => {
+                let buf = self.buffers.lock().unwrap();
+                let shape = (n, f);
+                let rm = Tensor::from_vec(
+                    buf[&format!("{name}.bn.running_mean")].clone(),
+                    shape,
+                    &self.device,
+                )?;
+                let rv = Tensor::from_vec(
+                    buf[&format!("{name}.bn.running_var")].clone(),
+                    shape,
+                    &self.device,
+                )?;
+                let xh = y
+                    .broadcast_sub(&rm)?
+                    .broadcast_div(&(rv + BN_EPS as f64)?.sqrt()?)?;
+                Ok(xh.broadcast_mul(g)?.broadcast_add(be)?.tanh()?)
+            }
+        }
+    }
+
+    fn gcn_plain(
+        &self,
+        x: &Tensor,
+        mode: Mode,
+        stats: &mut Vec<BatchStats>,
+    ) -> anyhow::Result<Tensor> {
+        let x = x.transpose(1, 2)?.contiguous()?; // [B, N, F]
+        let mut layer = 0;
+        let y = self.gc_plain(&x, "gcn.in")?;
+        let mut y = self.bn_act_plain(&y, layer, "gcn.in", mode, stats)?;
+        for s in 0..self.cfg.stages {
+            let mut z = y.clone();
+            for part in 1..=2 {
+                layer += 1;
+                let name = format!("gcn.b{s}.{part}");
+                z = self.gc_plain(&z, &name)?;
+                z = self.bn_act_plain(&z, layer, &name, mode, stats)?;
+            }
+            y = (z + y)?;
+        }
+        let out = (self.gc_plain(&y, "gcn.out")? + x)?;
+        Ok(out
+            .narrow(1, 0, self.cfg.features)?
+            .narrow(2, 0, self.cfg.dct_n)?
+            .transpose(1, 2)?
+            .contiguous()?)
+    }
+
+    /// Forward pass. `windows[i]` = window i (0 = current) as [B, ≥history, 66]
+    /// frames, oldest first; only the first `history` frames of each are used.
+    pub fn forward(&self, windows: &[Tensor], mode: Mode, fast: bool) -> anyhow::Result<Forward> {
+        let input = self.gcn_input(windows, fast)?;
+        let mut stats = Vec::new();
+        let coefs = if fast {
+            self.gcn_fast(&input, mode, &mut stats)?
+        } else {
+            self.gcn_plain(&input, mode, &mut stats)?
+        };
+        let b = coefs.dim(0)?;
+        let frames = self.idct.broadcast_left(b)?.matmul(&coefs)?;
+        Ok(Forward { frames, stats })
+    }
+}
+
+/// Mean per-joint L2 distance between predicted and target frames [B, T, 3·J].
+pub fn mpjpe_loss(pred: &Tensor, target: &Tensor) -> anyhow::Result<Tensor> {
+    let (b, t, f) = pred.dims3()?;
+    let d = (pred - target)?.reshape((b, t, f / 3, 3))?;
+    Ok(d.sqr()?.sum(D::Minus1)?.sqrt()?.mean_all()?)
+}

@@ -1,0 +1,334 @@
+//! Fused kernels of the graph network's inner loop: batch norm (training
+//! statistics or running statistics) + tanh + dropout in one pass, with a backward
+//! pass that recomputes tanh instead of storing it. Activations use the node-major
+//! layout `[nodes, batch, features]`, so per-(node, feature) statistics over the
+//! batch are contiguous, vectorisable loops.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use std::sync::{Arc, Mutex};
+
+/// Batch-norm epsilon (PyTorch's default).
+pub const BN_EPS: f32 = 1e-5;
+
+/// tanh as a rational polynomial (odd degree 13 over even degree 6) that
+/// compiles to straight-line, vectorisable code; max error ~1e-7 on f32.
+#[inline(always)]
+pub fn fast_tanh(x: f32) -> f32 {
+    const CLAMP: f32 = 7.905_311;
+    let x = x.clamp(-CLAMP, CLAMP);
+    let x2 = x * x;
+    let mut p = -2.760_768_5e-16f32;
+    p = p * x2 + 2.000_187_9e-13;
+    p = p * x2 - 8.604_671_5e-11;
+    p = p * x2 + 5.122_297e-8;
+    p = p * x2 + 1.485_722_4e-5;
+    p = p * x2 + 6.372_619_3e-4;
+    p = p * x2 + 4.893_524_6e-3;
+    p *= x;
+    let mut q = 1.198_258_4e-6f32;
+    q = q * x2 + 1.185_347_1e-4;
+    q = q * x2 + 2.268_434_6e-3;
+    q = q * x2 + 4.893_525_2e-3;
+    p / q
+}
+
+/// Dropout mask: a counter-based hash of (seed, logical element index), so the
+/// mask is the same whatever the memory layout or batch split, costs a few
+/// integer multiplies per element and needs no stored state.
+#[inline(always)]
+pub fn keep(seed: u32, index: u32, threshold: u32) -> bool {
+    let mut x = index.wrapping_mul(0x9E37_79B9) ^ seed;
+    x ^= x >> 16;
+    x = x.wrapping_mul(0x7feb_352d);
+    x ^= x >> 15;
+    x = x.wrapping_mul(0x846c_a68b);
+    x ^= x >> 16;
+    x >= threshold
+}
+
+/// Dropout parameters of one layer call.
+#[derive(Clone, Copy, Debug)]
+pub struct Dropout {
+    /// Drop probability.
+    pub p: f32,
+    pub seed: u32,
+    /// Offset of this worker's first sample within the whole batch, and the
+    /// whole batch's size: the mask index is the sample's logical position.
+    pub batch_offset: usize,
+}
+
+impl Dropout {
+    pub fn threshold(&self) -> u32 {
+        (self.p as f64 * 4294967296.0).min(4294967295.0) as u32
+    }
+    pub fn scale(&self) -> f32 {
+        if self.p >= 1.0 {
+            0.0
+        } else {
+            1.0 / (1.0 - self.p)
+        }
+    }
+    /// Logical index of element (sample b, node n, feature f) in a [B, N, F] batch.
+    #[inline(always)]
+    pub fn index(&self, b: usize, n: usize, f: usize, nodes: usize, feats: usize) -> u32 {
+        (((self.batch_offset + b) * nodes + n) * feats + f) as u32
+    }
+    /// The mask (0 or 1/(1-p)) as a [B, N, F] row-major vector.
+    pub fn mask_bnf(&self, batch: usize, nodes: usize, feats: usize) -> Vec<f32> {
+        let (t, s) = (self.threshold(), self.scale());
+        let mut out = Vec::with_capacity(batch * nodes * feats);
+        for b in 0..batch {
+            for n in 0..nodes {
+                for f in 0..feats {
+                    let k = keep(self.seed, self.index(b, n, f, nodes, feats), t);
+                    out.push(if k { s } else { 0.0 });
+                }
+            }
+        }
+        out
+    }
+}
+
+/// Batch statistics of one batch-norm call (biased variance), per (node, feature).
+#[derive(Clone, Debug, Default)]
+pub struct BatchStats {
+    pub mean: Vec<f32>,
+    pub var: Vec<f32>,
+    pub count: usize,
+}
+
+fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let v = match s {
+        CpuStorage::F32(v) => v,
+        _ => candle_core::bail!("{what}: expected f32"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("{what}: expected a contiguous tensor"),
+    }
+}
+
+/// Per-(node, feature) mean and inverse standard deviation over the batch of a
+/// [N, B, F] buffer, plus the biased variance.
+fn stats(y: &[f32], n: usize, b: usize, f: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut mean = vec![0f32; n * f];
+    let mut var = vec![0f32; n * f];
+    let inv_b = 1.0 / b as f32;
+    for ni in 0..n {
+        let m = &mut mean[ni * f..(ni + 1) * f];
+        for bi in 0..b {
+            let row = &y[(ni * b + bi) * f..(ni * b + bi + 1) * f];
+            for (a, &x) in m.iter_mut().zip(row) {
+                *a += x;
+            }
+        }
+        m.iter_mut().for_each(|a| *a *= inv_b);
+        let v = &mut var[ni * f..(ni + 1) * f];
+        for bi in 0..b {
+            let row = &y[(ni * b + bi) * f..(ni * b + bi + 1) * f];
+            for ((a, &x), &mu) in v.iter_mut().zip(row).zip(m.iter()) {
+                let d = x - mu;
+                *a += d * d;
+            }
+        }
+        v.iter_mut().for_each(|a| *a *= inv_b);
+    }
+    let inv_std = var.iter().map(|v| 1.0 / (v + BN_EPS).sqrt()).collect();
+    (mean, inv_std, var)
+}
+
+/// Training-mode batch norm + tanh + dropout on y [N, B, F] with gamma, beta [N, F].
+pub struct BnTanhDropout {
+    pub dropout: Dropout,
+    /// Receives the batch statistics (for the running averages).
+    pub stats_out: Arc<Mutex<Option<BatchStats>>>,
+}
+
+impl CustomOp3 for BnTanhDropout {
+    fn name(&self) -> &'static str {
+        "bn-tanh-dropout"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, b, f) = l1.shape().dims3()?;
+        let y = contiguous_f32(s1, l1, "bn input")?;
+        let g = contiguous_f32(s2, l2, "bn gamma")?;
+        let be = contiguous_f32(s3, l3, "bn beta")?;
+        let (mean, inv_std, var) = stats(y, n, b, f);
+        let (thr, sc) = (self.dropout.threshold(), self.dropout.scale());
+        let mut out = vec![0f32; y.len()];
+        for ni in 0..n {
+            let r = ni * f..(ni + 1) * f;
+            let (m, is, gg, bb) = (&mean[r.clone()], &inv_std[r.clone()], &g[r.clone()], &be[r]);
+            for bi in 0..b {
+                let o = (ni * b + bi) * f;
+                let base = self.dropout.index(bi, ni, 0, n, f);
+                for fi in 0..f {
+                    let z = (y[o + fi] - m[fi]) * is[fi] * gg[fi] + bb[fi];
+                    let k = keep(self.dropout.seed, base + fi as u32, thr);
+                    out[o + fi] = if k { fast_tanh(z) * sc } else { 0.0 };
+                }
+            }
+        }
+        *self.stats_out.lock().unwrap() = Some(BatchStats {
+            mean,
+            var,
+            count: b,
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        y: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (n, b, f) = y.dims3()?;
+        let yv = y.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let gv = gamma.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let bv = beta.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let go = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let (mean, inv_std, _) = stats(&yv, n, b, f);
+        let (thr, sc) = (self.dropout.threshold(), self.dropout.scale());
+        // g_z = dL/d(pre-tanh), x̂ recomputed.
+        let mut gz = vec![0f32; yv.len()];
+        let mut xh = vec![0f32; yv.len()];
+        let mut g_gamma = vec![0f32; n * f];
+        let mut g_beta = vec![0f32; n * f];
+        for ni in 0..n {
+            let r = ni * f..(ni + 1) * f;
+            let (m, is, gg, bb) = (
+                &mean[r.clone()],
+                &inv_std[r.clone()],
+                &gv[r.clone()],
+                &bv[r],
+            );
+            for bi in 0..b {
+                let o = (ni * b + bi) * f;
+                let base = self.dropout.index(bi, ni, 0, n, f);
+                for fi in 0..f {
+                    let x = (yv[o + fi] - m[fi]) * is[fi];
+                    let t = fast_tanh(x * gg[fi] + bb[fi]);
+                    let k = keep(self.dropout.seed, base + fi as u32, thr);
+                    let d = if k { go[o + fi] * sc } else { 0.0 };
+                    xh[o + fi] = x;
+                    gz[o + fi] = d * (1.0 - t * t);
+                }
+            }
+            let (ga, gb) = (
+                &mut g_gamma[ni * f..(ni + 1) * f],
+                &mut g_beta[ni * f..(ni + 1) * f],
+            );
+            for bi in 0..b {
+                let o = (ni * b + bi) * f;
+                for fi in 0..f {
+                    ga[fi] += gz[o + fi] * xh[o + fi];
+                    gb[fi] += gz[o + fi];
+                }
+            }
+        }
+        let inv_b = 1.0 / b as f32;
+        let mut gy = vec![0f32; yv.len()];
+        for ni in 0..n {
+            let r = ni * f..(ni + 1) * f;
+            let (is, gg, ga, gb) = (
+                &inv_std[r.clone()],
+                &gv[r.clone()],
+                &g_gamma[r.clone()],
+                &g_beta[r],
+            );
+            for bi in 0..b {
+                let o = (ni * b + bi) * f;
+                for fi in 0..f {
+                    gy[o + fi] = gg[fi]
+                        * is[fi]
+                        * (gz[o + fi] - gb[fi] * inv_b - xh[o + fi] * ga[fi] * inv_b);
+                }
+            }
+        }
+        let dev = y.device();
+        Ok((
+            Some(Tensor::from_vec(gy, (n, b, f), dev)?),
+            Some(Tensor::from_vec(g_gamma, (n, f), dev)?),
+            Some(Tensor::from_vec(g_beta, (n, f), dev)?),
+        ))
+    }
+}
+
+/// Evaluation-mode batch norm + tanh: tanh(y·scale + shift), scale and shift
+/// [N, F] folded from the running statistics. No dropout, no backward.
+pub struct AffineTanh;
+
+impl CustomOp3 for AffineTanh {
+    fn name(&self) -> &'static str {
+        "affine-tanh"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, b, f) = l1.shape().dims3()?;
+        let y = contiguous_f32(s1, l1, "bn input")?;
+        let sc = contiguous_f32(s2, l2, "bn scale")?;
+        let sh = contiguous_f32(s3, l3, "bn shift")?;
+        let mut out = vec![0f32; y.len()];
+        for ni in 0..n {
+            let (a, c) = (&sc[ni * f..(ni + 1) * f], &sh[ni * f..(ni + 1) * f]);
+            for bi in 0..b {
+                let o = (ni * b + bi) * f;
+                for fi in 0..f {
+                    out[o + fi] = fast_tanh(y[o + fi] * a[fi] + c[fi]);
+                }
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_tanh_matches_libm() {
+        let mut worst = 0f32;
+        for i in -20000..=20000 {
+            let x = i as f32 * 0.0005;
+            worst = worst.max((fast_tanh(x) - x.tanh()).abs());
+        }
+        assert!(worst < 2e-6, "max |fast_tanh - tanh| = {worst}");
+        assert_eq!(fast_tanh(50.0), fast_tanh(8.0));
+        assert!((fast_tanh(50.0) - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn dropout_mask_rate() {
+        let d = Dropout {
+            p: 0.3,
+            seed: 7,
+            batch_offset: 0,
+        };
+        let m = d.mask_bnf(16, 66, 256);
+        let dropped = m.iter().filter(|&&x| x == 0.0).count() as f64 / m.len() as f64;
+        assert!((dropped - 0.3).abs() < 0.01, "dropped fraction {dropped}");
+        let kept: Vec<_> = m.iter().filter(|&&x| x != 0.0).collect();
+        assert!((kept[0] - 1.0 / 0.7).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,137 @@
+//! PNG plots (plotters): training loss and validation MPJPE per epoch, and MPJPE
+//! per future frame for compared models.
+
+use crate::checkpoint::TrainState;
+use plotters::prelude::*;
+use std::path::Path;
+
+const COLORS: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(23, 190, 207),
+];
+
+fn range_of(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for v in values.filter(|v| v.is_finite()) {
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    if !lo.is_finite() {
+        return (0.0, 1.0);
+    }
+    let pad = ((hi - lo) * 0.08).max(1e-3);
+    ((lo - pad).max(0.0), hi + pad)
+}
+
+fn plot_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("plot: {e:?}")
+}
+
+/// Training loss and validation MPJPE (mm) per epoch.
+pub fn training_curves(path: &Path, name: &str, state: &TrainState) -> anyhow::Result<()> {
+    let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(plot_err)?;
+    let n = state.train_loss.len().max(1);
+    let (lo, hi) = range_of(state.train_loss.iter().chain(&state.val_mpjpe).copied());
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("{name}: training loss and validation MPJPE"),
+            ("sans-serif", 22),
+        )
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(1f64..(n as f64).max(2.0), lo..hi)
+        .map_err(plot_err)?;
+    chart
+        .configure_mesh()
+        .x_desc("epoch")
+        .y_desc("mm")
+        .draw()
+        .map_err(plot_err)?;
+    for (k, (label, ys)) in [
+        ("train loss (mean per-joint L2)", &state.train_loss),
+        ("validation MPJPE (S11)", &state.val_mpjpe),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let c = COLORS[k];
+        chart
+            .draw_series(LineSeries::new(
+                ys.iter().enumerate().map(|(i, &y)| ((i + 1) as f64, y)),
+                c.stroke_width(2),
+            ))
+            .map_err(plot_err)?
+            .label(label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+        chart
+            .draw_series(
+                ys.iter()
+                    .enumerate()
+                    .map(|(i, &y)| Circle::new(((i + 1) as f64, y), 3, c.filled())),
+            )
+            .map_err(plot_err)?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(plot_err)?;
+    root.present().map_err(plot_err)?;
+    Ok(())
+}
+
+/// MPJPE (mm) per future frame (ms) for several models.
+pub fn mpjpe_per_frame(
+    path: &Path,
+    title: &str,
+    frames_ms: &[f64],
+    series: &[(String, Vec<f64>)],
+) -> anyhow::Result<()> {
+    let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(plot_err)?;
+    let (lo, hi) = range_of(series.iter().flat_map(|(_, v)| v.iter().copied()));
+    let x0 = frames_ms.first().copied().unwrap_or(0.0);
+    let x1 = frames_ms.last().copied().unwrap_or(1.0).max(x0 + 1.0);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x0..x1, lo.min(0.0)..hi)
+        .map_err(plot_err)?;
+    chart
+        .configure_mesh()
+        .x_desc("future time (ms)")
+        .y_desc("MPJPE (mm)")
+        .draw()
+        .map_err(plot_err)?;
+    for (k, (label, ys)) in series.iter().enumerate() {
+        let c = COLORS[k % COLORS.len()];
+        chart
+            .draw_series(LineSeries::new(
+                frames_ms.iter().copied().zip(ys.iter().copied()),
+                c.stroke_width(2),
+            ))
+            .map_err(plot_err)?
+            .label(label.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(plot_err)?;
+    root.present().map_err(plot_err)?;
+    Ok(())
+}

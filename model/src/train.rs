@@ -1,0 +1,355 @@
+//! Training: mean per-joint L2 loss over the M + future output frames, Adam
+//! (candle-nn's AdamW update with weight decay 0, re-implemented so its moments can
+//! be checkpointed), lr × 0.2^(1/epochs) per epoch, global gradient-norm clipping,
+//! data parallelism over single-threaded workers, a checkpoint folder committed
+//! atomically after every epoch, and exact resumption.
+
+use crate::checkpoint::{self, TrainState};
+use crate::config::ModelConfig;
+use crate::data::{self, Sample, Sequence};
+use crate::net::{mpjpe_loss, Mode, Net};
+use crate::ops::BatchStats;
+use crate::rng::{mix, Rng};
+use anyhow::Context;
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::time::Instant;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub epochs: usize,
+    /// Use every `skip`-th start frame of the training sequences.
+    pub skip: usize,
+    pub batch: usize,
+    pub lr: f64,
+    /// Global gradient-norm limit.
+    pub max_norm: f64,
+    pub seed: u64,
+    /// Data-parallel workers (one per core), each on its share of the batch.
+    pub workers: usize,
+    /// Every `val_skip`-th start frame of the validation sequences.
+    pub val_skip: usize,
+}
+
+impl TrainConfig {
+    /// `paper`: 50 epochs over every start frame. `quick`: a few minutes on two
+    /// cores (4 epochs, every 20th start frame).
+    pub fn preset(name: &str) -> anyhow::Result<TrainConfig> {
+        let base = TrainConfig {
+            epochs: 50,
+            skip: 1,
+            batch: 32,
+            lr: 5e-4,
+            max_norm: 1.0,
+            seed: 1,
+            workers: 2,
+            val_skip: 5,
+        };
+        match name {
+            "paper" => Ok(base),
+            "quick" => Ok(TrainConfig {
+                epochs: 4,
+                skip: 20,
+                val_skip: 25,
+                ..base
+            }),
+            _ => anyhow::bail!("unknown preset `{name}` (expected paper or quick)"),
+        }
+    }
+    /// Learning rate of epoch `e` (0-based): lr · (0.2^(1/epochs))^e.
+    pub fn lr_at(&self, epoch: usize) -> f64 {
+        self.lr * 0.2f64.powf(epoch as f64 / self.epochs as f64)
+    }
+}
+
+/// Adam moments, in the network's parameter order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Adam {
+    pub step: u64,
+    pub m: Vec<Vec<f32>>,
+    pub v: Vec<Vec<f32>>,
+}
+
+const BETA1: f64 = 0.9;
+const BETA2: f64 = 0.999;
+const ADAM_EPS: f64 = 1e-8;
+
+impl Adam {
+    pub fn new(net: &Net) -> Adam {
+        let sizes: Vec<usize> = net.vars.values().map(|v| v.elem_count()).collect();
+        Adam {
+            step: 0,
+            m: sizes.iter().map(|&n| vec![0.0; n]).collect(),
+            v: sizes.iter().map(|&n| vec![0.0; n]).collect(),
+        }
+    }
+
+    /// One update with gradients `g` (parameter order).
+    pub fn update(&mut self, net: &Net, g: &[Vec<f32>], lr: f64) -> anyhow::Result<()> {
+        self.step += 1;
+        let bc1 = 1.0 - BETA1.powi(self.step as i32);
+        let bc2 = 1.0 - BETA2.powi(self.step as i32);
+        let step_size = (lr / bc1) as f32;
+        let bc2_sqrt = bc2.sqrt() as f32;
+        let (b1, b2) = (BETA1 as f32, BETA2 as f32);
+        for (k, var) in net.vars.values().enumerate() {
+            let mut p = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            let (m, v, gk) = (&mut self.m[k], &mut self.v[k], &g[k]);
+            for i in 0..p.len() {
+                m[i] = b1 * m[i] + (1.0 - b1) * gk[i];
+                v[i] = b2 * v[i] + (1.0 - b2) * gk[i] * gk[i];
+                p[i] -= step_size * m[i] / (v[i].sqrt() / bc2_sqrt + ADAM_EPS as f32);
+            }
+            var.set(&Tensor::from_vec(p, var.dims(), var.device())?)?;
+        }
+        Ok(())
+    }
+}
+
+/// Loss, gradients (parameter order, flattened) and batch statistics of one
+/// worker's part of a batch.
+pub struct PartResult {
+    pub loss: f32,
+    pub grads: Vec<Vec<f32>>,
+    pub stats: Vec<BatchStats>,
+    pub samples: usize,
+}
+
+/// Forward + backward on one part of a batch.
+pub fn part_gradients(
+    net: &Net,
+    seqs: &[Sequence],
+    part: &[Sample],
+    batch_offset: usize,
+    seed: u64,
+    fast: bool,
+) -> anyhow::Result<PartResult> {
+    let (windows, target) = data::gather(seqs, part, &net.cfg, true)?;
+    let fwd = net.forward(&windows, Mode::Train { seed, batch_offset }, fast)?;
+    let loss = mpjpe_loss(&fwd.frames, target.as_ref().unwrap())?;
+    let grads = loss.backward()?;
+    let mut out = Vec::with_capacity(net.vars.len());
+    for (name, var) in &net.vars {
+        out.push(match grads.get(var.as_tensor()) {
+            Some(g) => g.flatten_all()?.to_vec1::<f32>()?,
+            None => {
+                // A parameter outside the graph (e.g. no gradient path) gets zero.
+                let _ = name;
+                vec![0.0; var.elem_count()]
+            }
+        });
+    }
+    Ok(PartResult {
+        loss: loss.to_scalar::<f32>()?,
+        grads: out,
+        stats: fwd.stats,
+        samples: part.len(),
+    })
+}
+
+/// Gradients of a whole batch: split over `workers` single-threaded workers (each
+/// normalising by its own part's batch statistics), combined as the
+/// sample-weighted mean so they equal the full-batch mean loss's gradient.
+pub fn batch_gradients(
+    net: &Net,
+    seqs: &[Sequence],
+    batch: &[Sample],
+    seed: u64,
+    workers: usize,
+    pool: Option<&rayon::ThreadPool>,
+) -> anyhow::Result<(f32, Vec<Vec<f32>>, Vec<Vec<BatchStats>>)> {
+    let workers = workers.max(1).min(batch.len() / 2).max(1);
+    let per = batch.len().div_ceil(workers);
+    let parts: Vec<(usize, &[Sample])> = batch
+        .chunks(per)
+        .enumerate()
+        .map(|(i, c)| (i * per, c))
+        .collect();
+    let results: Vec<anyhow::Result<PartResult>> = match pool {
+        Some(pool) if parts.len() > 1 => pool.install(|| {
+            use rayon::prelude::*;
+            parts
+                .par_iter()
+                .map(|(off, p)| part_gradients(net, seqs, p, *off, seed, true))
+                .collect()
+        }),
+        _ => parts
+            .iter()
+            .map(|(off, p)| part_gradients(net, seqs, p, *off, seed, true))
+            .collect(),
+    };
+    let results: Vec<PartResult> = results.into_iter().collect::<anyhow::Result<_>>()?;
+    let total = batch.len() as f32;
+    let mut grads: Vec<Vec<f32>> = results[0]
+        .grads
+        .iter()
+        .map(|g| vec![0.0; g.len()])
+        .collect();
+    let mut loss = 0.0;
+    for r in &results {
+        let w = r.samples as f32 / total;
+        loss += w * r.loss;
+        for (acc, g) in grads.iter_mut().zip(&r.grads) {
+            acc.iter_mut().zip(g).for_each(|(a, x)| *a += w * x);
+        }
+    }
+    let stats = results.into_iter().map(|r| r.stats).collect();
+    Ok((loss, grads, stats))
+}
+
+/// Scale gradients so their global L2 norm is at most `max_norm` (PyTorch's
+/// clip_grad_norm_). Returns the norm before clipping.
+pub fn clip_global_norm(grads: &mut [Vec<f32>], max_norm: f64) -> f64 {
+    let norm = grads
+        .iter()
+        .flat_map(|g| g.iter())
+        .map(|&x| (x as f64) * (x as f64))
+        .sum::<f64>()
+        .sqrt();
+    let coef = max_norm / (norm + 1e-6);
+    if coef < 1.0 {
+        for g in grads.iter_mut() {
+            g.iter_mut().for_each(|x| *x *= coef as f32);
+        }
+    }
+    norm
+}
+
+/// Everything a training run needs.
+pub struct TrainInputs<'a> {
+    pub model: ModelConfig,
+    pub train: TrainConfig,
+    pub train_seqs: &'a [Sequence],
+    pub val_seqs: &'a [Sequence],
+    /// Human-readable description of the data (recorded in the checkpoint).
+    pub data_desc: String,
+    /// Stop (after checkpointing) once this many epochs are complete; resume later.
+    pub stop_after: Option<usize>,
+}
+
+/// Train into the checkpoint folder `out` (committed atomically after each
+/// epoch). With `resume`, continue the run stored in `out` exactly.
+/// Returns the final state.
+pub fn train(
+    inputs: &TrainInputs,
+    out: &Path,
+    resume: bool,
+    progress: bool,
+) -> anyhow::Result<TrainState> {
+    let (net, mut adam, mut state) = if resume {
+        let (net, adam, state) = checkpoint::load_training(out)?;
+        anyhow::ensure!(
+            net.cfg == inputs.model,
+            "{}: the checkpoint's model config differs from the one requested",
+            out.display()
+        );
+        anyhow::ensure!(
+            state.train == inputs.train,
+            "{}: the checkpoint's training config differs from the one requested",
+            out.display()
+        );
+        (net, adam, state)
+    } else {
+        let net = Net::new(&inputs.model, inputs.train.seed)?;
+        let adam = Adam::new(&net);
+        let state = TrainState {
+            epoch: 0,
+            rng: Rng::new(mix(inputs.train.seed, 0x7a11)),
+            train: inputs.train.clone(),
+            data: inputs.data_desc.clone(),
+            train_loss: vec![],
+            val_mpjpe: vec![],
+            seconds: vec![],
+            samples_per_s: vec![],
+        };
+        (net, adam, state)
+    };
+    let tc = &inputs.train;
+    let samples = data::training_samples(inputs.train_seqs, &net.cfg, tc.skip)?;
+    let val = data::training_samples(inputs.val_seqs, &net.cfg, tc.val_skip)
+        .context("validation sequences")?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(tc.workers.max(1))
+        .build()
+        .context("starting worker threads")?;
+    let steps = samples.len().div_ceil(tc.batch);
+    let last = inputs.stop_after.unwrap_or(tc.epochs).min(tc.epochs);
+    while state.epoch < last {
+        let epoch = state.epoch;
+        let lr = tc.lr_at(epoch);
+        let mut order = samples.clone();
+        state.rng.shuffle(&mut order);
+        let epoch_seed = state.rng.next_u64();
+        let bar = if progress {
+            let b = indicatif::ProgressBar::new(steps as u64);
+            b.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{prefix} [{bar:30}] {pos}/{len} {msg} ETA {eta}",
+                )
+                .unwrap()
+                .progress_chars("=> "),
+            );
+            b.set_prefix(format!(
+                "{} epoch {}/{}",
+                net.cfg.name(),
+                epoch + 1,
+                tc.epochs
+            ));
+            b
+        } else {
+            indicatif::ProgressBar::hidden()
+        };
+        let t0 = Instant::now();
+        let (mut loss_sum, mut n) = (0.0f64, 0usize);
+        for (k, batch) in order.chunks(tc.batch).enumerate() {
+            let (loss, mut grads, stats) = batch_gradients(
+                &net,
+                inputs.train_seqs,
+                batch,
+                mix(epoch_seed, k as u64),
+                tc.workers,
+                Some(&pool),
+            )?;
+            anyhow::ensure!(
+                loss.is_finite(),
+                "training diverged: loss {loss} at epoch {} step {k}",
+                epoch + 1
+            );
+            clip_global_norm(&mut grads, tc.max_norm);
+            adam.update(&net, &grads, lr)?;
+            net.update_running(&stats);
+            loss_sum += loss as f64 * batch.len() as f64;
+            n += batch.len();
+            let el = t0.elapsed().as_secs_f64();
+            bar.set_message(format!(
+                "loss {:.2} mm | {:.0} samples/s",
+                loss_sum / n as f64,
+                n as f64 / el
+            ));
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        let secs = t0.elapsed().as_secs_f64();
+        let v = crate::eval::mean_future_mpjpe(&net, inputs.val_seqs, &val)?;
+        state.train_loss.push(loss_sum / n as f64);
+        state.val_mpjpe.push(v);
+        state.seconds.push(secs);
+        state.samples_per_s.push(n as f64 / secs);
+        state.epoch += 1;
+        if progress {
+            eprintln!(
+                "{} epoch {}/{}: train loss {:.2} mm, val MPJPE {:.2} mm, {:.0} samples/s, lr {:.2e}",
+                net.cfg.name(),
+                epoch + 1,
+                tc.epochs,
+                loss_sum / n as f64,
+                v,
+                n as f64 / secs,
+                lr
+            );
+        }
+        checkpoint::save_training(out, &net, &adam, &state)?;
+    }
+    Ok(state)
+}

@@ -1,0 +1,517 @@
+mod common;
+
+use common::*;
+use model::data::{self, Sample};
+use model::net::{dct_matrix, mpjpe_loss, Mode, Net};
+use model::train::{batch_gradients, part_gradients, TrainConfig, TrainInputs};
+use model::{Fusion, ModelConfig};
+
+#[test]
+fn dct_matrix_is_orthonormal() {
+    for n in [5, 20] {
+        let d = dct_matrix(n);
+        for i in 0..n {
+            for j in 0..n {
+                let dot: f64 = (0..n).map(|k| d[i * n + k] * d[j * n + k]).sum();
+                let want = if i == j { 1.0 } else { 0.0 };
+                assert!((dot - want).abs() < 1e-12, "row {i}·row {j} = {dot}");
+            }
+        }
+    }
+}
+
+#[test]
+fn parameter_count_matches_reference() {
+    // The PyTorch reference (History Repeats Itself, 22 joints) has 3,415,952
+    // trainable parameters; batch-norm running statistics are buffers.
+    let net = Net::new(&ModelConfig::default(), 0).unwrap();
+    assert_eq!(net.parameter_count(), 3_415_952);
+    assert_eq!(format!("{:.2}", net.parameter_count() as f64 / 1e6), "3.42");
+    let buffers: usize = net.buffers.lock().unwrap().values().map(|b| b.len()).sum();
+    assert_eq!(buffers, 25 * 2 * 66 * 256);
+}
+
+fn windows_of(
+    seqs: &[data::Sequence],
+    cfg: &ModelConfig,
+    starts: &[usize],
+) -> (Vec<candle_core::Tensor>, candle_core::Tensor) {
+    let samples: Vec<Sample> = starts
+        .iter()
+        .map(|&s| Sample {
+            seq: s % seqs.len(),
+            start: s,
+        })
+        .collect();
+    let (w, t) = data::gather(seqs, &samples, cfg, true).unwrap();
+    (w, t.unwrap())
+}
+
+#[test]
+fn attention_weights_sum_to_one() {
+    let cfg = tiny(1, Fusion::Stack);
+    let net = Net::new(&cfg, 3).unwrap();
+    let seqs = synth_subject(1, 200);
+    let (w, _) = windows_of(&seqs, &cfg, &[0, 17, 33, 90]);
+    let query = candle_core::Tensor::ones(
+        (4, 1, 8),
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let (att, _) = net.attend(&w[0], &query, true).unwrap();
+    assert_eq!(att.dims(), &[4, 31, 1]);
+    let sums = att
+        .sum(1)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    for s in sums {
+        assert!((s - 1.0).abs() < 1e-5, "attention sums to {s}");
+    }
+    let v = att.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(v.iter().all(|&x| x >= 0.0));
+}
+
+/// The fast path equals the plain path: outputs and every parameter gradient,
+/// in training mode (same dropout masks) and in evaluation mode.
+#[test]
+fn fast_path_matches_plain_path() {
+    let seqs = synth_subject(1, 300);
+    for cfg in [
+        tiny(1, Fusion::Stack),
+        tiny(3, Fusion::Stack),
+        tiny(3, Fusion::Attend),
+        tiny(2, Fusion::Stack),
+    ] {
+        let net = Net::new(&cfg, 11).unwrap();
+        let back = cfg.history_frames(40.0) - cfg.history;
+        let (w, t) = windows_of(
+            &seqs,
+            &cfg,
+            &[back, back + 5, back + 23, back + 61, back + 100, back + 7],
+        );
+        let mode = Mode::Train {
+            seed: 99,
+            batch_offset: 0,
+        };
+        let f = net.forward(&w, mode, true).unwrap();
+        let p = net.forward(&w, mode, false).unwrap();
+        let fv = f.frames.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let pv = p.frames.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(
+            rel_diff(&fv, &pv) < 1e-4,
+            "{}: train outputs differ {}",
+            cfg.name(),
+            rel_diff(&fv, &pv)
+        );
+        for (a, b) in f.stats.iter().zip(&p.stats) {
+            assert!(rel_diff(&a.mean, &b.mean) < 1e-4 && rel_diff(&a.var, &b.var) < 1e-4);
+        }
+        let gf = mpjpe_loss(&f.frames, &t).unwrap().backward().unwrap();
+        let gp = mpjpe_loss(&p.frames, &t).unwrap().backward().unwrap();
+        let all: Vec<(String, Vec<f32>, Vec<f32>)> = net
+            .vars
+            .iter()
+            .map(|(name, v)| {
+                let a = gf
+                    .get(v.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                let b = gp
+                    .get(v.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                (name.clone(), a, b)
+            })
+            .collect();
+        let global = all
+            .iter()
+            .flat_map(|(_, _, b)| b.iter())
+            .fold(0f64, |m, x| m.max(x.abs() as f64));
+        for (name, a, b) in &all {
+            assert!(
+                grads_close(a, b, global),
+                "{}: gradient of {name} differs (relative {})",
+                cfg.name(),
+                rel_diff(a, b)
+            );
+        }
+        // Non-trivial running statistics, then evaluation mode.
+        net.update_running(&[f.stats]);
+        let fe = net
+            .forward(&w, Mode::Eval, true)
+            .unwrap()
+            .frames
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let pe = net
+            .forward(&w, Mode::Eval, false)
+            .unwrap()
+            .frames
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(
+            rel_diff(&fe, &pe) < 1e-4,
+            "{}: eval outputs differ",
+            cfg.name()
+        );
+    }
+}
+
+/// Data-parallel gradients equal the sample-weighted mean of the plain path's
+/// gradients over the same parts, and are deterministic.
+#[test]
+fn data_parallel_matches_plain_parts() {
+    let seqs = synth_subject(1, 300);
+    let cfg = tiny(1, Fusion::Stack);
+    let net = Net::new(&cfg, 5).unwrap();
+    let batch: Vec<Sample> = (0..10)
+        .map(|i| Sample {
+            seq: i % 4,
+            start: 13 * i,
+        })
+        .collect();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let (loss, g, stats) = batch_gradients(&net, &seqs, &batch, 42, 2, Some(&pool)).unwrap();
+    let (loss2, g2, _) = batch_gradients(&net, &seqs, &batch, 42, 2, Some(&pool)).unwrap();
+    assert_eq!(loss, loss2);
+    assert_eq!(g, g2);
+    assert_eq!(stats.len(), 2);
+    let a = part_gradients(&net, &seqs, &batch[..5], 0, 42, false).unwrap();
+    let b = part_gradients(&net, &seqs, &batch[5..], 5, 42, false).unwrap();
+    assert!(((a.loss + b.loss) / 2.0 - loss).abs() / loss < 1e-4);
+    let global = g
+        .iter()
+        .flat_map(|v| v.iter())
+        .fold(0f64, |m, x| m.max(x.abs() as f64));
+    for k in 0..g.len() {
+        let want: Vec<f32> = a.grads[k]
+            .iter()
+            .zip(&b.grads[k])
+            .map(|(x, y)| (x + y) / 2.0)
+            .collect();
+        assert!(
+            grads_close(&g[k], &want, global),
+            "parameter {k}: relative {}",
+            rel_diff(&g[k], &want)
+        );
+    }
+}
+
+/// Central finite differences agree with autograd (fused backward included).
+#[test]
+fn finite_difference_gradient_check() {
+    // Inputs scaled to O(1) so a step of h stays in the locally linear regime
+    // of the ReLU convolutions.
+    let mut seqs = synth_subject(1, 200);
+    for s in &mut seqs {
+        s.frames.iter_mut().for_each(|x| *x *= 0.01);
+    }
+    for cfg in [
+        ModelConfig {
+            dropout: 0.0,
+            ..tiny(1, Fusion::Stack)
+        },
+        ModelConfig {
+            dropout: 0.0,
+            ..tiny(2, Fusion::Attend)
+        },
+    ] {
+        let net = Net::new(&cfg, 21).unwrap();
+        let back = cfg.history_frames(40.0) - cfg.history;
+        let (w, t) = windows_of(&seqs, &cfg, &[back, back + 9, back + 31, back + 77]);
+        let mode = Mode::Train {
+            seed: 1,
+            batch_offset: 0,
+        };
+        let loss_of = |net: &Net| -> f64 {
+            let f = net.forward(&w, mode, true).unwrap();
+            mpjpe_loss(&f.frames, &t)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap() as f64
+        };
+        let f = net.forward(&w, mode, true).unwrap();
+        let grads = mpjpe_loss(&f.frames, &t).unwrap().backward().unwrap();
+        let mut checked = 0;
+        let mut rng = model::rng::Rng::new(5);
+        let names: Vec<String> = net.vars.keys().cloned().collect();
+        for name in names.iter() {
+            let var = &net.vars[name];
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f64>()
+                .unwrap_or_else(|_| {
+                    grads
+                        .get(var.as_tensor())
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap()
+                        .iter()
+                        .map(|&x| x as f64)
+                        .collect()
+                });
+            let norm = g.iter().map(|x| x * x).sum::<f64>().sqrt();
+            if norm < 1e-2 {
+                continue; // e.g. the bias before a training-mode batch norm (true gradient 0)
+            }
+            let orig = var
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            // Directional derivatives: along the gradient (expected ‖g‖) and along
+            // a random ±1 direction restricted to the largest entries (expected ⟨g, d⟩).
+            let along: Vec<f64> = g.iter().map(|x| x / norm).collect();
+            let mut idx: Vec<usize> = (0..g.len()).collect();
+            idx.sort_by(|&a, &b| g[b].abs().partial_cmp(&g[a].abs()).unwrap());
+            let mut random = vec![0f64; g.len()];
+            for &i in idx.iter().take(8) {
+                random[i] = if rng.next_f64() < 0.5 { -1.0 } else { 1.0 } / 8f64.sqrt();
+            }
+            // gcn.in.w multiplies raw DCT coefficients (the DC term is large) before a
+            // batch norm over 4 samples: too curved for a random-direction difference.
+            let dirs = if name == "gcn.in.w" {
+                vec![along]
+            } else {
+                vec![along, random]
+            };
+            for d in dirs {
+                let want: f64 = g.iter().zip(&d).map(|(a, b)| a * b).sum();
+                let h = 1e-3;
+                let shifted = |sign: f64| -> Vec<f32> {
+                    orig.iter()
+                        .zip(&d)
+                        .map(|(&p, &x)| (p as f64 + sign * h * x) as f32)
+                        .collect()
+                };
+                var.set(
+                    &candle_core::Tensor::from_vec(shifted(1.0), var.dims(), var.device()).unwrap(),
+                )
+                .unwrap();
+                let up = loss_of(&net);
+                var.set(
+                    &candle_core::Tensor::from_vec(shifted(-1.0), var.dims(), var.device())
+                        .unwrap(),
+                )
+                .unwrap();
+                let down = loss_of(&net);
+                var.set(
+                    &candle_core::Tensor::from_vec(orig.clone(), var.dims(), var.device()).unwrap(),
+                )
+                .unwrap();
+                let fd = (up - down) / (2.0 * h);
+                // f32 rounding of the loss bounds what a difference can resolve.
+                let noise =
+                    6.0 * (up.abs().max(down.abs()) as f32 * f32::EPSILON) as f64 / (2.0 * h);
+                eprintln!("{}: {name}: fd {fd:.5} autograd {want:.5}", cfg.name());
+                assert!(
+                    (fd - want).abs() <= 0.1 * want.abs() + noise,
+                    "{}: {name}: finite difference {fd}, autograd {want}",
+                    cfg.name()
+                );
+                checked += 1;
+            }
+        }
+        assert!(checked >= 10, "too few entries checked: {checked}");
+    }
+}
+
+fn tiny_train(epochs: usize, skip: usize) -> TrainConfig {
+    TrainConfig {
+        epochs,
+        skip,
+        batch: 16,
+        lr: 2e-3,
+        max_norm: 1.0,
+        seed: 7,
+        workers: 2,
+        val_skip: 40,
+    }
+}
+
+/// A few hundred steps on periodic synthetic data lower the loss clearly.
+#[test]
+fn training_lowers_the_loss() {
+    let train_seqs: Vec<_> = [1, 6].iter().flat_map(|&s| synth_subject(s, 400)).collect();
+    let val_seqs = synth_subject(11, 200);
+    let dir = tempfile::tempdir().unwrap();
+    let inputs = TrainInputs {
+        model: tiny(1, Fusion::Stack),
+        train: tiny_train(12, 2),
+        train_seqs: &train_seqs,
+        val_seqs: &val_seqs,
+        data_desc: "synthetic".into(),
+        stop_after: None,
+    };
+    // 8 sequences × ~170 starts / 2 / 16 ≈ 43 steps per epoch, ~500 steps.
+    let state = model::train::train(&inputs, &dir.path().join("run"), false, false).unwrap();
+    let first = state.train_loss[0];
+    let last = *state.train_loss.last().unwrap();
+    assert!(last < 0.5 * first, "train loss {first} -> {last}");
+    assert!(state.val_mpjpe.last().unwrap() < &state.val_mpjpe[0]);
+    assert!(dir.path().join("run").join("training.png").is_file());
+}
+
+/// Stopping after one epoch and resuming equals the uninterrupted run, bit for bit.
+#[test]
+fn resume_equals_uninterrupted() {
+    let train_seqs = synth_subject(1, 260);
+    let val_seqs = synth_subject(11, 200);
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny(2, Fusion::Stack);
+    let mk = |stop| TrainInputs {
+        model: cfg.clone(),
+        train: tiny_train(3, 7),
+        train_seqs: &train_seqs,
+        val_seqs: &val_seqs,
+        data_desc: "synthetic".into(),
+        stop_after: stop,
+    };
+    let a = dir.path().join("a");
+    let b = dir.path().join("b");
+    let sa = model::train::train(&mk(None), &a, false, false).unwrap();
+    let s1 = model::train::train(&mk(Some(1)), &b, false, false).unwrap();
+    assert_eq!(s1.epoch, 1);
+    let sb = model::train::train(&mk(None), &b, true, false).unwrap();
+    assert_eq!(sa.epoch, 3);
+    assert_eq!(sa.train_loss, sb.train_loss);
+    assert_eq!(sa.val_mpjpe, sb.val_mpjpe);
+    assert_eq!(sa.rng, sb.rng);
+    let na = model::checkpoint::load_model(&a)
+        .unwrap()
+        .tensors()
+        .unwrap();
+    let nb = model::checkpoint::load_model(&b)
+        .unwrap()
+        .tensors()
+        .unwrap();
+    for (k, t) in &na {
+        let x = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let y = nb[k].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(x, y, "{k} differs after resume");
+    }
+    // A different training config refuses to resume.
+    let mut other = mk(None);
+    other.train.lr = 1e-3;
+    let err = model::train::train(&other, &b, true, false).err().unwrap();
+    assert!(
+        format!("{err:#}").contains("training config differs"),
+        "{err:#}"
+    );
+}
+
+#[test]
+fn save_load_gives_identical_outputs() {
+    let seqs = synth_subject(1, 300);
+    for cfg in [tiny(1, Fusion::Stack), tiny(3, Fusion::Attend)] {
+        let net = Net::new(&cfg, 9).unwrap();
+        let back = cfg.history_frames(40.0) - cfg.history;
+        let (w, _) = windows_of(&seqs, &cfg, &[back, back + 40]);
+        let f = net
+            .forward(
+                &w,
+                Mode::Train {
+                    seed: 3,
+                    batch_offset: 0,
+                },
+                true,
+            )
+            .unwrap();
+        net.update_running(&[f.stats]);
+        let dir = tempfile::tempdir().unwrap();
+        model::checkpoint::save_model(&dir.path().join("m"), &net).unwrap();
+        let loaded = model::checkpoint::load_model(&dir.path().join("m")).unwrap();
+        assert_eq!(loaded.cfg, cfg);
+        let a = net
+            .forward(&w, Mode::Eval, true)
+            .unwrap()
+            .frames
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let b = loaded
+            .forward(&w, Mode::Eval, true)
+            .unwrap()
+            .frames
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(a, b);
+        // The public predictor agrees with the network on the same history.
+        let pred = model::Predictor::load(&dir.path().join("m")).unwrap();
+        let need = pred.history_frames(40.0);
+        let hist = &seqs[0].poses[..need];
+        let out = pred.predict(hist, 40.0).unwrap();
+        assert_eq!(out.len(), pred.future_frames());
+        let s = Sample {
+            seq: 0,
+            start: need - cfg.history,
+        };
+        let direct = model::eval::predict_samples(&loaded, &seqs, &[s]).unwrap();
+        assert_eq!(out, direct[0]);
+        let short = pred.predict(&hist[1..], 40.0).err().unwrap();
+        assert!(format!("{short}").contains("needs"), "{short}");
+    }
+}
+
+#[test]
+fn stack_gate_and_control() {
+    let seqs = synth_subject(1, 300);
+    // Shift off the exact 40-frame cycle so the windows differ.
+    let cfg = ModelConfig {
+        offset: 3,
+        ..tiny(3, Fusion::Stack)
+    };
+    let back = cfg.history_frames(40.0) - cfg.history;
+    let (w, _) = windows_of(&seqs, &cfg, &[back]);
+    let run = |c: &ModelConfig| {
+        let net = Net::new(c, 4).unwrap();
+        net.forward(&w, Mode::Eval, true)
+            .unwrap()
+            .frames
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    // τ = 1 mm: the gate is ~0 for real differences, the same as the zeroed control.
+    let faithful = run(&ModelConfig {
+        tau: 1.0,
+        ..cfg.clone()
+    });
+    let zeroed = run(&ModelConfig {
+        zero_older: true,
+        ..cfg.clone()
+    });
+    let wide = run(&ModelConfig {
+        tau: 1e5,
+        ..cfg.clone()
+    });
+    assert!(rel_diff(&faithful, &zeroed) < 1e-5);
+    assert!(rel_diff(&wide, &zeroed) > 1e-3);
+}
