@@ -47,7 +47,7 @@ pub enum PeriodSource {
     /// A retimed folder's manifest.json.
     Manifest(retime::manifest::RetimeManifest, PathBuf),
     /// The authors' anchor CSV (`Period` column, 50 Hz frames).
-    Anchors(std::collections::HashMap<SequenceId, f64>, PathBuf),
+    Anchors(retime::anchors::AnchorTable, PathBuf),
     None,
 }
 
@@ -62,7 +62,8 @@ impl PeriodSource {
             ));
         }
         if let Some(a) = anchors {
-            return Ok(PeriodSource::Anchors(anchor_periods(a)?, a.to_path_buf()));
+            let table = retime::anchors::read_csv(a)?;
+            return Ok(PeriodSource::Anchors(table, a.to_path_buf()));
         }
         Ok(PeriodSource::None)
     }
@@ -76,48 +77,20 @@ impl PeriodSource {
                     .period_25hz(),
             ),
             PeriodSource::Anchors(t, p) => Some(
-                *t.get(id).with_context(|| {
-                    format!(
-                        "{}: no row for sequence {id} ({})",
-                        p.display(),
-                        id.csv_name()
-                    )
-                })? / 2.0,
+                t.get(id)
+                    .with_context(|| {
+                        format!(
+                            "{}: no row for sequence {id} ({})",
+                            p.display(),
+                            id.csv_name()
+                        )
+                    })?
+                    .period
+                    / 2.0,
             ),
             PeriodSource::None => None,
         })
     }
-}
-
-/// Periods (50 Hz frames) of the anchor CSV's rows.
-fn anchor_periods(path: &Path) -> anyhow::Result<std::collections::HashMap<SequenceId, f64>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut out = std::collections::HashMap::new();
-    for (i, line) in text.lines().enumerate().skip(1) {
-        let mut cols = line.split(',');
-        let name = cols.next().unwrap_or("").trim();
-        if name.is_empty() {
-            continue;
-        }
-        let id = SequenceId::from_csv_name(name).with_context(|| {
-            format!(
-                "{}:{}: field Dataset: unknown sequence name `{name}`",
-                path.display(),
-                i + 1
-            )
-        })?;
-        let p = cols.next().unwrap_or("").trim();
-        let period: f64 = p.parse().ok().filter(|v: &f64| *v > 0.0).with_context(|| {
-            format!(
-                "{}:{}: field Period: `{p}` is not a positive number",
-                path.display(),
-                i + 1
-            )
-        })?;
-        out.insert(id, period);
-    }
-    Ok(out)
 }
 
 /// Load the walking sequences of `subjects` from a data folder (raw or retimed).

@@ -354,11 +354,8 @@ pub fn run(a: &AllArgs) -> Result<()> {
         let previous: Option<StageRecord> = std::fs::read(&record_path)
             .ok()
             .and_then(|b| serde_json::from_slice(&b).ok());
-        let manifest_hash = |out: &Path| {
-            std::fs::read(out.join(MANIFEST_FILE))
-                .ok()
-                .map(|b| sha256_hex(&b))
-        };
+        // A stage's output is identified by its manifest (or, lacking one, its files).
+        let manifest_hash = |out: &Path| out.is_dir().then(|| input_hash(out).ok()).flatten();
         let fresh = !a.force
             && !upstream_ran
             && previous.as_ref().is_some_and(|r| {
@@ -379,11 +376,7 @@ pub fn run(a: &AllArgs) -> Result<()> {
             run_stage(p.stage, &p.argv).with_context(|| format!("stage {} failed", p.stage))?;
             let secs = t.elapsed().as_secs_f64();
             let mh = manifest_hash(&p.out).with_context(|| {
-                format!(
-                    "stage {} wrote no {}",
-                    p.stage,
-                    p.out.join(MANIFEST_FILE).display()
-                )
+                format!("stage {} wrote no output folder {}", p.stage, p.out.display())
             })?;
             let rec = StageRecord {
                 stage: p.stage.into(),

@@ -106,7 +106,7 @@ pub fn check(a: &CheckBvhArgs) -> Result<CheckOutcome> {
     };
     if ours.len() != reference.len() {
         bail!(
-            "{} has {} frames but {} has {} (taking every {every}. frame): the files do not cover the same frames",
+            "{} has {} frames but {} has {} (one every {every} ground-truth frames): the files do not cover the same frames",
             a.file.display(),
             ours.len(),
             a.against.display(),
@@ -126,7 +126,7 @@ pub fn check(a: &CheckBvhArgs) -> Result<CheckOutcome> {
 pub fn run(a: &CheckBvhArgs) -> Result<()> {
     let o = check(a).with_context(|| format!("check-bvh {}", a.file.display()))?;
     println!(
-        "{} against {} (every {}. ground-truth frame{}):",
+        "{} against {} (one every {} ground-truth frames{}):",
         a.file.display(),
         a.against.display(),
         o.every,

@@ -178,3 +178,230 @@ pub fn submit(a: &SubmitArgs) -> Result<Vec<Value>> {
     }
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    //! The render → sheets → submit chain on a small generated sequence.
+    use super::*;
+    use crate::render::{self, Engine, RenderArgs};
+    use crate::sheets::{self, SheetsArgs};
+    use retime::dataset::SequenceId;
+    use std::io::{Read, Write};
+    use std::net::TcpListener;
+    use std::path::Path;
+
+    fn data_dir(dir: &Path, frames: usize) -> PathBuf {
+        let id = SequenceId::new(5, "walking", 1);
+        let opts = retime::synth::SynthOptions {
+            min_frames: 400,
+            max_frames: 400,
+            ..Default::default()
+        };
+        let mut motion = retime::synth::generate_sequence(&id, &opts).motion;
+        motion.frames.truncate(frames);
+        let data = dir.join("data");
+        retime::format::write_motion(&id.path_in(&data), &motion).unwrap();
+        data
+    }
+
+    fn render_args(data: &Path, out: &Path, frames: &str) -> RenderArgs {
+        RenderArgs {
+            input: None,
+            data: Some(data.to_path_buf()),
+            sequence: vec!["S5/walking_1".into()],
+            out: out.to_path_buf(),
+            engine: Engine::Builtin,
+            size: 48,
+            frames: Some(frames.into()),
+            keep_root: false,
+            threads: 2,
+        }
+    }
+
+    fn sheets_args(render: &Path, out: &Path) -> SheetsArgs {
+        SheetsArgs {
+            render: render.to_path_buf(),
+            out: out.to_path_buf(),
+            k: 4,
+            template: None,
+            seeds: vec![7, 8],
+            checkpoint: "ckpt.safetensors".into(),
+            controlnet: "depth.pth".into(),
+            strength: 1.0,
+            steps: 20,
+            cfg: 7.0,
+            positive: "person walking forward, side view, consistent lighting".into(),
+            negative: "bad".into(),
+        }
+    }
+
+    #[test]
+    fn render_sheets_submit() {
+        let tmp = tempfile::tempdir().unwrap();
+        let data = data_dir(tmp.path(), 60);
+        let rdir = tmp.path().join("render");
+        render::run(&render_args(&data, &rdir, "0..9")).unwrap();
+        let frame = rdir.join("S5/walking_1/gt/frame_0003.png");
+        assert!(frame.is_file());
+        // A rerun renders only what is missing.
+        std::fs::remove_file(&frame).unwrap();
+        let before = std::fs::metadata(rdir.join("S5/walking_1/gt/frame_0000.png"))
+            .unwrap()
+            .modified()
+            .unwrap();
+        render::run(&render_args(&data, &rdir, "0..9")).unwrap();
+        assert!(frame.is_file());
+        let after = std::fs::metadata(rdir.join("S5/walking_1/gt/frame_0000.png"))
+            .unwrap()
+            .modified()
+            .unwrap();
+        assert_eq!(before, after, "an existing frame was rendered again");
+
+        let sdir = tmp.path().join("sheets");
+        sheets::run(&sheets_args(&rdir, &sdir)).unwrap();
+        // 9 frames, K = 4: two complete windows.
+        let info: Value = serde_json::from_str(
+            &std::fs::read_to_string(sdir.join("S5/walking_1/sheet_0001.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(info["frames"], json!([4, 5, 6, 7]));
+        assert_eq!(info["rows"], json!(["gt"]));
+        assert!(!sdir.join("S5/walking_1/sheet_0002.json").exists());
+        let img = export::render::DepthImage::read_png(&sdir.join("S5/walking_1/sheet_0000.png"))
+            .unwrap();
+        assert_eq!((img.width, img.height), (192, 64));
+
+        // Submit against a local server that checks each request.
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let url = format!("http://{}", listener.local_addr().unwrap());
+        let server = std::thread::spawn(move || {
+            let mut seen = Vec::new();
+            for n in 0..6 {
+                let (mut s, _) = listener.accept().unwrap();
+                let mut buf = Vec::new();
+                let mut tmp = [0u8; 65536];
+                let (head, body) = loop {
+                    let k = s.read(&mut tmp).unwrap();
+                    buf.extend_from_slice(&tmp[..k]);
+                    if let Some(p) = buf.windows(4).position(|w| w == b"\r\n\r\n") {
+                        let head = String::from_utf8_lossy(&buf[..p]).into_owned();
+                        let len: usize = head
+                            .lines()
+                            .find_map(|l| {
+                                l.to_ascii_lowercase()
+                                    .strip_prefix("content-length:")
+                                    .map(|v| v.trim().parse().unwrap())
+                            })
+                            .unwrap();
+                        while buf.len() < p + 4 + len {
+                            let k = s.read(&mut tmp).unwrap();
+                            buf.extend_from_slice(&tmp[..k]);
+                        }
+                        break (head, buf[p + 4..p + 4 + len].to_vec());
+                    }
+                };
+                let reply = if head.starts_with("POST /upload/image") {
+                    json!({"name": format!("up{n}.png"), "subfolder": "", "type": "input"})
+                } else {
+                    assert!(head.starts_with("POST /prompt"), "{head}");
+                    let v: Value = serde_json::from_slice(&body).unwrap();
+                    validate_workflow(&v["prompt"]).unwrap();
+                    let wf = v["prompt"].as_object().unwrap();
+                    let seed = wf.values().find(|n| n["class_type"] == "KSampler").unwrap()
+                        ["inputs"]["seed"]
+                        .clone();
+                    let image = wf
+                        .values()
+                        .find(|n| n["class_type"] == "LoadImage")
+                        .unwrap()["inputs"]["image"]
+                        .clone();
+                    seen.push((seed, image));
+                    json!({"prompt_id": format!("p{n}"), "number": n, "node_errors": {}})
+                };
+                let text = reply.to_string();
+                write!(
+                    s,
+                    "HTTP/1.1 200 OK\r\nContent-Length: {}\r\n\r\n{text}",
+                    text.len()
+                )
+                .unwrap();
+            }
+            seen
+        });
+        let out = submit(&SubmitArgs {
+            server: url,
+            dir: sdir.clone(),
+            no_upload: false,
+            client_id: Some("t".into()),
+        })
+        .unwrap();
+        let seen = server.join().unwrap();
+        // Two sheets × (one upload + two seeds).
+        assert_eq!(out.len(), 4);
+        assert_eq!(
+            out.iter()
+                .map(|r| r["prompt_id"].as_str().unwrap())
+                .collect::<Vec<_>>(),
+            ["p1", "p2", "p4", "p5"]
+        );
+        assert_eq!(
+            seen,
+            vec![
+                (json!(7), json!("up0.png")),
+                (json!(8), json!("up0.png")),
+                (json!(7), json!("up3.png")),
+                (json!(8), json!("up3.png"))
+            ]
+        );
+
+        // Unreachable server.
+        let port = TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let e = submit(&SubmitArgs {
+            server: format!("http://127.0.0.1:{port}"),
+            dir: sdir.clone(),
+            no_upload: true,
+            client_id: None,
+        })
+        .unwrap_err();
+        assert!(
+            format!("{e:#}").contains("cannot reach the ComfyUI server"),
+            "{e:#}"
+        );
+
+        // A frame the render manifest lists but is gone: a clear error, no output.
+        std::fs::remove_file(rdir.join("S5/walking_1/gt/frame_0005.png")).unwrap();
+        let sdir2 = tmp.path().join("sheets2");
+        let e = sheets::run(&sheets_args(&rdir, &sdir2)).unwrap_err();
+        let msg = format!("{e:#}");
+        assert!(
+            msg.contains("frame_0005.png") && msg.contains("missing"),
+            "{msg}"
+        );
+        assert!(!sdir2.exists(), "partial sheets output left behind");
+    }
+
+    #[test]
+    fn bad_render_input_is_a_clear_error() {
+        let tmp = tempfile::tempdir().unwrap();
+        let data = data_dir(tmp.path(), 0);
+        let e = render::run(&render_args(&data, &tmp.path().join("r"), "0..4")).unwrap_err();
+        let msg = format!("{e:#}");
+        assert!(
+            msg.contains("walking_1.txt") && msg.contains("empty"),
+            "{msg}"
+        );
+        let data = data_dir(tmp.path(), 20);
+        let e = render::run(&render_args(&data, &tmp.path().join("r"), "0..40")).unwrap_err();
+        assert!(format!("{e:#}").contains("only 10 frames"), "{e:#}");
+        let e = sheets::run(&sheets_args(
+            &tmp.path().join("nothing"),
+            &tmp.path().join("s"),
+        ))
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("manifest.json"), "{e:#}");
+    }
+}

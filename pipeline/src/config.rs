@@ -227,15 +227,17 @@ pub fn run(c: &ConfigCommand) -> Result<()> {
     for stage in crate::all::STAGES {
         println!("\n[{stage}]");
         let set_here = cfg.stages.get(*stage);
-        for (name, default, _) in crate::all::stage_flags(stage) {
+        for (name, default, takes_value) in crate::all::stage_flags(stage) {
             if MANAGED.contains(&name.as_str()) || name == "help" {
                 continue;
             }
             match set_here.and_then(|m| m.get(&name)) {
                 Some(v) => println!("{name} = {v:?}"),
+                None if name == "seed" => println!("# {name}: from [run] seed"),
                 None => match default {
                     Some(d) => println!("{name} = {d:?}  # default"),
-                    None => println!("# {name}: unset  # default"),
+                    None if !takes_value => println!("{name} = false  # default"),
+                    None => println!("# {name}: unset (the stage decides)  # default"),
                 },
             }
         }

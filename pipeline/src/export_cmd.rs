@@ -250,7 +250,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         );
         prediction = json!({
             "checkpoint": ckpt,
-            "period_25hz": period,
+            "period_25hz": if model.needs_period() || *period > 0.0 { json!(period) } else { serde_json::Value::Null },
             "period_source": period_source,
             "history_frames": history,
             "future_frames": future,
@@ -298,7 +298,6 @@ pub fn run(a: &ExportArgs) -> Result<()> {
 mod tests {
     use super::*;
     use export::bvh::Bvh;
-    use glam::DVec3;
 
     /// A predictor that repeats the last observed pose, moved by a constant offset
     /// per step so that its output is not bone-length consistent.
@@ -318,7 +317,9 @@ mod tests {
             Ok((1..=10)
                 .map(|k| {
                     let mut p = last;
-                    p[19] += DVec3::splat(k as f64);
+                    p[19].x += k as f64;
+                    p[19].y += k as f64;
+                    p[19].z += k as f64;
                     p
                 })
                 .collect())
@@ -408,5 +409,52 @@ mod tests {
             solved.fit.mean, solved.fit.max
         );
         assert!(solved.fit.mean < 1.0);
+    }
+
+    #[test]
+    fn export_with_a_model_checkpoint() {
+        let Some(data) = retime::testdata::h36m_dir() else {
+            return;
+        };
+        let tmp = tempfile::tempdir().unwrap();
+        // A small untrained model: the wiring, not the accuracy, is under test.
+        let cfg = model::ModelConfig {
+            hidden: 16,
+            stages: 1,
+            conv_channels: 16,
+            ..Default::default()
+        };
+        let ckpt = tmp.path().join("ckpt");
+        model::checkpoint::save_model(&ckpt, &model::Net::new(&cfg, 3).unwrap()).unwrap();
+        let out = tmp.path().join("out");
+        let mut a = args(&data, &out);
+        a.sequence = "S5/walking_2".parse().unwrap();
+        a.checkpoint = Some(ckpt);
+        a.format = vec![Format::Bvh];
+        run(&a).unwrap();
+        let gt = Bvh::read(&out.join("S5/walking_2/gt.bvh")).unwrap();
+        let pred = Bvh::read(&out.join("S5/walking_2/pred.bvh")).unwrap();
+        assert_eq!(gt.frames.len(), pred.frames.len());
+        let (g, p) = (gt.h36m_positions().unwrap(), pred.h36m_positions().unwrap());
+        // Before the first full history the prediction is the ground truth.
+        assert!((g[49][8] - p[49][8]).length() < 1e-3);
+        assert!((g[60][8] - p[60][8]).length() > 1e-3);
+        let man: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join(MANIFEST_FILE)).unwrap())
+                .unwrap();
+        assert_eq!(man["prediction"]["copied_frames"], 50);
+        assert!(man["prediction"]["fit_mean_mm"]
+            .as_f64()
+            .unwrap()
+            .is_finite());
+        // A multi-window model without a period is refused before anything is written.
+        let cfg3 = model::ModelConfig { windows: 3, ..cfg };
+        let ckpt3 = tmp.path().join("ckpt3");
+        model::checkpoint::save_model(&ckpt3, &model::Net::new(&cfg3, 3).unwrap()).unwrap();
+        a.checkpoint = Some(ckpt3);
+        a.out = tmp.path().join("out3");
+        let e = run(&a).unwrap_err().to_string();
+        assert!(e.contains("--period"), "{e}");
+        assert!(!a.out.exists());
     }
 }

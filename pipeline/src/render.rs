@@ -445,10 +445,16 @@ pub fn run(a: &RenderArgs) -> Result<()> {
             render_secs += t.elapsed().as_secs_f64();
             rendered_total += todo.len();
             pb.finish_and_clear();
-            kinds.insert(
-                s.kind.to_string(),
-                json!({"frames": [r.start, r.end], "total_frames": n, "rendered_now": todo.len(), "dir": format!("{}/{}", clip.name, s.kind)}),
-            );
+            let mut entry = json!({"frames": [r.start, r.end], "total_frames": n,
+                "rendered_now": todo.len(), "dir": format!("{}/{}", clip.name, s.kind)});
+            if s.kind == "pred" {
+                // Frames before the first full history are ground truth copied into
+                // the prediction; sheets leave them out.
+                if let Some(c) = a.input.as_ref().and_then(|d| export_copied_frames(d)) {
+                    entry["copied_frames"] = json!(c);
+                }
+            }
+            kinds.insert(s.kind.to_string(), entry);
         }
         seq_entries.push(json!({
             "name": clip.name,
@@ -486,6 +492,13 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     Ok(())
 }
 
+/// How many leading prediction frames an export folder's manifest says are copied ground truth.
+fn export_copied_frames(dir: &Path) -> Option<u64> {
+    let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    v.get("prediction")?.get("copied_frames")?.as_u64()
+}
+
 /// The model named by an export folder's manifest, if it says.
 fn export_model_name(dir: &Path) -> Option<String> {
     let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).ok()?;
@@ -493,6 +506,7 @@ fn export_model_name(dir: &Path) -> Option<String> {
     for key in ["model", "run", "checkpoint"] {
         match v
             .get(key)
+            .or_else(|| v.get("prediction").and_then(|p| p.get(key)))
             .or_else(|| v.get("params").and_then(|p| p.get(key)))
         {
             Some(serde_json::Value::String(s)) => return Some(s.clone()),

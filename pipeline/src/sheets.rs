@@ -168,7 +168,12 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
                     range.1
                 );
             }
-            let listed: Vec<usize> = (range.0..range.1).collect();
+            // Leading prediction frames that are copied ground truth make no comparison.
+            let first = info
+                .get("copied_frames")
+                .and_then(Value::as_u64)
+                .unwrap_or(0) as usize;
+            let listed: Vec<usize> = (range.0.max(first)..range.1).collect();
             common = Some(match common {
                 None => listed,
                 Some(c) => c
