@@ -793,4 +793,29 @@ mod tests {
             * (DMat3::from_rotation_x(a[1]) * (DMat3::from_rotation_y(a[2]) * v));
         assert!((euler_matrix(&ROTATION_ORDER, a) * v - direct).length() < 1e-12);
     }
+
+    #[test]
+    fn parsed_file_converts_back_to_the_same_animation() {
+        let mut frames = Vec::new();
+        for t in 0..6 {
+            let mut f = [0.0; retime::skeleton::COLUMNS];
+            for (c, v) in f.iter_mut().enumerate() {
+                *v = ((c * 3 + t * 5) as f64 * 0.41).sin() * if c < 3 { 15.0 } else { 1.1 };
+            }
+            frames.push(f);
+        }
+        frames[0][..6].fill(0.0);
+        let m = crate::skeletal::from_motion(&retime::Motion { frames }, 1, true);
+        let b = Bvh::parse(&to_bvh_string(&m), Path::new("t.bvh")).unwrap();
+        let back = b.to_skeletal().unwrap();
+        let fk = b.h36m_positions().unwrap();
+        for ((x, y), z) in back.positions().iter().zip(m.positions()).zip(fk) {
+            for j in 0..NUM_JOINTS {
+                assert!(
+                    (x[j] - y[j]).length() < 1e-4 && (z[j] - y[j]).length() < 1e-4,
+                    "joint {j}"
+                );
+            }
+        }
+    }
 }

@@ -2,10 +2,12 @@
 //!
 //! Predictions are joint positions (32 joints, mm). For each joint with a child we
 //! solve its world rotation `G[j]` from two directions: a *primary* one matched
-//! exactly (the bone to its child: `G[j] · offset[child] ∥ p[child] − p[j]`) and a
+//! exactly (the bone to its child: `G[j] · offset[child] ∥ p[child] − q[j]`, `q[j]`
+//! being where the solved skeleton has put joint `j`) and a
 //! *secondary* one that fixes the twist about that bone:
 //! - hips: primary the left–right hip line (`RightUpLeg → LeftUpLeg`, local +x),
-//!   secondary up towards the chest (`Hips → Spine1`, local +y);
+//!   secondary up (local +y) towards `Spine` when it sits at the skeleton's 0.1 mm
+//!   offset (positions from FK, or copied as the protocol does), else towards `Spine1`;
 //! - chest (`Spine1`): primary the neck, secondary the shoulder line
 //!   (`RightArm → LeftArm`); `Spine` takes the mean of the hip and shoulder lines;
 //! - thigh and upper arm: the limb plane — the normal of the knee / elbow plane is
@@ -16,8 +18,8 @@
 //! - hands: the thumb; feet, toes, neck, head, shoulders, thumbs: no twist
 //!   relative to the parent (the parent's axis is the secondary direction).
 //!
-//! Each bone aims from where the solved skeleton has put its joint at the target
-//! child, so a bone-length mismatch moves the joints below only along the bone.
+//! Aiming from `q[j]` rather than `p[j]` means a bone-length mismatch moves the
+//! joints below only along the bone instead of pushing the chain sideways.
 //!
 //! Joints whose child coincides with them (`LeftWristEnd → LeftWristSite`) and
 //! leaves keep their parent's frame. If a primary direction degenerates (two joints
@@ -27,9 +29,10 @@
 //!
 //! Error left: the skeleton's bone lengths are fixed, so positions whose bone
 //! lengths differ from the skeleton (any model's prediction) cannot be reproduced
-//! exactly; the bone *directions* are, so the error at a joint is the accumulated
-//! length mismatch along its chain. Positions from the skeleton's own FK are
-//! reproduced to rounding (tested below and on real data).
+//! exactly: the miss at a joint is at most the length mismatches summed down its
+//! chain from the hips (tested on real data with jittered positions). Positions
+//! from the skeleton's own FK are reproduced to rounding (tested below and on real
+//! data).
 
 use crate::skeletal::{SkeletalFrame, SkeletalMotion};
 use glam::{DMat3, DQuat, DVec3};

@@ -8,8 +8,9 @@
 //! The Python is `NEFT_BLENDER_PYTHON`, else `<repo>/.venv/bin/python`; without it
 //! the test is skipped with a message, except under `CI=true` (a failure).
 
-use export::sequence::{export_ground_truth, Format};
+use export::sequence::{export_ground_truth, export_prediction, Format};
 use glam::DVec3;
+use retime::fk::Pose;
 use retime::skeleton::joint_index;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -76,6 +77,7 @@ fn blender_import_matches_our_fk() {
     };
     let m = motion();
     let dir = tempfile::tempdir().unwrap();
+    // Ground truth with the root trajectory, straight from the rotations.
     let (s, files) = export_ground_truth(
         &m,
         2,
@@ -84,12 +86,32 @@ fn blender_import_matches_our_fk() {
         &[Format::Bvh, Format::Glb],
     )
     .unwrap();
-    let ours = s.positions();
+    check_in_blender(&python, &files, &s.positions(), dir.path(), "ground truth");
+    // A prediction: rotations solved from joint positions (root zeroed).
+    let poses = retime::fk::positions(&m, retime::fk::FkOptions::default());
+    let (solved, files) = export_prediction(
+        &poses,
+        0.04,
+        &dir.path().join("pred"),
+        &[Format::Bvh, Format::Glb],
+    )
+    .unwrap();
+    check_in_blender(
+        &python,
+        &files,
+        &solved.motion.positions(),
+        dir.path(),
+        "prediction",
+    );
+}
+
+/// Import `files` (bvh, glb) in Blender and compare its bone heads with `ours`.
+fn check_in_blender(python: &Path, files: &[PathBuf], ours: &[Pose], dir: &Path, what: &str) {
     let n = ours.len();
     let frames = [0, 1, n / 3, n / 2, n - 1];
-    let out = dir.path().join("blender.json");
+    let out = dir.join("blender.json");
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../blender_scripts/import_check.py");
-    let res = Command::new(&python)
+    let res = Command::new(python)
         .arg(&script)
         .arg("--bvh")
         .arg(&files[0])
@@ -137,12 +159,12 @@ fn blender_import_matches_our_fk() {
         assert_eq!(joints_seen, expected, "{kind}: bones found");
         let mean = sum / count as f64;
         eprintln!(
-            "Blender {} {kind} import vs our FK ({} frames × {joints_seen} joints): mean {mean:.2e} mm, max {max:.2e} mm",
+            "Blender {} {what} {kind} import vs our FK ({} frames × {joints_seen} joints): mean {mean:.2e} mm, max {max:.2e} mm",
             v["blender_version"], frames.len()
         );
         assert!(
             mean < 1.0 && max < 1.0,
-            "{kind}: mean {mean} mm, max {max} mm"
+            "{what} {kind}: mean {mean} mm, max {max} mm"
         );
     }
 }

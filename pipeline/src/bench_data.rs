@@ -49,6 +49,30 @@ pub fn run(a: &BenchDataArgs) -> Result<()> {
         all_s.push(t.elapsed().as_secs_f64());
     }
     let _ = std::fs::remove_dir_all(&out);
+    // Where the time goes, one thread, summed over files.
+    let (mut t_parse, mut t_detect, mut t_warp, mut t_format) = (0.0, 0.0, 0.0, 0.0);
+    for (_, p) in &files {
+        let bytes = std::fs::read(p)?;
+        let t = Instant::now();
+        let m = retime::format::parse_motion(&bytes, p)?;
+        t_parse += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let d = retime::anchors::detect(&m, Default::default());
+        t_detect += t.elapsed().as_secs_f64();
+        if d.len() < 2 {
+            continue;
+        }
+        let t = Instant::now();
+        let w = retime::warp::warp(&m, &d, 70.0);
+        t_warp += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let text = retime::format::format_motion(&w);
+        t_format += t.elapsed().as_secs_f64();
+        std::hint::black_box(text);
+    }
+    println!(
+        "one thread, all files: parse {t_parse:.3} s, detect {t_detect:.3} s, warp {t_warp:.3} s, format {t_format:.3} s"
+    );
     let med = |v: &mut Vec<f64>| {
         v.sort_by(|x, y| x.partial_cmp(y).unwrap());
         v[v.len() / 2]

@@ -303,6 +303,9 @@ fn frame_file(dir: &Path, f: usize) -> PathBuf {
     dir.join(format!("frame_{f:04}.png"))
 }
 
+/// Runs in this process (keeps concurrent runs' scratch folders apart).
+static RUNS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
 pub fn run(a: &RenderArgs) -> Result<()> {
     let t0 = Instant::now();
     let engine = match a.engine {
@@ -323,12 +326,33 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     } else {
         "builtin"
     };
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let work = a.out.join(".work");
-    std::fs::create_dir_all(&work)?;
-    let clips = load_clips(a, &work)?;
     let range = a.frames.as_deref().map(parse_frames).transpose()?;
+    // Scratch space (BVH files of --data input), removed however the run ends.
+    let work = retime::atomic::StagingDir::new(&std::env::temp_dir().join(format!(
+        "neft-render-{}-{}",
+        std::process::id(),
+        RUNS.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    )))?;
+    let clips = load_clips(a, work.path())?;
     let body = BodySpec::h36m_default();
+    // Check every input before anything is written.
+    for clip in &clips {
+        for s in &clip.sources {
+            let n = s.poses.len();
+            anyhow::ensure!(n > 0, "{}: the sequence has no frames", s.file.display());
+            if let Some(r) = &range {
+                anyhow::ensure!(
+                    r.end <= n,
+                    "--frames {}..{}: sequence {} ({}) has only {n} frames",
+                    r.start,
+                    r.end,
+                    clip.name,
+                    s.kind
+                );
+            }
+        }
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
 
     let mut inputs = Vec::new();
     let mut seq_entries = Vec::new();
@@ -464,7 +488,7 @@ pub fn run(a: &RenderArgs) -> Result<()> {
             "camera": scene.camera,
         }));
     }
-    let _ = std::fs::remove_dir_all(&work);
+    drop(work);
     let model = a.input.as_ref().and_then(|d| export_model_name(d));
     let manifest = json!({
         "stage": "render",

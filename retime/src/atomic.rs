@@ -27,8 +27,9 @@ pub fn write_file(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let tmp = tmp_sibling(path, "tmp");
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
+        // No fsync: atomicity against interruption comes from the rename; stage
+        // folders get theirs from the folder rename.
         f.write_all(bytes)?;
-        f.sync_all()?;
         std::fs::rename(&tmp, path)
     })();
     if result.is_err() {
