@@ -39,8 +39,7 @@ pub const NEGATIVE_PROMPT: &str =
 
 /// Output types of the node types we know, and their required link inputs with
 /// the type each expects; literal inputs are listed with `None`.
-#[allow(clippy::type_complexity)]
-const NODE_TYPES: &[(&str, &[&str], &[(&str, Option<&str>)])] = &[
+const NODE_TYPES: &[(&str, &[&str], Inputs)] = &[
     (
         "CheckpointLoaderSimple",
         &["MODEL", "CLIP", "VAE"],
@@ -106,12 +105,10 @@ const NODE_TYPES: &[(&str, &[&str], &[(&str, Option<&str>)])] = &[
 /// Optional link inputs (name, expected type) of known node types.
 const OPTIONAL_LINKS: &[(&str, &str, &str)] = &[("ControlNetApplyAdvanced", "vae", "VAE")];
 
-fn node_type(
-    class: &str,
-) -> Option<(
-    &'static [&'static str],
-    &'static [(&'static str, Option<&'static str>)],
-)> {
+/// Inputs of a node type: (name, expected link type or `None` for a literal).
+type Inputs = &'static [(&'static str, Option<&'static str>)];
+
+fn node_type(class: &str) -> Option<(&'static [&'static str], Inputs)> {
     NODE_TYPES
         .iter()
         .find(|(c, _, _)| *c == class)

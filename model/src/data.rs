@@ -52,10 +52,13 @@ pub enum PeriodSource {
 }
 
 impl PeriodSource {
-    /// The manifest when `dir` has one, else the anchor CSV when given.
+    /// The retime manifest when `dir` is a retimed folder, else the anchor CSV when
+    /// given, else the folder's own `anchors.csv` (a synthetic dataset has one).
     pub fn for_folder(dir: &Path, anchors: Option<&Path>) -> anyhow::Result<PeriodSource> {
         let m = dir.join(retime::manifest::MANIFEST_FILE);
-        if m.is_file() {
+        let own_csv = dir.join("anchors.csv");
+        let anchors = anchors.or_else(|| own_csv.is_file().then_some(own_csv.as_path()));
+        if m.is_file() && retime::manifest::stage_of(dir).as_deref() != Some("synth") {
             return Ok(PeriodSource::Manifest(
                 retime::manifest::RetimeManifest::read(dir)?,
                 m,

@@ -56,6 +56,9 @@ pub struct Net {
     pub vars: BTreeMap<String, Var>,
     /// Batch-norm running statistics by name (`<layer>.running_mean|running_var`), not trained.
     pub buffers: Mutex<BTreeMap<String, Vec<f32>>>,
+    /// Evaluation-mode batch norm folded to (scale, shift) per layer; rebuilt
+    /// after any parameter or statistics change (see [`Net::invalidate`]).
+    eval_cache: Mutex<BTreeMap<String, (Tensor, Tensor)>>,
     dct: Tensor,
     idct: Tensor,
     device: Device,
@@ -167,6 +170,7 @@ impl Net {
             cfg,
             vars,
             buffers: Mutex::new(buffers),
+            eval_cache: Mutex::new(BTreeMap::new()),
             device: dev,
         })
     }
@@ -254,6 +258,7 @@ impl Net {
     /// worker normalises by its own part's statistics; the parts' statistics are
     /// averaged here.
     pub fn update_running(&self, parts: &[Vec<BatchStats>]) {
+        self.invalidate();
         let mut buf = self.buffers.lock().unwrap();
         for (li, l) in bn_layers(self.cfg.stages).iter().enumerate() {
             let k = parts.len() as f32;
@@ -428,7 +433,22 @@ impl Net {
         }
     }
 
+    /// Forget cached evaluation-mode constants: call after changing parameters
+    /// or running statistics (the optimizer and [`Net::update_running`] do).
+    pub fn invalidate(&self) {
+        self.eval_cache.lock().unwrap().clear();
+    }
+
     fn eval_affine(&self, layer: &str) -> anyhow::Result<(Tensor, Tensor)> {
+        if let Some(c) = self.eval_cache.lock().unwrap().get(layer) {
+            return Ok(c.clone());
+        }
+        let folded = self.fold_affine(layer)?;
+        self.eval_cache.lock().unwrap().insert(layer.to_string(), folded.clone());
+        Ok(folded)
+    }
+
+    fn fold_affine(&self, layer: &str) -> anyhow::Result<(Tensor, Tensor)> {
         let buf = self.buffers.lock().unwrap();
         let rm = &buf[&format!("{layer}.bn.running_mean")];
         let rv = &buf[&format!("{layer}.bn.running_var")];

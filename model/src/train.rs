@@ -87,6 +87,7 @@ impl Adam {
 
     /// One update with gradients `g` (parameter order).
     pub fn update(&mut self, net: &Net, g: &[Vec<f32>], lr: f64) -> anyhow::Result<()> {
+        net.invalidate();
         self.step += 1;
         let bc1 = 1.0 - BETA1.powi(self.step as i32);
         let bc2 = 1.0 - BETA2.powi(self.step as i32);

@@ -92,3 +92,11 @@ impl RetimeManifest {
         self.sequences.iter().find(|s| &s.id == id)
     }
 }
+
+/// The `stage` named by `DIR/manifest.json`, if the folder has a readable one
+/// (a retimed folder says `retime`, a synthetic dataset `synth`).
+pub fn stage_of(dir: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    v.get("stage")?.as_str().map(str::to_string)
+}

@@ -1,0 +1,159 @@
+//! Processes killed mid-stage (SIGKILL) leave the previous output or none, and a
+//! rerun completes correctly.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+fn neft() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_neft"))
+}
+
+fn synth() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("synth-faults");
+        let o = neft()
+            .args(["synth", "--out", dir.to_str().unwrap(), "--seed", "5"])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        dir
+    })
+}
+
+/// Start `args`, SIGKILL it once `ready()` holds (or it has run `max`), and return
+/// whether it was killed before finishing.
+fn kill_when(args: &[&str], ready: impl Fn() -> bool, max: Duration) -> bool {
+    let mut child = neft()
+        .args(args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while !ready() && start.elapsed() < max {
+        if child.try_wait().unwrap().is_some() {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let finished = child.try_wait().unwrap().is_some();
+    let _ = child.kill();
+    let _ = child.wait();
+    !finished
+}
+
+#[test]
+fn killed_training_resumes_and_completes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ckpt = tmp.path().join("ckpt");
+    let data = synth();
+    let base = [
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        ckpt.to_str().unwrap(),
+        "--epochs",
+        "3",
+        "--skip",
+        "150",
+        "--hidden",
+        "16",
+        "--stages",
+        "1",
+        "--conv-channels",
+        "16",
+        "--quiet",
+    ];
+    let state = ckpt.join("state.json");
+    let killed = kill_when(&base, || state.is_file(), Duration::from_secs(300));
+    if killed {
+        // What is there is a whole checkpoint of a completed epoch.
+        if state.is_file() {
+            let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
+            let epoch = s["epoch"].as_u64().unwrap();
+            assert!((1..3).contains(&epoch), "epoch {epoch}");
+            for f in ["config.json", "model.safetensors", "optimizer.safetensors"] {
+                assert!(ckpt.join(f).is_file(), "{f} missing from a checkpoint");
+            }
+        }
+    }
+    let mut args: Vec<&str> = base.to_vec();
+    if state.is_file() {
+        args.push("--resume");
+    }
+    let o = neft().args(&args).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
+    assert_eq!(s["epoch"].as_u64().unwrap(), 3);
+    assert_eq!(s["train_loss"].as_array().unwrap().len(), 3);
+    let left: Vec<_> = std::fs::read_dir(tmp.path())
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.'))
+        .collect();
+    assert!(left.is_empty(), "temporary folders left: {left:?}");
+}
+
+#[test]
+fn killed_render_rerun_renders_the_rest() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("render");
+    let data = synth();
+    let args = [
+        "render",
+        "--data",
+        data.to_str().unwrap(),
+        "--sequence",
+        "S5/walking_1",
+        "--out",
+        out.to_str().unwrap(),
+        "--engine",
+        "builtin",
+        "--size",
+        "128",
+        "--frames",
+        "0..40",
+        "--threads",
+        "1",
+    ];
+    let frames = |dir: &Path| -> usize {
+        let mut n = 0;
+        let mut stack = vec![dir.to_path_buf()];
+        while let Some(d) = stack.pop() {
+            if let Ok(rd) = std::fs::read_dir(&d) {
+                for e in rd.flatten() {
+                    let p = e.path();
+                    if p.is_dir() {
+                        stack.push(p);
+                    } else if p.extension().is_some_and(|x| x == "png") {
+                        n += 1;
+                    }
+                }
+            }
+        }
+        n
+    };
+    // Kill it once some frames exist (the render folder or its staging sibling).
+    let parent = tmp.path().to_path_buf();
+    kill_when(&args, || frames(&parent) >= 3, Duration::from_secs(120));
+    let o = neft().args(args).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(frames(&out), 40, "every frame rendered after the rerun");
+    // Every PNG decodes.
+    let mut stack = vec![out.clone()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| x == "png") {
+                image::open(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            }
+        }
+    }
+}
