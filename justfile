@@ -33,7 +33,7 @@ test:
     #!/usr/bin/env bash
     set -euo pipefail
     if [ -z "${NEFT_H36M:-}" ] && [ -d "{{shared_h36m}}" ]; then export NEFT_H36M="$(cd "{{shared_h36m}}" && pwd)"; fi
-    cargo test --workspace --locked -- --test-threads=2
+    cargo test --workspace --release --locked --no-fail-fast -- --test-threads=2
 
 # Benchmarks (throughput and latency), printed; not tests.
 bench: build

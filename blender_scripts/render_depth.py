@@ -302,10 +302,34 @@ def main(job_path):
         bpy.ops.render.render(write_still=True)
         if not os.path.exists(tmp):
             raise RuntimeError("Blender did not write %s" % tmp)
+        strip_png_metadata(tmp)
         os.replace(tmp, final)
         done += 1
         emit(event="frame", frame=f, done=done, total=len(frames), seconds=time.time() - t0)
     emit(event="done", total=len(frames))
+
+
+# Chunks Blender adds that carry the date and render times: dropped so that the
+# same scene gives byte-identical files.
+_METADATA_CHUNKS = {b"tEXt", b"zTXt", b"iTXt", b"tIME", b"eXIf"}
+
+
+def strip_png_metadata(path):
+    with open(path, "rb") as fh:
+        data = fh.read()
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        raise RuntimeError("%s is not a PNG" % path)
+    out = [data[:8]]
+    i = 8
+    while i < len(data):
+        length = int.from_bytes(data[i : i + 4], "big")
+        kind = data[i + 4 : i + 8]
+        end = i + 12 + length
+        if kind not in _METADATA_CHUNKS:
+            out.append(data[i:end])
+        i = end
+    with open(path, "wb") as fh:
+        fh.write(b"".join(out))
 
 
 if __name__ == "__main__":

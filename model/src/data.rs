@@ -55,6 +55,7 @@ impl PeriodSource {
     /// The retime manifest when `dir` is a retimed folder, else the anchor CSV when
     /// given, else the folder's own `anchors.csv` (a synthetic dataset has one).
     pub fn for_folder(dir: &Path, anchors: Option<&Path>) -> anyhow::Result<PeriodSource> {
+        anyhow::ensure!(dir.is_dir(), "data folder {} does not exist", dir.display());
         let m = dir.join(retime::manifest::MANIFEST_FILE);
         let own_csv = dir.join("anchors.csv");
         let anchors = anchors.or_else(|| own_csv.is_file().then_some(own_csv.as_path()));

@@ -19,7 +19,7 @@ const SMALL: &[&str] = &[
     "--set",
     "render.size=128",
     "--set",
-    "render.frames=0..8",
+    "render.frames=60..68",
 ];
 
 fn config() -> PathBuf {
@@ -67,6 +67,13 @@ fn normalise_json(text: &str, run_root: &Path) -> serde_json::Value {
     fn strip(v: &mut serde_json::Value) {
         match v {
             serde_json::Value::Object(m) => {
+                // The hash of an upstream file that records timings differs with them.
+                let timed = m.get("path").and_then(|p| p.as_str()).is_some_and(|p| {
+                    p.ends_with("manifest.json") || p.ends_with("state.json")
+                });
+                if timed {
+                    m.remove("sha256");
+                }
                 m.retain(|k, _| {
                     let k = k.to_lowercase();
                     !(k.contains("second") || k.contains("elapsed") || k.contains("timing") || k.contains("per_s")
@@ -103,7 +110,7 @@ fn pipeline_is_deterministic_cached_and_incremental() {
         if f.extension().is_some_and(|e| e == "json") {
             let nx = normalise_json(&String::from_utf8(x).unwrap(), &a);
             let ny = normalise_json(&String::from_utf8(y).unwrap(), &b);
-            assert_eq!(nx, ny, "{} differs beyond timings", f.display());
+            assert!(nx == ny, "{} differs beyond timings:\n{nx}\n{ny}", f.display());
         } else if f.extension().is_some_and(|e| e == "md" || e == "csv" || e == "txt" || e == "bvh") {
             let sx = String::from_utf8_lossy(&x).replace(&a.display().to_string(), "<run>");
             let sy = String::from_utf8_lossy(&y).replace(&b.display().to_string(), "<run>");
@@ -116,7 +123,7 @@ fn pipeline_is_deterministic_cached_and_incremental() {
     let (summary, _) = all(&runs, "a", &[]);
     assert_eq!(summary.matches(" skipped").count(), 7, "{summary}");
     // One render parameter changed: only render and sheets rerun.
-    let (summary, _) = all(&runs, "a", &["--set", "render.frames=0..4"]);
+    let (summary, _) = all(&runs, "a", &["--set", "render.frames=60..64"]);
     for stage in ["synth", "retime", "train", "eval", "export"] {
         assert!(summary.contains(&format!("{stage:<8} skipped")), "{stage}:\n{summary}");
     }
@@ -124,7 +131,7 @@ fn pipeline_is_deterministic_cached_and_incremental() {
         assert!(summary.contains(&format!("{stage:<8} ran")), "{stage}:\n{summary}");
     }
     // --force reruns everything.
-    let (summary, _) = all(&runs, "a", &["--set", "render.frames=0..4", "--force"]);
+    let (summary, _) = all(&runs, "a", &["--set", "render.frames=60..64", "--force"]);
     assert_eq!(summary.matches(" ran ").count(), 7, "{summary}");
 }
 
