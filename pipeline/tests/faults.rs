@@ -157,3 +157,105 @@ fn killed_render_rerun_renders_the_rest() {
         }
     }
 }
+
+/// Blender's Python, or None (a skip, except under CI=true where it is a failure).
+fn blender_python() -> Option<PathBuf> {
+    let p = std::env::var_os("NEFT_BLENDER_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python"));
+    let ok = Command::new(&p)
+        .args(["-c", "import bpy"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    if ok {
+        return Some(p);
+    }
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("CI=true but Blender's bpy is not importable with {}", p.display());
+    }
+    eprintln!("skipping: no Python with bpy at {} (set NEFT_BLENDER_PYTHON)", p.display());
+    None
+}
+
+fn pngs(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        if let Ok(rd) = std::fs::read_dir(&d) {
+            for e in rd.flatten() {
+                let p = e.path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else if p.to_string_lossy().ends_with(".png") {
+                    out.push(p);
+                }
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn blender_crash_mid_render_is_reported_and_rerun_completes() {
+    let Some(python) = blender_python() else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("render");
+    // A Blender that dies (SIGKILL) once it has written its first frame.
+    let wrapper = tmp.path().join("crashing-python");
+    std::fs::write(
+        &wrapper,
+        format!(
+            "#!/usr/bin/env bash\n\
+             if [ \"$1\" = \"-c\" ]; then exec {py:?} \"$@\"; fi\n\
+             {py:?} \"$@\" &\n\
+             pid=$!\n\
+             for i in $(seq 1 3000); do\n\
+               if find {out:?} -name 'frame_*.png' 2>/dev/null | grep -q .; then break; fi\n\
+               sleep 0.05\n\
+             done\n\
+             kill -9 $pid\n\
+             exit 137\n",
+            py = python,
+            out = out
+        ),
+    )
+    .unwrap();
+    std::process::Command::new("chmod").arg("+x").arg(&wrapper).status().unwrap();
+    let data = synth();
+    let args = [
+        "render",
+        "--data",
+        data.to_str().unwrap(),
+        "--sequence",
+        "S5/walking_1",
+        "--out",
+        out.to_str().unwrap(),
+        "--engine",
+        "blender",
+        "--size",
+        "64",
+        "--frames",
+        "0..6",
+    ];
+    let o = neft().args(args).env("NEFT_BLENDER_PYTHON", &wrapper).output().unwrap();
+    assert!(!o.status.success(), "a crashed Blender must fail the stage");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("Blender"), "{e}");
+    let partial = pngs(&out);
+    assert!(
+        partial.iter().all(|p| !p.file_name().unwrap().to_string_lossy().starts_with('.')),
+        "half-written frames left: {partial:?}"
+    );
+    assert!(partial.len() < 6, "the crash happened before the end");
+    // The rerun with a working Blender renders the rest.
+    let o = neft().args(args).env("NEFT_BLENDER_PYTHON", &python).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let all = pngs(&out);
+    assert_eq!(all.len(), 6, "{all:?}");
+    for p in all {
+        image::open(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    }
+}
