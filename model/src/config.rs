@@ -92,7 +92,7 @@ impl ModelConfig {
     pub fn validate(&self) -> anyhow::Result<()> {
         anyhow::ensure!(self.windows >= 1, "config: windows must be >= 1");
         anyhow::ensure!(
-            self.features % 3 == 0 && self.features > 0,
+            self.features.is_multiple_of(3) && self.features > 0,
             "config: features must be 3 × joints"
         );
         anyhow::ensure!(
@@ -101,7 +101,7 @@ impl ModelConfig {
             CONV_K1 + CONV_K2 - 1
         );
         anyhow::ensure!(
-            self.history >= self.kernel + self.future + 1,
+            self.history > self.kernel + self.future,
             "config: history {} too short for M={} and future={}",
             self.history,
             self.kernel,

@@ -134,7 +134,7 @@ pub fn load(dir: &Path, subjects: &[u32], periods: &PeriodSource) -> anyhow::Res
             });
         }
     }
-    out.sort_by(|a, b| a.id.to_string().cmp(&b.id.to_string()));
+    out.sort_by_key(|s| s.id.to_string());
     Ok(out)
 }
 

@@ -104,3 +104,26 @@ impl Predictor {
         ))
     }
 }
+
+/// Keep freed activation buffers (up to 32 MiB each) in the heap instead of
+/// unmapping them: otherwise every training step pays for fresh zeroed pages
+/// (~12 % of a step in a profile). glibc only; elsewhere a no-op.
+pub fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        extern "C" {
+            fn mallopt(param: i32, value: i32) -> i32;
+        }
+        const M_TRIM_THRESHOLD: i32 = -1;
+        const M_MMAP_THRESHOLD: i32 = -3;
+        const M_ARENA_MAX: i32 = -8;
+        // SAFETY: mallopt only changes allocator tuning parameters.
+        unsafe {
+            // One arena: worker threads' arenas are separate mmap'd heaps that
+            // are unmapped when empty, which the trim threshold does not prevent.
+            mallopt(M_ARENA_MAX, 1);
+            mallopt(M_MMAP_THRESHOLD, 32 << 20);
+            mallopt(M_TRIM_THRESHOLD, 1 << 30);
+        }
+    }
+}

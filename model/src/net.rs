@@ -79,7 +79,7 @@ impl Net {
     /// convolutions uniform ±1/√out, convolutions uniform ±1/√fan_in, BN γ=1, β=0).
     pub fn new(cfg: &ModelConfig, seed: u64) -> anyhow::Result<Net> {
         cfg.validate()?;
-        let mut rng = Rng::new(seed ^ 0x5eed_0f_9e7);
+        let mut rng = Rng::new(seed ^ 0x0005_eed0_f9e7);
         let dev = Device::Cpu;
         let mut vars = BTreeMap::new();
         let mut uniform =
@@ -315,15 +315,20 @@ impl Net {
 
     /// Two convolutions (k6, k5, no bias) + ReLU over time-major frames [B, L, C]
     /// as im2col matmuls; returns [B, L − 9, channels].
-    fn conv_stack(&self, x: &Tensor, part: &str) -> anyhow::Result<Tensor> {
-        let mut h = x.clone();
+    fn conv_stack(&self, x: &Tensor, part: &str, fast: bool) -> anyhow::Result<Tensor> {
+        let mut h = x.contiguous()?;
         for (k, w) in [(CONV_K1, "w1"), (CONV_K2, "w2")] {
             let (b, l, c) = h.dims3()?;
             let lo = l + 1 - k;
-            let cols: Vec<Tensor> = (0..k)
-                .map(|j| h.narrow(1, j, lo))
-                .collect::<candle_core::Result<_>>()?;
-            let col = Tensor::cat(&cols, 2)?.reshape((b * lo, k * c))?;
+            let col = if fast {
+                h.apply_op1(crate::ops::Im2Col { k })?
+            } else {
+                let cols: Vec<Tensor> = (0..k)
+                    .map(|j| h.narrow(1, j, lo))
+                    .collect::<candle_core::Result<_>>()?;
+                Tensor::cat(&cols, 2)?
+            };
+            let col = col.reshape((b * lo, k * c))?;
             let wt = self.var(&format!("att.{part}.{w}"));
             h = col.matmul(wt)?.relu()?.reshape((b, lo, wt.dim(1)?))?;
         }
@@ -358,7 +363,7 @@ impl Net {
         fast: bool,
     ) -> anyhow::Result<(Tensor, Tensor)> {
         let cfg = &self.cfg;
-        let key = self.conv_stack(&x.narrow(1, 0, cfg.history - cfg.future)?, "key")?;
+        let key = self.conv_stack(&x.narrow(1, 0, cfg.history - cfg.future)?, "key", fast)?;
         let score = (key.matmul(&query.transpose(1, 2)?)? + 1e-15)?;
         let att = score.broadcast_div(&score.sum_keepdim(1)?)?;
         let (b, _, c) = x.dims3()?;
@@ -394,7 +399,7 @@ impl Net {
         );
         let h = cfg.history;
         let query_of =
-            |x: &Tensor| self.conv_stack(&x.narrow(1, h - cfg.kernel, cfg.kernel)?, "query");
+            |x: &Tensor| self.conv_stack(&x.narrow(1, h - cfg.kernel, cfg.kernel)?, "query", fast);
         let per_window = |x: &Tensor, q: &Tensor| -> anyhow::Result<Tensor> {
             let (_, s) = self.attend(x, q, fast)?;
             Ok(s)
@@ -444,7 +449,10 @@ impl Net {
             return Ok(c.clone());
         }
         let folded = self.fold_affine(layer)?;
-        self.eval_cache.lock().unwrap().insert(layer.to_string(), folded.clone());
+        self.eval_cache
+            .lock()
+            .unwrap()
+            .insert(layer.to_string(), folded.clone());
         Ok(folded)
     }
 
@@ -465,11 +473,14 @@ impl Net {
             .zip(rv)
             .map(|(g, v)| g / (v + BN_EPS).sqrt())
             .collect();
+        // The fast path leaves the graph convolution's bias to this affine map.
+        let bias = self.bias(layer)?;
         let sh: Vec<f32> = be
             .iter()
             .zip(rm)
             .zip(&sc)
-            .map(|((b, m), s)| b - m * s)
+            .enumerate()
+            .map(|(i, ((b, m), s))| b + (bias[i % bias.len()] - m) * s)
             .collect();
         let shape = (self.cfg.nodes(), self.cfg.hidden);
         Ok((
@@ -479,7 +490,10 @@ impl Net {
     }
 
     /// Fast graph convolution on node-major h [N, B, F].
-    fn gc_fast(&self, h: &Tensor, name: &str, ones: &Tensor) -> anyhow::Result<Tensor> {
+    /// `ones` = None: leave the bias out (a batch norm follows, which folds it in:
+    /// in training its mean subtraction cancels a per-feature constant exactly,
+    /// so the bias's true gradient is zero; in evaluation it is part of the shift).
+    fn gc_fast(&self, h: &Tensor, name: &str, ones: Option<&Tensor>) -> anyhow::Result<Tensor> {
         let (n, b, f) = h.dims3()?;
         let w = self.var(&format!("{name}.w"));
         let fo = w.dim(1)?;
@@ -487,8 +501,20 @@ impl Net {
         let s = self
             .var(&format!("{name}.a"))
             .matmul(&s.reshape((n, b * fo))?)?;
-        let s = (s.reshape((n * b, fo))? + ones.matmul(self.var(&format!("{name}.b")))?)?;
+        let s = match ones {
+            Some(ones) => {
+                (s.reshape((n * b, fo))? + ones.matmul(self.var(&format!("{name}.b")))?)?
+            }
+            None => s,
+        };
         Ok(s.reshape((n, b, fo))?)
+    }
+
+    fn bias(&self, name: &str) -> anyhow::Result<Vec<f32>> {
+        Ok(self
+            .var(&format!("{name}.b"))
+            .flatten_all()?
+            .to_vec1::<f32>()?)
     }
 
     fn bn_act_fast(
@@ -511,7 +537,13 @@ impl Net {
                     self.var(&format!("{name}.bn.beta")),
                     op,
                 )?;
-                stats.push(slot.lock().unwrap().take().expect("batch statistics"));
+                let mut st = slot.lock().unwrap().take().expect("batch statistics");
+                // The statistics of y + bias, as the reference sees them.
+                let bias = self.bias(name)?;
+                for (i, m) in st.mean.iter_mut().enumerate() {
+                    *m += bias[i % bias.len()];
+                }
+                stats.push(st);
                 Ok(out)
             }
             None => {
@@ -532,19 +564,19 @@ impl Net {
         let (n, b, _) = x.dims3()?;
         let ones = Tensor::ones((n * b, 1), DType::F32, &self.device)?;
         let mut layer = 0;
-        let y = self.gc_fast(&x, "gcn.in", &ones)?;
+        let y = self.gc_fast(&x, "gcn.in", None)?;
         let mut y = self.bn_act_fast(&y, layer, "gcn.in", mode, stats)?;
         for s in 0..self.cfg.stages {
             let mut z = y.clone();
             for part in 1..=2 {
                 layer += 1;
                 let name = format!("gcn.b{s}.{part}");
-                z = self.gc_fast(&z, &name, &ones)?;
+                z = self.gc_fast(&z, &name, None)?;
                 z = self.bn_act_fast(&z, layer, &name, mode, stats)?;
             }
             y = (z + y)?;
         }
-        let out = (self.gc_fast(&y, "gcn.out", &ones)? + x)?;
+        let out = (self.gc_fast(&y, "gcn.out", Some(&ones))? + x)?;
         // First 66 nodes, first dct_n features → [B, dct_n, 66].
         Ok(out
             .narrow(0, 0, self.cfg.features)?

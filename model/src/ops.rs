@@ -10,9 +10,107 @@ use std::sync::{Arc, Mutex};
 /// Batch-norm epsilon (PyTorch's default).
 pub const BN_EPS: f32 = 1e-5;
 
+/// 2 = AVX-512, 1 = AVX2+FMA, 0 = baseline (detected once).
+#[cfg(target_arch = "x86_64")]
+fn simd_level() -> u8 {
+    static LEVEL: std::sync::OnceLock<u8> = std::sync::OnceLock::new();
+    *LEVEL.get_or_init(|| {
+        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512dq") {
+            2
+        } else if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            1
+        } else {
+            0
+        }
+    })
+}
+
+/// Compile a kernel three times (baseline, AVX2, AVX-512) and pick at run time,
+/// so the binary runs everywhere but uses the wide units where they exist.
+macro_rules! multiversion {
+    ($(#[$m:meta])* fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
+        $(#[$m])*
+        #[allow(clippy::too_many_arguments)]
+        fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            #[allow(clippy::too_many_arguments)]
+            fn body($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512dq,avx512bw,avx512vl,avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn v4($($arg: $ty),*) { body($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn v3($($arg: $ty),*) { body($($arg),*) }
+                match simd_level() {
+                    // SAFETY: the CPU has the enabled features (detected above).
+                    2 => return unsafe { v4($($arg),*) },
+                    1 => return unsafe { v3($($arg),*) },
+                    _ => {}
+                }
+            }
+            body($($arg),*)
+        }
+    };
+}
+
+multiversion! {
+    /// Training forward of one row: out = mask · tanh((y − μ)·σ⁻¹·γ + β).
+    fn bn_fwd_row(y: &[f32], out: &mut [f32], m: &[f32], is: &[f32], gg: &[f32], bb: &[f32], seed: u32, base: u32, thr: u32, sc: f32) {
+        let it = out.iter_mut().zip(y).zip(m).zip(is).zip(gg).zip(bb);
+        for (fi, (((((o, &x), &mu), &s), &g), &b)) in it.enumerate() {
+            let z = (x - mu) * s * g + b;
+            let k = keep(seed, base.wrapping_add(fi as u32), thr);
+            let t = fast_tanh(z) * sc;
+            *o = if k { t } else { 0.0 };
+        }
+    }
+}
+
+multiversion! {
+    /// Backward of one row, first pass: x̂ and g_z = dL/d(pre-tanh) (tanh
+    /// recomputed); accumulates Σ g_z·x̂ (γ's gradient) and Σ g_z (β's).
+    fn bn_bwd_row(y: &[f32], go: &[f32], xh: &mut [f32], gz: &mut [f32], ga: &mut [f32], gb: &mut [f32], m: &[f32], is: &[f32], gg: &[f32], bb: &[f32], seed: u32, base: u32, thr: u32, sc: f32) {
+        let outs = xh.iter_mut().zip(gz.iter_mut()).zip(ga.iter_mut()).zip(gb.iter_mut());
+        let ins = y.iter().zip(go).zip(m).zip(is).zip(gg).zip(bb);
+        for (fi, ((((xo, zo), a), bs), (((((&yv, &g_out), &mu), &s), &g), &b))) in outs.zip(ins).enumerate() {
+            let x = (yv - mu) * s;
+            let t = fast_tanh(x * g + b);
+            let k = keep(seed, base.wrapping_add(fi as u32), thr);
+            let d = if k { g_out * sc } else { 0.0 };
+            let z = d * (1.0 - t * t);
+            *xo = x;
+            *zo = z;
+            *a += z * x;
+            *bs += z;
+        }
+    }
+}
+
+multiversion! {
+    /// Backward of one row, second pass: g_y = γσ⁻¹(g_z − Σg_z/B − x̂·Σg_z·x̂/B).
+    fn bn_bwd_input_row(gy: &mut [f32], gz: &[f32], xh: &[f32], is: &[f32], gg: &[f32], ga: &[f32], gb: &[f32], inv_b: f32) {
+        let it = gy.iter_mut().zip(gz).zip(xh).zip(is).zip(gg).zip(ga).zip(gb);
+        for ((((((o, &z), &x), &s), &g), &a), &b) in it {
+            *o = g * s * (z - b * inv_b - x * a * inv_b);
+        }
+    }
+}
+
+multiversion! {
+    /// Evaluation row: tanh(y·scale + shift).
+    fn affine_tanh_row(y: &[f32], out: &mut [f32], a: &[f32], c: &[f32]) {
+        for (((o, &x), &s), &t) in out.iter_mut().zip(y).zip(a).zip(c) {
+            *o = fast_tanh(x * s + t);
+        }
+    }
+}
+
 /// tanh as a rational polynomial (odd degree 13 over even degree 6) that
 /// compiles to straight-line, vectorisable code; max error ~1e-7 on f32.
 #[inline(always)]
+#[allow(clippy::excessive_precision)]
 pub fn fast_tanh(x: f32) -> f32 {
     const CLAMP: f32 = 7.905_311;
     let x = x.clamp(-CLAMP, CLAMP);
@@ -171,11 +269,19 @@ impl CustomOp3 for BnTanhDropout {
             for bi in 0..b {
                 let o = (ni * b + bi) * f;
                 let base = self.dropout.index(bi, ni, 0, n, f);
-                for fi in 0..f {
-                    let z = (y[o + fi] - m[fi]) * is[fi] * gg[fi] + bb[fi];
-                    let k = keep(self.dropout.seed, base + fi as u32, thr);
-                    out[o + fi] = if k { fast_tanh(z) * sc } else { 0.0 };
-                }
+                let seed = self.dropout.seed;
+                bn_fwd_row(
+                    &y[o..o + f],
+                    &mut out[o..o + f],
+                    m,
+                    is,
+                    gg,
+                    bb,
+                    seed,
+                    base,
+                    thr,
+                    sc,
+                );
             }
         }
         *self.stats_out.lock().unwrap() = Some(BatchStats {
@@ -212,30 +318,16 @@ impl CustomOp3 for BnTanhDropout {
                 &mean[r.clone()],
                 &inv_std[r.clone()],
                 &gv[r.clone()],
-                &bv[r],
+                &bv[r.clone()],
             );
+            let (ga, gb) = (&mut g_gamma[r.clone()], &mut g_beta[r]);
             for bi in 0..b {
                 let o = (ni * b + bi) * f;
                 let base = self.dropout.index(bi, ni, 0, n, f);
-                for fi in 0..f {
-                    let x = (yv[o + fi] - m[fi]) * is[fi];
-                    let t = fast_tanh(x * gg[fi] + bb[fi]);
-                    let k = keep(self.dropout.seed, base + fi as u32, thr);
-                    let d = if k { go[o + fi] * sc } else { 0.0 };
-                    xh[o + fi] = x;
-                    gz[o + fi] = d * (1.0 - t * t);
-                }
-            }
-            let (ga, gb) = (
-                &mut g_gamma[ni * f..(ni + 1) * f],
-                &mut g_beta[ni * f..(ni + 1) * f],
-            );
-            for bi in 0..b {
-                let o = (ni * b + bi) * f;
-                for fi in 0..f {
-                    ga[fi] += gz[o + fi] * xh[o + fi];
-                    gb[fi] += gz[o + fi];
-                }
+                let (yr, gor) = (&yv[o..o + f], &go[o..o + f]);
+                let (xr, zr) = (&mut xh[o..o + f], &mut gz[o..o + f]);
+                let seed = self.dropout.seed;
+                bn_bwd_row(yr, gor, xr, zr, ga, gb, m, is, gg, bb, seed, base, thr, sc);
             }
         }
         let inv_b = 1.0 / b as f32;
@@ -250,11 +342,16 @@ impl CustomOp3 for BnTanhDropout {
             );
             for bi in 0..b {
                 let o = (ni * b + bi) * f;
-                for fi in 0..f {
-                    gy[o + fi] = gg[fi]
-                        * is[fi]
-                        * (gz[o + fi] - gb[fi] * inv_b - xh[o + fi] * ga[fi] * inv_b);
-                }
+                bn_bwd_input_row(
+                    &mut gy[o..o + f],
+                    &gz[o..o + f],
+                    &xh[o..o + f],
+                    is,
+                    gg,
+                    ga,
+                    gb,
+                    inv_b,
+                );
             }
         }
         let dev = y.device();
@@ -293,12 +390,56 @@ impl CustomOp3 for AffineTanh {
             let (a, c) = (&sc[ni * f..(ni + 1) * f], &sh[ni * f..(ni + 1) * f]);
             for bi in 0..b {
                 let o = (ni * b + bi) * f;
-                for fi in 0..f {
-                    out[o + fi] = fast_tanh(y[o + fi] * a[fi] + c[fi]);
-                }
+                affine_tanh_row(&y[o..o + f], &mut out[o..o + f], a, c);
             }
         }
         Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// im2col for a 1-D convolution over time-major frames: x [B, L, C] →
+/// [B, L − k + 1, k·C] (column j·C + c = x[t + j, c]). Its backward scatters the
+/// gradient back in one pass (a narrow + cat chain would pad with zeros per tap).
+pub struct Im2Col {
+    pub k: usize,
+}
+
+impl candle_core::CustomOp1 for Im2Col {
+    fn name(&self) -> &'static str {
+        "im2col-1d"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, len, c) = l.shape().dims3()?;
+        let x = contiguous_f32(s, l, "im2col input")?;
+        let k = self.k;
+        let lo = len + 1 - k;
+        let mut out = Vec::with_capacity(b * lo * k * c);
+        for bi in 0..b {
+            for t in 0..lo {
+                let first = (bi * len + t) * c;
+                out.extend_from_slice(&x[first..first + k * c]);
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((b, lo, k * c))))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (b, len, c) = arg.dims3()?;
+        let k = self.k;
+        let lo = len + 1 - k;
+        let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let mut gx = vec![0f32; b * len * c];
+        for bi in 0..b {
+            for t in 0..lo {
+                let src = &g[(bi * lo + t) * k * c..(bi * lo + t + 1) * k * c];
+                let first = (bi * len + t) * c;
+                for (d, s) in gx[first..first + k * c].iter_mut().zip(src) {
+                    *d += s;
+                }
+            }
+        }
+        Ok(Some(Tensor::from_vec(gx, (b, len, c), arg.device())?))
     }
 }
 

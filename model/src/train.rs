@@ -149,6 +149,9 @@ pub fn part_gradients(
     })
 }
 
+/// (mean loss, gradients in parameter order, batch statistics per worker).
+pub type BatchGradients = (f32, Vec<Vec<f32>>, Vec<Vec<BatchStats>>);
+
 /// Gradients of a whole batch: split over `workers` single-threaded workers (each
 /// normalising by its own part's batch statistics), combined as the
 /// sample-weighted mean so they equal the full-batch mean loss's gradient.
@@ -159,7 +162,7 @@ pub fn batch_gradients(
     seed: u64,
     workers: usize,
     pool: Option<&rayon::ThreadPool>,
-) -> anyhow::Result<(f32, Vec<Vec<f32>>, Vec<Vec<BatchStats>>)> {
+) -> anyhow::Result<BatchGradients> {
     let workers = workers.max(1).min(batch.len() / 2).max(1);
     let per = batch.len().div_ceil(workers);
     let parts: Vec<(usize, &[Sample])> = batch

@@ -116,13 +116,12 @@ fn fast_path_matches_plain_path() {
             .vars
             .iter()
             .map(|(name, v)| {
+                // No gradient = exactly zero (the fast path leaves out the bias a
+                // training-mode batch norm cancels).
                 let a = gf
                     .get(v.as_tensor())
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap();
+                    .map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                    .unwrap_or_else(|| vec![0.0; v.elem_count()]);
                 let b = gp
                     .get(v.as_tensor())
                     .unwrap()
@@ -200,6 +199,7 @@ fn data_parallel_matches_plain_parts() {
         .iter()
         .flat_map(|v| v.iter())
         .fold(0f64, |m, x| m.max(x.abs() as f64));
+    #[allow(clippy::needless_range_loop)]
     for k in 0..g.len() {
         let want: Vec<f32> = a.grads[k]
             .iter()
@@ -254,24 +254,17 @@ fn finite_difference_gradient_check() {
         let names: Vec<String> = net.vars.keys().cloned().collect();
         for name in names.iter() {
             let var = &net.vars[name];
-            let g = grads
-                .get(var.as_tensor())
-                .unwrap()
+            let Some(gt) = grads.get(var.as_tensor()) else {
+                continue; // bias before a training-mode batch norm: gradient exactly 0
+            };
+            let g: Vec<f64> = gt
                 .flatten_all()
                 .unwrap()
-                .to_vec1::<f64>()
-                .unwrap_or_else(|_| {
-                    grads
-                        .get(var.as_tensor())
-                        .unwrap()
-                        .flatten_all()
-                        .unwrap()
-                        .to_vec1::<f32>()
-                        .unwrap()
-                        .iter()
-                        .map(|&x| x as f64)
-                        .collect()
-                });
+                .to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .map(|&x| x as f64)
+                .collect();
             let norm = g.iter().map(|x| x * x).sum::<f64>().sqrt();
             if norm < 1e-2 {
                 continue; // e.g. the bias before a training-mode batch norm (true gradient 0)

@@ -35,6 +35,9 @@ pub struct BenchModelArgs {
     /// Data-parallel training workers.
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
+    /// Models to measure (comma-separated subset of 1w,3w-stack,3w-attend).
+    #[arg(long, default_value = "1w,3w-stack,3w-attend")]
+    pub models: String,
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -243,7 +246,17 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
     println!("| model | parameters | train samples/s | batch-1 predict median ms | p90 ms |");
     println!("|---|---|---|---|---|");
     let mut rows = Vec::new();
-    for cfg in &configs {
+    let wanted: Vec<&str> = a.models.split(',').map(str::trim).collect();
+    for w in &wanted {
+        anyhow::ensure!(
+            configs.iter().any(|c| c.name() == *w),
+            "--models: unknown model `{w}` (expected 1w, 3w-stack, 3w-attend)"
+        );
+    }
+    for cfg in configs
+        .iter()
+        .filter(|c| wanted.contains(&c.name().as_str()))
+    {
         let r = bench_one(cfg, a, &seqs)?;
         println!(
             "| {} | {} | {:.1} | {:.2} | {:.2} |",

@@ -107,6 +107,7 @@ pub fn single_threaded_kernels() {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
+    model::tune_allocator();
 }
 
 pub fn run(a: &TrainArgs) -> anyhow::Result<()> {

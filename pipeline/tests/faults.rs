@@ -121,40 +121,15 @@ fn killed_render_rerun_renders_the_rest() {
         "--threads",
         "1",
     ];
-    let frames = |dir: &Path| -> usize {
-        let mut n = 0;
-        let mut stack = vec![dir.to_path_buf()];
-        while let Some(d) = stack.pop() {
-            if let Ok(rd) = std::fs::read_dir(&d) {
-                for e in rd.flatten() {
-                    let p = e.path();
-                    if p.is_dir() {
-                        stack.push(p);
-                    } else if p.extension().is_some_and(|x| x == "png") {
-                        n += 1;
-                    }
-                }
-            }
-        }
-        n
-    };
     // Kill it once some frames exist (the render folder or its staging sibling).
     let parent = tmp.path().to_path_buf();
-    kill_when(&args, || frames(&parent) >= 3, Duration::from_secs(120));
+    kill_when(&args, || pngs(&parent).len() >= 3, Duration::from_secs(120));
     let o = neft().args(args).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(frames(&out), 40, "every frame rendered after the rerun");
-    // Every PNG decodes.
-    let mut stack = vec![out.clone()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap().flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                stack.push(p);
-            } else if p.extension().is_some_and(|x| x == "png") {
-                image::open(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-            }
-        }
+    let all = pngs(&out);
+    assert_eq!(all.len(), 40, "every frame rendered after the rerun");
+    for p in all {
+        image::open(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     }
 }
 
