@@ -376,7 +376,11 @@ pub fn run(a: &AllArgs) -> Result<()> {
             run_stage(p.stage, &p.argv).with_context(|| format!("stage {} failed", p.stage))?;
             let secs = t.elapsed().as_secs_f64();
             let mh = manifest_hash(&p.out).with_context(|| {
-                format!("stage {} wrote no output folder {}", p.stage, p.out.display())
+                format!(
+                    "stage {} wrote no output folder {}",
+                    p.stage,
+                    p.out.display()
+                )
             })?;
             let rec = StageRecord {
                 stage: p.stage.into(),

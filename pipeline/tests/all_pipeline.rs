@@ -31,7 +31,12 @@ fn all(runs: &Path, name: &str, extra: &[&str]) -> (String, String) {
         .arg("all")
         .arg("--config")
         .arg(config())
-        .args(["--set", &format!("run.runs={}", runs.display()), "--name", name])
+        .args([
+            "--set",
+            &format!("run.runs={}", runs.display()),
+            "--name",
+            name,
+        ])
         .args(SMALL)
         .args(extra)
         .output()
@@ -68,16 +73,22 @@ fn normalise_json(text: &str, run_root: &Path) -> serde_json::Value {
         match v {
             serde_json::Value::Object(m) => {
                 // The hash of an upstream file that records timings differs with them.
-                let timed = m.get("path").and_then(|p| p.as_str()).is_some_and(|p| {
-                    p.ends_with("manifest.json") || p.ends_with("state.json")
-                });
+                let timed = m
+                    .get("path")
+                    .and_then(|p| p.as_str())
+                    .is_some_and(|p| p.ends_with("manifest.json") || p.ends_with("state.json"));
                 if timed {
                     m.remove("sha256");
                 }
                 m.retain(|k, _| {
                     let k = k.to_lowercase();
-                    !(k.contains("second") || k.contains("elapsed") || k.contains("timing") || k.contains("per_s")
-                        || k.ends_with("_ms") && k.contains("latency") || k == "started" || k == "finished")
+                    !(k.contains("second")
+                        || k.contains("elapsed")
+                        || k.contains("timing")
+                        || k.contains("per_s")
+                        || k.ends_with("_ms") && k.contains("latency")
+                        || k == "started"
+                        || k == "finished")
                 });
                 m.values_mut().for_each(strip);
             }
@@ -96,8 +107,13 @@ fn pipeline_is_deterministic_cached_and_incremental() {
     let tmp = tempfile::tempdir().unwrap();
     let runs = tmp.path().join("runs");
     let (summary, _) = all(&runs, "a", &[]);
-    for stage in ["synth", "retime", "train", "eval", "export", "render", "sheets"] {
-        assert!(summary.contains(&format!("{stage:<8} ran")), "{stage} did not run:\n{summary}");
+    for stage in [
+        "synth", "retime", "train", "eval", "export", "render", "sheets",
+    ] {
+        assert!(
+            summary.contains(&format!("{stage:<8} ran")),
+            "{stage} did not run:\n{summary}"
+        );
     }
     all(&runs, "b", &[]);
     let (a, b) = (runs.join("a"), runs.join("b"));
@@ -106,12 +122,22 @@ fn pipeline_is_deterministic_cached_and_incremental() {
     assert!(fa.iter().any(|f| f.extension().is_some_and(|e| e == "png")));
     assert!(fa.iter().any(|f| f.extension().is_some_and(|e| e == "bvh")));
     for f in &fa {
-        let (x, y) = (std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap());
+        let (x, y) = (
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+        );
         if f.extension().is_some_and(|e| e == "json") {
             let nx = normalise_json(&String::from_utf8(x).unwrap(), &a);
             let ny = normalise_json(&String::from_utf8(y).unwrap(), &b);
-            assert!(nx == ny, "{} differs beyond timings:\n{nx}\n{ny}", f.display());
-        } else if f.extension().is_some_and(|e| e == "md" || e == "csv" || e == "txt" || e == "bvh") {
+            assert!(
+                nx == ny,
+                "{} differs beyond timings:\n{nx}\n{ny}",
+                f.display()
+            );
+        } else if f
+            .extension()
+            .is_some_and(|e| e == "md" || e == "csv" || e == "txt" || e == "bvh")
+        {
             let sx = String::from_utf8_lossy(&x).replace(&a.display().to_string(), "<run>");
             let sy = String::from_utf8_lossy(&y).replace(&b.display().to_string(), "<run>");
             assert!(sx == sy, "{} differs", f.display());
@@ -125,10 +151,16 @@ fn pipeline_is_deterministic_cached_and_incremental() {
     // One render parameter changed: only render and sheets rerun.
     let (summary, _) = all(&runs, "a", &["--set", "render.frames=60..64"]);
     for stage in ["synth", "retime", "train", "eval", "export"] {
-        assert!(summary.contains(&format!("{stage:<8} skipped")), "{stage}:\n{summary}");
+        assert!(
+            summary.contains(&format!("{stage:<8} skipped")),
+            "{stage}:\n{summary}"
+        );
     }
     for stage in ["render", "sheets"] {
-        assert!(summary.contains(&format!("{stage:<8} ran")), "{stage}:\n{summary}");
+        assert!(
+            summary.contains(&format!("{stage:<8} ran")),
+            "{stage}:\n{summary}"
+        );
     }
     // --force reruns everything.
     let (summary, _) = all(&runs, "a", &["--set", "render.frames=60..64", "--force"]);
@@ -146,7 +178,10 @@ fn bad_configuration_is_a_clear_error() {
         .unwrap();
     assert!(!o.status.success());
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(e.contains("bad.toml: [train] windowz: `neft train` has no flag --windowz"), "{e}");
+    assert!(
+        e.contains("bad.toml: [train] windowz: `neft train` has no flag --windowz"),
+        "{e}"
+    );
     std::fs::write(&bad, "[train\nwindows = 3\n").unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_neft"))
         .args(["config", "show", "--config", bad.to_str().unwrap()])

@@ -73,7 +73,8 @@ fn killed_training_resumes_and_completes() {
     if killed {
         // What is there is a whole checkpoint of a completed epoch.
         if state.is_file() {
-            let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
+            let s: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
             let epoch = s["epoch"].as_u64().unwrap();
             assert!((1..3).contains(&epoch), "epoch {epoch}");
             for f in ["config.json", "model.safetensors", "optimizer.safetensors"] {
@@ -87,7 +88,8 @@ fn killed_training_resumes_and_completes() {
     }
     let o = neft().args(&args).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
     assert_eq!(s["epoch"].as_u64().unwrap(), 3);
     assert_eq!(s["train_loss"].as_array().unwrap().len(), 3);
     let left: Vec<_> = std::fs::read_dir(tmp.path())
@@ -147,9 +149,15 @@ fn blender_python() -> Option<PathBuf> {
         return Some(p);
     }
     if std::env::var("CI").is_ok_and(|v| v == "true") {
-        panic!("CI=true but Blender's bpy is not importable with {}", p.display());
+        panic!(
+            "CI=true but Blender's bpy is not importable with {}",
+            p.display()
+        );
     }
-    eprintln!("skipping: no Python with bpy at {} (set NEFT_BLENDER_PYTHON)", p.display());
+    eprintln!(
+        "skipping: no Python with bpy at {} (set NEFT_BLENDER_PYTHON)",
+        p.display()
+    );
     None
 }
 
@@ -198,7 +206,11 @@ fn blender_crash_mid_render_is_reported_and_rerun_completes() {
         ),
     )
     .unwrap();
-    std::process::Command::new("chmod").arg("+x").arg(&wrapper).status().unwrap();
+    std::process::Command::new("chmod")
+        .arg("+x")
+        .arg(&wrapper)
+        .status()
+        .unwrap();
     let data = synth();
     let args = [
         "render",
@@ -215,18 +227,28 @@ fn blender_crash_mid_render_is_reported_and_rerun_completes() {
         "--frames",
         "0..6",
     ];
-    let o = neft().args(args).env("NEFT_BLENDER_PYTHON", &wrapper).output().unwrap();
+    let o = neft()
+        .args(args)
+        .env("NEFT_BLENDER_PYTHON", &wrapper)
+        .output()
+        .unwrap();
     assert!(!o.status.success(), "a crashed Blender must fail the stage");
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("Blender"), "{e}");
     let partial = pngs(&out);
     assert!(
-        partial.iter().all(|p| !p.file_name().unwrap().to_string_lossy().starts_with('.')),
+        partial
+            .iter()
+            .all(|p| !p.file_name().unwrap().to_string_lossy().starts_with('.')),
         "half-written frames left: {partial:?}"
     );
     assert!(partial.len() < 6, "the crash happened before the end");
     // The rerun with a working Blender renders the rest.
-    let o = neft().args(args).env("NEFT_BLENDER_PYTHON", &python).output().unwrap();
+    let o = neft()
+        .args(args)
+        .env("NEFT_BLENDER_PYTHON", &python)
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let all = pngs(&out);
     assert_eq!(all.len(), 6, "{all:?}");

@@ -213,7 +213,17 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let mut values: Vec<f64> = (0..20000).map(|_| rng.gen_range(-4000.0..4000.0)).collect();
         values.extend((0..20000).map(|_| rng.gen_range(-3.5..3.5)));
-        values.extend([0.0, -0.0, -0.00000003, 0.00000005, 1e-7, -1e-7, 0.99999999, -12.34567895, 1e9]);
+        values.extend([
+            0.0,
+            -0.0,
+            -0.00000003,
+            0.00000005,
+            1e-7,
+            -1e-7,
+            0.99999999,
+            -12.34567895,
+            1e9,
+        ]);
         for v in values {
             let mut out = Vec::new();
             push_fixed7(&mut out, v);
@@ -222,7 +232,10 @@ mod tests {
             // Exact ties may round either way; both read back to within half a unit.
             if ours != std {
                 let (a, b): (f64, f64) = (ours.parse().unwrap(), std.parse().unwrap());
-                assert!((a - b).abs() <= 1.000001e-7 && (a - v).abs() <= 0.5000001e-7, "{v}: {ours} vs {std}");
+                assert!(
+                    (a - b).abs() <= 1.000001e-7 && (a - v).abs() <= 0.5000001e-7,
+                    "{v}: {ours} vs {std}"
+                );
             }
         }
     }
