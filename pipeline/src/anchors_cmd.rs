@@ -1,7 +1,7 @@
 //! `neft anchors detect|compare`.
 
 use anyhow::Result;
-use retime::anchors::{detect, matched, read_csv, DetectOptions};
+use retime::anchors::{detect, matched, read_csv, strip_end_marker, DetectOptions};
 use std::path::PathBuf;
 
 #[derive(clap::Subcommand, Clone, Debug)]
@@ -49,6 +49,8 @@ pub fn run(c: &AnchorsCommand) -> Result<()> {
                 let path = e.id.path_in(data);
                 let m = retime::format::read_motion(&path)?;
                 let d = detect(&m, DetectOptions::default());
+                // An end marker (the sequence's last frame) is not a placement.
+                let (e, _) = strip_end_marker(e, m.len());
                 let k = matched(&e.anchors, &d, *tolerance);
                 println!(
                     "{:<24} {:>8} {:>8} {:>8} {:>6.1}%",

@@ -33,7 +33,7 @@ fn detection_matches_most_annotated_anchors() {
     }
     let rate = hit as f64 / total as f64;
     eprintln!("total {hit}/{total} = {:.1}%", 100.0 * rate);
-    // The goal is 90 %; the detector reaches 89.3 %. Most misses are where the
+    // The goal is 90 %; the detector reaches 89.1 %. Most misses are where the
     // annotation cannot be matched by any placement detector: S6's walkers stop and
     // stand while anchors continue every period, and S1 walking_1's later anchors
     // lag the foot contacts by 20–30 frames. This bound keeps today's level.
