@@ -8,7 +8,6 @@
 
 use crate::error::DataError;
 use crate::skeleton::COLUMNS;
-use std::io::Write;
 use std::path::Path;
 
 /// One frame: the 99 columns.
@@ -161,11 +160,6 @@ pub fn format_motion(motion: &Motion) -> String {
 pub fn write_motion(path: &Path, motion: &Motion) -> Result<(), DataError> {
     crate::atomic::write_file(path, format_motion(motion).as_bytes())
         .map_err(|e| DataError::write(path, e))
-}
-
-/// Write to any writer (used for streaming to stdout).
-pub fn write_motion_to(w: &mut impl Write, motion: &Motion) -> std::io::Result<()> {
-    w.write_all(format_motion(motion).as_bytes())
 }
 
 /// Round a value the way the writer prints it (seven decimals).
