@@ -3,7 +3,12 @@
 
 use crate::checkpoint::TrainState;
 use plotters::prelude::*;
+
 use std::path::Path;
+
+/// Text smaller than about 17 px loses glyphs with a negative left bearing (j, J:
+/// "MPJPE") in plotters' TrueType rasteriser, so labels are drawn at 18 px.
+const LABEL_FONT: (&str, u32) = ("sans-serif", 18);
 
 const COLORS: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
@@ -53,6 +58,8 @@ pub fn training_curves(path: &Path, name: &str, state: &TrainState) -> anyhow::R
         .configure_mesh()
         .x_desc("epoch")
         .y_desc("mm")
+        .label_style(LABEL_FONT)
+        .axis_desc_style(LABEL_FONT)
         .draw()
         .map_err(plot_err)?;
     for (k, (label, ys)) in [
@@ -81,6 +88,7 @@ pub fn training_curves(path: &Path, name: &str, state: &TrainState) -> anyhow::R
     }
     chart
         .configure_series_labels()
+        .label_font(LABEL_FONT)
         .background_style(WHITE.mix(0.8))
         .border_style(BLACK)
         .draw()
@@ -112,6 +120,8 @@ pub fn mpjpe_per_frame(
         .configure_mesh()
         .x_desc("future time (ms)")
         .y_desc("MPJPE (mm)")
+        .label_style(LABEL_FONT)
+        .axis_desc_style(LABEL_FONT)
         .draw()
         .map_err(plot_err)?;
     for (k, (label, ys)) in series.iter().enumerate() {
@@ -127,6 +137,7 @@ pub fn mpjpe_per_frame(
     }
     chart
         .configure_series_labels()
+        .label_font(LABEL_FONT)
         .position(SeriesLabelPosition::UpperLeft)
         .background_style(WHITE.mix(0.8))
         .border_style(BLACK)
