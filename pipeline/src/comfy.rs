@@ -3,7 +3,6 @@
 
 use anyhow::{Context, Result};
 use export::comfy::{set_input, validate_workflow, Server};
-use retime::manifest::MANIFEST_FILE;
 use serde_json::{json, Value};
 use std::path::PathBuf;
 
@@ -56,20 +55,8 @@ fn field<'a>(v: &'a Value, key: &str, file: &std::path::Path) -> Result<&'a Valu
 /// Submit every sheet of `a.dir`; returns one record per queued prompt.
 pub fn submit(a: &SubmitArgs) -> Result<Vec<Value>> {
     let server = Server::parse(&a.server)?;
-    let manifest_path = a.dir.join(MANIFEST_FILE);
-    let text = std::fs::read_to_string(&manifest_path).with_context(|| {
-        format!(
-            "{}: no sheets manifest (run `neft sheets` first)",
-            manifest_path.display()
-        )
-    })?;
-    let manifest: Value = serde_json::from_str(&text).map_err(|e| {
-        anyhow::anyhow!(
-            "{}:{}: not valid JSON: {e}",
-            manifest_path.display(),
-            e.line()
-        )
-    })?;
+    let (manifest_path, manifest) =
+        crate::sheets::read_manifest(&a.dir, "no sheets manifest (run `neft sheets` first)")?;
     let sheets = field(&manifest, "sheets", &manifest_path)?
         .as_array()
         .with_context(|| format!("{}: \"sheets\" is not a list", manifest_path.display()))?;

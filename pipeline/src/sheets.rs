@@ -98,25 +98,23 @@ fn frames_in(dir: &Path) -> Result<Vec<usize>> {
     Ok(out)
 }
 
+/// A stage folder's `manifest.json` as JSON; `missing` says what to do without one.
+pub fn read_manifest(dir: &Path, missing: &str) -> Result<(PathBuf, Value)> {
+    let path = dir.join(MANIFEST_FILE);
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("{}: {missing}", path.display()))?;
+    let value = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}:{}: not valid JSON: {e}", path.display(), e.line()))?;
+    Ok((path, value))
+}
+
 pub fn run(a: &SheetsArgs) -> Result<()> {
     let t0 = Instant::now();
     anyhow::ensure!(a.k >= 1, "--k must be at least 1");
     anyhow::ensure!(!a.seeds.is_empty(), "--seeds: give at least one seed");
     let template = load_template(a)?;
-    let manifest_path = a.render.join(MANIFEST_FILE);
-    let text = std::fs::read_to_string(&manifest_path).with_context(|| {
-        format!(
-            "{}: no render manifest (run `neft render` first)",
-            manifest_path.display()
-        )
-    })?;
-    let manifest: Value = serde_json::from_str(&text).map_err(|e| {
-        anyhow::anyhow!(
-            "{}:{}: not valid JSON: {e}",
-            manifest_path.display(),
-            e.line()
-        )
-    })?;
+    let (manifest_path, manifest) =
+        read_manifest(&a.render, "no render manifest (run `neft render` first)")?;
     let sequences = manifest
         .get("sequences")
         .and_then(Value::as_array)
