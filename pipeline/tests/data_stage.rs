@@ -53,10 +53,8 @@ fn small_dataset(
     d
 }
 
-/// Retime the small dataset and expect failure with all of `wants` in the message
-/// and no output folder.
-fn expect_retime_error(d: &tempfile::TempDir, extra: &[&str], wants: &[&str]) {
-    let out = d.path().join("out");
+/// `neft retime` on a small dataset with its own CSV into `out`.
+fn retime_small(d: &tempfile::TempDir, out: &Path, extra: &[&str]) -> Output {
     let data = d.path().join("data");
     let csv = d.path().join("anchors.csv");
     let mut args = vec![
@@ -69,7 +67,14 @@ fn expect_retime_error(d: &tempfile::TempDir, extra: &[&str], wants: &[&str]) {
         out.to_str().unwrap(),
     ];
     args.extend_from_slice(extra);
-    let o = run(&args);
+    run(&args)
+}
+
+/// Retime the small dataset and expect failure with all of `wants` in the message
+/// and no output folder.
+fn expect_retime_error(d: &tempfile::TempDir, extra: &[&str], wants: &[&str]) {
+    let out = d.path().join("out");
+    let o = retime_small(d, &out, extra);
     let e = stderr(&o);
     assert!(!o.status.success(), "expected failure, got success");
     for w in wants {
@@ -103,15 +108,7 @@ fn set_field(row: String, index: usize, value: &str) -> String {
 fn clean_small_dataset_retimes() {
     let d = small_dataset(|t| t, |r| r);
     let out = d.path().join("out");
-    let o = run(&[
-        "retime",
-        "--data",
-        d.path().join("data").to_str().unwrap(),
-        "--anchors",
-        d.path().join("anchors.csv").to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = retime_small(&d, &out, &[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
@@ -250,15 +247,7 @@ fn unwritable_output_folder() {
     std::fs::write(ro.join("blocker"), "a file where a folder is needed").unwrap();
     // A file in the way of the output's parent is unwritable even for root.
     let out = ro.join("blocker").join("out");
-    let o = run(&[
-        "retime",
-        "--data",
-        d.path().join("data").to_str().unwrap(),
-        "--anchors",
-        d.path().join("anchors.csv").to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = retime_small(&d, &out, &[]);
     assert!(!o.status.success());
     let e = stderr(&o);
     assert!(e.contains("blocker"), "{e}");
