@@ -7,6 +7,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod eval;
+pub mod gcn;
 pub mod mt;
 pub mod net;
 pub mod ops;

@@ -2,18 +2,19 @@
 //! N-window fusions, and the residual graph convolution network in the DCT domain.
 //!
 //! Two implementations of the same function share the parameters:
-//! the *fast* path (node-major activations `[nodes, batch, features]`, A·X as one
-//! matmul over `[N, B·F]`, biases via a ones-column matmul, fused batch
-//! norm + tanh + dropout, attention applied before the DCT by linearity) and the
+//! the *fast* path (the GCN as one hand-scheduled op, see `gcn.rs`; attention
+//! applied before the DCT by linearity; im2col convolutions) and the
 //! *plain* path, an op-for-op transcription of the reference (batch-major, one DCT
 //! per sub-sequence, stock candle ops). Tests check they agree.
 
 use crate::config::{Fusion, ModelConfig, CONV_K1, CONV_K2};
-use crate::ops::{AffineTanh, BatchStats, BnTanhDropout, Dropout, BN_EPS};
+use crate::gcn::{BufferPool, GcnGrads, GcnTrain, GcnWeights};
+use crate::ops::{BatchStats, Dropout, BN_EPS};
 use crate::rng::Rng;
 use anyhow::Context;
 use candle_core::{DType, Device, Tensor, Var, D};
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 /// Orthonormal DCT-II matrix of size n: D[k, i] = w_k cos(π (i + ½) k / n).
@@ -48,6 +49,9 @@ pub struct Forward {
     pub frames: Tensor,
     /// Batch statistics per batch-norm layer (training mode only), in layer order.
     pub stats: Vec<BatchStats>,
+    /// Fast path in training mode: the GCN parameters' gradients arrive here
+    /// after the backward pass (see [`Net::gradients`]).
+    pub gcn_grads: Option<Arc<Mutex<Option<GcnGrads>>>>,
 }
 
 pub struct Net {
@@ -56,9 +60,12 @@ pub struct Net {
     pub vars: BTreeMap<String, Var>,
     /// Batch-norm running statistics by name (`<layer>.running_mean|running_var`), not trained.
     pub buffers: Mutex<BTreeMap<String, Vec<f32>>>,
-    /// Evaluation-mode batch norm folded to (scale, shift) per layer; rebuilt
-    /// after any parameter or statistics change (see [`Net::invalidate`]).
-    eval_cache: Mutex<BTreeMap<String, (Tensor, Tensor)>>,
+    /// The GCN's parameters as plain arrays for the fast path; rebuilt after
+    /// any parameter or statistics change (see [`Net::invalidate`]).
+    gcn_cache: Mutex<Option<Arc<GcnWeights>>>,
+    pool: Arc<BufferPool>,
+    /// Threads of one evaluation-mode GCN forward (1 or 2).
+    eval_threads: AtomicUsize,
     dct: Tensor,
     idct: Tensor,
     device: Device,
@@ -170,7 +177,11 @@ impl Net {
             cfg,
             vars,
             buffers: Mutex::new(buffers),
-            eval_cache: Mutex::new(BTreeMap::new()),
+            gcn_cache: Mutex::new(None),
+            pool: Arc::new(BufferPool::default()),
+            eval_threads: AtomicUsize::new(
+                std::thread::available_parallelism().map_or(1, |n| n.get().min(2)),
+            ),
             device: dev,
         })
     }
@@ -438,151 +449,172 @@ impl Net {
         }
     }
 
-    /// Forget cached evaluation-mode constants: call after changing parameters
-    /// or running statistics (the optimizer and [`Net::update_running`] do).
+    /// Replace a parameter's values (and drop the snapshots built from the old ones).
+    pub fn set_parameter(&self, name: &str, values: &Tensor) -> anyhow::Result<()> {
+        let var = self
+            .vars
+            .get(name)
+            .with_context(|| format!("no parameter `{name}`"))?;
+        var.set(values)?;
+        self.invalidate();
+        Ok(())
+    }
+
+    /// Forget cached parameter snapshots: call after changing parameters or
+    /// running statistics (the optimizer and [`Net::update_running`] do).
     pub fn invalidate(&self) {
-        self.eval_cache.lock().unwrap().clear();
+        *self.gcn_cache.lock().unwrap() = None;
     }
 
-    fn eval_affine(&self, layer: &str) -> anyhow::Result<(Tensor, Tensor)> {
-        if let Some(c) = self.eval_cache.lock().unwrap().get(layer) {
-            return Ok(c.clone());
+    /// Threads used by one evaluation-mode forward of the GCN (1 or 2; default:
+    /// 2 where the machine has two cores). Training workers use one each.
+    pub fn set_eval_threads(&self, threads: usize) {
+        self.eval_threads
+            .store(threads.clamp(1, 2), Ordering::Relaxed);
+    }
+
+    pub fn eval_threads(&self) -> usize {
+        self.eval_threads.load(Ordering::Relaxed)
+    }
+
+    fn values(&self, name: &str) -> anyhow::Result<Vec<f32>> {
+        Ok(self.var(name).flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    /// The GCN's parameters (and evaluation-mode batch norm folded with each
+    /// layer's bias: scale = γ/√(var + ε), shift = β + (bias − mean)·scale).
+    fn gcn_weights(&self) -> anyhow::Result<Arc<GcnWeights>> {
+        if let Some(w) = self.gcn_cache.lock().unwrap().as_ref() {
+            return Ok(w.clone());
         }
-        let folded = self.fold_affine(layer)?;
-        self.eval_cache
-            .lock()
-            .unwrap()
-            .insert(layer.to_string(), folded.clone());
-        Ok(folded)
-    }
-
-    fn fold_affine(&self, layer: &str) -> anyhow::Result<(Tensor, Tensor)> {
+        let cfg = &self.cfg;
+        let (h, fx) = (cfg.hidden, 2 * cfg.dct_n);
+        let mut names = bn_layers(cfg.stages);
+        names.push("gcn.out".into());
         let buf = self.buffers.lock().unwrap();
-        let rm = &buf[&format!("{layer}.bn.running_mean")];
-        let rv = &buf[&format!("{layer}.bn.running_var")];
-        let g = self
-            .var(&format!("{layer}.bn.gamma"))
-            .flatten_all()?
-            .to_vec1::<f32>()?;
-        let be = self
-            .var(&format!("{layer}.bn.beta"))
-            .flatten_all()?
-            .to_vec1::<f32>()?;
-        let sc: Vec<f32> = g
-            .iter()
-            .zip(rv)
-            .map(|(g, v)| g / (v + BN_EPS).sqrt())
-            .collect();
-        // The fast path leaves the graph convolution's bias to this affine map.
-        let bias = self.bias(layer)?;
-        let sh: Vec<f32> = be
-            .iter()
-            .zip(rm)
-            .zip(&sc)
-            .enumerate()
-            .map(|(i, ((b, m), s))| b + (bias[i % bias.len()] - m) * s)
-            .collect();
-        let shape = (self.cfg.nodes(), self.cfg.hidden);
-        Ok((
-            Tensor::from_vec(sc, shape, &self.device)?,
-            Tensor::from_vec(sh, shape, &self.device)?,
-        ))
-    }
-
-    /// Fast graph convolution on node-major h [N, B, F].
-    /// `ones` = None: leave the bias out (a batch norm follows, which folds it in:
-    /// in training its mean subtraction cancels a per-feature constant exactly,
-    /// so the bias's true gradient is zero; in evaluation it is part of the shift).
-    fn gc_fast(&self, h: &Tensor, name: &str, ones: Option<&Tensor>) -> anyhow::Result<Tensor> {
-        let (n, b, f) = h.dims3()?;
-        let w = self.var(&format!("{name}.w"));
-        let fo = w.dim(1)?;
-        let s = h.reshape((n * b, f))?.matmul(w)?;
-        let s = self
-            .var(&format!("{name}.a"))
-            .matmul(&s.reshape((n, b * fo))?)?;
-        let s = match ones {
-            Some(ones) => {
-                (s.reshape((n * b, fo))? + ones.matmul(self.var(&format!("{name}.b")))?)?
-            }
-            None => s,
-        };
-        Ok(s.reshape((n, b, fo))?)
-    }
-
-    fn bias(&self, name: &str) -> anyhow::Result<Vec<f32>> {
-        Ok(self
-            .var(&format!("{name}.b"))
-            .flatten_all()?
-            .to_vec1::<f32>()?)
-    }
-
-    fn bn_act_fast(
-        &self,
-        y: &Tensor,
-        layer: usize,
-        name: &str,
-        mode: Mode,
-        stats: &mut Vec<BatchStats>,
-    ) -> anyhow::Result<Tensor> {
-        match self.layer_dropout(mode, layer) {
-            Some(d) => {
-                let slot = Arc::new(Mutex::new(None));
-                let op = BnTanhDropout {
-                    dropout: d,
-                    stats_out: slot.clone(),
-                };
-                let out = y.apply_op3(
-                    self.var(&format!("{name}.bn.gamma")),
-                    self.var(&format!("{name}.bn.beta")),
-                    op,
-                )?;
-                let mut st = slot.lock().unwrap().take().expect("batch statistics");
-                // The statistics of y + bias, as the reference sees them.
-                let bias = self.bias(name)?;
-                for (i, m) in st.mean.iter_mut().enumerate() {
-                    *m += bias[i % bias.len()];
-                }
-                stats.push(st);
-                Ok(out)
-            }
-            None => {
-                let (sc, sh) = self.eval_affine(name)?;
-                Ok(y.apply_op3_no_bwd(&sc, &sh, &AffineTanh)?)
-            }
+        let mut layers = Vec::with_capacity(names.len());
+        for (i, name) in names.iter().enumerate() {
+            let fin = if i == 0 { fx } else { h };
+            let last = i + 1 == names.len();
+            let fout = if last { fx } else { h };
+            let b = self.values(&format!("{name}.b"))?;
+            let bn = if last {
+                None
+            } else {
+                let gamma = self.values(&format!("{name}.bn.gamma"))?;
+                let beta = self.values(&format!("{name}.bn.beta"))?;
+                let rm = &buf[&format!("{name}.bn.running_mean")];
+                let rv = &buf[&format!("{name}.bn.running_var")];
+                let scale: Vec<f32> = gamma
+                    .iter()
+                    .zip(rv)
+                    .map(|(g, v)| g / (v + BN_EPS).sqrt())
+                    .collect();
+                let shift: Vec<f32> = beta
+                    .iter()
+                    .zip(rm)
+                    .zip(&scale)
+                    .enumerate()
+                    .map(|(k, ((be, m), sc))| be + (b[k % fout] - m) * sc)
+                    .collect();
+                Some(crate::gcn::BnParams {
+                    gamma,
+                    beta,
+                    scale,
+                    shift,
+                })
+            };
+            layers.push(crate::gcn::Layer {
+                name: name.clone(),
+                fin,
+                fout,
+                w: self.values(&format!("{name}.w"))?,
+                a: self.values(&format!("{name}.a"))?,
+                b,
+                bn,
+            });
         }
+        drop(buf);
+        let w = Arc::new(GcnWeights {
+            nodes: cfg.nodes(),
+            stages: cfg.stages,
+            layers,
+        });
+        *self.gcn_cache.lock().unwrap() = Some(w.clone());
+        Ok(w)
     }
 
+    /// Fast GCN on x [B, F, N]: returns [B, dct_n, 66].
     fn gcn_fast(
         &self,
         x: &Tensor,
         mode: Mode,
         stats: &mut Vec<BatchStats>,
+        grads: &mut Option<Arc<Mutex<Option<GcnGrads>>>>,
     ) -> anyhow::Result<Tensor> {
-        // x: [B, F, N] → node-major [N, B, F].
+        // Node-major [N, B, F].
         let x = x.permute((2, 0, 1))?.contiguous()?;
-        let (n, b, _) = x.dims3()?;
-        let ones = Tensor::ones((n * b, 1), DType::F32, &self.device)?;
-        let mut layer = 0;
-        let y = self.gc_fast(&x, "gcn.in", None)?;
-        let mut y = self.bn_act_fast(&y, layer, "gcn.in", mode, stats)?;
-        for s in 0..self.cfg.stages {
-            let mut z = y.clone();
-            for part in 1..=2 {
-                layer += 1;
-                let name = format!("gcn.b{s}.{part}");
-                z = self.gc_fast(&z, &name, None)?;
-                z = self.bn_act_fast(&z, layer, &name, mode, stats)?;
+        let (n, b, f) = x.dims3()?;
+        let weights = self.gcn_weights()?;
+        let out = match mode {
+            Mode::Train { seed, batch_offset } => {
+                let op = GcnTrain::new(
+                    weights,
+                    self.pool.clone(),
+                    self.cfg.dropout as f32,
+                    seed,
+                    batch_offset,
+                );
+                let (st, gr) = (op.stats_out.clone(), op.grads_out.clone());
+                let out = x.apply_op1(op)?;
+                stats.extend(st.lock().unwrap().drain(..));
+                *grads = Some(gr);
+                out
             }
-            y = (z + y)?;
-        }
-        let out = (self.gc_fast(&y, "gcn.out", Some(&ones))? + x)?;
+            Mode::Eval => {
+                let xv = x.flatten_all()?.to_vec1::<f32>()?;
+                let ov = weights.eval_forward(&xv, b, self.eval_threads());
+                Tensor::from_vec(ov, (n, b, f), &self.device)?
+            }
+        };
         // First 66 nodes, first dct_n features → [B, dct_n, 66].
         Ok(out
             .narrow(0, 0, self.cfg.features)?
             .narrow(2, 0, self.cfg.dct_n)?
             .permute((1, 2, 0))?
             .contiguous()?)
+    }
+
+    /// Gradients of every parameter (parameter order, flattened) after
+    /// `loss.backward()` gave `store`: the fast GCN's from its side channel, the
+    /// rest from candle; a parameter off the graph gets zeros.
+    pub fn gradients(
+        &self,
+        fwd: &Forward,
+        store: &candle_core::backprop::GradStore,
+    ) -> anyhow::Result<Vec<Vec<f32>>> {
+        let mut side: std::collections::HashMap<String, Vec<f32>> = match &fwd.gcn_grads {
+            Some(slot) => slot
+                .lock()
+                .unwrap()
+                .take()
+                .context("the GCN's gradients are missing: was backward run on this forward?")?
+                .by_name
+                .into_iter()
+                .collect(),
+            None => Default::default(),
+        };
+        let mut out = Vec::with_capacity(self.vars.len());
+        for (name, var) in &self.vars {
+            out.push(match side.remove(name) {
+                Some(g) => g,
+                None => match store.get(var.as_tensor()) {
+                    Some(g) => g.flatten_all()?.to_vec1::<f32>()?,
+                    None => vec![0.0; var.elem_count()],
+                },
+            });
+        }
+        Ok(out)
     }
 
     /// Reference graph convolution on batch-major h [B, N, F]: X·W, then A·, plus bias.
@@ -672,14 +704,19 @@ impl Net {
     pub fn forward(&self, windows: &[Tensor], mode: Mode, fast: bool) -> anyhow::Result<Forward> {
         let input = self.gcn_input(windows, fast)?;
         let mut stats = Vec::new();
+        let mut gcn_grads = None;
         let coefs = if fast {
-            self.gcn_fast(&input, mode, &mut stats)?
+            self.gcn_fast(&input, mode, &mut stats, &mut gcn_grads)?
         } else {
             self.gcn_plain(&input, mode, &mut stats)?
         };
         let b = coefs.dim(0)?;
         let frames = self.idct.broadcast_left(b)?.matmul(&coefs)?;
-        Ok(Forward { frames, stats })
+        Ok(Forward {
+            frames,
+            stats,
+            gcn_grads,
+        })
     }
 }
 

@@ -1,11 +1,10 @@
-//! Fused kernels of the graph network's inner loop: batch norm (training
-//! statistics or running statistics) + tanh + dropout in one pass, with a backward
-//! pass that recomputes tanh instead of storing it. Activations use the node-major
+//! Fused kernels of the graph network's inner loop (used by `gcn.rs`): batch
+//! norm (training statistics or running statistics) + tanh + dropout in one
+//! pass, with a backward pass that recomputes tanh instead of storing it. Activations use the node-major
 //! layout `[nodes, batch, features]`, so per-(node, feature) statistics over the
 //! batch are contiguous, vectorisable loops.
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
-use std::sync::{Arc, Mutex};
+use candle_core::{CpuStorage, Layout, Result, Shape, Tensor};
 
 /// Batch-norm epsilon (PyTorch's default).
 pub const BN_EPS: f32 = 1e-5;
@@ -28,10 +27,10 @@ fn simd_level() -> u8 {
 /// Compile a kernel three times (baseline, AVX2, AVX-512) and pick at run time,
 /// so the binary runs everywhere but uses the wide units where they exist.
 macro_rules! multiversion {
-    ($(#[$m:meta])* fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
         $(#[$m])*
         #[allow(clippy::too_many_arguments)]
-        fn $name($($arg: $ty),*) {
+        $vis fn $name($($arg: $ty),*) {
             #[inline(always)]
             #[allow(clippy::too_many_arguments)]
             fn body($($arg: $ty),*) $body
@@ -57,7 +56,7 @@ macro_rules! multiversion {
 
 multiversion! {
     /// Training forward of one row: out = mask · tanh((y − μ)·σ⁻¹·γ + β).
-    fn bn_fwd_row(y: &[f32], out: &mut [f32], m: &[f32], is: &[f32], gg: &[f32], bb: &[f32], seed: u32, base: u32, thr: u32, sc: f32) {
+    pub(crate) fn bn_fwd_row(y: &[f32], out: &mut [f32], m: &[f32], is: &[f32], gg: &[f32], bb: &[f32], seed: u32, base: u32, thr: u32, sc: f32) {
         let it = out.iter_mut().zip(y).zip(m).zip(is).zip(gg).zip(bb);
         for (fi, (((((o, &x), &mu), &s), &g), &b)) in it.enumerate() {
             let z = (x - mu) * s * g + b;
@@ -71,7 +70,7 @@ multiversion! {
 multiversion! {
     /// Backward of one row, first pass: x̂ and g_z = dL/d(pre-tanh) (tanh
     /// recomputed); accumulates Σ g_z·x̂ (γ's gradient) and Σ g_z (β's).
-    fn bn_bwd_row(y: &[f32], go: &[f32], xh: &mut [f32], gz: &mut [f32], ga: &mut [f32], gb: &mut [f32], m: &[f32], is: &[f32], gg: &[f32], bb: &[f32], seed: u32, base: u32, thr: u32, sc: f32) {
+    pub(crate) fn bn_bwd_row(y: &[f32], go: &[f32], xh: &mut [f32], gz: &mut [f32], ga: &mut [f32], gb: &mut [f32], m: &[f32], is: &[f32], gg: &[f32], bb: &[f32], seed: u32, base: u32, thr: u32, sc: f32) {
         let outs = xh.iter_mut().zip(gz.iter_mut()).zip(ga.iter_mut()).zip(gb.iter_mut());
         let ins = y.iter().zip(go).zip(m).zip(is).zip(gg).zip(bb);
         for (fi, ((((xo, zo), a), bs), (((((&yv, &g_out), &mu), &s), &g), &b))) in outs.zip(ins).enumerate() {
@@ -90,7 +89,7 @@ multiversion! {
 
 multiversion! {
     /// Backward of one row, second pass: g_y = γσ⁻¹(g_z − Σg_z/B − x̂·Σg_z·x̂/B).
-    fn bn_bwd_input_row(gy: &mut [f32], gz: &[f32], xh: &[f32], is: &[f32], gg: &[f32], ga: &[f32], gb: &[f32], inv_b: f32) {
+    pub(crate) fn bn_bwd_input_row(gy: &mut [f32], gz: &[f32], xh: &[f32], is: &[f32], gg: &[f32], ga: &[f32], gb: &[f32], inv_b: f32) {
         let it = gy.iter_mut().zip(gz).zip(xh).zip(is).zip(gg).zip(ga).zip(gb);
         for ((((((o, &z), &x), &s), &g), &a), &b) in it {
             *o = g * s * (z - b * inv_b - x * a * inv_b);
@@ -99,10 +98,10 @@ multiversion! {
 }
 
 multiversion! {
-    /// Evaluation row: tanh(y·scale + shift).
-    fn affine_tanh_row(y: &[f32], out: &mut [f32], a: &[f32], c: &[f32]) {
-        for (((o, &x), &s), &t) in out.iter_mut().zip(y).zip(a).zip(c) {
-            *o = fast_tanh(x * s + t);
+    /// Evaluation row in place: y ← tanh(y·scale + shift).
+    pub(crate) fn affine_tanh_inplace(y: &mut [f32], a: &[f32], c: &[f32]) {
+        for ((x, &s), &t) in y.iter_mut().zip(a).zip(c) {
+            *x = fast_tanh(*x * s + t);
         }
     }
 }
@@ -206,9 +205,14 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
     }
 }
 
-/// Per-(node, feature) mean and inverse standard deviation over the batch of a
-/// [N, B, F] buffer, plus the biased variance.
-fn stats(y: &[f32], n: usize, b: usize, f: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+/// Per-(node, feature) mean and inverse standard deviation (biased variance)
+/// over the batch of a [N, B, F] buffer, and the variance itself.
+pub(crate) fn batch_stats(
+    y: &[f32],
+    n: usize,
+    b: usize,
+    f: usize,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let mut mean = vec![0f32; n * f];
     let mut var = vec![0f32; n * f];
     let inv_b = 1.0 / b as f32;
@@ -233,168 +237,6 @@ fn stats(y: &[f32], n: usize, b: usize, f: usize) -> (Vec<f32>, Vec<f32>, Vec<f3
     }
     let inv_std = var.iter().map(|v| 1.0 / (v + BN_EPS).sqrt()).collect();
     (mean, inv_std, var)
-}
-
-/// Training-mode batch norm + tanh + dropout on y [N, B, F] with gamma, beta [N, F].
-pub struct BnTanhDropout {
-    pub dropout: Dropout,
-    /// Receives the batch statistics (for the running averages).
-    pub stats_out: Arc<Mutex<Option<BatchStats>>>,
-}
-
-impl CustomOp3 for BnTanhDropout {
-    fn name(&self) -> &'static str {
-        "bn-tanh-dropout"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (n, b, f) = l1.shape().dims3()?;
-        let y = contiguous_f32(s1, l1, "bn input")?;
-        let g = contiguous_f32(s2, l2, "bn gamma")?;
-        let be = contiguous_f32(s3, l3, "bn beta")?;
-        let (mean, inv_std, var) = stats(y, n, b, f);
-        let (thr, sc) = (self.dropout.threshold(), self.dropout.scale());
-        let mut out = vec![0f32; y.len()];
-        for ni in 0..n {
-            let r = ni * f..(ni + 1) * f;
-            let (m, is, gg, bb) = (&mean[r.clone()], &inv_std[r.clone()], &g[r.clone()], &be[r]);
-            for bi in 0..b {
-                let o = (ni * b + bi) * f;
-                let base = self.dropout.index(bi, ni, 0, n, f);
-                let seed = self.dropout.seed;
-                bn_fwd_row(
-                    &y[o..o + f],
-                    &mut out[o..o + f],
-                    m,
-                    is,
-                    gg,
-                    bb,
-                    seed,
-                    base,
-                    thr,
-                    sc,
-                );
-            }
-        }
-        *self.stats_out.lock().unwrap() = Some(BatchStats {
-            mean,
-            var,
-            count: b,
-        });
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
-    }
-
-    fn bwd(
-        &self,
-        y: &Tensor,
-        gamma: &Tensor,
-        beta: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (n, b, f) = y.dims3()?;
-        let yv = y.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let gv = gamma.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let bv = beta.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let go = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let (mean, inv_std, _) = stats(&yv, n, b, f);
-        let (thr, sc) = (self.dropout.threshold(), self.dropout.scale());
-        // g_z = dL/d(pre-tanh), x̂ recomputed.
-        let mut gz = vec![0f32; yv.len()];
-        let mut xh = vec![0f32; yv.len()];
-        let mut g_gamma = vec![0f32; n * f];
-        let mut g_beta = vec![0f32; n * f];
-        for ni in 0..n {
-            let r = ni * f..(ni + 1) * f;
-            let (m, is, gg, bb) = (
-                &mean[r.clone()],
-                &inv_std[r.clone()],
-                &gv[r.clone()],
-                &bv[r.clone()],
-            );
-            let (ga, gb) = (&mut g_gamma[r.clone()], &mut g_beta[r]);
-            for bi in 0..b {
-                let o = (ni * b + bi) * f;
-                let base = self.dropout.index(bi, ni, 0, n, f);
-                let (yr, gor) = (&yv[o..o + f], &go[o..o + f]);
-                let (xr, zr) = (&mut xh[o..o + f], &mut gz[o..o + f]);
-                let seed = self.dropout.seed;
-                bn_bwd_row(yr, gor, xr, zr, ga, gb, m, is, gg, bb, seed, base, thr, sc);
-            }
-        }
-        let inv_b = 1.0 / b as f32;
-        let mut gy = vec![0f32; yv.len()];
-        for ni in 0..n {
-            let r = ni * f..(ni + 1) * f;
-            let (is, gg, ga, gb) = (
-                &inv_std[r.clone()],
-                &gv[r.clone()],
-                &g_gamma[r.clone()],
-                &g_beta[r],
-            );
-            for bi in 0..b {
-                let o = (ni * b + bi) * f;
-                bn_bwd_input_row(
-                    &mut gy[o..o + f],
-                    &gz[o..o + f],
-                    &xh[o..o + f],
-                    is,
-                    gg,
-                    ga,
-                    gb,
-                    inv_b,
-                );
-            }
-        }
-        let dev = y.device();
-        Ok((
-            Some(Tensor::from_vec(gy, (n, b, f), dev)?),
-            Some(Tensor::from_vec(g_gamma, (n, f), dev)?),
-            Some(Tensor::from_vec(g_beta, (n, f), dev)?),
-        ))
-    }
-}
-
-/// Evaluation-mode batch norm + tanh: tanh(y·scale + shift), scale and shift
-/// [N, F] folded from the running statistics. No dropout, no backward.
-pub struct AffineTanh;
-
-impl CustomOp3 for AffineTanh {
-    fn name(&self) -> &'static str {
-        "affine-tanh"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (n, b, f) = l1.shape().dims3()?;
-        let y = contiguous_f32(s1, l1, "bn input")?;
-        let sc = contiguous_f32(s2, l2, "bn scale")?;
-        let sh = contiguous_f32(s3, l3, "bn shift")?;
-        let mut out = vec![0f32; y.len()];
-        for ni in 0..n {
-            let (a, c) = (&sc[ni * f..(ni + 1) * f], &sh[ni * f..(ni + 1) * f]);
-            for bi in 0..b {
-                let o = (ni * b + bi) * f;
-                affine_tanh_row(&y[o..o + f], &mut out[o..o + f], a, c);
-            }
-        }
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
-    }
 }
 
 /// im2col for a 1-D convolution over time-major frames: x [B, L, C] →

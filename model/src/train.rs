@@ -94,7 +94,7 @@ impl Adam {
         let step_size = (lr / bc1) as f32;
         let bc2_sqrt = bc2.sqrt() as f32;
         let (b1, b2) = (BETA1 as f32, BETA2 as f32);
-        for (k, var) in net.vars.values().enumerate() {
+        for (k, (name, var)) in net.vars.iter().enumerate() {
             let mut p = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
             let (m, v, gk) = (&mut self.m[k], &mut self.v[k], &g[k]);
             for i in 0..p.len() {
@@ -102,7 +102,7 @@ impl Adam {
                 v[i] = b2 * v[i] + (1.0 - b2) * gk[i] * gk[i];
                 p[i] -= step_size * m[i] / (v[i].sqrt() / bc2_sqrt + ADAM_EPS as f32);
             }
-            var.set(&Tensor::from_vec(p, var.dims(), var.device())?)?;
+            net.set_parameter(name, &Tensor::from_vec(p, var.dims(), var.device())?)?;
         }
         Ok(())
     }
@@ -130,17 +130,7 @@ pub fn part_gradients(
     let fwd = net.forward(&windows, Mode::Train { seed, batch_offset }, fast)?;
     let loss = mpjpe_loss(&fwd.frames, target.as_ref().unwrap())?;
     let grads = loss.backward()?;
-    let mut out = Vec::with_capacity(net.vars.len());
-    for (name, var) in &net.vars {
-        out.push(match grads.get(var.as_tensor()) {
-            Some(g) => g.flatten_all()?.to_vec1::<f32>()?,
-            None => {
-                // A parameter outside the graph (e.g. no gradient path) gets zero.
-                let _ = name;
-                vec![0.0; var.elem_count()]
-            }
-        });
-    }
+    let out = net.gradients(&fwd, &grads)?;
     Ok(PartResult {
         loss: loss.to_scalar::<f32>()?,
         grads: out,

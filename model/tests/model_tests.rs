@@ -112,16 +112,14 @@ fn fast_path_matches_plain_path() {
         }
         let gf = mpjpe_loss(&f.frames, &t).unwrap().backward().unwrap();
         let gp = mpjpe_loss(&p.frames, &t).unwrap().backward().unwrap();
+        // The fast path gives exactly zero for the bias a training-mode batch
+        // norm cancels; the plain path's is ~0 up to rounding.
+        let fast_grads = net.gradients(&f, &gf).unwrap();
         let all: Vec<(String, Vec<f32>, Vec<f32>)> = net
             .vars
             .iter()
-            .map(|(name, v)| {
-                // No gradient = exactly zero (the fast path leaves out the bias a
-                // training-mode batch norm cancels).
-                let a = gf
-                    .get(v.as_tensor())
-                    .map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap())
-                    .unwrap_or_else(|| vec![0.0; v.elem_count()]);
+            .zip(fast_grads)
+            .map(|((name, v), a)| {
                 let b = gp
                     .get(v.as_tensor())
                     .unwrap()
@@ -170,8 +168,9 @@ fn fast_path_matches_plain_path() {
     }
 }
 
-/// Data-parallel gradients equal the sample-weighted mean of the plain path's
-/// gradients over the same parts, and are deterministic.
+/// Data-parallel gradients equal the sample-weighted mean of one worker's
+/// gradients over the same parts, and are deterministic. (Fast against plain
+/// is `fast_path_matches_plain_path`'s job.)
 #[test]
 fn data_parallel_matches_plain_parts() {
     let seqs = synth_subject(1, 300);
@@ -192,9 +191,9 @@ fn data_parallel_matches_plain_parts() {
     assert_eq!(loss, loss2);
     assert_eq!(g, g2);
     assert_eq!(stats.len(), 2);
-    let a = part_gradients(&net, &seqs, &batch[..5], 0, 42, false).unwrap();
-    let b = part_gradients(&net, &seqs, &batch[5..], 5, 42, false).unwrap();
-    assert!(((a.loss + b.loss) / 2.0 - loss).abs() / loss < 1e-4);
+    let a = part_gradients(&net, &seqs, &batch[..5], 0, 42, true).unwrap();
+    let b = part_gradients(&net, &seqs, &batch[5..], 5, 42, true).unwrap();
+    assert!(((a.loss + b.loss) / 2.0 - loss).abs() / loss < 1e-6);
     let global = g
         .iter()
         .flat_map(|v| v.iter())
@@ -206,10 +205,14 @@ fn data_parallel_matches_plain_parts() {
             .zip(&b.grads[k])
             .map(|(x, y)| (x + y) / 2.0)
             .collect();
+        // Same arithmetic per part: only the weighting's rounding remains.
+        let worst = g[k]
+            .iter()
+            .zip(&want)
+            .fold(0f64, |m, (x, y)| m.max((x - y).abs() as f64));
         assert!(
-            grads_close(&g[k], &want, global),
-            "parameter {k}: relative {}",
-            rel_diff(&g[k], &want)
+            worst <= 1e-6 * global,
+            "parameter {k}: differs by {worst} (largest gradient {global})"
         );
     }
 }
@@ -248,23 +251,14 @@ fn finite_difference_gradient_check() {
                 .unwrap() as f64
         };
         let f = net.forward(&w, mode, true).unwrap();
-        let grads = mpjpe_loss(&f.frames, &t).unwrap().backward().unwrap();
+        let store = mpjpe_loss(&f.frames, &t).unwrap().backward().unwrap();
+        let all_grads = net.gradients(&f, &store).unwrap();
         let mut checked = 0;
         let mut rng = model::rng::Rng::new(5);
         let names: Vec<String> = net.vars.keys().cloned().collect();
-        for name in names.iter() {
+        for (k, name) in names.iter().enumerate() {
             let var = &net.vars[name];
-            let Some(gt) = grads.get(var.as_tensor()) else {
-                continue; // bias before a training-mode batch norm: gradient exactly 0
-            };
-            let g: Vec<f64> = gt
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap()
-                .iter()
-                .map(|&x| x as f64)
-                .collect();
+            let g: Vec<f64> = all_grads[k].iter().map(|&x| x as f64).collect();
             let norm = g.iter().map(|x| x * x).sum::<f64>().sqrt();
             if norm < 1e-2 {
                 continue; // e.g. the bias before a training-mode batch norm (true gradient 0)
@@ -300,18 +294,21 @@ fn finite_difference_gradient_check() {
                         .map(|(&p, &x)| (p as f64 + sign * h * x) as f32)
                         .collect()
                 };
-                var.set(
+                net.set_parameter(
+                    name,
                     &candle_core::Tensor::from_vec(shifted(1.0), var.dims(), var.device()).unwrap(),
                 )
                 .unwrap();
                 let up = loss_of(&net);
-                var.set(
+                net.set_parameter(
+                    name,
                     &candle_core::Tensor::from_vec(shifted(-1.0), var.dims(), var.device())
                         .unwrap(),
                 )
                 .unwrap();
                 let down = loss_of(&net);
-                var.set(
+                net.set_parameter(
+                    name,
                     &candle_core::Tensor::from_vec(orig.clone(), var.dims(), var.device()).unwrap(),
                 )
                 .unwrap();

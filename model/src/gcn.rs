@@ -1,0 +1,776 @@
+//! The residual graph network run as hand-scheduled kernels: the whole GCN
+//! (input layer, residual blocks, output layer) is one node of candle's graph.
+//!
+//! Why: as stock candle ops, every one of its ~100 graph nodes costs a zeroed
+//! gradient buffer, an accumulating add and a copy in backward, about a third of
+//! a training step. Here the forward keeps what the backward needs in recycled
+//! buffers, the backward is written out by hand (parameter gradients come back
+//! through a side channel, see [`GcnGrads`]), and evaluation can split every
+//! layer's output columns over two threads, which is what makes batch-1
+//! prediction fast. The plain path in `net.rs` is the reference it is tested
+//! against.
+//!
+//! Layout: activations are node-major `[nodes, batch, features]` row-major; a
+//! layer computes S = H·W (as `[nodes·batch, fin] · [fin, fout]`), then
+//! Y = A·S (as `[nodes, nodes] · [nodes, batch·fout]`), then batch norm, tanh
+//! and dropout. Layer order: `gcn.in`, `gcn.b{s}.1`, `gcn.b{s}.2` …, `gcn.out`.
+
+use crate::ops::{self, BatchStats, Dropout};
+use candle_core::{CpuStorage, Layout, Shape, Tensor};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+
+/// One graph convolution's parameters (row-major copies of the variables).
+pub struct Layer {
+    pub name: String,
+    pub fin: usize,
+    pub fout: usize,
+    /// [fin, fout]
+    pub w: Vec<f32>,
+    /// [nodes, nodes]
+    pub a: Vec<f32>,
+    /// [fout]
+    pub b: Vec<f32>,
+    /// Batch norm that follows (all layers but the last).
+    pub bn: Option<BnParams>,
+}
+
+pub struct BnParams {
+    /// γ, β [nodes, fout].
+    pub gamma: Vec<f32>,
+    pub beta: Vec<f32>,
+    /// Evaluation-mode batch norm folded with the layer's bias:
+    /// tanh(Y·scale + shift), Y = A·H·W without bias.
+    pub scale: Vec<f32>,
+    pub shift: Vec<f32>,
+}
+
+/// A snapshot of the GCN's parameters and running statistics.
+pub struct GcnWeights {
+    pub nodes: usize,
+    pub stages: usize,
+    /// Input layer, then two per block, then the output layer.
+    pub layers: Vec<Layer>,
+}
+
+/// Gradients of the GCN's parameters by variable name (`gcn.in.w`, `gcn.in.bn.gamma`, …).
+#[derive(Default)]
+pub struct GcnGrads {
+    pub by_name: Vec<(String, Vec<f32>)>,
+}
+
+/// Buffers recycled between steps: fresh ones would be zeroed pages each time.
+#[derive(Default)]
+pub struct BufferPool {
+    free: Mutex<Vec<Vec<f32>>>,
+}
+
+impl BufferPool {
+    /// A buffer of `len` values with arbitrary (finite) contents.
+    pub fn take(&self, len: usize) -> Vec<f32> {
+        let mut free = self.free.lock().unwrap();
+        if let Some(i) = free.iter().position(|v| v.len() == len) {
+            return free.swap_remove(i);
+        }
+        drop(free);
+        vec![0.0; len]
+    }
+
+    pub fn give(&self, v: Vec<f32>) {
+        let mut free = self.free.lock().unwrap();
+        // Bounded: a change of batch size must not keep old sizes forever.
+        if free.len() < 256 {
+            free.push(v);
+        }
+    }
+}
+
+/// A strided matrix view over raw memory (element (r, c) at `ptr + r·rs + c·cs`).
+#[derive(Clone, Copy)]
+struct RawMat {
+    ptr: *const f32,
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+impl RawMat {
+    /// Row-major view of `rows × cols` with row stride `rs`, starting at `s[offset]`.
+    fn of(s: &[f32], offset: usize, rows: usize, cols: usize, rs: usize) -> RawMat {
+        let m = RawMat {
+            ptr: s[offset..].as_ptr(),
+            rows,
+            cols,
+            rs,
+            cs: 1,
+        };
+        assert!(offset + m.span() <= s.len(), "matrix view out of bounds");
+        m
+    }
+
+    fn t(self) -> RawMat {
+        RawMat {
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+            ptr: self.ptr,
+        }
+    }
+
+    fn span(&self) -> usize {
+        if self.rows == 0 || self.cols == 0 {
+            0
+        } else {
+            (self.rows - 1) * self.rs + (self.cols - 1) * self.cs + 1
+        }
+    }
+}
+
+/// dst (rows × cols, row stride `dst_rs`) = [dst +] a·b, single-threaded.
+///
+/// # Safety
+/// `a` and `b` must point to readable memory covering their spans, `dst` to
+/// `(a.rows − 1)·dst_rs + b.cols` writable values that nothing else accesses
+/// during the call, and `dst_rs ≥ b.cols`.
+unsafe fn gemm_raw(dst: *mut f32, dst_rs: usize, accumulate: bool, a: RawMat, b: RawMat) {
+    assert_eq!(a.cols, b.rows, "matmul inner dimensions");
+    assert!(dst_rs >= b.cols);
+    if a.rows == 0 || b.cols == 0 {
+        return;
+    }
+    gemm::gemm(
+        a.rows,
+        b.cols,
+        a.cols,
+        dst,
+        1,
+        dst_rs as isize,
+        accumulate,
+        a.ptr,
+        a.cs as isize,
+        a.rs as isize,
+        b.ptr,
+        b.cs as isize,
+        b.rs as isize,
+        1.0f32,
+        1.0f32,
+        false,
+        false,
+        false,
+        gemm::Parallelism::None,
+    );
+}
+
+/// Safe form of [`gemm_raw`] for a whole destination slice.
+fn gemm_into(dst: &mut [f32], dst_rs: usize, accumulate: bool, a: RawMat, b: RawMat) {
+    if a.rows > 0 && b.cols > 0 {
+        assert!(
+            (a.rows - 1) * dst_rs + b.cols <= dst.len(),
+            "matmul output out of bounds"
+        );
+    }
+    // SAFETY: the views were bounds-checked when made from live slices that the
+    // caller still borrows; dst is an exclusive borrow of the checked size.
+    unsafe { gemm_raw(dst.as_mut_ptr(), dst_rs, accumulate, a, b) }
+}
+
+impl GcnWeights {
+    fn out_layer(&self) -> &Layer {
+        self.layers.last().unwrap()
+    }
+
+    /// Input features of the GCN (2·dct_n).
+    pub fn features(&self) -> usize {
+        self.layers[0].fin
+    }
+
+    /// Evaluation forward of x [nodes, batch, features] (node-major): returns the
+    /// output in the same layout. With `threads` = 2 every layer's output columns
+    /// are cut into slabs that this thread and a helper thread claim as they go:
+    /// if the helper is slow to start or loses its core, this thread does the rest.
+    pub fn eval_forward(&self, x: &[f32], batch: usize, threads: usize) -> Vec<f32> {
+        let n = self.nodes;
+        let fx = self.features();
+        assert_eq!(x.len(), n * batch * fx, "GCN input size");
+        let hidden = self.layers[0].fout;
+        let len = n * batch * hidden;
+        // S of the output layer is fx wide, which may exceed the hidden width.
+        let mut bufs = [
+            vec![0f32; len],
+            vec![0f32; len],
+            vec![0f32; len],
+            vec![0f32; n * batch * hidden.max(fx)],
+        ];
+        let mut out = vec![0f32; n * batch * fx];
+        let threads = threads.clamp(1, 2);
+        let plan = EvalPlan {
+            x: x.as_ptr(),
+            h: bufs[0].as_mut_ptr(),
+            z1: bufs[1].as_mut_ptr(),
+            z2: bufs[2].as_mut_ptr(),
+            s: bufs[3].as_mut_ptr(),
+            out: out.as_mut_ptr(),
+            batch,
+            slabs: if threads == 1 { 1 } else { SLABS },
+            next: AtomicUsize::new(0),
+            done: AtomicUsize::new(0),
+        };
+        if threads == 1 {
+            // SAFETY: one thread owns every buffer.
+            unsafe { self.eval_worker(&plan) };
+        } else {
+            std::thread::scope(|sc| {
+                let p = &plan;
+                // SAFETY (both calls): slabs of one step write disjoint columns,
+                // and a step starts only once every slab of the previous one is done.
+                sc.spawn(move || unsafe { self.eval_worker(p) });
+                unsafe { self.eval_worker(p) };
+            });
+        }
+        drop(bufs);
+        out
+    }
+
+    /// Steps of the evaluation forward, in order: (layer, input, output, what
+    /// follows on the output's columns).
+    fn eval_steps(&self, p: &EvalPlan) -> Vec<(usize, *const f32, *mut f32, After)> {
+        let mut steps = vec![(0, p.x, p.h, After::Nothing)];
+        for s in 0..self.stages {
+            steps.push((1 + 2 * s, p.h as *const f32, p.z1, After::Nothing));
+            steps.push((2 + 2 * s, p.z1 as *const f32, p.z2, After::AddInto(p.h)));
+        }
+        steps.push((
+            self.layers.len() - 1,
+            p.h as *const f32,
+            p.out,
+            After::AddInput,
+        ));
+        steps
+    }
+
+    /// Claim and run slabs until none is left.
+    ///
+    /// # Safety
+    /// `p`'s buffers as allocated by `eval_forward`; all workers share `p`.
+    unsafe fn eval_worker(&self, p: &EvalPlan) {
+        let steps = self.eval_steps(p);
+        let total = steps.len() * p.slabs;
+        loop {
+            let claim = p.next.fetch_add(1, Ordering::AcqRel);
+            if claim >= total {
+                return;
+            }
+            let (k, slab) = (claim / p.slabs, claim % p.slabs);
+            // Wait until every slab of the previous step is written.
+            let mut spins = 0u32;
+            while p.done.load(Ordering::Acquire) < k * p.slabs {
+                if spins < 1 << 12 {
+                    std::hint::spin_loop();
+                    spins += 1;
+                } else {
+                    std::thread::yield_now();
+                }
+            }
+            let (li, inp, dst, after) = steps[k];
+            self.eval_slab(p, li, inp, dst, after, slab);
+            p.done.fetch_add(1, Ordering::AcqRel);
+        }
+    }
+
+    /// One slab (a range of output columns) of layer `li`.
+    ///
+    /// # Safety
+    /// As [`GcnWeights::eval_worker`]; no other thread touches these columns of
+    /// `dst` or of the scratch S during the call.
+    unsafe fn eval_slab(
+        &self,
+        p: &EvalPlan,
+        li: usize,
+        inp: *const f32,
+        dst: *mut f32,
+        after: After,
+        slab: usize,
+    ) {
+        let (n, batch) = (self.nodes, p.batch);
+        let l = &self.layers[li];
+        let (fin, fo) = (l.fin, l.fout);
+        let (c0, c1) = (slab * fo / p.slabs, (slab + 1) * fo / p.slabs);
+        if c0 == c1 {
+            return;
+        }
+        let hv = RawMat {
+            ptr: inp,
+            rows: n * batch,
+            cols: fin,
+            rs: fin,
+            cs: 1,
+        };
+        let wv = RawMat {
+            ptr: l.w.as_ptr().add(c0),
+            rows: fin,
+            cols: c1 - c0,
+            rs: fo,
+            cs: 1,
+        };
+        gemm_raw(p.s.add(c0), fo, false, hv, wv);
+        let av = RawMat {
+            ptr: l.a.as_ptr(),
+            rows: n,
+            cols: n,
+            rs: n,
+            cs: 1,
+        };
+        for bi in 0..batch {
+            let sv = RawMat {
+                ptr: p.s.add(bi * fo + c0),
+                rows: n,
+                cols: c1 - c0,
+                rs: batch * fo,
+                cs: 1,
+            };
+            gemm_raw(dst.add(bi * fo + c0), batch * fo, false, av, sv);
+        }
+        let row = |r: usize| std::slice::from_raw_parts_mut(dst.add(r * fo + c0), c1 - c0);
+        if let Some(bn) = &l.bn {
+            for ni in 0..n {
+                let sc = &bn.scale[ni * fo + c0..ni * fo + c1];
+                let sh = &bn.shift[ni * fo + c0..ni * fo + c1];
+                for bi in 0..batch {
+                    ops::affine_tanh_inplace(row(ni * batch + bi), sc, sh);
+                }
+            }
+        }
+        match after {
+            After::Nothing => {}
+            After::AddInto(h) => {
+                for r in 0..n * batch {
+                    let hr = std::slice::from_raw_parts_mut(h.add(r * fo + c0), c1 - c0);
+                    hr.iter_mut().zip(row(r).iter()).for_each(|(h, z)| *h += z);
+                }
+            }
+            After::AddInput => {
+                for r in 0..n * batch {
+                    let xr = std::slice::from_raw_parts(p.x.add(r * fo + c0), c1 - c0);
+                    let o = row(r);
+                    for ((o, &xv), &bias) in o.iter_mut().zip(xr).zip(&l.b[c0..c1]) {
+                        *o += xv + bias;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Column slabs per layer when two threads share an evaluation forward.
+const SLABS: usize = 4;
+
+/// What follows a layer in the evaluation forward, on the same columns.
+#[derive(Clone, Copy)]
+enum After {
+    Nothing,
+    /// A residual block's end: add the output into this buffer (same width).
+    AddInto(*mut f32),
+    /// The output layer: add the GCN input and the bias.
+    AddInput,
+}
+
+/// The evaluation buffers (raw: workers write disjoint columns of them) and the
+/// slab counters the workers share.
+struct EvalPlan {
+    x: *const f32,
+    h: *mut f32,
+    z1: *mut f32,
+    z2: *mut f32,
+    s: *mut f32,
+    out: *mut f32,
+    batch: usize,
+    slabs: usize,
+    /// Next slab to claim (step · slabs + slab).
+    next: AtomicUsize,
+    /// Slabs finished.
+    done: AtomicUsize,
+}
+
+// SAFETY: workers only touch disjoint columns between step boundaries (see eval_worker).
+unsafe impl Sync for EvalPlan {}
+
+/// Per batch-norm layer: S = H·W and Y = A·S (bias left out: batch norm's
+/// mean subtraction cancels it), and the batch mean and 1/σ of Y.
+#[derive(Default)]
+struct BnSaved {
+    s: Vec<Vec<f32>>,
+    y: Vec<Vec<f32>>,
+    mean: Vec<Vec<f32>>,
+    inv_std: Vec<Vec<f32>>,
+}
+
+/// What the training forward keeps for the backward.
+struct Saved {
+    batch: usize,
+    /// GCN input [N, B, fx].
+    x: Vec<f32>,
+    bn: BnSaved,
+    /// ys[0] = input layer's output, ys[s + 1] = block s's output.
+    ys: Vec<Vec<f32>>,
+    /// Output of block s's first layer.
+    z1: Vec<Vec<f32>>,
+    /// The output layer's S.
+    s_out: Vec<f32>,
+}
+
+/// Training-mode GCN as one candle op on x [N, B, fx] → [N, B, fx].
+pub struct GcnTrain {
+    pub weights: Arc<GcnWeights>,
+    pub pool: Arc<BufferPool>,
+    pub p: f32,
+    pub seed: u64,
+    pub batch_offset: usize,
+    /// Batch statistics per batch-norm layer (y + bias, as the reference sees them).
+    pub stats_out: Arc<Mutex<Vec<BatchStats>>>,
+    /// Parameter gradients, filled by the backward pass.
+    pub grads_out: Arc<Mutex<Option<GcnGrads>>>,
+    saved: Mutex<Option<Saved>>,
+}
+
+impl GcnTrain {
+    pub fn new(
+        weights: Arc<GcnWeights>,
+        pool: Arc<BufferPool>,
+        p: f32,
+        seed: u64,
+        batch_offset: usize,
+    ) -> GcnTrain {
+        GcnTrain {
+            weights,
+            pool,
+            p,
+            seed,
+            batch_offset,
+            stats_out: Arc::new(Mutex::new(Vec::new())),
+            grads_out: Arc::new(Mutex::new(None)),
+            saved: Mutex::new(None),
+        }
+    }
+
+    fn dropout(&self, layer: usize) -> Dropout {
+        Dropout {
+            p: self.p,
+            seed: crate::rng::mix(self.seed, layer as u64) as u32,
+            batch_offset: self.batch_offset,
+        }
+    }
+
+    /// Forward of one batch-norm layer: returns its output; fills s, y, mean, inv_std.
+    fn layer_fwd(&self, li: usize, inp: &[f32], batch: usize, sv: &mut BnSaved) -> Vec<f32> {
+        let w = &self.weights;
+        let l = &w.layers[li];
+        let bn = l.bn.as_ref().unwrap();
+        let (n, fo) = (w.nodes, l.fout);
+        let len = n * batch * fo;
+        let mut s = self.pool.take(len);
+        gemm_into(
+            &mut s,
+            fo,
+            false,
+            RawMat::of(inp, 0, n * batch, l.fin, l.fin),
+            RawMat::of(&l.w, 0, l.fin, fo, fo),
+        );
+        let mut y = self.pool.take(len);
+        gemm_into(
+            &mut y,
+            batch * fo,
+            false,
+            RawMat::of(&l.a, 0, n, n, n),
+            RawMat::of(&s, 0, n, batch * fo, batch * fo),
+        );
+        let (mean, inv_std, var) = ops::batch_stats(&y, n, batch, fo);
+        let d = self.dropout(li);
+        let (thr, sc) = (d.threshold(), d.scale());
+        let mut out = self.pool.take(len);
+        for ni in 0..n {
+            let r = ni * fo..(ni + 1) * fo;
+            for bi in 0..batch {
+                let o = (ni * batch + bi) * fo;
+                ops::bn_fwd_row(
+                    &y[o..o + fo],
+                    &mut out[o..o + fo],
+                    &mean[r.clone()],
+                    &inv_std[r.clone()],
+                    &bn.gamma[r.clone()],
+                    &bn.beta[r.clone()],
+                    d.seed,
+                    d.index(bi, ni, 0, n, fo),
+                    thr,
+                    sc,
+                );
+            }
+        }
+        // The running statistics follow y + bias (the reference adds the bias
+        // before batch norm); the variance is unchanged by it.
+        let mut m_ref = mean.clone();
+        for (i, m) in m_ref.iter_mut().enumerate() {
+            *m += l.b[i % fo];
+        }
+        self.stats_out.lock().unwrap().push(BatchStats {
+            mean: m_ref,
+            var,
+            count: batch,
+        });
+        sv.s.push(s);
+        sv.y.push(y);
+        sv.mean.push(mean);
+        sv.inv_std.push(inv_std);
+        out
+    }
+
+    /// Backward of batch-norm layer `li` given d(output); returns d(input) and
+    /// pushes the layer's parameter gradients.
+    fn layer_bwd(
+        &self,
+        li: usize,
+        inp: &[f32],
+        g_out: &[f32],
+        sv: &Saved,
+        grads: &mut Vec<(String, Vec<f32>)>,
+    ) -> Vec<f32> {
+        let w = &self.weights;
+        let l = &w.layers[li];
+        let bn = l.bn.as_ref().unwrap();
+        let (n, fo, batch) = (w.nodes, l.fout, sv.batch);
+        let len = n * batch * fo;
+        let (y, mean, inv_std) = (&sv.bn.y[li], &sv.bn.mean[li], &sv.bn.inv_std[li]);
+        let d = self.dropout(li);
+        let (thr, sc) = (d.threshold(), d.scale());
+        let mut gz = self.pool.take(len);
+        let mut xh = self.pool.take(len);
+        let mut g_gamma = vec![0f32; n * fo];
+        let mut g_beta = vec![0f32; n * fo];
+        for ni in 0..n {
+            let r = ni * fo..(ni + 1) * fo;
+            let (ga, gb) = (&mut g_gamma[r.clone()], &mut g_beta[r.clone()]);
+            for bi in 0..batch {
+                let o = (ni * batch + bi) * fo;
+                ops::bn_bwd_row(
+                    &y[o..o + fo],
+                    &g_out[o..o + fo],
+                    &mut xh[o..o + fo],
+                    &mut gz[o..o + fo],
+                    ga,
+                    gb,
+                    &mean[r.clone()],
+                    &inv_std[r.clone()],
+                    &bn.gamma[r.clone()],
+                    &bn.beta[r.clone()],
+                    d.seed,
+                    d.index(bi, ni, 0, n, fo),
+                    thr,
+                    sc,
+                );
+            }
+        }
+        let inv_b = 1.0 / batch as f32;
+        let mut gy = self.pool.take(len);
+        for ni in 0..n {
+            let r = ni * fo..(ni + 1) * fo;
+            for bi in 0..batch {
+                let o = (ni * batch + bi) * fo;
+                ops::bn_bwd_input_row(
+                    &mut gy[o..o + fo],
+                    &gz[o..o + fo],
+                    &xh[o..o + fo],
+                    &inv_std[r.clone()],
+                    &bn.gamma[r.clone()],
+                    &g_gamma[r.clone()],
+                    &g_beta[r.clone()],
+                    inv_b,
+                );
+            }
+        }
+        self.pool.give(gz);
+        self.pool.give(xh);
+        let g_in = self.conv_bwd(l, inp, &sv.bn.s[li], &gy, batch, grads);
+        self.pool.give(gy);
+        grads.push((format!("{}.b", l.name), vec![0.0; fo]));
+        grads.push((format!("{}.bn.gamma", l.name), g_gamma));
+        grads.push((format!("{}.bn.beta", l.name), g_beta));
+        g_in
+    }
+
+    /// Backward of Y = A·(H·W) given dY: pushes dW and dA, returns dH.
+    fn conv_bwd(
+        &self,
+        l: &Layer,
+        inp: &[f32],
+        s: &[f32],
+        gy: &[f32],
+        batch: usize,
+        grads: &mut Vec<(String, Vec<f32>)>,
+    ) -> Vec<f32> {
+        let n = self.weights.nodes;
+        let (fin, fo) = (l.fin, l.fout);
+        let bf = batch * fo;
+        // dS = Aᵀ·dY over [N, B·F].
+        let mut gs = self.pool.take(n * bf);
+        gemm_into(
+            &mut gs,
+            bf,
+            false,
+            RawMat::of(&l.a, 0, n, n, n).t(),
+            RawMat::of(gy, 0, n, bf, bf),
+        );
+        // dA = dY·Sᵀ.
+        let mut ga = vec![0f32; n * n];
+        gemm_into(
+            &mut ga,
+            n,
+            false,
+            RawMat::of(gy, 0, n, bf, bf),
+            RawMat::of(s, 0, n, bf, bf).t(),
+        );
+        // dW = Hᵀ·dS over [N·B, ·].
+        let mut gw = vec![0f32; fin * fo];
+        gemm_into(
+            &mut gw,
+            fo,
+            false,
+            RawMat::of(inp, 0, n * batch, fin, fin).t(),
+            RawMat::of(&gs, 0, n * batch, fo, fo),
+        );
+        // dH = dS·Wᵀ.
+        let mut gh = self.pool.take(n * batch * fin);
+        gemm_into(
+            &mut gh,
+            fin,
+            false,
+            RawMat::of(&gs, 0, n * batch, fo, fo),
+            RawMat::of(&l.w, 0, fin, fo, fo).t(),
+        );
+        self.pool.give(gs);
+        grads.push((format!("{}.w", l.name), gw));
+        grads.push((format!("{}.a", l.name), ga));
+        gh
+    }
+}
+
+fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
+    let v = match s {
+        CpuStorage::F32(v) => v,
+        _ => candle_core::bail!("gcn: expected f32"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("gcn: expected a contiguous input"),
+    }
+}
+
+impl candle_core::CustomOp1 for GcnTrain {
+    fn name(&self) -> &'static str {
+        "gcn-train"
+    }
+
+    fn cpu_fwd(&self, st: &CpuStorage, lay: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (n, batch, fx) = lay.shape().dims3()?;
+        let w = &self.weights;
+        if n != w.nodes || fx != w.features() {
+            candle_core::bail!(
+                "gcn: input [{n}, {batch}, {fx}] does not fit {} nodes × {} features",
+                w.nodes,
+                w.features()
+            );
+        }
+        let x = f32_slice(st, lay)?.to_vec();
+        let mut sv = Saved {
+            batch,
+            x: Vec::new(),
+            bn: BnSaved::default(),
+            ys: vec![],
+            z1: vec![],
+            s_out: vec![],
+        };
+        self.stats_out.lock().unwrap().clear();
+        let y0 = self.layer_fwd(0, &x, batch, &mut sv.bn);
+        sv.ys.push(y0);
+        for s in 0..w.stages {
+            let z1 = self.layer_fwd(1 + 2 * s, &sv.ys[s], batch, &mut sv.bn);
+            let mut z2 = self.layer_fwd(2 + 2 * s, &z1, batch, &mut sv.bn);
+            z2.iter_mut().zip(&sv.ys[s]).for_each(|(z, y)| *z += y);
+            sv.z1.push(z1);
+            sv.ys.push(z2);
+        }
+        let lo = w.out_layer();
+        let last = &sv.ys[w.stages];
+        let mut s_out = self.pool.take(n * batch * fx);
+        gemm_into(
+            &mut s_out,
+            fx,
+            false,
+            RawMat::of(last, 0, n * batch, lo.fin, lo.fin),
+            RawMat::of(&lo.w, 0, lo.fin, fx, fx),
+        );
+        let mut out = vec![0f32; n * batch * fx];
+        gemm_into(
+            &mut out,
+            batch * fx,
+            false,
+            RawMat::of(&lo.a, 0, n, n, n),
+            RawMat::of(&s_out, 0, n, batch * fx, batch * fx),
+        );
+        for (r, row) in out.chunks_mut(fx).enumerate() {
+            let xr = &x[r * fx..(r + 1) * fx];
+            for ((o, &xv), &bias) in row.iter_mut().zip(xr).zip(&lo.b) {
+                *o += xv + bias;
+            }
+        }
+        sv.s_out = s_out;
+        sv.x = x;
+        *self.saved.lock().unwrap() = Some(sv);
+        Ok((CpuStorage::F32(out), lay.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let sv = self
+            .saved
+            .lock()
+            .unwrap()
+            .take()
+            .ok_or_else(|| candle_core::Error::Msg("gcn: backward without forward".into()))?;
+        let w = &self.weights;
+        let (n, batch, fx) = grad.dims3()?;
+        let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let mut grads = Vec::new();
+        // out = A·(y·W) + b + x.
+        let lo = w.out_layer();
+        let mut gb = vec![0f32; fx];
+        for row in g.chunks(fx) {
+            gb.iter_mut().zip(row).for_each(|(a, v)| *a += v);
+        }
+        let mut gy = self.conv_bwd(lo, &sv.ys[w.stages], &sv.s_out, &g, batch, &mut grads);
+        grads.push((format!("{}.b", lo.name), gb));
+        for s in (0..w.stages).rev() {
+            // ys[s+1] = z2 + ys[s]: d(z2) = d(ys[s] via skip) = gy.
+            let g_z1 = self.layer_bwd(2 + 2 * s, &sv.z1[s], &gy, &sv, &mut grads);
+            let g_y = self.layer_bwd(1 + 2 * s, &sv.ys[s], &g_z1, &sv, &mut grads);
+            self.pool.give(g_z1);
+            gy.iter_mut().zip(&g_y).for_each(|(a, b)| *a += b);
+            self.pool.give(g_y);
+        }
+        let g_in = self.layer_bwd(0, &sv.x, &gy, &sv, &mut grads);
+        self.pool.give(gy);
+        let mut gx = g;
+        gx.iter_mut().zip(&g_in).for_each(|(a, b)| *a += b);
+        self.pool.give(g_in);
+        for v in sv.bn.s.into_iter().chain(sv.bn.y).chain(sv.ys).chain(sv.z1) {
+            self.pool.give(v);
+        }
+        self.pool.give(sv.s_out);
+        *self.grads_out.lock().unwrap() = Some(GcnGrads { by_name: grads });
+        Ok(Some(Tensor::from_vec(gx, (n, batch, fx), grad.device())?))
+    }
+}
