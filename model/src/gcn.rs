@@ -221,11 +221,11 @@ impl GcnWeights {
             // SAFETY: one thread owns every buffer.
             unsafe { self.eval_worker(&plan) };
         } else {
-            std::thread::scope(|sc| {
+            helper_pool().in_place_scope(|sc| {
                 let p = &plan;
                 // SAFETY (both calls): slabs of one step write disjoint columns,
                 // and a step starts only once every slab of the previous one is done.
-                sc.spawn(move || unsafe { self.eval_worker(p) });
+                sc.spawn(move |_| unsafe { self.eval_worker(p) });
                 unsafe { self.eval_worker(p) };
             });
         }
@@ -363,8 +363,21 @@ impl GcnWeights {
     }
 }
 
+/// The one persistent helper thread of evaluation forwards (a fresh thread per
+/// call would pay for its start and for fresh packing buffers in gemm each time).
+fn helper_pool() -> &'static rayon::ThreadPool {
+    static POOL: std::sync::OnceLock<rayon::ThreadPool> = std::sync::OnceLock::new();
+    POOL.get_or_init(|| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .thread_name(|_| "gcn-eval-helper".into())
+            .build()
+            .expect("starting the evaluation helper thread")
+    })
+}
+
 /// Column slabs per layer when two threads share an evaluation forward.
-const SLABS: usize = 4;
+const SLABS: usize = 2;
 
 /// What follows a layer in the evaluation forward, on the same columns.
 #[derive(Clone, Copy)]

@@ -15,6 +15,7 @@ pub mod plot;
 pub mod rng;
 pub mod train;
 
+pub use candle_core::Device;
 pub use config::{Fusion, ModelConfig};
 pub use glam;
 pub use net::{Mode, Net};
@@ -39,6 +40,13 @@ impl Predictor {
 
     pub fn from_net(net: Net) -> Predictor {
         Predictor { net }
+    }
+
+    /// The same predictor on another device.
+    pub fn on_device(self, device: &Device) -> anyhow::Result<Predictor> {
+        Ok(Predictor {
+            net: self.net.to_device(device)?,
+        })
     }
 
     pub fn config(&self) -> &ModelConfig {
@@ -103,6 +111,28 @@ impl Predictor {
             cfg.future,
             &history[end - 1],
         ))
+    }
+}
+
+/// The compute device named on the command line: `cpu`, or `cuda` / `cuda:N`
+/// (builds with the `cuda` feature only).
+pub fn select_device(name: &str) -> anyhow::Result<Device> {
+    let (kind, ordinal) = match name.split_once(':') {
+        Some((k, o)) => (
+            k,
+            o.parse::<usize>()
+                .map_err(|_| anyhow::anyhow!("device `{name}`: `{o}` is not a GPU number"))?,
+        ),
+        None => (name, 0),
+    };
+    match kind {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" if cfg!(feature = "cuda") => Device::new_cuda(ordinal)
+            .map_err(|e| anyhow::anyhow!("device `{name}`: CUDA is not usable here: {e}")),
+        "cuda" => anyhow::bail!(
+            "device `{name}`: this build has no CUDA support; rebuild with `cargo build --release --features cuda` (needs the CUDA toolkit)"
+        ),
+        _ => anyhow::bail!("unknown device `{name}` (expected cpu, cuda or cuda:N)"),
     }
 }
 

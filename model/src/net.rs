@@ -186,6 +186,28 @@ impl Net {
         })
     }
 
+    /// The same network on another device (parameters copied). The fused CPU
+    /// kernels of the fast path run on the CPU only; elsewhere `forward` takes
+    /// the plain path.
+    pub fn to_device(self, device: &Device) -> anyhow::Result<Net> {
+        if device.same_device(&self.device) {
+            return Ok(self);
+        }
+        let mut vars = BTreeMap::new();
+        for (k, v) in &self.vars {
+            vars.insert(
+                k.clone(),
+                Var::from_tensor(&v.as_tensor().to_device(device)?)?,
+            );
+        }
+        let buffers = self.buffers.into_inner().unwrap();
+        let mut net = Self::assemble(self.cfg, vars, buffers)?;
+        net.dct = net.dct.to_device(device)?;
+        net.idct = net.idct.to_device(device)?;
+        net.device = device.clone();
+        Ok(net)
+    }
+
     /// Rebuild from named tensors (weights and running statistics), checking every
     /// name and shape against the configuration.
     pub fn from_tensors(
@@ -233,16 +255,15 @@ impl Net {
 
     /// All tensors to save: parameters and running statistics.
     pub fn tensors(&self) -> anyhow::Result<BTreeMap<String, Tensor>> {
-        let mut out: BTreeMap<String, Tensor> = self
-            .vars
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-            .collect();
+        let mut out = BTreeMap::new();
+        for (k, v) in &self.vars {
+            out.insert(k.clone(), v.as_tensor().to_device(&Device::Cpu)?);
+        }
         let nodes = self.cfg.nodes();
         for (k, b) in self.buffers.lock().unwrap().iter() {
             out.insert(
                 k.clone(),
-                Tensor::from_vec(b.clone(), (nodes, self.cfg.hidden), &self.device)?,
+                Tensor::from_vec(b.clone(), (nodes, self.cfg.hidden), &Device::Cpu)?,
             );
         }
         Ok(out)
@@ -702,7 +723,12 @@ impl Net {
     /// Forward pass. `windows[i]` = window i (0 = current) as [B, ≥history, 66]
     /// frames, oldest first; only the first `history` frames of each are used.
     pub fn forward(&self, windows: &[Tensor], mode: Mode, fast: bool) -> anyhow::Result<Forward> {
-        let input = self.gcn_input(windows, fast)?;
+        let fast = fast && self.device.is_cpu();
+        let windows: Vec<Tensor> = windows
+            .iter()
+            .map(|w| w.to_device(&self.device))
+            .collect::<candle_core::Result<_>>()?;
+        let input = self.gcn_input(&windows, fast)?;
         let mut stats = Vec::new();
         let mut gcn_grads = None;
         let coefs = if fast {

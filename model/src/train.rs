@@ -128,7 +128,8 @@ pub fn part_gradients(
 ) -> anyhow::Result<PartResult> {
     let (windows, target) = data::gather(seqs, part, &net.cfg, true)?;
     let fwd = net.forward(&windows, Mode::Train { seed, batch_offset }, fast)?;
-    let loss = mpjpe_loss(&fwd.frames, target.as_ref().unwrap())?;
+    let target = target.as_ref().unwrap().to_device(net.device())?;
+    let loss = mpjpe_loss(&fwd.frames, &target)?;
     let grads = loss.backward()?;
     let out = net.gradients(&fwd, &grads)?;
     Ok(PartResult {
@@ -220,6 +221,8 @@ pub struct TrainInputs<'a> {
     pub data_desc: String,
     /// Stop (after checkpointing) once this many epochs are complete; resume later.
     pub stop_after: Option<usize>,
+    /// Where the network runs (CPU: data-parallel workers; a GPU: one stream).
+    pub device: candle_core::Device,
 }
 
 /// Train into the checkpoint folder `out` (committed atomically after each
@@ -259,12 +262,19 @@ pub fn train(
         };
         (net, adam, state)
     };
+    let net = net.to_device(&inputs.device)?;
     let tc = &inputs.train;
+    // Data parallelism is over CPU cores; a GPU takes the whole batch at once.
+    let workers = if inputs.device.is_cpu() {
+        tc.workers
+    } else {
+        1
+    };
     let samples = data::training_samples(inputs.train_seqs, &net.cfg, tc.skip)?;
     let val = data::training_samples(inputs.val_seqs, &net.cfg, tc.val_skip)
         .context("validation sequences")?;
     let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(tc.workers.max(1))
+        .num_threads(workers.max(1))
         .build()
         .context("starting worker threads")?;
     let steps = samples.len().div_ceil(tc.batch);
@@ -302,7 +312,7 @@ pub fn train(
                 inputs.train_seqs,
                 batch,
                 mix(epoch_seed, k as u64),
-                tc.workers,
+                workers,
                 Some(&pool),
             )?;
             anyhow::ensure!(

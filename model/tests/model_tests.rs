@@ -144,27 +144,35 @@ fn fast_path_matches_plain_path() {
         }
         // Non-trivial running statistics, then evaluation mode.
         net.update_running(&[f.stats]);
-        let fe = net
-            .forward(&w, Mode::Eval, true)
-            .unwrap()
-            .frames
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        let pe = net
-            .forward(&w, Mode::Eval, false)
-            .unwrap()
-            .frames
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        assert!(
-            rel_diff(&fe, &pe) < 1e-4,
-            "{}: eval outputs differ",
-            cfg.name()
-        );
+        let eval = |w: &[candle_core::Tensor], fast: bool| -> Vec<f32> {
+            net.forward(w, Mode::Eval, fast)
+                .unwrap()
+                .frames
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let pe = eval(&w, false);
+        // The whole batch and a single sample, on one thread and split over two.
+        let single: Vec<candle_core::Tensor> =
+            w.iter().map(|t| t.narrow(0, 2, 1).unwrap()).collect();
+        let pe1 = eval(&single, false);
+        for threads in [1, 2] {
+            net.set_eval_threads(threads);
+            let fe = eval(&w, true);
+            assert!(
+                rel_diff(&fe, &pe) < 1e-4,
+                "{}: eval outputs differ on {threads} threads",
+                cfg.name()
+            );
+            let fe1 = eval(&single, true);
+            assert!(
+                rel_diff(&fe1, &pe1) < 1e-4,
+                "{}: batch-1 eval outputs differ on {threads} threads",
+                cfg.name()
+            );
+        }
     }
 }
 
@@ -355,6 +363,7 @@ fn training_lowers_the_loss() {
         val_seqs: &val_seqs,
         data_desc: "synthetic".into(),
         stop_after: None,
+        device: candle_core::Device::Cpu,
     };
     // 8 sequences × ~170 starts / 2 / 16 ≈ 43 steps per epoch, ~500 steps.
     let state = model::train::train(&inputs, &dir.path().join("run"), false, false).unwrap();
@@ -379,6 +388,7 @@ fn resume_equals_uninterrupted() {
         val_seqs: &val_seqs,
         data_desc: "synthetic".into(),
         stop_after: stop,
+        device: candle_core::Device::Cpu,
     };
     let a = dir.path().join("a");
     let b = dir.path().join("b");

@@ -14,6 +14,7 @@ mod export_cmd;
 mod model_cmds;
 mod render;
 mod sheets;
+mod torch_ref;
 mod train;
 
 #[derive(Parser)]

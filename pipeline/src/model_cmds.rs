@@ -17,6 +17,12 @@ pub struct PredictArgs {
     /// Cycle period in 25 Hz frames (needed by multi-window models).
     #[arg(long)]
     pub period: Option<f64>,
+    /// Compute device: cpu, or cuda[:N] in builds with the `cuda` feature.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Threads of one CPU prediction (1 or 2).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
 }
 
 #[derive(clap::Args, Clone, Debug)]
@@ -35,6 +41,13 @@ pub struct BenchModelArgs {
     /// Data-parallel training workers.
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
+    /// Compute device: cpu, or cuda[:N] in builds with the `cuda` feature
+    /// (one worker there).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Threads of one batch-1 prediction on the CPU (1 or 2).
+    #[arg(long, default_value_t = 2)]
+    pub predict_threads: usize,
     /// Models to measure (comma-separated subset of 1w,3w-stack,3w-attend).
     #[arg(long, default_value = "1w,3w-stack,3w-attend")]
     pub models: String,
@@ -80,7 +93,8 @@ fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
 
 pub fn predict(a: &PredictArgs) -> anyhow::Result<()> {
     crate::train::single_threaded_kernels();
-    let pred = Predictor::load(&a.checkpoint)?;
+    let pred = Predictor::load(&a.checkpoint)?.on_device(&model::select_device(&a.device)?)?;
+    pred.net().set_eval_threads(a.threads);
     let period = match a.period {
         Some(p) => p,
         None if pred.config().windows == 1 => 0.0,
@@ -164,10 +178,13 @@ struct BenchRow {
 }
 
 fn bench_one(cfg: &ModelConfig, a: &BenchModelArgs, seqs: &[Sequence]) -> anyhow::Result<BenchRow> {
-    let net = model::Net::new(cfg, 1)?;
+    let device = model::select_device(&a.device)?;
+    let workers = if device.is_cpu() { a.workers } else { 1 };
+    let net = model::Net::new(cfg, 1)?.to_device(&device)?;
+    net.set_eval_threads(a.predict_threads);
     let mut adam = model::train::Adam::new(&net);
     let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(a.workers.max(1))
+        .num_threads(workers.max(1))
         .build()?;
     let back = cfg.history_frames(40.0) - cfg.history;
     let batch: Vec<Sample> = (0..a.batch)
@@ -180,7 +197,7 @@ fn bench_one(cfg: &ModelConfig, a: &BenchModelArgs, seqs: &[Sequence]) -> anyhow
     for s in 0..(a.warmup + a.steps) {
         let t0 = Instant::now();
         let (_, mut g, stats) =
-            model::train::batch_gradients(&net, seqs, &batch, s as u64, a.workers, Some(&pool))?;
+            model::train::batch_gradients(&net, seqs, &batch, s as u64, workers, Some(&pool))?;
         model::train::clip_global_norm(&mut g, 1.0);
         adam.update(&net, &g, 1e-5)?;
         net.update_running(&stats);
@@ -235,10 +252,14 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
             ..ModelConfig::default()
         },
     ];
+    // Fail before any output on a device this build or machine cannot use.
+    model::select_device(&a.device)?;
     println!(
-        "neft bench model: batch {}, {} workers, RAYON_NUM_THREADS={}, median of {} steps after {} warm-up",
+        "neft bench model: device {}, batch {}, {} workers, {} threads per prediction, RAYON_NUM_THREADS={}, median of {} steps after {} warm-up",
+        a.device,
         a.batch,
         a.workers,
+        a.predict_threads,
         std::env::var("RAYON_NUM_THREADS").unwrap_or_default(),
         a.steps,
         a.warmup
@@ -264,22 +285,51 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
         );
         rows.push(r);
     }
-    let torch = std::process::Command::new("python3")
-        .args(["-c", "import torch"])
-        .stderr(std::process::Stdio::null())
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
-    if torch && std::path::Path::new("bench/torch_bench.py").is_file() {
-        let out = std::process::Command::new("python3")
-            .arg("bench/torch_bench.py")
-            .output()?;
-        println!(
-            "PyTorch reference (bench/torch_bench.py):\n{}",
-            String::from_utf8_lossy(&out.stdout)
-        );
-    } else {
-        println!("(PyTorch not available: no reference ratios)");
+    // After the Rust models, so that the two never share the cores.
+    let names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
+    match crate::torch_ref::run_reference(
+        &names,
+        a.steps,
+        a.warmup,
+        a.predictions,
+        a.batch,
+        a.workers.max(1),
+    )? {
+        Some(t) => {
+            println!(
+                "PyTorch {} reference (bench/torch_bench.py, {} threads, same workloads); ratios > 1: ours faster",
+                t.torch_version, t.threads
+            );
+            println!("| model | parameters | PyTorch train samples/s | PyTorch predict median ms | p90 ms | train ours/PyTorch | median PyTorch/ours | p90 PyTorch/ours |");
+            println!("|---|---|---|---|---|---|---|---|");
+            for r in &rows {
+                let Some(p) = t.models.iter().find(|p| p.name == r.name) else {
+                    anyhow::bail!("PyTorch reference has no figures for {}", r.name);
+                };
+                anyhow::ensure!(
+                    p.parameters == r.params,
+                    "{}: PyTorch model has {} parameters, ours {}",
+                    r.name,
+                    p.parameters,
+                    r.params
+                );
+                println!(
+                    "| {} | {} | {:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
+                    r.name,
+                    p.parameters,
+                    p.train_samples_per_s,
+                    p.predict_median_ms,
+                    p.predict_p90_ms,
+                    r.train_sps / p.train_samples_per_s,
+                    p.predict_median_ms / r.median_ms,
+                    p.predict_p90_ms / r.p90_ms
+                );
+            }
+        }
+        None => println!(
+            "(PyTorch not available: no reference ratios; set {}=/path/to/python with torch installed)",
+            crate::torch_ref::PYTHON_VAR
+        ),
     }
     Ok(())
 }

@@ -60,6 +60,9 @@ pub struct TrainArgs {
     /// Stop after this many epochs in total (checkpointed; continue with --resume).
     #[arg(long)]
     pub stop_after: Option<usize>,
+    /// Compute device: cpu, or cuda[:N] in builds with the `cuda` feature.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
     /// Continue the run stored in --out exactly.
     #[arg(long)]
     pub resume: bool,
@@ -138,6 +141,7 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
         val_seqs: &val_seqs,
         data_desc: a.data.display().to_string(),
         stop_after: a.stop_after,
+        device: model::select_device(&a.device)?,
     };
     let net_params = model::Net::new(&cfg, 0)?.parameter_count();
     eprintln!(
