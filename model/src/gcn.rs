@@ -87,7 +87,7 @@ impl BufferPool {
 
 /// A strided matrix view over raw memory (element (r, c) at `ptr + r·rs + c·cs`).
 #[derive(Clone, Copy)]
-struct RawMat {
+pub(crate) struct RawMat {
     ptr: *const f32,
     rows: usize,
     cols: usize,
@@ -97,7 +97,7 @@ struct RawMat {
 
 impl RawMat {
     /// Row-major view of `rows × cols` with row stride `rs`, starting at `s[offset]`.
-    fn of(s: &[f32], offset: usize, rows: usize, cols: usize, rs: usize) -> RawMat {
+    pub(crate) fn of(s: &[f32], offset: usize, rows: usize, cols: usize, rs: usize) -> RawMat {
         let m = RawMat {
             ptr: s[offset..].as_ptr(),
             rows,
@@ -164,7 +164,7 @@ unsafe fn gemm_raw(dst: *mut f32, dst_rs: usize, accumulate: bool, a: RawMat, b:
 }
 
 /// Safe form of [`gemm_raw`] for a whole destination slice.
-fn gemm_into(dst: &mut [f32], dst_rs: usize, accumulate: bool, a: RawMat, b: RawMat) {
+pub(crate) fn gemm_into(dst: &mut [f32], dst_rs: usize, accumulate: bool, a: RawMat, b: RawMat) {
     if a.rows > 0 && b.cols > 0 {
         assert!(
             (a.rows - 1) * dst_rs + b.cols <= dst.len(),

@@ -17,6 +17,8 @@ use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
+mod infer;
+
 /// Orthonormal DCT-II matrix of size n: D[k, i] = w_k cos(π (i + ½) k / n).
 pub fn dct_matrix(n: usize) -> Vec<f64> {
     let mut d = vec![0.0; n * n];
@@ -63,6 +65,7 @@ pub struct Net {
     /// The GCN's parameters as plain arrays for the fast path; rebuilt after
     /// any parameter or statistics change (see [`Net::invalidate`]).
     gcn_cache: Mutex<Option<Arc<GcnWeights>>>,
+    att_cache: Mutex<Option<Arc<infer::AttentionWeights>>>,
     pool: Arc<BufferPool>,
     /// Threads of one evaluation-mode GCN forward (1 or 2).
     eval_threads: AtomicUsize,
@@ -178,6 +181,7 @@ impl Net {
             vars,
             buffers: Mutex::new(buffers),
             gcn_cache: Mutex::new(None),
+            att_cache: Mutex::new(None),
             pool: Arc::new(BufferPool::default()),
             eval_threads: AtomicUsize::new(
                 std::thread::available_parallelism().map_or(1, |n| n.get().min(2)),
@@ -485,6 +489,7 @@ impl Net {
     /// running statistics (the optimizer and [`Net::update_running`] do).
     pub fn invalidate(&self) {
         *self.gcn_cache.lock().unwrap() = None;
+        *self.att_cache.lock().unwrap() = None;
     }
 
     /// Threads used by one evaluation-mode forward of the GCN (1 or 2; default:
@@ -728,6 +733,13 @@ impl Net {
             .iter()
             .map(|w| w.to_device(&self.device))
             .collect::<candle_core::Result<_>>()?;
+        if fast && matches!(mode, Mode::Eval) {
+            return Ok(Forward {
+                frames: self.eval_native(&windows)?,
+                stats: Vec::new(),
+                gcn_grads: None,
+            });
+        }
         let input = self.gcn_input(&windows, fast)?;
         let mut stats = Vec::new();
         let mut gcn_grads = None;

@@ -1,0 +1,196 @@
+//! Evaluation mode of the fast path on plain arrays: the key/query convolutions
+//! as matrix products over overlapping row views (im2col without copying: rows
+//! t..t+k of a time-major window are contiguous), the attention and DCTs as
+//! small loops, then the GCN engine. At batch 1 the graph-building overhead of
+//! stock ops would cost as much as the arithmetic.
+
+use super::Net;
+use crate::config::{Fusion, CONV_K1, CONV_K2};
+use crate::gcn::{gemm_into, RawMat};
+use candle_core::Tensor;
+use std::sync::Arc;
+
+/// Row-major copies of the attention's parameters.
+pub(super) struct AttentionWeights {
+    /// [CONV_K1·66, channels], [CONV_K2·channels, channels].
+    key: [Vec<f32>; 2],
+    query: [Vec<f32>; 2],
+    /// softmax(α) of `attend` (empty otherwise).
+    alpha: Vec<f32>,
+}
+
+impl Net {
+    pub(super) fn attention_weights(&self) -> anyhow::Result<Arc<AttentionWeights>> {
+        if let Some(w) = self.att_cache.lock().unwrap().as_ref() {
+            return Ok(w.clone());
+        }
+        let alpha = if self.cfg.fusion == Fusion::Attend && self.cfg.windows > 1 {
+            candle_nn::ops::softmax(self.var("att.alpha"), 0)?.to_vec1::<f32>()?
+        } else {
+            Vec::new()
+        };
+        let w = Arc::new(AttentionWeights {
+            key: [self.values("att.key.w1")?, self.values("att.key.w2")?],
+            query: [self.values("att.query.w1")?, self.values("att.query.w2")?],
+            alpha,
+        });
+        *self.att_cache.lock().unwrap() = Some(w.clone());
+        Ok(w)
+    }
+
+    /// Evaluation forward: windows [B, ≥history, 66] → frames [B, M + future, 66].
+    pub(super) fn eval_native(&self, windows: &[Tensor]) -> anyhow::Result<Tensor> {
+        let cfg = &self.cfg;
+        let prepared = self.prepared_windows(windows)?;
+        anyhow::ensure!(
+            prepared.len() == cfg.windows,
+            "model expects {} windows, got {}",
+            cfg.windows,
+            prepared.len()
+        );
+        let batch = prepared[0].dim(0)?;
+        let xs: Vec<Vec<f32>> = prepared
+            .iter()
+            .map(|w| w.flatten_all()?.to_vec1::<f32>())
+            .collect::<candle_core::Result<_>>()?;
+        let att = self.attention_weights()?;
+        let gcn = self.gcn_weights()?;
+        let (h, c, m, dn) = (cfg.history, cfg.features, cfg.kernel, cfg.dct_n);
+        let (t_len, fx, nodes) = (cfg.subseq(), 2 * cfg.dct_n, cfg.nodes());
+        let dct: Vec<f32> = self.dct.flatten_all()?.to_vec1::<f32>()?; // [dn, T]
+        let mut gin = vec![0f32; nodes * batch * fx];
+        let window = |i: usize, bi: usize| &xs[i][bi * h * c..(bi + 1) * h * c];
+        // (node block, DCT of the padded last M frames, attention sum) per sample.
+        for bi in 0..batch {
+            let mut blocks: Vec<(usize, Vec<f32>, Vec<f32>)> = Vec::new();
+            if cfg.fusion == Fusion::Stack || cfg.windows == 1 {
+                for i in 0..cfg.windows {
+                    let x = window(i, bi);
+                    let q = self.conv_pair(&x[(h - m) * c..], m, &att.query);
+                    let s = self.attention_sum(x, &q, &att, &dct);
+                    blocks.push((i, self.dct_last_native(x, &dct), s));
+                }
+            } else {
+                let x0 = window(0, bi);
+                let q = self.conv_pair(&x0[(h - m) * c..], m, &att.query);
+                let mut mixed = vec![0f32; dn * c];
+                for i in 0..cfg.windows {
+                    let s = self.attention_sum(window(i, bi), &q, &att, &dct);
+                    let a = att.alpha[i];
+                    mixed.iter_mut().zip(&s).for_each(|(o, v)| *o += a * v);
+                }
+                blocks.push((0, self.dct_last_native(x0, &dct), mixed));
+            }
+            for (blk, last, sum) in blocks {
+                for cc in 0..c {
+                    let row = ((blk * c + cc) * batch + bi) * fx;
+                    for k in 0..dn {
+                        gin[row + k] = last[k * c + cc];
+                        gin[row + dn + k] = sum[k * c + cc];
+                    }
+                }
+            }
+        }
+        let out = gcn.eval_forward(&gin, batch, self.eval_threads());
+        // First 66 nodes, first dct_n coefficients, through the inverse DCT.
+        let idct: Vec<f32> = self.idct.flatten_all()?.to_vec1::<f32>()?; // [T, dn]
+        let mut frames = vec![0f32; batch * t_len * c];
+        for bi in 0..batch {
+            for cc in 0..c {
+                let coef = &out[(cc * batch + bi) * fx..(cc * batch + bi) * fx + dn];
+                for t in 0..t_len {
+                    let d = &idct[t * dn..(t + 1) * dn];
+                    frames[(bi * t_len + t) * c + cc] =
+                        d.iter().zip(coef).map(|(a, b)| a * b).sum::<f32>();
+                }
+            }
+        }
+        Ok(Tensor::from_vec(
+            frames,
+            (batch, t_len, c),
+            &candle_core::Device::Cpu,
+        )?)
+    }
+
+    /// The two convolutions (k6, k5, ReLU, no bias) over `frames` time-major
+    /// rows of 66 starting at x[0]: returns [frames − 9, channels].
+    fn conv_pair(&self, x: &[f32], frames: usize, w: &[Vec<f32>; 2]) -> Vec<f32> {
+        let (c, ch) = (self.cfg.features, self.cfg.conv_channels);
+        let r1 = frames + 1 - CONV_K1;
+        let mut h1 = vec![0f32; r1 * ch];
+        gemm_into(
+            &mut h1,
+            ch,
+            false,
+            RawMat::of(x, 0, r1, CONV_K1 * c, c),
+            RawMat::of(&w[0], 0, CONV_K1 * c, ch, ch),
+        );
+        h1.iter_mut().for_each(|v| *v = v.max(0.0));
+        let r2 = r1 + 1 - CONV_K2;
+        let mut h2 = vec![0f32; r2 * ch];
+        gemm_into(
+            &mut h2,
+            ch,
+            false,
+            RawMat::of(&h1, 0, r2, CONV_K2 * ch, ch),
+            RawMat::of(&w[1], 0, CONV_K2 * ch, ch, ch),
+        );
+        h2.iter_mut().for_each(|v| *v = v.max(0.0));
+        h2
+    }
+
+    /// Attention of query `q` over window `x` [history, 66]: the DCT [dct_n, 66]
+    /// of the attention-weighted sum of the sliding sub-sequences.
+    fn attention_sum(&self, x: &[f32], q: &[f32], att: &AttentionWeights, dct: &[f32]) -> Vec<f32> {
+        let cfg = &self.cfg;
+        let (c, t_len, p) = (cfg.features, cfg.subseq(), cfg.positions());
+        let key = self.conv_pair(x, cfg.history - cfg.future, &att.key);
+        let ch = cfg.conv_channels;
+        let score: Vec<f32> = (0..p)
+            .map(|s| {
+                key[s * ch..(s + 1) * ch]
+                    .iter()
+                    .zip(q)
+                    .map(|(a, b)| a * b)
+                    .sum::<f32>()
+                    + 1e-15
+            })
+            .collect();
+        let total: f32 = score.iter().sum();
+        let mut w = vec![0f32; t_len * c];
+        for (s, sc) in score.iter().enumerate() {
+            let a = sc / total;
+            let sub = &x[s * c..(s + t_len) * c];
+            w.iter_mut().zip(sub).for_each(|(o, v)| *o += a * v);
+        }
+        dct_frames(dct, &w, t_len, c)
+    }
+
+    /// DCT of the last M frames padded by repeating the last frame.
+    fn dct_last_native(&self, x: &[f32], dct: &[f32]) -> Vec<f32> {
+        let cfg = &self.cfg;
+        let (c, h, m, t_len) = (cfg.features, cfg.history, cfg.kernel, cfg.subseq());
+        let mut y = Vec::with_capacity(t_len * c);
+        y.extend_from_slice(&x[(h - m) * c..h * c]);
+        for _ in m..t_len {
+            y.extend_from_slice(&x[(h - 1) * c..h * c]);
+        }
+        dct_frames(dct, &y, t_len, c)
+    }
+}
+
+/// D [dct_n, T] · frames [T, C].
+fn dct_frames(dct: &[f32], frames: &[f32], t_len: usize, c: usize) -> Vec<f32> {
+    let dn = dct.len() / t_len;
+    let mut out = vec![0f32; dn * c];
+    for k in 0..dn {
+        let o = &mut out[k * c..(k + 1) * c];
+        for t in 0..t_len {
+            let d = dct[k * t_len + t];
+            o.iter_mut()
+                .zip(&frames[t * c..(t + 1) * c])
+                .for_each(|(a, v)| *a += d * v);
+        }
+    }
+    out
+}
