@@ -365,7 +365,7 @@ impl GcnWeights {
 
 /// The one persistent helper thread of evaluation forwards (a fresh thread per
 /// call would pay for its start and for fresh packing buffers in gemm each time).
-fn helper_pool() -> &'static rayon::ThreadPool {
+pub(crate) fn helper_pool() -> &'static rayon::ThreadPool {
     static POOL: std::sync::OnceLock<rayon::ThreadPool> = std::sync::OnceLock::new();
     POOL.get_or_init(|| {
         rayon::ThreadPoolBuilder::new()

@@ -8,6 +8,7 @@ use super::Net;
 use crate::config::{Fusion, CONV_K1, CONV_K2};
 use crate::gcn::{gemm_into, RawMat};
 use candle_core::Tensor;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
 /// Row-major copies of the attention's parameters.
@@ -60,26 +61,74 @@ impl Net {
         let dct: Vec<f32> = self.dct.flatten_all()?.to_vec1::<f32>()?; // [dn, T]
         let mut gin = vec![0f32; nodes * batch * fx];
         let window = |i: usize, bi: usize| &xs[i][bi * h * c..(bi + 1) * h * c];
-        // (node block, DCT of the padded last M frames, attention sum) per sample.
+        let stack = cfg.fusion == Fusion::Stack || cfg.windows == 1;
+        // `attend`: one query per sample, from window 0.
+        let queries: Vec<Vec<f32>> = if stack {
+            Vec::new()
+        } else {
+            (0..batch)
+                .map(|bi| self.conv_pair(&window(0, bi)[(h - m) * c..], m, &att.query))
+                .collect()
+        };
+        // One item per (sample, window), shared out to both threads: the DCT of
+        // the padded last M frames (where used) and the attention sum.
+        let items: Vec<(usize, usize)> = (0..batch)
+            .flat_map(|bi| (0..cfg.windows).map(move |i| (bi, i)))
+            .collect();
+        let results: Vec<std::sync::Mutex<(Vec<f32>, Vec<f32>)>> =
+            items.iter().map(|_| Default::default()).collect();
+        let next = AtomicUsize::new(0);
+        let work = || loop {
+            let k = next.fetch_add(1, Ordering::Relaxed);
+            let Some(&(bi, i)) = items.get(k) else {
+                return;
+            };
+            let x = window(i, bi);
+            let own;
+            let q = if stack {
+                own = self.conv_pair(&x[(h - m) * c..], m, &att.query);
+                &own
+            } else {
+                &queries[bi]
+            };
+            let sum = self.attention_sum(x, q, &att, &dct);
+            let last = if stack || i == 0 {
+                self.dct_last_native(x, &dct)
+            } else {
+                Vec::new()
+            };
+            *results[k].lock().unwrap() = (last, sum);
+        };
+        if self.eval_threads() > 1 && items.len() > 1 {
+            crate::gcn::helper_pool().in_place_scope(|sc| {
+                sc.spawn(|_| work());
+                work();
+            });
+        } else {
+            work();
+        }
+        let results: Vec<(Vec<f32>, Vec<f32>)> = results
+            .into_iter()
+            .map(|r| r.into_inner().unwrap())
+            .collect();
         for bi in 0..batch {
-            let mut blocks: Vec<(usize, Vec<f32>, Vec<f32>)> = Vec::new();
-            if cfg.fusion == Fusion::Stack || cfg.windows == 1 {
+            let of = |i: usize| &results[bi * cfg.windows + i];
+            // (node block, DCT of the padded last M frames, attention sum)
+            let mut blocks: Vec<(usize, &[f32], Vec<f32>)> = Vec::new();
+            if stack {
                 for i in 0..cfg.windows {
-                    let x = window(i, bi);
-                    let q = self.conv_pair(&x[(h - m) * c..], m, &att.query);
-                    let s = self.attention_sum(x, &q, &att, &dct);
-                    blocks.push((i, self.dct_last_native(x, &dct), s));
+                    blocks.push((i, &of(i).0, of(i).1.clone()));
                 }
             } else {
-                let x0 = window(0, bi);
-                let q = self.conv_pair(&x0[(h - m) * c..], m, &att.query);
                 let mut mixed = vec![0f32; dn * c];
                 for i in 0..cfg.windows {
-                    let s = self.attention_sum(window(i, bi), &q, &att, &dct);
                     let a = att.alpha[i];
-                    mixed.iter_mut().zip(&s).for_each(|(o, v)| *o += a * v);
+                    mixed
+                        .iter_mut()
+                        .zip(&of(i).1)
+                        .for_each(|(o, v)| *o += a * v);
                 }
-                blocks.push((0, self.dct_last_native(x0, &dct), mixed));
+                blocks.push((0, &of(0).0, mixed));
             }
             for (blk, last, sum) in blocks {
                 for cc in 0..c {
