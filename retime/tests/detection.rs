@@ -33,9 +33,13 @@ fn detection_matches_most_annotated_anchors() {
     }
     let rate = hit as f64 / total as f64;
     eprintln!("total {hit}/{total} = {:.1}%", 100.0 * rate);
-    // The goal is 90 %; the detector reaches 89.1 %. Most misses are where the
-    // annotation cannot be matched by any placement detector: S6's walkers stop and
-    // stand while anchors continue every period, and S1 walking_1's later anchors
-    // lag the foot contacts by 20–30 frames. This bound keeps today's level.
-    assert!(rate >= 0.89, "only {:.1}% matched", 100.0 * rate);
+    // The goal is 90 %; the detector reaches 828/920 = 90.0 % (89.1 % when it took
+    // foot-flat alone and did not carry the rhythm through stops). The annotated
+    // placements scatter about ±2.5 frames around any one foot event, so ±3 frames
+    // cannot catch them all. Most misses cannot be matched by any placement
+    // detector: S6's walkers stop and stand while anchors continue every period
+    // (at a period other than the walking one), and S1 walking_1's last anchors are
+    // evenly spaced, 20–30 frames off the foot contacts. This bound keeps today's
+    // level.
+    assert!(rate >= 0.900, "only {:.1}% matched", 100.0 * rate);
 }
