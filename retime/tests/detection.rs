@@ -41,5 +41,6 @@ fn detection_matches_most_annotated_anchors() {
     // (at a period other than the walking one), and S1 walking_1's last anchors are
     // evenly spaced, 20–30 frames off the foot contacts. This bound keeps today's
     // level.
-    assert!(rate >= 0.900, "only {:.1}% matched", 100.0 * rate);
+    // Integer form of rate >= 0.9 (no rounding at the bound).
+    assert!(10 * hit >= 9 * total, "only {:.1}% matched", 100.0 * rate);
 }
