@@ -62,44 +62,54 @@ impl Net {
         let mut gin = vec![0f32; nodes * batch * fx];
         let window = |i: usize, bi: usize| &xs[i][bi * h * c..(bi + 1) * h * c];
         let stack = cfg.fusion == Fusion::Stack || cfg.windows == 1;
-        // `attend`: one query per sample, from window 0.
-        let queries: Vec<Vec<f32>> = if stack {
-            Vec::new()
-        } else {
-            (0..batch)
-                .map(|bi| self.conv_pair(&window(0, bi)[(h - m) * c..], m, &att.query))
-                .collect()
-        };
-        // One item per (sample, window), shared out to both threads: the DCT of
-        // the padded last M frames (where used) and the attention sum.
-        let items: Vec<(usize, usize)> = (0..batch)
-            .flat_map(|bi| (0..cfg.windows).map(move |i| (bi, i)))
+        let (p, ch) = (cfg.positions(), cfg.conv_channels);
+        // The convolutions, shared out to both threads as tasks: each window's key
+        // in two halves of its output rows (each half recomputes the few first-layer
+        // rows it shares with the other), and the queries (`stack`: every window's
+        // own; `attend`: window 0's).
+        #[derive(Clone, Copy)]
+        enum Task {
+            Key { bi: usize, i: usize, half: usize },
+            Query { bi: usize, i: usize },
+        }
+        let mut tasks = Vec::new();
+        for bi in 0..batch {
+            for i in 0..cfg.windows {
+                tasks.push(Task::Key { bi, i, half: 0 });
+                tasks.push(Task::Key { bi, i, half: 1 });
+                if stack || i == 0 {
+                    tasks.push(Task::Query { bi, i });
+                }
+            }
+        }
+        let slot = |bi: usize, i: usize| bi * cfg.windows + i;
+        let keys: Vec<std::sync::Mutex<Vec<f32>>> = (0..batch * cfg.windows)
+            .map(|_| std::sync::Mutex::new(vec![0f32; p * ch]))
             .collect();
-        let results: Vec<std::sync::Mutex<(Vec<f32>, Vec<f32>)>> =
-            items.iter().map(|_| Default::default()).collect();
+        let queries: Vec<std::sync::Mutex<Vec<f32>>> = (0..batch * cfg.windows)
+            .map(|_| Default::default())
+            .collect();
         let next = AtomicUsize::new(0);
         let work = || loop {
             let k = next.fetch_add(1, Ordering::Relaxed);
-            let Some(&(bi, i)) = items.get(k) else {
-                return;
-            };
-            let x = window(i, bi);
-            let own;
-            let q = if stack {
-                own = self.conv_pair(&x[(h - m) * c..], m, &att.query);
-                &own
-            } else {
-                &queries[bi]
-            };
-            let sum = self.attention_sum(x, q, &att, &dct);
-            let last = if stack || i == 0 {
-                self.dct_last_native(x, &dct)
-            } else {
-                Vec::new()
-            };
-            *results[k].lock().unwrap() = (last, sum);
+            match tasks.get(k) {
+                None => return,
+                Some(&Task::Key { bi, i, half }) => {
+                    let (r0, r1) = (half * p / 2, (half + 1) * p / 2);
+                    let rows = self.conv_rows(&window(i, bi)[r0 * c..], r1 - r0, &att.key);
+                    keys[slot(bi, i)].lock().unwrap()[r0 * ch..r1 * ch].copy_from_slice(&rows);
+                }
+                Some(&Task::Query { bi, i }) => {
+                    let q = self.conv_rows(
+                        &window(i, bi)[(h - m) * c..],
+                        m + 2 - CONV_K1 - CONV_K2,
+                        &att.query,
+                    );
+                    *queries[slot(bi, i)].lock().unwrap() = q;
+                }
+            }
         };
-        if self.eval_threads() > 1 && items.len() > 1 {
+        if self.eval_threads() > 1 && tasks.len() > 1 {
             crate::gcn::helper_pool().in_place_scope(|sc| {
                 sc.spawn(|_| work());
                 work();
@@ -107,10 +117,27 @@ impl Net {
         } else {
             work();
         }
-        let results: Vec<(Vec<f32>, Vec<f32>)> = results
+        let keys: Vec<Vec<f32>> = keys.into_iter().map(|k| k.into_inner().unwrap()).collect();
+        let queries: Vec<Vec<f32>> = queries
             .into_iter()
-            .map(|r| r.into_inner().unwrap())
+            .map(|q| q.into_inner().unwrap())
             .collect();
+        // Per (sample, window): the DCT of the padded last M frames (where used)
+        // and the attention sum.
+        let mut results = Vec::with_capacity(batch * cfg.windows);
+        for bi in 0..batch {
+            for i in 0..cfg.windows {
+                let x = window(i, bi);
+                let q = &queries[slot(bi, if stack { i } else { 0 })];
+                let sum = self.attention_sum(x, &keys[slot(bi, i)], q, &dct);
+                let last = if stack || i == 0 {
+                    self.dct_last_native(x, &dct)
+                } else {
+                    Vec::new()
+                };
+                results.push((last, sum));
+            }
+        }
         for bi in 0..batch {
             let of = |i: usize| &results[bi * cfg.windows + i];
             // (node block, DCT of the padded last M frames, attention sum)
@@ -161,11 +188,12 @@ impl Net {
         )?)
     }
 
-    /// The two convolutions (k6, k5, ReLU, no bias) over `frames` time-major
-    /// rows of 66 starting at x[0]: returns [frames − 9, channels].
-    fn conv_pair(&self, x: &[f32], frames: usize, w: &[Vec<f32>; 2]) -> Vec<f32> {
+    /// The two convolutions (k6, k5, ReLU, no bias): `out_rows` output rows [·,
+    /// channels] from the time-major rows of 66 starting at x[0] (which must hold
+    /// out_rows + 9 frames).
+    fn conv_rows(&self, x: &[f32], out_rows: usize, w: &[Vec<f32>; 2]) -> Vec<f32> {
         let (c, ch) = (self.cfg.features, self.cfg.conv_channels);
-        let r1 = frames + 1 - CONV_K1;
+        let r1 = out_rows + CONV_K2 - 1;
         let mut h1 = vec![0f32; r1 * ch];
         gemm_into(
             &mut h1,
@@ -175,7 +203,7 @@ impl Net {
             RawMat::of(&w[0], 0, CONV_K1 * c, ch, ch),
         );
         h1.iter_mut().for_each(|v| *v = v.max(0.0));
-        let r2 = r1 + 1 - CONV_K2;
+        let r2 = out_rows;
         let mut h2 = vec![0f32; r2 * ch];
         gemm_into(
             &mut h2,
@@ -188,12 +216,12 @@ impl Net {
         h2
     }
 
-    /// Attention of query `q` over window `x` [history, 66]: the DCT [dct_n, 66]
-    /// of the attention-weighted sum of the sliding sub-sequences.
-    fn attention_sum(&self, x: &[f32], q: &[f32], att: &AttentionWeights, dct: &[f32]) -> Vec<f32> {
+    /// Attention of query `q` over window `x` [history, 66] with keys `key`
+    /// [positions, channels]: the DCT [dct_n, 66] of the attention-weighted sum of
+    /// the sliding sub-sequences.
+    fn attention_sum(&self, x: &[f32], key: &[f32], q: &[f32], dct: &[f32]) -> Vec<f32> {
         let cfg = &self.cfg;
         let (c, t_len, p) = (cfg.features, cfg.subseq(), cfg.positions());
-        let key = self.conv_pair(x, cfg.history - cfg.future, &att.key);
         let ch = cfg.conv_channels;
         let score: Vec<f32> = (0..p)
             .map(|s| {
