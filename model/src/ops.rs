@@ -98,11 +98,69 @@ multiversion! {
 }
 
 multiversion! {
-    /// Evaluation row in place: y ← tanh(y·scale + shift).
-    pub(crate) fn affine_tanh_inplace(y: &mut [f32], a: &[f32], c: &[f32]) {
+    /// Evaluation row in place, portable form of [`affine_tanh_inplace`].
+    fn affine_tanh_rows(y: &mut [f32], a: &[f32], c: &[f32]) {
         for ((x, &s), &t) in y.iter_mut().zip(a).zip(c) {
             *x = fast_tanh(*x * s + t);
         }
+    }
+}
+
+/// Evaluation row in place: y ← tanh(y·scale + shift). With AVX-512 the
+/// rational tanh's division is a 14-bit reciprocal estimate refined by one
+/// Newton step (full f32 precision at a fraction of a division's cost: the
+/// division was the slowest part of batch-1 prediction's elementwise work).
+pub(crate) fn affine_tanh_inplace(y: &mut [f32], a: &[f32], c: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if simd_level() == 2 {
+        // SAFETY: AVX-512F is available (detected).
+        unsafe { affine_tanh_avx512(y, a, c) };
+        return;
+    }
+    affine_tanh_rows(y, a, c);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::excessive_precision)]
+unsafe fn affine_tanh_avx512(y: &mut [f32], a: &[f32], c: &[f32]) {
+    use std::arch::x86_64::*;
+    let n = y.len().min(a.len()).min(c.len());
+    let full = n / 16 * 16;
+    let k = |v: f32| _mm512_set1_ps(v);
+    let mut i = 0;
+    while i < full {
+        // SAFETY: i + 16 <= n, within all three slices.
+        let yv = _mm512_loadu_ps(y.as_ptr().add(i));
+        let av = _mm512_loadu_ps(a.as_ptr().add(i));
+        let cv = _mm512_loadu_ps(c.as_ptr().add(i));
+        let x = _mm512_fmadd_ps(yv, av, cv);
+        let x = _mm512_min_ps(_mm512_max_ps(x, k(-7.905_311)), k(7.905_311));
+        let x2 = _mm512_mul_ps(x, x);
+        let mut p = k(-2.760_768_5e-16);
+        for coef in [
+            2.000_187_9e-13,
+            -8.604_671_5e-11,
+            5.122_297e-8,
+            1.485_722_4e-5,
+            6.372_619_3e-4,
+            4.893_524_6e-3,
+        ] {
+            p = _mm512_fmadd_ps(p, x2, k(coef));
+        }
+        p = _mm512_mul_ps(p, x);
+        let mut q = k(1.198_258_4e-6);
+        for coef in [1.185_347_1e-4, 2.268_434_6e-3, 4.893_525_2e-3] {
+            q = _mm512_fmadd_ps(q, x2, k(coef));
+        }
+        let r = _mm512_rcp14_ps(q);
+        // r ← r·(2 − q·r)
+        let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(q, r, k(2.0)));
+        _mm512_storeu_ps(y.as_mut_ptr().add(i), _mm512_mul_ps(p, r));
+        i += 16;
+    }
+    for j in full..n {
+        y[j] = fast_tanh(y[j] * a[j] + c[j]);
     }
 }
 
@@ -299,6 +357,20 @@ mod tests {
         assert!(worst < 2e-6, "max |fast_tanh - tanh| = {worst}");
         assert_eq!(fast_tanh(50.0), fast_tanh(8.0));
         assert!((fast_tanh(50.0) - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn affine_tanh_paths_agree() {
+        let n = 16 * 7 + 5;
+        let y: Vec<f32> = (0..n).map(|i| (i as f32 - 60.0) * 0.09).collect();
+        let a: Vec<f32> = (0..n).map(|i| 0.5 + (i % 7) as f32 * 0.3).collect();
+        let c: Vec<f32> = (0..n).map(|i| (i % 5) as f32 * 0.1 - 0.2).collect();
+        let mut fast = y.clone();
+        affine_tanh_inplace(&mut fast, &a, &c);
+        for i in 0..n {
+            let want = (y[i] * a[i] + c[i]).tanh();
+            assert!((fast[i] - want).abs() < 2e-6, "{i}: {} vs {want}", fast[i]);
+        }
     }
 
     #[test]
