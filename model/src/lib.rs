@@ -158,3 +158,21 @@ pub fn tune_allocator() {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn device_names() {
+        assert!(select_device("cpu").unwrap().is_cpu());
+        let e = select_device("gpu").unwrap_err().to_string();
+        assert!(e.contains("unknown device `gpu`"), "{e}");
+        let e = select_device("cuda:x").unwrap_err().to_string();
+        assert!(e.contains("not a GPU number"), "{e}");
+        if !cfg!(feature = "cuda") {
+            let e = select_device("cuda").unwrap_err().to_string();
+            assert!(e.contains("--features cuda"), "{e}");
+        }
+    }
+}
