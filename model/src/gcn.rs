@@ -78,44 +78,69 @@ impl BufferPool {
 
     pub fn give(&self, v: Vec<f32>) {
         let mut free = self.free.lock().unwrap();
-        // Bounded: a change of batch size must not keep old sizes forever.
-        if free.len() < 256 {
-            free.push(v);
+        // Bounded, oldest first out: sizes no longer used age out.
+        if free.len() >= 256 {
+            free.remove(0);
         }
+        free.push(v);
     }
 }
 
-/// A strided matrix view over raw memory (element (r, c) at `ptr + r·rs + c·cs`).
+/// A strided matrix view (element (r, c) at `ptr + r·rs + c·cs`), borrowing the
+/// memory it points into for `'a`.
 #[derive(Clone, Copy)]
-pub(crate) struct RawMat {
+pub(crate) struct RawMat<'a> {
     ptr: *const f32,
     rows: usize,
     cols: usize,
     rs: usize,
     cs: usize,
+    _borrow: std::marker::PhantomData<&'a [f32]>,
 }
 
-impl RawMat {
+impl<'a> RawMat<'a> {
     /// Row-major view of `rows × cols` with row stride `rs`, starting at `s[offset]`.
-    pub(crate) fn of(s: &[f32], offset: usize, rows: usize, cols: usize, rs: usize) -> RawMat {
+    pub(crate) fn of(
+        s: &'a [f32],
+        offset: usize,
+        rows: usize,
+        cols: usize,
+        rs: usize,
+    ) -> RawMat<'a> {
         let m = RawMat {
             ptr: s[offset..].as_ptr(),
             rows,
             cols,
             rs,
             cs: 1,
+            _borrow: std::marker::PhantomData,
         };
         assert!(offset + m.span() <= s.len(), "matrix view out of bounds");
         m
     }
 
-    fn t(self) -> RawMat {
+    /// Row-major view over raw memory (rows may overlap other threads' columns).
+    ///
+    /// # Safety
+    /// `ptr` must stay readable over the view's span while the view is used.
+    unsafe fn raw(ptr: *const f32, rows: usize, cols: usize, rs: usize) -> RawMat<'a> {
+        RawMat {
+            ptr,
+            rows,
+            cols,
+            rs,
+            cs: 1,
+            _borrow: std::marker::PhantomData,
+        }
+    }
+
+    fn t(self) -> RawMat<'a> {
         RawMat {
             rows: self.cols,
             cols: self.rows,
             rs: self.cs,
             cs: self.rs,
-            ptr: self.ptr,
+            ..self
         }
     }
 
@@ -300,36 +325,12 @@ impl GcnWeights {
         if c0 == c1 {
             return;
         }
-        let hv = RawMat {
-            ptr: inp,
-            rows: n * batch,
-            cols: fin,
-            rs: fin,
-            cs: 1,
-        };
-        let wv = RawMat {
-            ptr: l.w.as_ptr().add(c0),
-            rows: fin,
-            cols: c1 - c0,
-            rs: fo,
-            cs: 1,
-        };
+        let hv = RawMat::raw(inp, n * batch, fin, fin);
+        let wv = RawMat::raw(l.w.as_ptr().add(c0), fin, c1 - c0, fo);
         gemm_raw(p.s.add(c0), fo, false, hv, wv);
-        let av = RawMat {
-            ptr: l.a.as_ptr(),
-            rows: n,
-            cols: n,
-            rs: n,
-            cs: 1,
-        };
+        let av = RawMat::raw(l.a.as_ptr(), n, n, n);
         for bi in 0..batch {
-            let sv = RawMat {
-                ptr: p.s.add(bi * fo + c0),
-                rows: n,
-                cols: c1 - c0,
-                rs: batch * fo,
-                cs: 1,
-            };
+            let sv = RawMat::raw(p.s.add(bi * fo + c0), n, c1 - c0, batch * fo);
             gemm_raw(dst.add(bi * fo + c0), batch * fo, false, av, sv);
         }
         let row = |r: usize| std::slice::from_raw_parts_mut(dst.add(r * fo + c0), c1 - c0);

@@ -130,7 +130,7 @@ pub fn select_device(name: &str) -> anyhow::Result<Device> {
         "cuda" if cfg!(feature = "cuda") => Device::new_cuda(ordinal)
             .map_err(|e| anyhow::anyhow!("device `{name}`: CUDA is not usable here: {e}")),
         "cuda" => anyhow::bail!(
-            "device `{name}`: this build has no CUDA support; rebuild with `cargo build --release --features cuda` (needs the CUDA toolkit)"
+            "device `{name}`: this build has no CUDA support; rebuild with `bash scripts/build-cuda.sh` (cargo build --release --features cuda, with nvcc from pinned wheels)"
         ),
         _ => anyhow::bail!("unknown device `{name}` (expected cpu, cuda or cuda:N)"),
     }
