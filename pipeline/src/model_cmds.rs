@@ -252,8 +252,10 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
             ..ModelConfig::default()
         },
     ];
-    // Fail before any output on a device this build or machine cannot use.
+    // Fail before any output on a device this build or machine cannot use, or
+    // on a PyTorch interpreter that was asked for but lacks torch.
     model::select_device(&a.device)?;
+    crate::torch_ref::check_requested_python()?;
     println!(
         "neft bench model: device {}, batch {}, {} workers, {} threads per prediction, RAYON_NUM_THREADS={}, median of {} steps after {} warm-up",
         a.device,

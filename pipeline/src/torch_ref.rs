@@ -75,6 +75,12 @@ fn find_script() -> Option<PathBuf> {
     .find(|p| p.is_file())
 }
 
+/// Fails early when `$NEFT_TORCH_PYTHON` names a Python without torch, so a
+/// benchmark run does not find out only after its own half.
+pub fn check_requested_python() -> anyhow::Result<()> {
+    find_python().map(|_| ())
+}
+
 /// Runs the PyTorch reference on `models` (names as in `neft bench model`).
 /// Ok(None): no Python with torch, or the script is not where this build or
 /// the current directory has it.

@@ -256,3 +256,29 @@ fn blender_crash_mid_render_is_reported_and_rerun_completes() {
         image::open(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     }
 }
+
+/// A PyTorch interpreter that was asked for but lacks torch, or a device this
+/// build cannot use, fails `neft bench model` before it measures anything.
+#[test]
+fn bench_model_rejects_what_it_cannot_use_up_front() {
+    let out = neft()
+        .args(["bench", "model", "--models", "1w"])
+        .env("NEFT_TORCH_PYTHON", "/bin/false")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("NEFT_TORCH_PYTHON=/bin/false"), "{err}");
+    assert!(out.stdout.is_empty(), "printed before failing");
+    if !cfg!(feature = "cuda") {
+        let out = neft()
+            .args(["bench", "model", "--models", "1w", "--device", "cuda"])
+            .env_remove("NEFT_TORCH_PYTHON")
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("no CUDA support"), "{err}");
+        assert!(out.stdout.is_empty(), "printed before failing");
+    }
+}
