@@ -515,3 +515,58 @@ fn stack_gate_and_control() {
     assert!(rel_diff(&faithful, &zeroed) < 1e-5);
     assert!(rel_diff(&wide, &zeroed) > 1e-3);
 }
+
+/// Training through the fast path follows the plain path's loss curve: the same
+/// initialisation, batches, dropout masks and optimizer, step after step.
+#[test]
+fn fast_and_plain_training_follow_the_same_loss_curve() {
+    let seqs = synth_subject(1, 300);
+    for cfg in [tiny(1, Fusion::Stack), tiny(3, Fusion::Attend)] {
+        let back = cfg.history_frames(40.0) - cfg.history;
+        let nets = [Net::new(&cfg, 8).unwrap(), Net::new(&cfg, 8).unwrap()];
+        let mut adams = [
+            model::train::Adam::new(&nets[0]),
+            model::train::Adam::new(&nets[1]),
+        ];
+        let mut curves = [Vec::new(), Vec::new()];
+        for step in 0..25 {
+            let batch: Vec<Sample> = (0..8)
+                .map(|i| Sample {
+                    seq: (step + i) % seqs.len(),
+                    start: back + (37 * step + 11 * i) % 150,
+                })
+                .collect();
+            for (k, fast) in [true, false].into_iter().enumerate() {
+                let r = part_gradients(&nets[k], &seqs, &batch, 0, step as u64, fast).unwrap();
+                let mut g = r.grads;
+                model::train::clip_global_norm(&mut g, 1.0);
+                adams[k].update(&nets[k], &g, 5e-4).unwrap();
+                nets[k].update_running(&[r.stats]);
+                curves[k].push(r.loss as f64);
+            }
+        }
+        let worst = curves[0]
+            .iter()
+            .zip(&curves[1])
+            .map(|(f, p)| (f - p).abs() / p.abs())
+            .fold(0f64, f64::max);
+        eprintln!(
+            "{}: largest relative loss difference over 25 steps {worst:.2e}",
+            cfg.name()
+        );
+        for (step, (f, p)) in curves[0].iter().zip(&curves[1]).enumerate() {
+            assert!(
+                (f - p).abs() <= 1e-5 * p.abs(),
+                "{}: step {step}: fast loss {f}, plain loss {p}",
+                cfg.name()
+            );
+        }
+        // The curve moved: this compares training, not two idle networks.
+        assert!(
+            curves[1][24] < curves[1][0],
+            "{}: {:?}",
+            cfg.name(),
+            curves[1]
+        );
+    }
+}
