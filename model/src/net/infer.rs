@@ -18,6 +18,9 @@ pub(super) struct AttentionWeights {
     query: [Vec<f32>; 2],
     /// softmax(α) of `attend` (empty otherwise).
     alpha: Vec<f32>,
+    /// The DCT [dct_n, T] and its inverse [T, dct_n], as plain arrays.
+    dct: Vec<f32>,
+    idct: Vec<f32>,
 }
 
 impl Net {
@@ -34,6 +37,8 @@ impl Net {
             key: [self.values("att.key.w1")?, self.values("att.key.w2")?],
             query: [self.values("att.query.w1")?, self.values("att.query.w2")?],
             alpha,
+            dct: self.dct.flatten_all()?.to_vec1::<f32>()?,
+            idct: self.idct.flatten_all()?.to_vec1::<f32>()?,
         });
         *self.att_cache.lock().unwrap() = Some(w.clone());
         Ok(w)
@@ -58,7 +63,7 @@ impl Net {
         let gcn = self.gcn_weights()?;
         let (h, c, m, dn) = (cfg.history, cfg.features, cfg.kernel, cfg.dct_n);
         let (t_len, fx, nodes) = (cfg.subseq(), 2 * cfg.dct_n, cfg.nodes());
-        let dct: Vec<f32> = self.dct.flatten_all()?.to_vec1::<f32>()?; // [dn, T]
+        let dct = &att.dct;
         let mut gin = vec![0f32; nodes * batch * fx];
         let window = |i: usize, bi: usize| &xs[i][bi * h * c..(bi + 1) * h * c];
         let stack = cfg.fusion == Fusion::Stack || cfg.windows == 1;
@@ -129,9 +134,9 @@ impl Net {
             for i in 0..cfg.windows {
                 let x = window(i, bi);
                 let q = &queries[slot(bi, if stack { i } else { 0 })];
-                let sum = self.attention_sum(x, &keys[slot(bi, i)], q, &dct);
+                let sum = self.attention_sum(x, &keys[slot(bi, i)], q, dct);
                 let last = if stack || i == 0 {
-                    self.dct_last_native(x, &dct)
+                    self.dct_last_native(x, dct)
                 } else {
                     Vec::new()
                 };
@@ -169,7 +174,7 @@ impl Net {
         }
         let out = gcn.eval_forward(&gin, batch, self.eval_threads());
         // First 66 nodes, first dct_n coefficients, through the inverse DCT.
-        let idct: Vec<f32> = self.idct.flatten_all()?.to_vec1::<f32>()?; // [T, dn]
+        let idct = &att.idct;
         let mut frames = vec![0f32; batch * t_len * c];
         for bi in 0..batch {
             for cc in 0..c {
