@@ -15,6 +15,7 @@
 //! Y = A·S (as `[nodes, nodes] · [nodes, batch·fout]`), then batch norm, tanh
 //! and dropout. Layer order: `gcn.in`, `gcn.b{s}.1`, `gcn.b{s}.2` …, `gcn.out`.
 
+use crate::amx;
 use crate::ops::{self, BatchStats, Dropout};
 use candle_core::{CpuStorage, Layout, Shape, Tensor};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -51,6 +52,94 @@ pub struct GcnWeights {
     pub stages: usize,
     /// Input layer, then two per block, then the output layer.
     pub layers: Vec<Layer>,
+    /// The layers' W and A split for the tile unit (made on first use).
+    pub tiles: std::sync::OnceLock<Vec<TileLayer>>,
+    /// Evaluation buffers of the tile path, kept between calls (fresh ones
+    /// would be page faults on every prediction).
+    pub tile_scratch: Mutex<Vec<TileScratch>>,
+}
+
+impl GcnWeights {
+    pub fn new(nodes: usize, stages: usize, layers: Vec<Layer>) -> GcnWeights {
+        GcnWeights {
+            nodes,
+            stages,
+            layers,
+            tiles: Default::default(),
+            tile_scratch: Default::default(),
+        }
+    }
+}
+
+/// One layer's W `[fin, fout]` and A `[nodes, nodes]` for the tile unit.
+pub struct TileLayer {
+    w: amx::Right,
+    a: amx::Left,
+}
+
+/// Buffers of one tile-path evaluation at one batch size and slab count.
+pub struct TileScratch {
+    batch: usize,
+    slabs: usize,
+    /// The GCN input split for the tile unit.
+    left_in: amx::Left,
+    /// Hidden-width layer outputs split for the tile unit, alternating by
+    /// step, one segment per slab.
+    left: [amx::Left; 2],
+    /// Each slab's own S, right operand and Y.
+    parts: Vec<SlabScratch>,
+    /// h, z1, z2 at hidden width, slab-major (see `GcnWeights::tile_slab`).
+    act: [amx::AlignedF32; 3],
+    /// The output, [nodes·batch, features].
+    out: amx::AlignedF32,
+}
+
+/// One slab's scratch: S = H·W (padded rows × `cols`), one batch element's S
+/// as the right operand of A·S, and Y = A·S (padded nodes × `cols`).
+struct SlabScratch {
+    s: amx::AlignedF32,
+    s_right: amx::Right,
+    y: amx::AlignedF32,
+    cols: usize,
+}
+
+impl TileScratch {
+    fn new(n: usize, batch: usize, slabs: usize, hidden: usize, fx: usize) -> TileScratch {
+        let rows = n * batch;
+        let starts: Vec<usize> = (0..slabs)
+            .map(|s| GcnWeights::slab_blocks(hidden, s, slabs))
+            .filter(|(j0, j1)| j0 < j1)
+            .map(|(j0, _)| j0 * amx::BLOCK)
+            .collect();
+        let parts = (0..slabs)
+            .map(|s| {
+                let widest = [hidden, fx]
+                    .iter()
+                    .map(|&w| {
+                        let (j0, j1) = GcnWeights::slab_blocks(w, s, slabs);
+                        (j1 - j0) * amx::BLOCK
+                    })
+                    .max()
+                    .unwrap()
+                    .max(amx::BLOCK);
+                SlabScratch {
+                    s: amx::AlignedF32::zeros(amx::pad(rows) * widest),
+                    s_right: amx::Right::zeros(n, widest),
+                    y: amx::AlignedF32::zeros(amx::pad(n) * widest),
+                    cols: widest,
+                }
+            })
+            .collect();
+        TileScratch {
+            batch,
+            slabs,
+            left_in: amx::Left::zeros(rows, fx),
+            left: [0; 2].map(|_| amx::Left::segmented(rows, hidden, &starts)),
+            parts,
+            act: [0; 3].map(|_| amx::AlignedF32::zeros(rows * amx::pad(hidden))),
+            out: amx::AlignedF32::zeros(rows * fx),
+        }
+    }
 }
 
 /// Gradients of the GCN's parameters by variable name (`gcn.in.w`, `gcn.in.bn.gamma`, …).
@@ -215,21 +304,21 @@ impl GcnWeights {
     /// output in the same layout. With `threads` = 2 every layer's output columns
     /// are cut into slabs that this thread and a helper thread claim as they go:
     /// if the helper is slow to start or loses its core, this thread does the rest.
-    pub fn eval_forward(&self, x: &[f32], batch: usize, threads: usize) -> Vec<f32> {
+    /// With `tiles` (and [`amx::available`]) the products run on the AMX tile
+    /// unit (see `amx.rs`); otherwise on the vector units.
+    pub fn eval_forward(&self, x: &[f32], batch: usize, threads: usize, tiles: bool) -> Vec<f32> {
         let n = self.nodes;
         let fx = self.features();
         assert_eq!(x.len(), n * batch * fx, "GCN input size");
+        let slabs = if threads.clamp(1, 2) == 1 { 1 } else { SLABS };
+        if tiles && amx::available() {
+            return self.eval_forward_tiles(x, batch, slabs);
+        }
         let hidden = self.layers[0].fout;
         let len = n * batch * hidden;
         // S of the output layer is fx wide, which may exceed the hidden width.
-        let mut bufs = [
-            vec![0f32; len],
-            vec![0f32; len],
-            vec![0f32; len],
-            vec![0f32; n * batch * hidden.max(fx)],
-        ];
-        let mut out = vec![0f32; n * batch * fx];
-        let threads = threads.clamp(1, 2);
+        let mut bufs = [len, len, len, n * batch * hidden.max(fx)].map(amx::AlignedF32::zeros);
+        let mut out = amx::AlignedF32::zeros(n * batch * fx);
         let plan = EvalPlan {
             x: x.as_ptr(),
             h: bufs[0].as_mut_ptr(),
@@ -238,28 +327,100 @@ impl GcnWeights {
             s: bufs[3].as_mut_ptr(),
             out: out.as_mut_ptr(),
             batch,
-            slabs: if threads == 1 { 1 } else { SLABS },
+            slabs,
             next: AtomicUsize::new(0),
             done: AtomicUsize::new(0),
+            tiles: None,
         };
-        if threads == 1 {
-            // SAFETY: one thread owns every buffer.
-            unsafe { self.eval_worker(&plan) };
-        } else {
-            helper_pool().in_place_scope(|sc| {
-                let p = &plan;
-                // SAFETY (both calls): slabs of one step write disjoint columns,
-                // and a step starts only once every slab of the previous one is done.
-                sc.spawn(move |_| unsafe { self.eval_worker(p) });
-                unsafe { self.eval_worker(p) };
-            });
-        }
+        self.run_plan(&plan);
         drop(bufs);
+        out.as_slice().to_vec()
+    }
+
+    /// Blocks of `width` columns (in units of [`amx::BLOCK`]) of one slab.
+    fn slab_blocks(width: usize, slab: usize, slabs: usize) -> (usize, usize) {
+        let blocks = amx::pad(width) / amx::BLOCK;
+        (slab * blocks / slabs, (slab + 1) * blocks / slabs)
+    }
+
+    /// [`GcnWeights::eval_forward`] with every product on the tile unit.
+    fn eval_forward_tiles(&self, x: &[f32], batch: usize, slabs: usize) -> Vec<f32> {
+        let (n, fx) = (self.nodes, self.features());
+        let hidden = self.layers[0].fout;
+        let rows = n * batch;
+        let layers = self.tiles.get_or_init(|| {
+            self.layers
+                .iter()
+                .map(|l| TileLayer {
+                    w: amx::Right::of(&l.w, l.fin, l.fout),
+                    a: amx::Left::of(&l.a, n, n),
+                })
+                .collect()
+        });
+        let taken = {
+            let mut pool = self.tile_scratch.lock().unwrap();
+            pool.iter()
+                .position(|t| t.batch == batch && t.slabs == slabs)
+                .map(|i| pool.swap_remove(i))
+        };
+        let mut sc = taken.unwrap_or_else(|| TileScratch::new(n, batch, slabs, hidden, fx));
+        // SAFETY: x holds rows × fx values; the scratch is ours alone.
+        unsafe { sc.left_in.writer().fill(x.as_ptr(), fx, rows, 0, fx) };
+        let [h, z1, z2] = &mut sc.act;
+        let act = [h.as_mut_ptr(), z1.as_mut_ptr(), z2.as_mut_ptr()];
+        let parts = sc
+            .parts
+            .iter_mut()
+            .map(|p| SlabPlan {
+                s: p.s.as_mut_ptr(),
+                s_right: p.s_right.writer(),
+                y: p.y.as_mut_ptr(),
+                cols: p.cols,
+            })
+            .collect();
+        let plan = EvalPlan {
+            x: x.as_ptr(),
+            h: act[0],
+            z1: act[1],
+            z2: act[2],
+            s: std::ptr::null_mut(),
+            out: sc.out.as_mut_ptr(),
+            batch,
+            slabs,
+            next: AtomicUsize::new(0),
+            done: AtomicUsize::new(0),
+            tiles: Some(TilePlan {
+                layers,
+                left_in: sc.left_in.view(),
+                left: [sc.left[0].writer(), sc.left[1].writer()],
+                parts,
+            }),
+        };
+        self.run_plan(&plan);
+        drop(plan);
+        let out = sc.out.as_slice().to_vec();
+        self.tile_scratch.lock().unwrap().push(sc);
         out
     }
 
+    /// Run a plan's steps on this thread, and on the helper thread too when
+    /// the plan has more than one slab per step.
+    fn run_plan(&self, plan: &EvalPlan) {
+        if plan.slabs == 1 {
+            // SAFETY: one thread owns every buffer.
+            unsafe { self.eval_worker(plan) };
+        } else {
+            helper_pool().in_place_scope(|sc| {
+                // SAFETY (both calls): slabs of one step write disjoint columns,
+                // and a step starts only once every slab of the previous one is done.
+                sc.spawn(move |_| unsafe { self.eval_worker(plan) });
+                unsafe { self.eval_worker(plan) };
+            });
+        }
+    }
+
     /// Steps of the evaluation forward, in order: (layer, input, output, what
-    /// follows on the output's columns).
+    /// follows on the output's columns). Step k runs layer k.
     fn eval_steps(&self, p: &EvalPlan) -> Vec<(usize, *const f32, *mut f32, After)> {
         let mut steps = vec![(0, p.x, p.h, After::Nothing)];
         for s in 0..self.stages {
@@ -298,13 +459,18 @@ impl GcnWeights {
                     std::thread::yield_now();
                 }
             }
-            let (li, inp, dst, after) = steps[k];
-            self.eval_slab(p, li, inp, dst, after, slab);
+            match &p.tiles {
+                Some(t) => self.tile_slab(p, t, k, slab),
+                None => {
+                    let (li, inp, dst, after) = steps[k];
+                    self.eval_slab(p, li, inp, dst, after, slab);
+                }
+            }
             p.done.fetch_add(1, Ordering::AcqRel);
         }
     }
 
-    /// One slab (a range of output columns) of layer `li`.
+    /// One slab (a range of output columns) of layer `li`, on the vector units.
     ///
     /// # Safety
     /// As [`GcnWeights::eval_worker`]; no other thread touches these columns of
@@ -333,7 +499,111 @@ impl GcnWeights {
             let sv = RawMat::raw(p.s.add(bi * fo + c0), n, c1 - c0, batch * fo);
             gemm_raw(dst.add(bi * fo + c0), batch * fo, false, av, sv);
         }
-        let row = |r: usize| std::slice::from_raw_parts_mut(dst.add(r * fo + c0), c1 - c0);
+        let after = match after {
+            After::AddInto(h) => After::AddInto(h.add(c0)),
+            a => a,
+        };
+        self.finish_cols(p, l, dst.add(c0), fo, after, c0, c1);
+    }
+
+    /// One slab of step k on the tile unit. Hidden-width activations are kept
+    /// slab-major (each slab's columns a row-major block of their own, row
+    /// stride the slab's padded width), so the two threads never write into
+    /// the same stretch of memory.
+    ///
+    /// # Safety
+    /// As [`GcnWeights::eval_worker`].
+    unsafe fn tile_slab(&self, p: &EvalPlan, t: &TilePlan, k: usize, slab: usize) {
+        let (n, batch) = (self.nodes, p.batch);
+        let rows = n * batch;
+        let last = k == 2 * self.stages + 1;
+        let li = if last { self.layers.len() - 1 } else { k };
+        let (l, tl) = (&self.layers[li], &t.layers[li]);
+        let fo = l.fout;
+        let (j0, j1) = Self::slab_blocks(fo, slab, p.slabs);
+        if j0 == j1 {
+            return;
+        }
+        let (c0, c1) = (j0 * amx::BLOCK, (j1 * amx::BLOCK).min(fo));
+        let width = (j1 - j0) * amx::BLOCK;
+        let part = &t.parts[slab];
+        // S = H·W for this slab's columns.
+        let input = if k == 0 {
+            t.left_in
+        } else {
+            t.left[(k - 1) % 2].view()
+        };
+        let row_blocks = 0..amx::pad(rows) / amx::BLOCK;
+        amx::matmul(part.s, part.cols, input, tl.w.view(), row_blocks, j0..j1);
+        // Where this slab's columns of the layer's output go.
+        let (dst, dst_rs) = if last {
+            (p.out.add(c0), fo)
+        } else {
+            let buf = match k {
+                0 => p.h,
+                k if k % 2 == 1 => p.z1,
+                _ => p.z2,
+            };
+            (buf.add(rows * c0), width)
+        };
+        for bi in 0..batch {
+            // Y = A·S of one batch element: its S rows (nodes) are the right operand.
+            part.s_right
+                .fill(part.s.add(bi * part.cols), batch * part.cols, n, 0, width);
+            let node_blocks = 0..amx::pad(n) / amx::BLOCK;
+            amx::matmul(
+                part.y,
+                part.cols,
+                tl.a.view(),
+                part.s_right.view(),
+                node_blocks,
+                0..j1 - j0,
+            );
+            for ni in 0..n {
+                std::ptr::copy_nonoverlapping(
+                    part.y.add(ni * part.cols),
+                    dst.add((ni * batch + bi) * dst_rs),
+                    c1 - c0,
+                );
+            }
+        }
+        let after = if last {
+            After::AddInput
+        } else if k > 0 && k.is_multiple_of(2) {
+            After::AddInto(p.h.add(rows * c0))
+        } else {
+            After::Nothing
+        };
+        self.finish_cols(p, l, dst, dst_rs, after, c0, c1);
+        // This slab's columns of the next step's input are final: split them.
+        if !last {
+            let next = match after {
+                After::AddInto(h) => h,
+                _ => dst,
+            };
+            t.left[k % 2].fill(next, dst_rs, rows, c0, c1);
+        }
+    }
+
+    /// Batch norm + tanh and what follows the layer, on columns c0..c1 of its
+    /// output, which hold A·H·W there: `dst` points at column c0 of row 0,
+    /// rows `rs` apart (an `AddInto` target likewise).
+    ///
+    /// # Safety
+    /// As [`GcnWeights::eval_worker`]; no other thread touches these columns.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn finish_cols(
+        &self,
+        p: &EvalPlan,
+        l: &Layer,
+        dst: *mut f32,
+        rs: usize,
+        after: After,
+        c0: usize,
+        c1: usize,
+    ) {
+        let (n, batch, fo) = (self.nodes, p.batch, l.fout);
+        let row = |r: usize| std::slice::from_raw_parts_mut(dst.add(r * rs), c1 - c0);
         if let Some(bn) = &l.bn {
             for ni in 0..n {
                 let sc = &bn.scale[ni * fo + c0..ni * fo + c1];
@@ -347,7 +617,7 @@ impl GcnWeights {
             After::Nothing => {}
             After::AddInto(h) => {
                 for r in 0..n * batch {
-                    let hr = std::slice::from_raw_parts_mut(h.add(r * fo + c0), c1 - c0);
+                    let hr = std::slice::from_raw_parts_mut(h.add(r * rs), c1 - c0);
                     hr.iter_mut().zip(row(r).iter()).for_each(|(h, z)| *h += z);
                 }
             }
@@ -384,7 +654,7 @@ const SLABS: usize = 2;
 #[derive(Clone, Copy)]
 enum After {
     Nothing,
-    /// A residual block's end: add the output into this buffer (same width).
+    /// A residual block's end: add the output into this buffer (same layout).
     AddInto(*mut f32),
     /// The output layer: add the GCN input and the bias.
     AddInput,
@@ -392,11 +662,12 @@ enum After {
 
 /// The evaluation buffers (raw: workers write disjoint columns of them) and the
 /// slab counters the workers share.
-struct EvalPlan {
+struct EvalPlan<'a> {
     x: *const f32,
     h: *mut f32,
     z1: *mut f32,
     z2: *mut f32,
+    /// S of the vector-unit path (the tile path keeps one per slab).
     s: *mut f32,
     out: *mut f32,
     batch: usize,
@@ -405,10 +676,28 @@ struct EvalPlan {
     next: AtomicUsize,
     /// Slabs finished.
     done: AtomicUsize,
+    /// Products on the tile unit, with their buffers.
+    tiles: Option<TilePlan<'a>>,
+}
+
+/// The tile path's weights and raw buffers (see `TileScratch`).
+struct TilePlan<'a> {
+    layers: &'a [TileLayer],
+    left_in: amx::LeftRef,
+    left: [amx::LeftWriter; 2],
+    parts: Vec<SlabPlan>,
+}
+
+/// One slab's own buffers (see `SlabScratch`).
+struct SlabPlan {
+    s: *mut f32,
+    s_right: amx::RightWriter,
+    y: *mut f32,
+    cols: usize,
 }
 
 // SAFETY: workers only touch disjoint columns between step boundaries (see eval_worker).
-unsafe impl Sync for EvalPlan {}
+unsafe impl Sync for EvalPlan<'_> {}
 
 /// Per batch-norm layer: S = H·W and Y = A·S (bias left out: batch norm's
 /// mean subtraction cancels it), and the batch mean and 1/σ of Y.
@@ -786,5 +1075,69 @@ impl candle_core::CustomOp1 for GcnTrain {
         self.pool.give(sv.s_out);
         *self.grads_out.lock().unwrap() = Some(GcnGrads { by_name: grads });
         Ok(Some(Tensor::from_vec(gx, (n, batch, fx), grad.device())?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Batch-1 evaluation time of a paper-sized 3-window stack GCN, per path.
+    #[test]
+    #[ignore]
+    fn eval_forward_speed() {
+        let (n, hidden, fx, stages) = (198usize, 256usize, 40usize, 12usize);
+        let mut seed = 1u64;
+        let mut r = |len: usize, scale: f32| -> Vec<f32> {
+            (0..len)
+                .map(|_| {
+                    seed = seed
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    (((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0) * scale
+                })
+                .collect()
+        };
+        let mut layers = Vec::new();
+        let dims: Vec<(usize, usize)> = std::iter::once((fx, hidden))
+            .chain((0..2 * stages).map(|_| (hidden, hidden)))
+            .chain(std::iter::once((hidden, fx)))
+            .collect();
+        for (i, &(fin, fout)) in dims.iter().enumerate() {
+            let last = i == dims.len() - 1;
+            layers.push(Layer {
+                name: format!("l{i}"),
+                fin,
+                fout,
+                w: r(fin * fout, 0.1),
+                a: r(n * n, 0.1),
+                b: r(fout, 0.1),
+                bn: (!last).then(|| BnParams {
+                    gamma: vec![1.0; n * fout],
+                    beta: vec![0.0; n * fout],
+                    scale: vec![1.0; n * fout],
+                    shift: vec![0.0; n * fout],
+                }),
+            });
+        }
+        let g = GcnWeights::new(n, stages, layers);
+        let x = r(n * fx, 1.0);
+        for (tiles, threads) in [(false, 1), (false, 2), (true, 1), (true, 2)] {
+            for _ in 0..20 {
+                g.eval_forward(&x, 1, threads, tiles);
+            }
+            let mut times: Vec<f64> = (0..200)
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    std::hint::black_box(g.eval_forward(&x, 1, threads, tiles));
+                    t.elapsed().as_secs_f64() * 1e3
+                })
+                .collect();
+            times.sort_by(f64::total_cmp);
+            eprintln!(
+                "tiles {tiles} threads {threads}: median {:.3} ms",
+                times[100]
+            );
+        }
     }
 }

@@ -3,6 +3,7 @@
 //! fusions (`stack`, `attend`), with the protocol's dataset, training,
 //! evaluation and plots.
 
+pub mod amx;
 pub mod checkpoint;
 pub mod config;
 pub mod data;

@@ -69,6 +69,8 @@ pub struct Net {
     pool: Arc<BufferPool>,
     /// Threads of one evaluation-mode GCN forward (1 or 2).
     eval_threads: AtomicUsize,
+    /// Evaluation-mode GCN products on the AMX tile unit where there is one.
+    eval_tiles: std::sync::atomic::AtomicBool,
     dct: Tensor,
     idct: Tensor,
     device: Device,
@@ -186,6 +188,7 @@ impl Net {
             eval_threads: AtomicUsize::new(
                 std::thread::available_parallelism().map_or(1, |n| n.get().min(2)),
             ),
+            eval_tiles: std::sync::atomic::AtomicBool::new(true),
             device: dev,
         })
     }
@@ -503,6 +506,18 @@ impl Net {
         self.eval_threads.load(Ordering::Relaxed)
     }
 
+    /// Whether evaluation-mode GCN products may use the AMX tile unit (default:
+    /// yes; used only where [`crate::amx::available`]). Off, they run on the
+    /// vector units.
+    pub fn set_eval_tiles(&self, tiles: bool) {
+        self.eval_tiles.store(tiles, Ordering::Relaxed);
+    }
+
+    /// Whether evaluation-mode GCN products run on the tile unit.
+    pub fn eval_tiles(&self) -> bool {
+        self.eval_tiles.load(Ordering::Relaxed) && crate::amx::available()
+    }
+
     fn values(&self, name: &str) -> anyhow::Result<Vec<f32>> {
         Ok(self.var(name).flatten_all()?.to_vec1::<f32>()?)
     }
@@ -561,11 +576,7 @@ impl Net {
             });
         }
         drop(buf);
-        let w = Arc::new(GcnWeights {
-            nodes: cfg.nodes(),
-            stages: cfg.stages,
-            layers,
-        });
+        let w = Arc::new(GcnWeights::new(cfg.nodes(), cfg.stages, layers));
         *self.gcn_cache.lock().unwrap() = Some(w.clone());
         Ok(w)
     }
@@ -599,7 +610,7 @@ impl Net {
             }
             Mode::Eval => {
                 let xv = x.flatten_all()?.to_vec1::<f32>()?;
-                let ov = weights.eval_forward(&xv, b, self.eval_threads());
+                let ov = weights.eval_forward(&xv, b, self.eval_threads(), self.eval_tiles());
                 Tensor::from_vec(ov, (n, b, f), &self.device)?
             }
         };

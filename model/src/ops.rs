@@ -98,6 +98,30 @@ multiversion! {
 }
 
 multiversion! {
+    /// A row split into bf16 parts for the tile unit (see `amx::split`).
+    pub(crate) fn split_row(x: &[f32], hi: &mut [u16], lo: &mut [u16]) {
+        for ((&v, h), l) in x.iter().zip(hi).zip(lo) {
+            let (a, b) = crate::amx::split(v);
+            *h = (a >> 16) as u16;
+            *l = (b >> 16) as u16;
+        }
+    }
+}
+
+multiversion! {
+    /// Two rows split into bf16 parts and interleaved into the tile unit's pair
+    /// layout: `even`'s part in the low half, `odd`'s in the high half.
+    pub(crate) fn split_pair_row(even: &[f32], odd: &[f32], hi: &mut [u32], lo: &mut [u32]) {
+        for (((&e, &o), h), l) in even.iter().zip(odd).zip(hi).zip(lo) {
+            let (eh, el) = crate::amx::split(e);
+            let (oh, ol) = crate::amx::split(o);
+            *h = (eh >> 16) | oh;
+            *l = (el >> 16) | ol;
+        }
+    }
+}
+
+multiversion! {
     /// Evaluation row in place, portable form of [`affine_tanh_inplace`].
     fn affine_tanh_rows(y: &mut [f32], a: &[f32], c: &[f32]) {
         for ((x, &s), &t) in y.iter_mut().zip(a).zip(c) {

@@ -158,20 +158,30 @@ fn fast_path_matches_plain_path() {
         let single: Vec<candle_core::Tensor> =
             w.iter().map(|t| t.narrow(0, 2, 1).unwrap()).collect();
         let pe1 = eval(&single, false);
-        for threads in [1, 2] {
-            net.set_eval_threads(threads);
-            let fe = eval(&w, true);
-            assert!(
-                rel_diff(&fe, &pe) < 1e-4,
-                "{}: eval outputs differ on {threads} threads",
-                cfg.name()
-            );
-            let fe1 = eval(&single, true);
-            assert!(
-                rel_diff(&fe1, &pe1) < 1e-4,
-                "{}: batch-1 eval outputs differ on {threads} threads",
-                cfg.name()
-            );
+        // Products on the vector units, then on the AMX tile unit where there is one.
+        for tiles in [false, true] {
+            net.set_eval_tiles(tiles);
+            if tiles && !net.eval_tiles() {
+                eprintln!("no AMX tile unit here: the tile path is not exercised");
+                continue;
+            }
+            for threads in [1, 2] {
+                net.set_eval_threads(threads);
+                let fe = eval(&w, true);
+                assert!(
+                    rel_diff(&fe, &pe) < 1e-4,
+                    "{}: eval outputs differ on {threads} threads (tiles {tiles}): {}",
+                    cfg.name(),
+                    rel_diff(&fe, &pe)
+                );
+                let fe1 = eval(&single, true);
+                assert!(
+                    rel_diff(&fe1, &pe1) < 1e-4,
+                    "{}: batch-1 eval outputs differ on {threads} threads (tiles {tiles}): {}",
+                    cfg.name(),
+                    rel_diff(&fe1, &pe1)
+                );
+            }
         }
     }
 }

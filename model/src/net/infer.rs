@@ -172,7 +172,7 @@ impl Net {
                 }
             }
         }
-        let out = gcn.eval_forward(&gin, batch, self.eval_threads());
+        let out = gcn.eval_forward(&gin, batch, self.eval_threads(), self.eval_tiles());
         // First 66 nodes, first dct_n coefficients, through the inverse DCT.
         let idct = &att.idct;
         let mut frames = vec![0f32; batch * t_len * c];

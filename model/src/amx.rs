@@ -1,0 +1,747 @@
+//! Matrix products on the AMX tile unit, f32 in and f32 out.
+//!
+//! Why: the tile unit multiplies bf16 about sixteen times faster than AVX-512
+//! FMAs multiply f32 (measured here: 2.9 TFLOP/s per core against ~0.17), and
+//! batch-1 prediction is nothing but small matrix products. bf16 alone keeps 8
+//! significant bits, too few to keep the predictions, so every f32 operand is
+//! split into two bf16 parts, x ≈ hi + lo (hi = x rounded to bf16, lo = the
+//! rest rounded to bf16: about 16 significant bits), and a product is
+//! hi·hi + hi·lo + lo·hi, accumulated in f32 by the tile unit. The dropped
+//! lo·lo term and the split's remainder are each about 2⁻¹⁷ of a product, so a
+//! dot product keeps ~5 significant decimal digits; three tile products still
+//! come out several times faster than one f32 product on the vector units.
+//!
+//! Layouts (both zero-padded, so padding adds nothing to a product):
+//! - [`Left`] operand `[rows, k]`: bf16 row-major, rows padded to 32, k to 32.
+//! - [`Right`] operand `[k, cols]`: the tile unit's pair layout, a `u32` at
+//!   `(k / 2, col)` holding `bf16(row 2·(k/2)) | bf16(row 2·(k/2)+1) << 16`;
+//!   k padded to 32, cols to 32.
+//!
+//! A product works on 32 × 32 output blocks (2 × 2 tiles of 16 × 16).
+
+use std::sync::OnceLock;
+
+/// Rows and columns are padded to multiples of this (one 2 × 2 tile block).
+pub(crate) const BLOCK: usize = 32;
+
+/// Round up to a multiple of [`BLOCK`].
+pub(crate) fn pad(n: usize) -> usize {
+    n.div_ceil(BLOCK) * BLOCK
+}
+
+/// Whether AMX products can run here: the CPU has AMX-TILE and AMX-BF16, the
+/// kernel enables tile state, and granted this process its use. Setting
+/// `NEFT_AMX=0` turns them off (for comparisons and for the vector-unit path).
+pub fn available() -> bool {
+    static AVAILABLE: OnceLock<bool> = OnceLock::new();
+    *AVAILABLE.get_or_init(|| {
+        if std::env::var("NEFT_AMX").is_ok_and(|v| v == "0") {
+            return false;
+        }
+        detect()
+    })
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn detect() -> bool {
+    use std::arch::x86_64::__cpuid_count;
+    let leaf1 = __cpuid_count(1, 0);
+    let leaf7 = __cpuid_count(7, 0);
+    let osxsave = leaf1.ecx & (1 << 27) != 0;
+    let amx_bf16 = leaf7.edx & (1 << 22) != 0;
+    let amx_tile = leaf7.edx & (1 << 24) != 0;
+    if !(osxsave && amx_bf16 && amx_tile) {
+        return false;
+    }
+    let xcr0_lo: u32;
+    // SAFETY: xgetbv is available when OSXSAVE is set (checked above).
+    unsafe {
+        std::arch::asm!("xgetbv", in("ecx") 0u32, out("eax") xcr0_lo, out("edx") _,
+            options(nomem, nostack, preserves_flags));
+    }
+    // XTILECFG (bit 17) and XTILEDATA (bit 18) enabled by the kernel.
+    if xcr0_lo & (3 << 17) != 3 << 17 {
+        return false;
+    }
+    // Linux hands tile state out per process on request.
+    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+    const XFEATURE_XTILEDATA: libc::c_long = 18;
+    // SAFETY: a plain system call with integer arguments.
+    unsafe {
+        libc::syscall(
+            libc::SYS_arch_prctl,
+            ARCH_REQ_XCOMP_PERM,
+            XFEATURE_XTILEDATA,
+        ) == 0
+    }
+}
+
+#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+fn detect() -> bool {
+    false
+}
+
+/// The two bf16 parts of x (as the high halves of f32 bit patterns):
+/// hi = x rounded to bf16 (nearest, ties to even), lo = (x − hi) rounded.
+#[inline(always)]
+pub(crate) fn split(x: f32) -> (u32, u32) {
+    #[inline(always)]
+    fn round(x: f32) -> u32 {
+        let b = x.to_bits();
+        b.wrapping_add(0x7fff + ((b >> 16) & 1)) & 0xffff_0000
+    }
+    let hi = round(x);
+    (hi, round(x - f32::from_bits(hi)))
+}
+
+/// One cache line: tile rows are loaded 64 bytes at a time, and a row that
+/// straddles two lines costs two loads.
+#[repr(C, align(64))]
+#[derive(Clone, Copy)]
+struct Line([u32; 16]);
+
+/// Zeroed f32 values starting on a cache line. Two threads that write
+/// neighbouring column ranges of a row-major buffer must not share a line at
+/// the boundary (each write would pull the line away from the other core), so
+/// buffers that threads split by columns start on a line.
+pub(crate) struct AlignedF32 {
+    lines: Vec<Line>,
+    len: usize,
+}
+
+impl AlignedF32 {
+    pub(crate) fn zeros(len: usize) -> AlignedF32 {
+        AlignedF32 {
+            lines: vec![Line([0; 16]); len.div_ceil(16)],
+            len,
+        }
+    }
+
+    pub(crate) fn as_mut_ptr(&mut self) -> *mut f32 {
+        self.lines.as_mut_ptr().cast()
+    }
+
+    pub(crate) fn as_slice(&self) -> &[f32] {
+        // SAFETY: the lines hold at least len initialised f32s (any bit pattern is valid).
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast(), self.len) }
+    }
+}
+
+/// Zeroed, cache-line aligned room for `bytes` bytes (a multiple of 64).
+fn lines(bytes: usize) -> Vec<Line> {
+    debug_assert_eq!(bytes % 64, 0);
+    vec![Line([0; 16]); bytes / 64]
+}
+
+/// At most this many column segments in a [`Left`] (one per thread).
+const MAX_SEGMENTS: usize = 2;
+
+/// A left operand `[rows, k]` as bf16 parts, its columns cut into segments
+/// stored one after the other (each row-major): threads that each write one
+/// segment then never write into the same memory region, which keeps the
+/// cores' prefetchers from pulling each other's lines back and forth.
+pub(crate) struct Left {
+    shape: Segments,
+    hi: Vec<Line>,
+    lo: Vec<Line>,
+}
+
+/// Padded rows, and the column segments: (first column, width, offset of the
+/// segment's first element), all multiples of [`BLOCK`].
+#[derive(Clone, Copy)]
+struct Segments {
+    rows: usize,
+    k: usize,
+    count: usize,
+    seg: [(usize, usize, usize); MAX_SEGMENTS],
+}
+
+impl Segments {
+    /// The segment holding column c: (first column, width, offset).
+    #[inline(always)]
+    fn of(&self, c: usize) -> (usize, usize, usize) {
+        if self.count > 1 && c >= self.seg[1].0 {
+            self.seg[1]
+        } else {
+            self.seg[0]
+        }
+    }
+}
+
+impl Left {
+    /// Zeros, room for `rows × k` before padding, in one segment.
+    pub(crate) fn zeros(rows: usize, k: usize) -> Left {
+        Left::segmented(rows, k, &[0])
+    }
+
+    /// Zeros in segments starting at the columns `starts` (the first 0, each
+    /// a multiple of [`BLOCK`]).
+    pub(crate) fn segmented(rows: usize, k: usize, starts: &[usize]) -> Left {
+        let (rows, k) = (pad(rows), pad(k));
+        assert!(!starts.is_empty() && starts.len() <= MAX_SEGMENTS && starts[0] == 0);
+        let mut seg = [(0, 0, 0); MAX_SEGMENTS];
+        for (i, &c) in starts.iter().enumerate() {
+            let end = starts.get(i + 1).copied().unwrap_or(k);
+            assert!(c % BLOCK == 0 && c < end && end <= k, "segment bounds");
+            seg[i] = (c, end - c, rows * c);
+        }
+        Left {
+            shape: Segments {
+                rows,
+                k,
+                count: starts.len(),
+                seg,
+            },
+            hi: lines(rows * k * 2),
+            lo: lines(rows * k * 2),
+        }
+    }
+
+    /// A row-major `[rows, k]` matrix.
+    pub(crate) fn of(m: &[f32], rows: usize, k: usize) -> Left {
+        assert_eq!(m.len(), rows * k, "left operand size");
+        let mut l = Left::zeros(rows, k);
+        // SAFETY: m covers rows × k; l is exclusively ours and sized for them.
+        unsafe { l.writer().fill(m.as_ptr(), k, rows, 0, k) };
+        l
+    }
+
+    /// Read-only view for products.
+    pub(crate) fn view(&self) -> LeftRef {
+        LeftRef {
+            hi: self.hi.as_ptr().cast(),
+            lo: self.lo.as_ptr().cast(),
+            shape: self.shape,
+        }
+    }
+
+    /// Raw access for threads that fill disjoint segments.
+    pub(crate) fn writer(&mut self) -> LeftWriter {
+        LeftWriter {
+            hi: self.hi.as_mut_ptr().cast(),
+            lo: self.lo.as_mut_ptr().cast(),
+            shape: self.shape,
+        }
+    }
+}
+
+/// Read-only raw pointers into a [`Left`]'s parts.
+#[derive(Clone, Copy)]
+pub(crate) struct LeftRef {
+    hi: *const u16,
+    lo: *const u16,
+    shape: Segments,
+}
+
+/// Raw pointers into a [`Left`]'s parts.
+#[derive(Clone, Copy)]
+pub(crate) struct LeftWriter {
+    hi: *mut u16,
+    lo: *mut u16,
+    shape: Segments,
+}
+
+impl LeftWriter {
+    pub(crate) fn view(self) -> LeftRef {
+        LeftRef {
+            hi: self.hi,
+            lo: self.lo,
+            shape: self.shape,
+        }
+    }
+
+    /// Write entries (r, c), r < rows, c0 ≤ c < c1, from `src[r·src_rs + c − c0]`
+    /// (src points at column c0 of row 0). c0..c1 must lie in one segment.
+    ///
+    /// # Safety
+    /// `src` readable over that span; rows ≤ the operand's rows; no other
+    /// thread touches these entries during the call.
+    pub(crate) unsafe fn fill(
+        self,
+        src: *const f32,
+        src_rs: usize,
+        rows: usize,
+        c0: usize,
+        c1: usize,
+    ) {
+        if c0 == c1 {
+            return;
+        }
+        let (start, width, offset) = self.shape.of(c0);
+        assert!(
+            rows <= self.shape.rows && c0 < c1 && c1 <= start + width,
+            "fill within one segment"
+        );
+        for r in 0..rows {
+            let s = std::slice::from_raw_parts(src.add(r * src_rs), c1 - c0);
+            let at = offset + r * width + (c0 - start);
+            let hi = std::slice::from_raw_parts_mut(self.hi.add(at), c1 - c0);
+            let lo = std::slice::from_raw_parts_mut(self.lo.add(at), c1 - c0);
+            crate::ops::split_row(s, hi, lo);
+        }
+    }
+}
+
+// SAFETY: a writer is only used on disjoint entries by each thread (see `fill`),
+// and a view only while nothing writes what it reads (see `matmul`).
+unsafe impl Send for LeftWriter {}
+unsafe impl Sync for LeftWriter {}
+unsafe impl Send for LeftRef {}
+unsafe impl Sync for LeftRef {}
+
+/// A right operand `[k, cols]` as bf16 parts in pair layout.
+pub(crate) struct Right {
+    /// Padded k and cols.
+    k: usize,
+    cols: usize,
+    hi: Vec<Line>,
+    lo: Vec<Line>,
+}
+
+impl Right {
+    /// Zeros, room for `k × cols` before padding.
+    pub(crate) fn zeros(k: usize, cols: usize) -> Right {
+        let (k, cols) = (pad(k), pad(cols));
+        Right {
+            k,
+            cols,
+            hi: lines(k / 2 * cols * 4),
+            lo: lines(k / 2 * cols * 4),
+        }
+    }
+
+    /// A row-major `[k, cols]` matrix.
+    pub(crate) fn of(m: &[f32], k: usize, cols: usize) -> Right {
+        assert_eq!(m.len(), k * cols, "right operand size");
+        let mut r = Right::zeros(k, cols);
+        // SAFETY: m covers k × cols; r is exclusively ours and sized for them.
+        unsafe { r.writer().fill(m.as_ptr(), cols, k, 0, cols) };
+        r
+    }
+
+    pub(crate) fn view(&self) -> RightRef {
+        RightRef {
+            hi: self.hi.as_ptr().cast(),
+            lo: self.lo.as_ptr().cast(),
+            stride: self.cols,
+            k: self.k,
+        }
+    }
+
+    pub(crate) fn writer(&mut self) -> RightWriter {
+        RightWriter {
+            hi: self.hi.as_mut_ptr().cast(),
+            lo: self.lo.as_mut_ptr().cast(),
+            stride: self.cols,
+            k: self.k,
+        }
+    }
+}
+
+/// Read-only raw pointers into a [`Right`]'s parts (pair-row stride `stride`).
+#[derive(Clone, Copy)]
+pub(crate) struct RightRef {
+    hi: *const u32,
+    lo: *const u32,
+    stride: usize,
+    k: usize,
+}
+
+/// Raw pointers into a [`Right`]'s parts (pair-row stride `stride`).
+#[derive(Clone, Copy)]
+pub(crate) struct RightWriter {
+    hi: *mut u32,
+    lo: *mut u32,
+    stride: usize,
+    k: usize,
+}
+
+impl RightWriter {
+    pub(crate) fn view(self) -> RightRef {
+        RightRef {
+            hi: self.hi,
+            lo: self.lo,
+            stride: self.stride,
+            k: self.k,
+        }
+    }
+
+    /// Write entries (k, c), k < rows, c0 ≤ c < c1, from `src[k·src_rs + c − c0]`
+    /// (src points at column c0 of row 0). Entries of row `rows` (when odd)
+    /// are written as zeros.
+    ///
+    /// # Safety
+    /// As [`LeftWriter::fill`], with rows ≤ the operand's k and c1 ≤ its cols.
+    pub(crate) unsafe fn fill(
+        self,
+        src: *const f32,
+        src_rs: usize,
+        rows: usize,
+        c0: usize,
+        c1: usize,
+    ) {
+        assert!(rows <= self.k && c1 <= self.stride && c0 <= c1);
+        let zeros = vec![0f32; c1 - c0];
+        for p in 0..rows.div_ceil(2) {
+            let even = std::slice::from_raw_parts(src.add(2 * p * src_rs), c1 - c0);
+            let odd = if 2 * p + 1 < rows {
+                std::slice::from_raw_parts(src.add((2 * p + 1) * src_rs), c1 - c0)
+            } else {
+                &zeros[..]
+            };
+            let hi = std::slice::from_raw_parts_mut(self.hi.add(p * self.stride + c0), c1 - c0);
+            let lo = std::slice::from_raw_parts_mut(self.lo.add(p * self.stride + c0), c1 - c0);
+            crate::ops::split_pair_row(even, odd, hi, lo);
+        }
+    }
+}
+
+// SAFETY: as for LeftWriter and LeftRef.
+unsafe impl Send for RightWriter {}
+unsafe impl Sync for RightWriter {}
+unsafe impl Send for RightRef {}
+unsafe impl Sync for RightRef {}
+
+/// Tile configuration: palette 1, all eight tiles 16 rows × 64 bytes.
+#[repr(C, align(64))]
+struct TileConfig {
+    palette: u8,
+    start_row: u8,
+    reserved: [u8; 14],
+    colsb: [u16; 16],
+    rows: [u8; 16],
+}
+
+const CONFIG: TileConfig = TileConfig {
+    palette: 1,
+    start_row: 0,
+    reserved: [0; 14],
+    colsb: [64, 64, 64, 64, 64, 64, 64, 64, 0, 0, 0, 0, 0, 0, 0, 0],
+    rows: [16, 16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0],
+};
+
+/// C blocks = A · B over output row blocks `row_blocks` and column blocks
+/// `col_blocks` (in units of [`BLOCK`]), written to `c`: row-major, row stride
+/// `c_rs` floats, block (i, j) at rows 32·i.. and columns 32·(j − first
+/// column block). The product runs over b's k, which may be less than a's:
+/// a's further columns are unused.
+///
+/// # Safety
+/// [`available`] must be true; `c` must be writable over every block written
+/// and not touched by other threads there meanwhile; nothing may write what
+/// `a` and `b` view during the call.
+#[cfg(target_arch = "x86_64")]
+pub(crate) unsafe fn matmul(
+    c: *mut f32,
+    c_rs: usize,
+    a: LeftRef,
+    b: RightRef,
+    row_blocks: std::ops::Range<usize>,
+    col_blocks: std::ops::Range<usize>,
+) {
+    use std::arch::asm;
+    let shape = a.shape;
+    assert!(b.k <= shape.k, "inner dimensions of a tile product");
+    assert!(row_blocks.end * BLOCK <= shape.rows && col_blocks.end * BLOCK <= b.stride);
+    assert!(c_rs >= col_blocks.len() * BLOCK);
+    let sb = b.stride * 4; // bytes per right pair row
+    let sc = c_rs * 4;
+    let (ah, al, bh, bl) = (a.hi, a.lo, b.hi, b.lo);
+    asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+    for i in row_blocks {
+        for j in col_blocks.clone() {
+            asm!(
+                "tilezero tmm0",
+                "tilezero tmm1",
+                "tilezero tmm2",
+                "tilezero tmm3",
+                options(nomem, nostack)
+            );
+            for kt in 0..b.k / BLOCK {
+                let (start, width, offset) = shape.of(kt * BLOCK);
+                let ao = offset + i * BLOCK * width + (kt * BLOCK - start);
+                let sa = width * 2; // bytes per left row in this segment
+                let bo = kt * (BLOCK / 2) * b.stride + j * BLOCK;
+                // Tiles 0..3 accumulate the 2 × 2 output tiles; 4, 5 hold the
+                // two row tiles of A, 6, 7 the two column tiles of B.
+                asm!(
+                    "tileloadd tmm4, [{ah0} + {sa}*1]",
+                    "tileloadd tmm6, [{bh} + {sb}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tileloadd tmm7, [{bh} + {sb}*1 + 64]",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tileloadd tmm5, [{ah1} + {sa}*1]",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    "tileloadd tmm4, [{al0} + {sa}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tileloadd tmm5, [{al1} + {sa}*1]",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    "tileloadd tmm4, [{ah0} + {sa}*1]",
+                    "tileloadd tmm6, [{bl} + {sb}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tileloadd tmm7, [{bl} + {sb}*1 + 64]",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tileloadd tmm5, [{ah1} + {sa}*1]",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    ah0 = in(reg) ah.add(ao),
+                    ah1 = in(reg) ah.add(ao + 16 * width),
+                    al0 = in(reg) al.add(ao),
+                    al1 = in(reg) al.add(ao + 16 * width),
+                    bh = in(reg) bh.add(bo),
+                    bl = in(reg) bl.add(bo),
+                    sa = in(reg) sa,
+                    sb = in(reg) sb,
+                    options(nostack, readonly)
+                );
+            }
+            let co = c.add(i * BLOCK * c_rs + (j - col_blocks.start) * BLOCK);
+            asm!(
+                "tilestored [{c0} + {sc}*1], tmm0",
+                "tilestored [{c0} + {sc}*1 + 64], tmm1",
+                "tilestored [{c1} + {sc}*1], tmm2",
+                "tilestored [{c1} + {sc}*1 + 64], tmm3",
+                c0 = in(reg) co,
+                c1 = in(reg) co.add(16 * c_rs),
+                sc = in(reg) sc,
+                options(nostack)
+            );
+        }
+    }
+    asm!("tilerelease", options(nomem, nostack));
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+pub(crate) unsafe fn matmul(
+    _c: *mut f32,
+    _c_rs: usize,
+    _a: LeftRef,
+    _b: RightRef,
+    _row_blocks: std::ops::Range<usize>,
+    _col_blocks: std::ops::Range<usize>,
+) {
+    unreachable!("AMX products exist only on x86_64")
+}
+
+#[cfg(test)]
+impl Left {
+    pub(crate) fn padded_rows(&self) -> usize {
+        self.shape.rows
+    }
+}
+
+#[cfg(test)]
+impl Right {
+    pub(crate) fn padded_cols(&self) -> usize {
+        self.cols
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lcg(seed: &mut u64) -> f32 {
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((*seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+
+    #[test]
+    fn split_keeps_sixteen_bits() {
+        let mut s = 7;
+        for _ in 0..10_000 {
+            let x = lcg(&mut s) * 100.0;
+            let (h, l) = split(x);
+            let back = f32::from_bits(h) + f32::from_bits(l);
+            assert!(((back - x) / x).abs() < 2f32.powi(-16), "{x} -> {back}");
+        }
+    }
+
+    /// Odd sizes (padding in every dimension) against an f64 product.
+    #[test]
+    fn tile_product_matches_f64() {
+        if !available() {
+            eprintln!("no AMX on this CPU: tile product not exercised");
+            return;
+        }
+        for (m, k, n) in [(37, 70, 45), (198, 256, 256), (5, 40, 3), (66, 66, 33)] {
+            let mut s = (m * 1000 + k * 10 + n) as u64;
+            let a: Vec<f32> = (0..m * k).map(|_| lcg(&mut s)).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| lcg(&mut s)).collect();
+            let (la, rb) = (Left::of(&a, m, k), Right::of(&b, k, n));
+            let cs = rb.padded_cols();
+            let mut c = vec![f32::NAN; la.padded_rows() * cs];
+            unsafe {
+                matmul(
+                    c.as_mut_ptr(),
+                    cs,
+                    la.view(),
+                    rb.view(),
+                    0..la.padded_rows() / BLOCK,
+                    0..cs / BLOCK,
+                )
+            };
+            let mut worst = 0f64;
+            for i in 0..m {
+                for j in 0..n {
+                    let (mut exact, mut size) = (0f64, 0f64);
+                    for t in 0..k {
+                        let p = a[i * k + t] as f64 * b[t * n + j] as f64;
+                        exact += p;
+                        size += p.abs();
+                    }
+                    worst = worst.max((c[i * cs + j] as f64 - exact).abs() / size);
+                }
+            }
+            eprintln!("{m}×{k}×{n}: worst error {worst:.2e} of Σ|ab|");
+            assert!(worst < 3e-5, "{m}×{k}×{n}: error {worst} of Σ|ab|");
+            // Padding rows and columns come out as exact zeros.
+            assert!(c[m * cs..].iter().all(|&v| v == 0.0));
+        }
+    }
+
+    /// Products on more threads than cores (tile state saved and restored by
+    /// the kernel at every switch) repeat exactly.
+    #[test]
+    fn tile_products_survive_thread_switches() {
+        if !available() {
+            eprintln!("no AMX on this CPU: tile product not exercised");
+            return;
+        }
+        let threads: Vec<_> = (0..4)
+            .map(|t| {
+                std::thread::spawn(move || {
+                    let (m, k, n) = (198, 256, 256);
+                    let mut s = 100 + t as u64;
+                    let a: Vec<f32> = (0..m * k).map(|_| lcg(&mut s)).collect();
+                    let b: Vec<f32> = (0..k * n).map(|_| lcg(&mut s)).collect();
+                    let (la, rb) = (Left::of(&a, m, k), Right::of(&b, k, n));
+                    let cs = rb.padded_cols();
+                    let run = || {
+                        let mut c = vec![0f32; la.padded_rows() * cs];
+                        unsafe {
+                            matmul(
+                                c.as_mut_ptr(),
+                                cs,
+                                la.view(),
+                                rb.view(),
+                                0..la.padded_rows() / BLOCK,
+                                0..cs / BLOCK,
+                            )
+                        };
+                        c
+                    };
+                    let first = run();
+                    (0..3000).filter(|_| run() != first).count()
+                })
+            })
+            .collect();
+        let bad: Vec<usize> = threads.into_iter().map(|t| t.join().unwrap()).collect();
+        assert!(
+            bad.iter().all(|&b| b == 0),
+            "products that changed: {bad:?}"
+        );
+    }
+
+    #[test]
+    #[ignore]
+    fn tile_product_speed() {
+        if !available() {
+            return;
+        }
+        for (m, k, n, reps) in [
+            (32, 32, 32, 200000),
+            (32, 128, 32, 50000),
+            (32, 256, 32, 20000),
+            (224, 256, 256, 2000),
+            (224, 224, 256, 2000),
+        ] {
+            let a = vec![0.5f32; m * k];
+            let b = vec![0.25f32; k * n];
+            let (la, rb) = (Left::of(&a, m, k), Right::of(&b, k, n));
+            let cs = rb.padded_cols();
+            let mut c = vec![0f32; la.padded_rows() * cs];
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                unsafe {
+                    matmul(
+                        c.as_mut_ptr(),
+                        cs,
+                        la.view(),
+                        rb.view(),
+                        0..la.padded_rows() / BLOCK,
+                        0..cs / BLOCK,
+                    )
+                };
+            }
+            let dt = t.elapsed().as_secs_f64() / reps as f64;
+            let steps = (m / 32) * (n / 32) * (k / 32);
+            eprintln!(
+                "{m}x{k}x{n}: {:.2} us ({:.0} GFLOP/s f32-equivalent), {:.1} ns per k-step",
+                dt * 1e6,
+                2.0 * (m * k * n) as f64 / dt / 1e9,
+                dt * 1e9 / steps as f64
+            );
+        }
+    }
+}
+#[cfg(test)]
+mod probe {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn two_threads_one_process() {
+        assert!(available());
+        let (m, k, n) = (224, 256, 256);
+        let a = vec![0.5f32; m * k];
+        let b = vec![0.25f32; k * n];
+        let shared = std::sync::Arc::new((Left::of(&a, m, k), Right::of(&b, k, n)));
+        for (nt, share, cols) in [
+            (1usize, false, 8),
+            (2, false, 8),
+            (2, true, 8),
+            (1, true, 4),
+            (2, true, 4),
+        ] {
+            let hs: Vec<_> = (0..nt)
+                .map(|t| {
+                    let sh = shared.clone();
+                    std::thread::spawn(move || {
+                        let a = vec![0.5f32; m * k];
+                        let b = vec![0.25f32; k * n];
+                        let own = (Left::of(&a, m, k), Right::of(&b, k, n));
+                        let (la, rb) = if share {
+                            (&sh.0, &sh.1)
+                        } else {
+                            (&own.0, &own.1)
+                        };
+                        let cs = rb.padded_cols();
+                        let mut c = vec![0f32; la.padded_rows() * cs];
+                        let j0 = if cols == 4 { 4 * t } else { 0 };
+                        let t = std::time::Instant::now();
+                        for _ in 0..3000 {
+                            unsafe {
+                                matmul(
+                                    c.as_mut_ptr(),
+                                    cs,
+                                    la.view(),
+                                    rb.view(),
+                                    0..7,
+                                    j0..j0 + cols,
+                                )
+                            };
+                        }
+                        t.elapsed().as_secs_f64() / 3000.0 * 1e6
+                    })
+                })
+                .collect();
+            let r: Vec<f64> = hs.into_iter().map(|h| h.join().unwrap()).collect();
+            eprintln!("{nt} threads, shared {share}, {cols} col blocks: us per product {r:?}");
+        }
+    }
+}
