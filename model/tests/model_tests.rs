@@ -186,6 +186,54 @@ fn fast_path_matches_plain_path() {
     }
 }
 
+/// At the paper's size (256 hidden features, 12 residual blocks) the products
+/// on the AMX tile unit keep the vector units' predictions: 1 window, and the
+/// 3-window stack (198 graph nodes), at batch 1 and batch 3, on two threads.
+#[test]
+fn tile_path_keeps_paper_size_predictions() {
+    let seqs = synth_subject(1, 600);
+    for windows in [1, 3] {
+        let cfg = ModelConfig {
+            windows,
+            fusion: Fusion::Stack,
+            tau: 200.0,
+            ..ModelConfig::default()
+        };
+        let net = Net::new(&cfg, 3).unwrap();
+        if !net.eval_tiles() {
+            eprintln!("no AMX tile unit here: the tile path is not exercised");
+            return;
+        }
+        let back = cfg.history_frames(40.0) - cfg.history;
+        let (w, _) = windows_of(&seqs, &cfg, &[back, back + 17, back + 90]);
+        let single: Vec<candle_core::Tensor> =
+            w.iter().map(|t| t.narrow(0, 1, 1).unwrap()).collect();
+        for input in [&single, &w] {
+            let eval = |tiles: bool| -> Vec<f32> {
+                net.set_eval_tiles(tiles);
+                net.forward(input, Mode::Eval, true)
+                    .unwrap()
+                    .frames
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            };
+            let (vector, tile) = (eval(false), eval(true));
+            let worst = vector
+                .iter()
+                .zip(&tile)
+                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(
+                rel_diff(&tile, &vector) < 1e-4 && worst < 0.01,
+                "{}: tile path off by {worst} mm (relative {})",
+                cfg.name(),
+                rel_diff(&tile, &vector)
+            );
+        }
+    }
+}
+
 /// Data-parallel gradients equal the sample-weighted mean of one worker's
 /// gradients over the same parts, and are deterministic. (Fast against plain
 /// is `fast_path_matches_plain_path`'s job.)
