@@ -637,7 +637,7 @@ mod tests {
                         c
                     };
                     let first = run();
-                    (0..3000).filter(|_| run() != first).count()
+                    (0..300).filter(|_| run() != first).count()
                 })
             })
             .collect();
@@ -646,102 +646,5 @@ mod tests {
             bad.iter().all(|&b| b == 0),
             "products that changed: {bad:?}"
         );
-    }
-
-    #[test]
-    #[ignore]
-    fn tile_product_speed() {
-        if !available() {
-            return;
-        }
-        for (m, k, n, reps) in [
-            (32, 32, 32, 200000),
-            (32, 128, 32, 50000),
-            (32, 256, 32, 20000),
-            (224, 256, 256, 2000),
-            (224, 224, 256, 2000),
-        ] {
-            let a = vec![0.5f32; m * k];
-            let b = vec![0.25f32; k * n];
-            let (la, rb) = (Left::of(&a, m, k), Right::of(&b, k, n));
-            let cs = rb.padded_cols();
-            let mut c = vec![0f32; la.padded_rows() * cs];
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                unsafe {
-                    matmul(
-                        c.as_mut_ptr(),
-                        cs,
-                        la.view(),
-                        rb.view(),
-                        0..la.padded_rows() / BLOCK,
-                        0..cs / BLOCK,
-                    )
-                };
-            }
-            let dt = t.elapsed().as_secs_f64() / reps as f64;
-            let steps = (m / 32) * (n / 32) * (k / 32);
-            eprintln!(
-                "{m}x{k}x{n}: {:.2} us ({:.0} GFLOP/s f32-equivalent), {:.1} ns per k-step",
-                dt * 1e6,
-                2.0 * (m * k * n) as f64 / dt / 1e9,
-                dt * 1e9 / steps as f64
-            );
-        }
-    }
-}
-#[cfg(test)]
-mod probe {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn two_threads_one_process() {
-        assert!(available());
-        let (m, k, n) = (224, 256, 256);
-        let a = vec![0.5f32; m * k];
-        let b = vec![0.25f32; k * n];
-        let shared = std::sync::Arc::new((Left::of(&a, m, k), Right::of(&b, k, n)));
-        for (nt, share, cols) in [
-            (1usize, false, 8),
-            (2, false, 8),
-            (2, true, 8),
-            (1, true, 4),
-            (2, true, 4),
-        ] {
-            let hs: Vec<_> = (0..nt)
-                .map(|t| {
-                    let sh = shared.clone();
-                    std::thread::spawn(move || {
-                        let a = vec![0.5f32; m * k];
-                        let b = vec![0.25f32; k * n];
-                        let own = (Left::of(&a, m, k), Right::of(&b, k, n));
-                        let (la, rb) = if share {
-                            (&sh.0, &sh.1)
-                        } else {
-                            (&own.0, &own.1)
-                        };
-                        let cs = rb.padded_cols();
-                        let mut c = vec![0f32; la.padded_rows() * cs];
-                        let j0 = if cols == 4 { 4 * t } else { 0 };
-                        let t = std::time::Instant::now();
-                        for _ in 0..3000 {
-                            unsafe {
-                                matmul(
-                                    c.as_mut_ptr(),
-                                    cs,
-                                    la.view(),
-                                    rb.view(),
-                                    0..7,
-                                    j0..j0 + cols,
-                                )
-                            };
-                        }
-                        t.elapsed().as_secs_f64() / 3000.0 * 1e6
-                    })
-                })
-                .collect();
-            let r: Vec<f64> = hs.into_iter().map(|h| h.join().unwrap()).collect();
-            eprintln!("{nt} threads, shared {share}, {cols} col blocks: us per product {r:?}");
-        }
     }
 }

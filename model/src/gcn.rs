@@ -54,9 +54,8 @@ pub struct GcnWeights {
     pub layers: Vec<Layer>,
     /// The layers' W and A split for the tile unit (made on first use).
     pub tiles: std::sync::OnceLock<Vec<TileLayer>>,
-    /// Evaluation buffers of the tile path, kept between calls (fresh ones
-    /// would be page faults on every prediction).
-    pub tile_scratch: Mutex<Vec<TileScratch>>,
+    /// Evaluation buffers, kept between calls.
+    pub eval_scratch: Mutex<Vec<EvalScratch>>,
 }
 
 impl GcnWeights {
@@ -66,7 +65,7 @@ impl GcnWeights {
             stages,
             layers,
             tiles: Default::default(),
-            tile_scratch: Default::default(),
+            eval_scratch: Default::default(),
         }
     }
 }
@@ -77,69 +76,32 @@ pub struct TileLayer {
     a: amx::Left,
 }
 
-/// Buffers of one tile-path evaluation at one batch size and slab count.
-pub struct TileScratch {
+/// Buffers of one evaluation forward at one batch size and slab count, kept
+/// between calls (fresh ones would be page faults on every prediction).
+pub struct EvalScratch {
     batch: usize,
     slabs: usize,
+    /// Each slab's S = H·W (padded rows × `s_cols`).
+    s: Vec<amx::AlignedF32>,
+    s_cols: usize,
+    /// h, z1, z2 at hidden width, slab-major (see `GcnWeights::eval_slab`).
+    act: [amx::AlignedF32; 3],
+    /// The output, [nodes·batch, features].
+    out: amx::AlignedF32,
+    /// The tile path's operands.
+    tiles: Option<TileScratch>,
+}
+
+/// Operands of the tile path.
+struct TileScratch {
     /// The GCN input split for the tile unit.
     left_in: amx::Left,
     /// Hidden-width layer outputs split for the tile unit, alternating by
     /// step, one segment per slab.
     left: [amx::Left; 2],
-    /// Each slab's own S, right operand and Y.
-    parts: Vec<SlabScratch>,
-    /// h, z1, z2 at hidden width, slab-major (see `GcnWeights::tile_slab`).
-    act: [amx::AlignedF32; 3],
-    /// The output, [nodes·batch, features].
-    out: amx::AlignedF32,
-}
-
-/// One slab's scratch: S = H·W (padded rows × `cols`), one batch element's S
-/// as the right operand of A·S, and Y = A·S (padded nodes × `cols`).
-struct SlabScratch {
-    s: amx::AlignedF32,
-    s_right: amx::Right,
-    y: amx::AlignedF32,
-    cols: usize,
-}
-
-impl TileScratch {
-    fn new(n: usize, batch: usize, slabs: usize, hidden: usize, fx: usize) -> TileScratch {
-        let rows = n * batch;
-        let starts: Vec<usize> = (0..slabs)
-            .map(|s| GcnWeights::slab_blocks(hidden, s, slabs))
-            .filter(|(j0, j1)| j0 < j1)
-            .map(|(j0, _)| j0 * amx::BLOCK)
-            .collect();
-        let parts = (0..slabs)
-            .map(|s| {
-                let widest = [hidden, fx]
-                    .iter()
-                    .map(|&w| {
-                        let (j0, j1) = GcnWeights::slab_blocks(w, s, slabs);
-                        (j1 - j0) * amx::BLOCK
-                    })
-                    .max()
-                    .unwrap()
-                    .max(amx::BLOCK);
-                SlabScratch {
-                    s: amx::AlignedF32::zeros(amx::pad(rows) * widest),
-                    s_right: amx::Right::zeros(n, widest),
-                    y: amx::AlignedF32::zeros(amx::pad(n) * widest),
-                    cols: widest,
-                }
-            })
-            .collect();
-        TileScratch {
-            batch,
-            slabs,
-            left_in: amx::Left::zeros(rows, fx),
-            left: [0; 2].map(|_| amx::Left::segmented(rows, hidden, &starts)),
-            parts,
-            act: [0; 3].map(|_| amx::AlignedF32::zeros(rows * amx::pad(hidden))),
-            out: amx::AlignedF32::zeros(rows * fx),
-        }
-    }
+    /// Per slab: one batch element's S as a right operand (nodes as rows),
+    /// and Y = A·S (padded nodes × `s_cols`).
+    parts: Vec<(amx::Right, amx::AlignedF32)>,
 }
 
 /// Gradients of the GCN's parameters by variable name (`gcn.in.w`, `gcn.in.bn.gamma`, …).
@@ -302,39 +264,70 @@ impl GcnWeights {
 
     /// Evaluation forward of x [nodes, batch, features] (node-major): returns the
     /// output in the same layout. With `threads` = 2 every layer's output columns
-    /// are cut into slabs that this thread and a helper thread claim as they go:
-    /// if the helper is slow to start or loses its core, this thread does the rest.
-    /// With `tiles` (and [`amx::available`]) the products run on the AMX tile
-    /// unit (see `amx.rs`); otherwise on the vector units.
+    /// are cut into two slabs that this thread and a helper thread claim as they
+    /// go: if the helper is slow to start or loses its core, this thread does
+    /// the rest. With `tiles` (and [`amx::available`]) the products run on the
+    /// AMX tile unit (see `amx.rs`), otherwise on the vector units.
     pub fn eval_forward(&self, x: &[f32], batch: usize, threads: usize, tiles: bool) -> Vec<f32> {
-        let n = self.nodes;
-        let fx = self.features();
+        let (n, fx) = (self.nodes, self.features());
         assert_eq!(x.len(), n * batch * fx, "GCN input size");
         let slabs = if threads.clamp(1, 2) == 1 { 1 } else { SLABS };
-        if tiles && amx::available() {
-            return self.eval_forward_tiles(x, batch, slabs);
-        }
-        let hidden = self.layers[0].fout;
-        let len = n * batch * hidden;
-        // S of the output layer is fx wide, which may exceed the hidden width.
-        let mut bufs = [len, len, len, n * batch * hidden.max(fx)].map(amx::AlignedF32::zeros);
-        let mut out = amx::AlignedF32::zeros(n * batch * fx);
+        let tiles = tiles && amx::available();
+        let rows = n * batch;
+        let layers = tiles.then(|| {
+            self.tiles.get_or_init(|| {
+                self.layers
+                    .iter()
+                    .map(|l| TileLayer {
+                        w: amx::Right::of(&l.w, l.fin, l.fout),
+                        a: amx::Left::of(&l.a, n, n),
+                    })
+                    .collect()
+            })
+        });
+        let taken = {
+            let mut pool = self.eval_scratch.lock().unwrap();
+            pool.iter()
+                .position(|t| (t.batch, t.slabs, t.tiles.is_some()) == (batch, slabs, tiles))
+                .map(|i| pool.swap_remove(i))
+        };
+        let mut sc = taken.unwrap_or_else(|| self.new_scratch(batch, slabs, tiles));
+        let [h, z1, z2] = &mut sc.act;
+        let act = [h.as_mut_ptr(), z1.as_mut_ptr(), z2.as_mut_ptr()];
+        let tile_plan = match (&mut sc.tiles, layers) {
+            (Some(t), Some(layers)) => {
+                // SAFETY: x holds rows × fx values; the scratch is ours alone.
+                unsafe { t.left_in.writer().fill(x.as_ptr(), fx, rows, 0, fx) };
+                Some(TilePlan {
+                    layers,
+                    left_in: t.left_in.view(),
+                    left: [t.left[0].writer(), t.left[1].writer()],
+                    parts: t
+                        .parts
+                        .iter_mut()
+                        .map(|p| (p.0.writer(), p.1.as_mut_ptr()))
+                        .collect(),
+                })
+            }
+            _ => None,
+        };
         let plan = EvalPlan {
             x: x.as_ptr(),
-            h: bufs[0].as_mut_ptr(),
-            z1: bufs[1].as_mut_ptr(),
-            z2: bufs[2].as_mut_ptr(),
-            s: bufs[3].as_mut_ptr(),
-            out: out.as_mut_ptr(),
+            act,
+            out: sc.out.as_mut_ptr(),
+            s: sc.s.iter_mut().map(|s| s.as_mut_ptr()).collect(),
+            s_cols: sc.s_cols,
             batch,
             slabs,
             next: AtomicUsize::new(0),
             done: AtomicUsize::new(0),
-            tiles: None,
+            tiles: tile_plan,
         };
         self.run_plan(&plan);
-        drop(bufs);
-        out.as_slice().to_vec()
+        drop(plan);
+        let out = sc.out.as_slice().to_vec();
+        self.eval_scratch.lock().unwrap().push(sc);
+        out
     }
 
     /// Blocks of `width` columns (in units of [`amx::BLOCK`]) of one slab.
@@ -343,64 +336,43 @@ impl GcnWeights {
         (slab * blocks / slabs, (slab + 1) * blocks / slabs)
     }
 
-    /// [`GcnWeights::eval_forward`] with every product on the tile unit.
-    fn eval_forward_tiles(&self, x: &[f32], batch: usize, slabs: usize) -> Vec<f32> {
-        let (n, fx) = (self.nodes, self.features());
-        let hidden = self.layers[0].fout;
+    fn new_scratch(&self, batch: usize, slabs: usize, tiles: bool) -> EvalScratch {
+        let (n, fx, hidden) = (self.nodes, self.features(), self.layers[0].fout);
         let rows = n * batch;
-        let layers = self.tiles.get_or_init(|| {
-            self.layers
-                .iter()
-                .map(|l| TileLayer {
-                    w: amx::Right::of(&l.w, l.fin, l.fout),
-                    a: amx::Left::of(&l.a, n, n),
-                })
-                .collect()
-        });
-        let taken = {
-            let mut pool = self.tile_scratch.lock().unwrap();
-            pool.iter()
-                .position(|t| t.batch == batch && t.slabs == slabs)
-                .map(|i| pool.swap_remove(i))
-        };
-        let mut sc = taken.unwrap_or_else(|| TileScratch::new(n, batch, slabs, hidden, fx));
-        // SAFETY: x holds rows × fx values; the scratch is ours alone.
-        unsafe { sc.left_in.writer().fill(x.as_ptr(), fx, rows, 0, fx) };
-        let [h, z1, z2] = &mut sc.act;
-        let act = [h.as_mut_ptr(), z1.as_mut_ptr(), z2.as_mut_ptr()];
-        let parts = sc
-            .parts
-            .iter_mut()
-            .map(|p| SlabPlan {
-                s: p.s.as_mut_ptr(),
-                s_right: p.s_right.writer(),
-                y: p.y.as_mut_ptr(),
-                cols: p.cols,
-            })
+        // Each slab's widest column range over the hidden and the output layers.
+        let s_cols = (0..slabs)
+            .flat_map(|s| [hidden, fx].map(|w| Self::slab_blocks(w, s, slabs)))
+            .map(|(j0, j1)| (j1 - j0) * amx::BLOCK)
+            .max()
+            .unwrap()
+            .max(amx::BLOCK);
+        let starts: Vec<usize> = (0..slabs)
+            .map(|s| Self::slab_blocks(hidden, s, slabs))
+            .filter(|(j0, j1)| j0 < j1)
+            .map(|(j0, _)| j0 * amx::BLOCK)
             .collect();
-        let plan = EvalPlan {
-            x: x.as_ptr(),
-            h: act[0],
-            z1: act[1],
-            z2: act[2],
-            s: std::ptr::null_mut(),
-            out: sc.out.as_mut_ptr(),
+        EvalScratch {
             batch,
             slabs,
-            next: AtomicUsize::new(0),
-            done: AtomicUsize::new(0),
-            tiles: Some(TilePlan {
-                layers,
-                left_in: sc.left_in.view(),
-                left: [sc.left[0].writer(), sc.left[1].writer()],
-                parts,
+            s: (0..slabs)
+                .map(|_| amx::AlignedF32::zeros(amx::pad(rows) * s_cols))
+                .collect(),
+            s_cols,
+            act: [0; 3].map(|_| amx::AlignedF32::zeros(rows * amx::pad(hidden))),
+            out: amx::AlignedF32::zeros(rows * fx),
+            tiles: tiles.then(|| TileScratch {
+                left_in: amx::Left::zeros(rows, fx),
+                left: [0; 2].map(|_| amx::Left::segmented(rows, hidden, &starts)),
+                parts: (0..slabs)
+                    .map(|_| {
+                        (
+                            amx::Right::zeros(n, s_cols),
+                            amx::AlignedF32::zeros(amx::pad(n) * s_cols),
+                        )
+                    })
+                    .collect(),
             }),
-        };
-        self.run_plan(&plan);
-        drop(plan);
-        let out = sc.out.as_slice().to_vec();
-        self.tile_scratch.lock().unwrap().push(sc);
-        out
+        }
     }
 
     /// Run a plan's steps on this thread, and on the helper thread too when
@@ -419,30 +391,13 @@ impl GcnWeights {
         }
     }
 
-    /// Steps of the evaluation forward, in order: (layer, input, output, what
-    /// follows on the output's columns). Step k runs layer k.
-    fn eval_steps(&self, p: &EvalPlan) -> Vec<(usize, *const f32, *mut f32, After)> {
-        let mut steps = vec![(0, p.x, p.h, After::Nothing)];
-        for s in 0..self.stages {
-            steps.push((1 + 2 * s, p.h as *const f32, p.z1, After::Nothing));
-            steps.push((2 + 2 * s, p.z1 as *const f32, p.z2, After::AddInto(p.h)));
-        }
-        steps.push((
-            self.layers.len() - 1,
-            p.h as *const f32,
-            p.out,
-            After::AddInput,
-        ));
-        steps
-    }
-
-    /// Claim and run slabs until none is left.
+    /// Claim and run slabs until none is left. Step k runs layer k: the input
+    /// layer, two per residual block, then the output layer.
     ///
     /// # Safety
     /// `p`'s buffers as allocated by `eval_forward`; all workers share `p`.
     unsafe fn eval_worker(&self, p: &EvalPlan) {
-        let steps = self.eval_steps(p);
-        let total = steps.len() * p.slabs;
+        let total = self.layers.len() * p.slabs;
         loop {
             let claim = p.next.fetch_add(1, Ordering::AcqRel);
             if claim >= total {
@@ -459,124 +414,128 @@ impl GcnWeights {
                     std::thread::yield_now();
                 }
             }
-            match &p.tiles {
-                Some(t) => self.tile_slab(p, t, k, slab),
-                None => {
-                    let (li, inp, dst, after) = steps[k];
-                    self.eval_slab(p, li, inp, dst, after, slab);
-                }
-            }
+            self.eval_slab(p, k, slab);
             p.done.fetch_add(1, Ordering::AcqRel);
         }
     }
 
-    /// One slab (a range of output columns) of layer `li`, on the vector units.
+    /// One slab (a range of output columns) of step k.
     ///
-    /// # Safety
-    /// As [`GcnWeights::eval_worker`]; no other thread touches these columns of
-    /// `dst` or of the scratch S during the call.
-    unsafe fn eval_slab(
-        &self,
-        p: &EvalPlan,
-        li: usize,
-        inp: *const f32,
-        dst: *mut f32,
-        after: After,
-        slab: usize,
-    ) {
-        let (n, batch) = (self.nodes, p.batch);
-        let l = &self.layers[li];
-        let (fin, fo) = (l.fin, l.fout);
-        let (c0, c1) = (slab * fo / p.slabs, (slab + 1) * fo / p.slabs);
-        if c0 == c1 {
-            return;
-        }
-        let hv = RawMat::raw(inp, n * batch, fin, fin);
-        let wv = RawMat::raw(l.w.as_ptr().add(c0), fin, c1 - c0, fo);
-        gemm_raw(p.s.add(c0), fo, false, hv, wv);
-        let av = RawMat::raw(l.a.as_ptr(), n, n, n);
-        for bi in 0..batch {
-            let sv = RawMat::raw(p.s.add(bi * fo + c0), n, c1 - c0, batch * fo);
-            gemm_raw(dst.add(bi * fo + c0), batch * fo, false, av, sv);
-        }
-        let after = match after {
-            After::AddInto(h) => After::AddInto(h.add(c0)),
-            a => a,
-        };
-        self.finish_cols(p, l, dst.add(c0), fo, after, c0, c1);
-    }
-
-    /// One slab of step k on the tile unit. Hidden-width activations are kept
-    /// slab-major (each slab's columns a row-major block of their own, row
-    /// stride the slab's padded width), so the two threads never write into
-    /// the same stretch of memory.
+    /// Hidden-width activations are kept slab-major: each slab's columns are a
+    /// row-major block of their own (row stride the slab's padded width), so
+    /// the two threads never write into the same stretch of memory. (Written
+    /// row-interleaved, each core's prefetchers pull the other's freshly
+    /// written lines back and forth: two threads were slower than one.)
     ///
     /// # Safety
     /// As [`GcnWeights::eval_worker`].
-    unsafe fn tile_slab(&self, p: &EvalPlan, t: &TilePlan, k: usize, slab: usize) {
+    unsafe fn eval_slab(&self, p: &EvalPlan, k: usize, slab: usize) {
         let (n, batch) = (self.nodes, p.batch);
         let rows = n * batch;
-        let last = k == 2 * self.stages + 1;
-        let li = if last { self.layers.len() - 1 } else { k };
-        let (l, tl) = (&self.layers[li], &t.layers[li]);
-        let fo = l.fout;
+        let last = k + 1 == self.layers.len();
+        let l = &self.layers[k];
+        let (fin, fo) = (l.fin, l.fout);
         let (j0, j1) = Self::slab_blocks(fo, slab, p.slabs);
         if j0 == j1 {
             return;
         }
         let (c0, c1) = (j0 * amx::BLOCK, (j1 * amx::BLOCK).min(fo));
         let width = (j1 - j0) * amx::BLOCK;
-        let part = &t.parts[slab];
-        // S = H·W for this slab's columns.
-        let input = if k == 0 {
-            t.left_in
-        } else {
-            t.left[(k - 1) % 2].view()
+        let [h, z1, z2] = p.act;
+        // The layer's input (h, or z1 inside a block) and output, and where
+        // this slab's output columns go.
+        let (input, output) = match k {
+            0 => (None, h),
+            _ if last => (Some(h), p.out),
+            k if k % 2 == 1 => (Some(h), z1),
+            _ => (Some(z1), z2),
         };
-        let row_blocks = 0..amx::pad(rows) / amx::BLOCK;
-        amx::matmul(part.s, part.cols, input, tl.w.view(), row_blocks, j0..j1);
-        // Where this slab's columns of the layer's output go.
         let (dst, dst_rs) = if last {
             (p.out.add(c0), fo)
         } else {
-            let buf = match k {
-                0 => p.h,
-                k if k % 2 == 1 => p.z1,
-                _ => p.z2,
-            };
-            (buf.add(rows * c0), width)
+            (output.add(rows * c0), width)
         };
-        for bi in 0..batch {
-            // Y = A·S of one batch element: its S rows (nodes) are the right operand.
-            part.s_right
-                .fill(part.s.add(bi * part.cols), batch * part.cols, n, 0, width);
-            let node_blocks = 0..amx::pad(n) / amx::BLOCK;
-            amx::matmul(
-                part.y,
-                part.cols,
-                tl.a.view(),
-                part.s_right.view(),
-                node_blocks,
-                0..j1 - j0,
-            );
-            for ni in 0..n {
-                std::ptr::copy_nonoverlapping(
-                    part.y.add(ni * part.cols),
-                    dst.add((ni * batch + bi) * dst_rs),
-                    c1 - c0,
-                );
+        let (s, s_cols) = (p.s[slab], p.s_cols);
+        let a_rows = |bi: usize| (s.add(bi * s_cols), batch * s_cols);
+        match &p.tiles {
+            Some(t) => {
+                // S = H·W, then per batch element Y = A·S with S's rows (nodes)
+                // as the right operand.
+                let tl = &t.layers[k];
+                let h_split = if k == 0 {
+                    t.left_in
+                } else {
+                    t.left[(k - 1) % 2].view()
+                };
+                let row_blocks = 0..amx::pad(rows) / amx::BLOCK;
+                amx::matmul(s, s_cols, h_split, tl.w.view(), row_blocks, j0..j1);
+                let (s_right, y) = t.parts[slab];
+                for bi in 0..batch {
+                    let (sb, sb_rs) = a_rows(bi);
+                    s_right.fill(sb, sb_rs, n, 0, width);
+                    let node_blocks = 0..amx::pad(n) / amx::BLOCK;
+                    amx::matmul(
+                        y,
+                        s_cols,
+                        tl.a.view(),
+                        s_right.view(),
+                        node_blocks,
+                        0..j1 - j0,
+                    );
+                    for ni in 0..n {
+                        std::ptr::copy_nonoverlapping(
+                            y.add(ni * s_cols),
+                            dst.add((ni * batch + bi) * dst_rs),
+                            c1 - c0,
+                        );
+                    }
+                }
+            }
+            None => {
+                // S = H·W over the input's slab-major segments, then Y = A·S.
+                let w_cols = |r0: usize, r1: usize| {
+                    RawMat::raw(l.w.as_ptr().add(r0 * fo + c0), r1 - r0, c1 - c0, fo)
+                };
+                match input {
+                    None => {
+                        let xv = RawMat::raw(p.x, rows, fin, fin);
+                        gemm_raw(s, s_cols, false, xv, w_cols(0, fin));
+                    }
+                    Some(buf) => {
+                        for g in 0..p.slabs {
+                            let (g0, g1) = Self::slab_blocks(fin, g, p.slabs);
+                            let (r0, r1) = (g0 * amx::BLOCK, (g1 * amx::BLOCK).min(fin));
+                            if r0 >= r1 {
+                                continue;
+                            }
+                            let hv = RawMat::raw(
+                                buf.add(rows * r0),
+                                rows,
+                                r1 - r0,
+                                (g1 - g0) * amx::BLOCK,
+                            );
+                            gemm_raw(s, s_cols, r0 > 0, hv, w_cols(r0, r1));
+                        }
+                    }
+                }
+                let av = RawMat::raw(l.a.as_ptr(), n, n, n);
+                for bi in 0..batch {
+                    let (sb, sb_rs) = a_rows(bi);
+                    let sv = RawMat::raw(sb, n, c1 - c0, sb_rs);
+                    gemm_raw(dst.add(bi * dst_rs), batch * dst_rs, false, av, sv);
+                }
             }
         }
         let after = if last {
             After::AddInput
         } else if k > 0 && k.is_multiple_of(2) {
-            After::AddInto(p.h.add(rows * c0))
+            After::AddInto(h.add(rows * c0))
         } else {
             After::Nothing
         };
         self.finish_cols(p, l, dst, dst_rs, after, c0, c1);
         // This slab's columns of the next step's input are final: split them.
-        if !last {
+        if let (Some(t), false) = (&p.tiles, last) {
             let next = match after {
                 After::AddInto(h) => h,
                 _ => dst,
@@ -660,16 +619,16 @@ enum After {
     AddInput,
 }
 
-/// The evaluation buffers (raw: workers write disjoint columns of them) and the
+/// The evaluation buffers (raw: workers write disjoint slabs of them) and the
 /// slab counters the workers share.
 struct EvalPlan<'a> {
     x: *const f32,
-    h: *mut f32,
-    z1: *mut f32,
-    z2: *mut f32,
-    /// S of the vector-unit path (the tile path keeps one per slab).
-    s: *mut f32,
+    /// h, z1, z2 (slab-major, see `GcnWeights::eval_slab`).
+    act: [*mut f32; 3],
     out: *mut f32,
+    /// Each slab's S = H·W, row stride `s_cols`.
+    s: Vec<*mut f32>,
+    s_cols: usize,
     batch: usize,
     slabs: usize,
     /// Next slab to claim (step · slabs + slab).
@@ -685,18 +644,11 @@ struct TilePlan<'a> {
     layers: &'a [TileLayer],
     left_in: amx::LeftRef,
     left: [amx::LeftWriter; 2],
-    parts: Vec<SlabPlan>,
+    /// Per slab: one batch element's S as a right operand, and Y = A·S.
+    parts: Vec<(amx::RightWriter, *mut f32)>,
 }
 
-/// One slab's own buffers (see `SlabScratch`).
-struct SlabPlan {
-    s: *mut f32,
-    s_right: amx::RightWriter,
-    y: *mut f32,
-    cols: usize,
-}
-
-// SAFETY: workers only touch disjoint columns between step boundaries (see eval_worker).
+// SAFETY: workers only touch disjoint slabs between step boundaries (see eval_worker).
 unsafe impl Sync for EvalPlan<'_> {}
 
 /// Per batch-norm layer: S = H·W and Y = A·S (bias left out: batch norm's
@@ -1075,69 +1027,5 @@ impl candle_core::CustomOp1 for GcnTrain {
         self.pool.give(sv.s_out);
         *self.grads_out.lock().unwrap() = Some(GcnGrads { by_name: grads });
         Ok(Some(Tensor::from_vec(gx, (n, batch, fx), grad.device())?))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Batch-1 evaluation time of a paper-sized 3-window stack GCN, per path.
-    #[test]
-    #[ignore]
-    fn eval_forward_speed() {
-        let (n, hidden, fx, stages) = (198usize, 256usize, 40usize, 12usize);
-        let mut seed = 1u64;
-        let mut r = |len: usize, scale: f32| -> Vec<f32> {
-            (0..len)
-                .map(|_| {
-                    seed = seed
-                        .wrapping_mul(6364136223846793005)
-                        .wrapping_add(1442695040888963407);
-                    (((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0) * scale
-                })
-                .collect()
-        };
-        let mut layers = Vec::new();
-        let dims: Vec<(usize, usize)> = std::iter::once((fx, hidden))
-            .chain((0..2 * stages).map(|_| (hidden, hidden)))
-            .chain(std::iter::once((hidden, fx)))
-            .collect();
-        for (i, &(fin, fout)) in dims.iter().enumerate() {
-            let last = i == dims.len() - 1;
-            layers.push(Layer {
-                name: format!("l{i}"),
-                fin,
-                fout,
-                w: r(fin * fout, 0.1),
-                a: r(n * n, 0.1),
-                b: r(fout, 0.1),
-                bn: (!last).then(|| BnParams {
-                    gamma: vec![1.0; n * fout],
-                    beta: vec![0.0; n * fout],
-                    scale: vec![1.0; n * fout],
-                    shift: vec![0.0; n * fout],
-                }),
-            });
-        }
-        let g = GcnWeights::new(n, stages, layers);
-        let x = r(n * fx, 1.0);
-        for (tiles, threads) in [(false, 1), (false, 2), (true, 1), (true, 2)] {
-            for _ in 0..20 {
-                g.eval_forward(&x, 1, threads, tiles);
-            }
-            let mut times: Vec<f64> = (0..200)
-                .map(|_| {
-                    let t = std::time::Instant::now();
-                    std::hint::black_box(g.eval_forward(&x, 1, threads, tiles));
-                    t.elapsed().as_secs_f64() * 1e3
-                })
-                .collect();
-            times.sort_by(f64::total_cmp);
-            eprintln!(
-                "tiles {tiles} threads {threads}: median {:.3} ms",
-                times[100]
-            );
-        }
     }
 }

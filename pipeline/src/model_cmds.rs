@@ -266,6 +266,16 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
         a.steps,
         a.warmup
     );
+    if a.device == "cpu" {
+        println!(
+            "prediction products: {}",
+            if model::amx::available() {
+                "AMX tile unit (f32 split into bf16 parts, f32 accumulation; NEFT_AMX=0 for the vector units)"
+            } else {
+                "vector units (no AMX tile unit here, or NEFT_AMX=0)"
+            }
+        );
+    }
     println!("| model | parameters | train samples/s | batch-1 predict median ms | p90 ms |");
     println!("|---|---|---|---|---|");
     let mut rows = Vec::new();
