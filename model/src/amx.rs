@@ -1,15 +1,19 @@
 //! Matrix products on the AMX tile unit, f32 in and f32 out.
 //!
-//! Why: the tile unit multiplies bf16 about sixteen times faster than AVX-512
-//! FMAs multiply f32 (measured here: 2.9 TFLOP/s per core against ~0.17), and
-//! batch-1 prediction is nothing but small matrix products. bf16 alone keeps 8
-//! significant bits, too few to keep the predictions, so every f32 operand is
-//! split into two bf16 parts, x ≈ hi + lo (hi = x rounded to bf16, lo = the
-//! rest rounded to bf16: about 16 significant bits), and a product is
-//! hi·hi + hi·lo + lo·hi, accumulated in f32 by the tile unit. The dropped
-//! lo·lo term and the split's remainder are each about 2⁻¹⁷ of a product, so a
-//! dot product keeps ~5 significant decimal digits; three tile products still
-//! come out several times faster than one f32 product on the vector units.
+//! Why: the tile unit multiplies bf16 far faster than AVX-512 FMAs multiply
+//! f32 (measured here: 2.9 TFLOP/s of bf16 products per core, where f32 FMAs
+//! peak near 0.17 TFLOP/s per core at this clock), and batch-1 prediction is
+//! nothing but small matrix products. bf16 alone keeps 8 significant bits, too
+//! few to keep the predictions, so every f32 operand is split into two bf16
+//! parts, x ≈ hi + lo (hi = x rounded to bf16, lo = the rest rounded to bf16:
+//! about 16 significant bits), and a product is hi·hi + hi·lo + lo·hi,
+//! accumulated in f32 by the tile unit. The dropped lo·lo term and the split's
+//! remainder are each about 2⁻¹⁷ of a product: the tests find errors of
+//! 1.5–2.3·10⁻⁶ of Σ|a·b|, f32's own order. Measured here, the 3-window stack's
+//! batch-1 graph network takes 3.9–4.1 ms on one core this way against
+//! 7.7–8.1 ms with gemm's AVX-512 kernels. Tile loads, not the products, bound
+//! the speed: a tile row that straddles two cache lines costs two loads, so
+//! every operand starts on a cache line (2.2× faster than unaligned).
 //!
 //! Layouts (both zero-padded, so padding adds nothing to a product):
 //! - [`Left`] operand `[rows, k]`: bf16 row-major, rows padded to 32, k to 32.

@@ -326,7 +326,13 @@ impl GcnWeights {
         self.run_plan(&plan);
         drop(plan);
         let out = sc.out.as_slice().to_vec();
-        self.eval_scratch.lock().unwrap().push(sc);
+        let mut pool = self.eval_scratch.lock().unwrap();
+        // Two kept: a streaming predictor's batch 1 and an evaluation's batch
+        // size (its last, smaller batch then pushes out the oldest).
+        if pool.len() >= 2 {
+            pool.remove(0);
+        }
+        pool.push(sc);
         out
     }
 
