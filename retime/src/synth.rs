@@ -1007,7 +1007,9 @@ pub fn generate_sequence(id: &SequenceId, opts: &SynthOptions) -> SynthSequence 
         .strikes()
         .iter()
         .map(|&s| s.round())
-        .filter(|&s| s >= 1.0 && s <= (n - 1) as f64)
+        // Not the last frame: in the anchor CSV a last entry equal to the last
+        // frame is the sequence's end marker, so such a placement would be lost.
+        .filter(|&s| s >= 1.0 && s < (n - 1) as f64)
         .map(|s| s as usize)
         .collect();
     SynthSequence {
@@ -1243,6 +1245,28 @@ mod tests {
         let first = text.lines().next().unwrap();
         assert_eq!(first.split(',').count(), COLUMNS);
         assert!(first.starts_with("0.0000000,0.0000000,0.0000000,0.0000000,0.0000000,0.0000000,"));
+    }
+
+    /// Every true placement survives the trip through the anchor CSV, whose
+    /// last entry is dropped as an end marker when it equals the last frame.
+    #[test]
+    fn anchors_survive_the_csv_and_its_end_marker_rule() {
+        for seed in 0..6 {
+            let seqs = generate(&SynthOptions {
+                seed,
+                ..SynthOptions::default()
+            });
+            let csv = anchors_csv(&seqs);
+            let table =
+                crate::anchors::parse_csv(&csv, std::path::Path::new("anchors.csv")).unwrap();
+            for q in &seqs {
+                let row = table.get(&q.id).unwrap();
+                let (kept, _) = crate::anchors::strip_end_marker(row, q.motion.frames.len());
+                let placements: Vec<usize> =
+                    kept.anchors.iter().copied().filter(|&a| a > 0).collect();
+                assert_eq!(placements, q.anchors, "seed {seed}, {}", q.id);
+            }
+        }
     }
 
     #[test]
