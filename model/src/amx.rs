@@ -35,7 +35,8 @@ pub(crate) fn pad(n: usize) -> usize {
 
 /// Whether AMX products can run here: the CPU has AMX-TILE and AMX-BF16, the
 /// kernel enables tile state, and granted this process its use. Setting
-/// `NEFT_AMX=0` turns them off (for comparisons and for the vector-unit path).
+/// `NEFT_AMX=0` turns them off (for comparisons and for the vector-unit path);
+/// `neft` accepts only 0 or 1 there.
 pub fn available() -> bool {
     static AVAILABLE: OnceLock<bool> = OnceLock::new();
     *AVAILABLE.get_or_init(|| {

@@ -76,7 +76,28 @@ enum BenchCommand {
     Render(render::BenchRenderArgs),
 }
 
+/// Settings read from the environment, checked before any work.
+fn check_environment() -> anyhow::Result<()> {
+    match std::env::var("NEFT_AMX") {
+        Ok(v) if v == "0" || v == "1" => Ok(()),
+        Err(std::env::VarError::NotPresent) => Ok(()),
+        Ok(v) => anyhow::bail!(
+            "NEFT_AMX={v}: must be 0 (matrix products on the vector units) or 1 (on the AMX tile unit where the CPU has one, the default)"
+        ),
+        Err(std::env::VarError::NotUnicode(v)) => {
+            anyhow::bail!("NEFT_AMX={v:?}: must be 0 or 1")
+        }
+    }
+}
+
 fn main() {
+    // Rust ignores SIGPIPE, so printing into a closed pipe would panic; the
+    // default action ends the process quietly, as `head` expects.
+    #[cfg(unix)]
+    // SAFETY: setting a signal's disposition to its default, before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("NEFT_LOG")
@@ -85,6 +106,10 @@ fn main() {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
+    if let Err(e) = check_environment() {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
     let result = match cli.command {
         Command::Synth(a) => data_cmds::synth(&a),
         Command::Retime(a) => data_cmds::retime(&a),

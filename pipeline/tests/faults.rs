@@ -282,3 +282,47 @@ fn bench_model_rejects_what_it_cannot_use_up_front() {
         assert!(out.stdout.is_empty(), "printed before failing");
     }
 }
+
+/// `NEFT_AMX` takes 0 or 1 and nothing else, checked before any work.
+#[test]
+fn a_bad_amx_setting_is_named() {
+    let out = neft()
+        .args(["config", "show"])
+        .env("NEFT_AMX", "off")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("NEFT_AMX=off") && err.contains("must be 0"),
+        "{err}"
+    );
+    assert!(out.stdout.is_empty(), "printed before failing");
+    for ok in ["0", "1"] {
+        let out = neft()
+            .args(["config", "show"])
+            .env("NEFT_AMX", ok)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "NEFT_AMX={ok} refused");
+    }
+}
+
+/// Output into a pipe its reader has closed ends the process quietly (as with
+/// `neft config show | head -1`), not with a panic.
+#[test]
+fn a_closed_pipe_ends_quietly() {
+    let mut child = neft()
+        .args(["config", "show"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !err.contains("panicked") && !err.contains("Broken pipe"),
+        "{err}"
+    );
+}
