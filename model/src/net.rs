@@ -770,8 +770,17 @@ impl Net {
 }
 
 /// Mean per-joint L2 distance between predicted and target frames [B, T, 3·J].
+///
+/// Where a joint is hit exactly (distance 0) the norm's gradient d/‖d‖ is
+/// undefined and sqrt's backward would give ∞·0 = NaN; there it is 0 instead
+/// (torch.norm's choice). This does happen: late in training the M observed
+/// frames are reproduced to ~10 µm, so all three f32 coordinates can coincide.
+/// Flooring the squared distance at the smallest normal f32 leaves every
+/// non-zero squared distance of real coordinates unchanged, and the floor's
+/// gradient is 0 below it.
 pub fn mpjpe_loss(pred: &Tensor, target: &Tensor) -> anyhow::Result<Tensor> {
     let (b, t, f) = pred.dims3()?;
     let d = (pred - target)?.reshape((b, t, f / 3, 3))?;
-    Ok(d.sqr()?.sum(D::Minus1)?.sqrt()?.mean_all()?)
+    let sq = d.sqr()?.sum(D::Minus1)?;
+    Ok(sq.maximum(f32::MIN_POSITIVE)?.sqrt()?.mean_all()?)
 }

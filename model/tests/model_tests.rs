@@ -628,3 +628,91 @@ fn fast_and_plain_training_follow_the_same_loss_curve() {
         );
     }
 }
+
+/// A joint predicted exactly (distance 0) adds 0 to the loss's gradient, as
+/// torch.norm's subgradient; elsewhere the gradient is the unit direction
+/// (pred − target)/‖pred − target‖ over the number of joint-frames.
+#[test]
+fn loss_gradient_at_an_exactly_predicted_joint() {
+    use candle_core::{Device, Tensor, Var};
+    // [B = 1, T = 2, 2 joints]: frame 0's joint 1 equals its target exactly.
+    let pred = vec![
+        1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0, 0.5, -1.0, 2.0, 7.0, 7.0, 7.0,
+    ];
+    let mut target = pred.clone();
+    let offsets = [
+        [3.0f32, 4.0, 0.0],
+        [0.0; 3],
+        [1.0, 2.0, 2.0],
+        [0.0, 0.0, -2.0],
+    ];
+    for (j, o) in offsets.iter().enumerate() {
+        for c in 0..3 {
+            target[3 * j + c] -= o[c];
+        }
+    }
+    let p = Var::from_tensor(&Tensor::from_vec(pred, (1, 2, 6), &Device::Cpu).unwrap()).unwrap();
+    let t = Tensor::from_vec(target, (1, 2, 6), &Device::Cpu).unwrap();
+    let loss = mpjpe_loss(p.as_tensor(), &t).unwrap();
+    let value = loss.to_scalar::<f32>().unwrap();
+    assert!(
+        (value - (5.0 + 0.0 + 3.0 + 2.0) / 4.0).abs() < 1e-6,
+        "loss {value}"
+    );
+    let g = loss
+        .backward()
+        .unwrap()
+        .get(p.as_tensor())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    for (j, o) in offsets.iter().enumerate() {
+        let norm = o.iter().map(|x| x * x).sum::<f32>().sqrt();
+        for c in 0..3 {
+            let want = if norm == 0.0 { 0.0 } else { o[c] / norm / 4.0 };
+            let got = g[3 * j + c];
+            assert!(
+                (got - want).abs() < 1e-6,
+                "joint-frame {j}, coordinate {c}: gradient {got}, expected {want}"
+            );
+        }
+    }
+}
+
+/// A training batch in which one sample's joint is predicted exactly (the
+/// observed frames are reproduced to ~10 µm late in training, so this happens)
+/// gives finite gradients for every parameter, on both paths.
+#[test]
+fn exact_prediction_keeps_gradients_finite() {
+    let seqs = synth_subject(1, 300);
+    let cfg = tiny(3, Fusion::Attend);
+    let net = Net::new(&cfg, 11).unwrap();
+    let back = cfg.history_frames(40.0) - cfg.history;
+    let (w, t) = windows_of(&seqs, &cfg, &[back, back + 5, back + 23, back + 61]);
+    let mode = Mode::Train {
+        seed: 99,
+        batch_offset: 0,
+    };
+    for fast in [true, false] {
+        let f = net.forward(&w, mode, fast).unwrap();
+        let (b, frames, feats) = f.frames.dims3().unwrap();
+        // Sample 2, observed frame 3, joint 7: target := prediction.
+        let pv = f.frames.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let mut tv = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let at = (2 * frames + 3) * feats + 3 * 7;
+        tv[at..at + 3].copy_from_slice(&pv[at..at + 3]);
+        let target = candle_core::Tensor::from_vec(tv, (b, frames, feats), net.device()).unwrap();
+        let loss = mpjpe_loss(&f.frames, &target).unwrap();
+        assert!(loss.to_scalar::<f32>().unwrap().is_finite());
+        let store = loss.backward().unwrap();
+        let grads = net.gradients(&f, &store).unwrap();
+        for ((name, _), g) in net.vars.iter().zip(&grads) {
+            let bad = g.iter().filter(|x| !x.is_finite()).count();
+            assert_eq!(bad, 0, "fast {fast}: {bad} non-finite gradients of {name}");
+        }
+        // Not a vacuous check: the gradients are non-zero.
+        assert!(grads.iter().flatten().any(|&x| x != 0.0));
+    }
+}
