@@ -268,32 +268,42 @@ fn killed_retime_leaves_nothing_and_rerun_completes() {
         "--out",
         out.to_str().unwrap(),
     ];
-    let mut child = neft()
-        .args(args)
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    // Kill it as soon as it has started writing into its staging folder.
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
-    loop {
-        let staging = std::fs::read_dir(d.path()).unwrap().flatten().any(|e| {
-            e.file_name()
-                .to_string_lossy()
-                .starts_with(".retimed.staging")
-        });
-        if staging || std::time::Instant::now() > deadline {
+    // Kill it as soon as it has started writing into its staging folder; a run
+    // that finished first proves nothing, so it is cleared and tried again.
+    let mut killed_mid_run = false;
+    for _ in 0..5 {
+        let mut child = neft()
+            .args(args)
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+        loop {
+            let staging = std::fs::read_dir(d.path()).unwrap().flatten().any(|e| {
+                e.file_name()
+                    .to_string_lossy()
+                    .starts_with(".retimed.staging")
+            });
+            if staging || std::time::Instant::now() > deadline {
+                break;
+            }
+            if child.try_wait().unwrap().is_some() {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        let _ = child.kill(); // SIGKILL
+        if !child.wait().unwrap().success() {
+            assert!(!out.exists(), "a killed run left a partial output folder");
+            killed_mid_run = true;
             break;
         }
-        if child.try_wait().unwrap().is_some() {
-            break;
-        }
-        std::thread::sleep(std::time::Duration::from_millis(5));
+        std::fs::remove_dir_all(&out).unwrap();
     }
-    let _ = child.kill(); // SIGKILL
-    let status = child.wait().unwrap();
-    if !status.success() {
-        assert!(!out.exists(), "a killed run left a partial output folder");
-    }
+    assert!(
+        killed_mid_run,
+        "retime finished before it could be killed, five times"
+    );
     let o = neft().args(args).output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     let m: serde_json::Value =

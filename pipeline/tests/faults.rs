@@ -45,6 +45,19 @@ fn kill_when(args: &[&str], ready: impl Fn() -> bool, max: Duration) -> bool {
     !finished
 }
 
+/// [`kill_when`] until a kill lands before the run finishes (after `reset()`
+/// clears a finished run's output), at most five tries: a test of what a kill
+/// leaves behind must not pass because the run was quicker than the kill.
+fn kill_mid_run(args: &[&str], ready: impl Fn() -> bool, max: Duration, reset: impl Fn()) {
+    for _ in 0..5 {
+        if kill_when(args, &ready, max) {
+            return;
+        }
+        reset();
+    }
+    panic!("the run finished before it could be killed, five times: {args:?}");
+}
+
 #[test]
 fn killed_training_resumes_and_completes() {
     let tmp = tempfile::tempdir().unwrap();
@@ -69,23 +82,20 @@ fn killed_training_resumes_and_completes() {
         "--quiet",
     ];
     let state = ckpt.join("state.json");
-    let killed = kill_when(&base, || state.is_file(), Duration::from_secs(300));
-    if killed {
-        // What is there is a whole checkpoint of a completed epoch.
-        if state.is_file() {
-            let s: serde_json::Value =
-                serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
-            let epoch = s["epoch"].as_u64().unwrap();
-            assert!((1..3).contains(&epoch), "epoch {epoch}");
-            for f in ["config.json", "model.safetensors", "optimizer.safetensors"] {
-                assert!(ckpt.join(f).is_file(), "{f} missing from a checkpoint");
-            }
-        }
+    let reset = || {
+        let _ = std::fs::remove_dir_all(&ckpt);
+    };
+    kill_mid_run(&base, || state.is_file(), Duration::from_secs(300), reset);
+    // What is there is a whole checkpoint of a completed epoch.
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
+    let epoch = s["epoch"].as_u64().unwrap();
+    assert!((1..3).contains(&epoch), "epoch {epoch}");
+    for f in ["config.json", "model.safetensors", "optimizer.safetensors"] {
+        assert!(ckpt.join(f).is_file(), "{f} missing from a checkpoint");
     }
     let mut args: Vec<&str> = base.to_vec();
-    if state.is_file() {
-        args.push("--resume");
-    }
+    args.push("--resume");
     let o = neft().args(&args).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let s: serde_json::Value =
@@ -125,7 +135,19 @@ fn killed_render_rerun_renders_the_rest() {
     ];
     // Kill it once some frames exist (the render folder or its staging sibling).
     let parent = tmp.path().to_path_buf();
-    kill_when(&args, || pngs(&parent).len() >= 3, Duration::from_secs(120));
+    let reset = || {
+        let _ = std::fs::remove_dir_all(&out);
+    };
+    kill_mid_run(
+        &args,
+        || pngs(&parent).len() >= 3,
+        Duration::from_secs(120),
+        reset,
+    );
+    assert!(
+        pngs(&parent).len() < 40,
+        "the killed render had already rendered every frame"
+    );
     let o = neft().args(args).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let all = pngs(&out);
