@@ -610,6 +610,45 @@ mod tests {
         }
     }
 
+    /// A left operand stored in two segments (one per thread) gives the same
+    /// product as one stored whole, for column blocks written segment by segment.
+    #[test]
+    fn segmented_left_matches_whole() {
+        if !available() {
+            eprintln!("no AMX on this CPU: tile product not exercised");
+            return;
+        }
+        let (m, k, n) = (70, 256, 64);
+        let mut s = 3;
+        let a: Vec<f32> = (0..m * k).map(|_| lcg(&mut s)).collect();
+        let b: Vec<f32> = (0..k * n).map(|_| lcg(&mut s)).collect();
+        let whole = Left::of(&a, m, k);
+        let mut split = Left::segmented(m, k, &[0, 96]);
+        let w = split.writer();
+        // SAFETY: a covers m × k; each fill stays inside one segment.
+        unsafe {
+            w.fill(a.as_ptr(), k, m, 0, 96);
+            w.fill(a.as_ptr().add(96), k, m, 96, k);
+        }
+        let rb = Right::of(&b, k, n);
+        let product = |l: &Left| {
+            let mut c = vec![0f32; l.padded_rows() * n];
+            // SAFETY: c holds the padded rows × n; nothing else runs.
+            unsafe {
+                matmul(
+                    c.as_mut_ptr(),
+                    n,
+                    l.view(),
+                    rb.view(),
+                    0..l.padded_rows() / BLOCK,
+                    0..n / BLOCK,
+                )
+            };
+            c
+        };
+        assert_eq!(product(&whole), product(&split));
+    }
+
     /// Products on more threads than cores (tile state saved and restored by
     /// the kernel at every switch) repeat exactly.
     #[test]
