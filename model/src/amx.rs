@@ -88,6 +88,8 @@ fn detect() -> bool {
 
 /// The two bf16 parts of x (as the high halves of f32 bit patterns):
 /// hi = x rounded to bf16 (nearest, ties to even), lo = (x − hi) rounded.
+/// (|x| above bf16's largest finite value, ~3.39e38, rounds to infinity; the
+/// model's operands are many orders of magnitude below that.)
 #[inline(always)]
 pub(crate) fn split(x: f32) -> (u32, u32) {
     #[inline(always)]
