@@ -774,7 +774,8 @@ impl Net {
 /// Where a joint is hit exactly (distance 0) the norm's gradient d/‖d‖ is
 /// undefined and sqrt's backward would give ∞·0 = NaN; there it is 0 instead
 /// (torch.norm's choice). This does happen: late in training the M observed
-/// frames are reproduced to ~10 µm, so all three f32 coordinates can coincide.
+/// frames are reproduced to ~0.02 mm on average, so all three f32 coordinates
+/// of a joint can coincide with the target's.
 /// Flooring the squared distance at the smallest normal f32 leaves every
 /// non-zero squared distance of real coordinates unchanged, and the floor's
 /// gradient is 0 below it.
