@@ -488,12 +488,23 @@ impl GcnWeights {
                         node_blocks,
                         0..j1 - j0,
                     );
+                    // Batch norm + tanh straight out of Y (no copy first).
                     for ni in 0..n {
-                        std::ptr::copy_nonoverlapping(
-                            y.add(ni * s_cols),
-                            dst.add((ni * batch + bi) * dst_rs),
-                            c1 - c0,
-                        );
+                        let src = std::slice::from_raw_parts(y.add(ni * s_cols), c1 - c0);
+                        let out = dst.add((ni * batch + bi) * dst_rs);
+                        let out = std::slice::from_raw_parts_mut(out, c1 - c0);
+                        match &l.bn {
+                            Some(bn) => {
+                                let at = ni * fo + c0..ni * fo + c1;
+                                ops::affine_tanh_into(
+                                    src,
+                                    out,
+                                    &bn.scale[at.clone()],
+                                    &bn.shift[at],
+                                );
+                            }
+                            None => out.copy_from_slice(src),
+                        }
                     }
                 }
             }
@@ -539,7 +550,8 @@ impl GcnWeights {
         } else {
             After::Nothing
         };
-        self.finish_cols(p, l, dst, dst_rs, after, c0, c1);
+        let normalised = p.tiles.is_some();
+        self.finish_cols(p, l, dst, dst_rs, normalised, after, c0, c1);
         // This slab's columns of the next step's input are final: split them.
         if let (Some(t), false) = (&p.tiles, last) {
             let next = match after {
@@ -550,9 +562,10 @@ impl GcnWeights {
         }
     }
 
-    /// Batch norm + tanh and what follows the layer, on columns c0..c1 of its
-    /// output, which hold A·H·W there: `dst` points at column c0 of row 0,
-    /// rows `rs` apart (an `AddInto` target likewise).
+    /// Batch norm + tanh (unless `normalised`: already applied) and what
+    /// follows the layer, on columns c0..c1 of its output, which hold A·H·W
+    /// there: `dst` points at column c0 of row 0, rows `rs` apart (an `AddInto`
+    /// target likewise).
     ///
     /// # Safety
     /// As [`GcnWeights::eval_worker`]; no other thread touches these columns.
@@ -563,13 +576,14 @@ impl GcnWeights {
         l: &Layer,
         dst: *mut f32,
         rs: usize,
+        normalised: bool,
         after: After,
         c0: usize,
         c1: usize,
     ) {
         let (n, batch, fo) = (self.nodes, p.batch, l.fout);
         let row = |r: usize| std::slice::from_raw_parts_mut(dst.add(r * rs), c1 - c0);
-        if let Some(bn) = &l.bn {
+        if let (Some(bn), false) = (&l.bn, normalised) {
             for ni in 0..n {
                 let sc = &bn.scale[ni * fo + c0..ni * fo + c1];
                 let sh = &bn.shift[ni * fo + c0..ni * fo + c1];

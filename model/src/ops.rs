@@ -137,25 +137,45 @@ multiversion! {
 pub(crate) fn affine_tanh_inplace(y: &mut [f32], a: &[f32], c: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     if simd_level() == 2 {
-        // SAFETY: AVX-512F is available (detected).
-        unsafe { affine_tanh_avx512(y, a, c) };
+        let n = y.len().min(a.len()).min(c.len());
+        let p = y.as_mut_ptr();
+        // SAFETY: AVX-512F is available (detected); p covers n values.
+        unsafe { affine_tanh_avx512(p, p, n, a, c) };
         return;
     }
     affine_tanh_rows(y, a, c);
 }
 
+/// [`affine_tanh_inplace`] from `src` into `dst` (saves a copy where the
+/// product landed in a scratch buffer).
+pub(crate) fn affine_tanh_into(src: &[f32], dst: &mut [f32], a: &[f32], c: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if simd_level() == 2 {
+        let n = src.len().min(dst.len()).min(a.len()).min(c.len());
+        // SAFETY: AVX-512F is available (detected); both cover n values.
+        unsafe { affine_tanh_avx512(src.as_ptr(), dst.as_mut_ptr(), n, a, c) };
+        return;
+    }
+    dst.copy_from_slice(src);
+    affine_tanh_rows(dst, a, c);
+}
+
+/// dst[i] = tanh(src[i]·a[i] + c[i]) for i < n; `src` may equal `dst`.
+///
+/// # Safety
+/// AVX-512F available; src readable and dst writable over n values.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::excessive_precision)]
-unsafe fn affine_tanh_avx512(y: &mut [f32], a: &[f32], c: &[f32]) {
+unsafe fn affine_tanh_avx512(src: *const f32, dst: *mut f32, n: usize, a: &[f32], c: &[f32]) {
     use std::arch::x86_64::*;
-    let n = y.len().min(a.len()).min(c.len());
+    assert!(n <= a.len() && n <= c.len());
     let full = n / 16 * 16;
     let k = |v: f32| _mm512_set1_ps(v);
     let mut i = 0;
     while i < full {
-        // SAFETY: i + 16 <= n, within all three slices.
-        let yv = _mm512_loadu_ps(y.as_ptr().add(i));
+        // SAFETY: i + 16 <= n, within src, dst, a and c.
+        let yv = _mm512_loadu_ps(src.add(i));
         let av = _mm512_loadu_ps(a.as_ptr().add(i));
         let cv = _mm512_loadu_ps(c.as_ptr().add(i));
         let x = _mm512_fmadd_ps(yv, av, cv);
@@ -180,11 +200,11 @@ unsafe fn affine_tanh_avx512(y: &mut [f32], a: &[f32], c: &[f32]) {
         let r = _mm512_rcp14_ps(q);
         // r ← r·(2 − q·r)
         let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(q, r, k(2.0)));
-        _mm512_storeu_ps(y.as_mut_ptr().add(i), _mm512_mul_ps(p, r));
+        _mm512_storeu_ps(dst.add(i), _mm512_mul_ps(p, r));
         i += 16;
     }
     for j in full..n {
-        y[j] = fast_tanh(y[j] * a[j] + c[j]);
+        *dst.add(j) = fast_tanh(*src.add(j) * a[j] + c[j]);
     }
 }
 
@@ -395,6 +415,9 @@ mod tests {
             let want = (y[i] * a[i] + c[i]).tanh();
             assert!((fast[i] - want).abs() < 2e-6, "{i}: {} vs {want}", fast[i]);
         }
+        let mut into = vec![f32::NAN; n];
+        affine_tanh_into(&y, &mut into, &a, &c);
+        assert_eq!(into, fast);
     }
 
     #[test]
