@@ -1,8 +1,8 @@
 //! Matrix products on the AMX tile unit, f32 in and f32 out.
 //!
 //! Why: the tile unit multiplies bf16 far faster than AVX-512 FMAs multiply
-//! f32 (measured here: 2.9 TFLOP/s of bf16 products per core, where f32 FMAs
-//! peak near 0.17 TFLOP/s per core at this clock), and batch-1 prediction is
+//! f32 (measured here: 2.9 TFLOP/s of bf16 products per core; two 16-lane f32
+//! FMA units at 2.6 GHz come to 0.17 TFLOP/s), and batch-1 prediction is
 //! nothing but small matrix products. bf16 alone keeps 8 significant bits, too
 //! few to keep the predictions, so every f32 operand is split into two bf16
 //! parts, x ≈ hi + lo (hi = x rounded to bf16, lo = the rest rounded to bf16:
@@ -13,7 +13,8 @@
 //! batch-1 graph network takes 3.9–4.1 ms on one core this way against
 //! 7.7–8.1 ms with gemm's AVX-512 kernels. Tile loads, not the products, bound
 //! the speed: a tile row that straddles two cache lines costs two loads, so
-//! every operand starts on a cache line (2.2× faster than unaligned).
+//! every operand starts on a cache line (2.0–2.5× faster than unaligned on
+//! the products measured with k of 128 or more).
 //!
 //! Layouts (both zero-padded, so padding adds nothing to a product):
 //! - [`Left`] operand `[rows, k]`: bf16 row-major, rows padded to 32, k to 32.
