@@ -7,6 +7,7 @@
 
 use crate::data::{self, Sample, Sequence};
 use crate::net::{Mode, Net};
+use anyhow::Context as _;
 use retime::fk::Pose;
 use retime::skeleton::{ACTIONS, JOINTS_COPIED, JOINTS_USED_22, NUM_JOINTS};
 use serde::{Deserialize, Serialize};
@@ -186,6 +187,111 @@ pub struct Evaluation {
     pub report: MpjpeReport,
     pub points: Vec<TestPoint>,
     pub predictions: Vec<Vec<Pose>>,
+    /// History length (frames): a point's first predicted frame is start + history.
+    pub history: usize,
+    /// MPJPE (mm) of each test point at each future frame.
+    pub errors: Vec<Vec<f64>>,
+    /// Gait phase of each test point's first predicted frame, where the data are
+    /// retimed (see [`Evaluation::set_phases`]).
+    pub phases: Option<PhaseInfo>,
+}
+
+/// Gait phases of the test points on retimed data, where every right-foot cycle
+/// lasts exactly one period and frame 0 is a right-foot placement, so the phase of
+/// frame t is (t mod p) / p.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PhaseInfo {
+    /// Period (25 Hz frames) of each test sequence, by action and subaction.
+    pub periods: BTreeMap<String, f64>,
+    /// Phase in [0, 1) of each test point's first predicted frame.
+    pub phase: Vec<f64>,
+    /// Right-foot placement: phase 0 by construction of the retimed data.
+    pub right_foot_phase: f64,
+    /// Left-foot placement, estimated per cycle as the frame where the left foot
+    /// reaches farthest in front of the right one (where the heel strikes, as in
+    /// the anchor detector); circular mean over the test sequences' cycles.
+    pub left_foot_phase: Option<f64>,
+}
+
+/// Circular mean of phases in [0, 1).
+fn circular_mean(phases: &[f64]) -> Option<f64> {
+    if phases.is_empty() {
+        return None;
+    }
+    let tau = std::f64::consts::TAU;
+    let (s, c) = phases.iter().fold((0.0, 0.0), |(s, c), p| {
+        (s + (tau * p).sin(), c + (tau * p).cos())
+    });
+    Some((s.atan2(c) / tau).rem_euclid(1.0))
+}
+
+/// Left-foot placement phases of one retimed sequence (root zeroed, 25 Hz).
+fn left_foot_phases(poses: &[Pose], period: f64) -> Vec<f64> {
+    use retime::skeleton::{LEFT_FOOT, RIGHT_FOOT};
+    let horiz = |v: glam::DVec3| glam::DVec2::new(v.x, v.z);
+    let cycles = (poses.len() as f64 / period).floor() as usize;
+    // Walking direction in the root frame: at a right-foot placement the right foot
+    // is in front of the left.
+    let mut fwd = glam::DVec2::ZERO;
+    for c in 0..=cycles {
+        let t = (c as f64 * period).round() as usize;
+        if let Some(p) = poses.get(t) {
+            fwd += horiz(p[RIGHT_FOOT] - p[LEFT_FOOT]);
+        }
+    }
+    let Some(fwd) = fwd.try_normalize() else {
+        return Vec::new();
+    };
+    (0..cycles)
+        .filter_map(|c| {
+            let lo = (c as f64 * period).round() as usize;
+            let hi = (((c + 1) as f64) * period).round() as usize;
+            (lo..hi.min(poses.len()))
+                .max_by(|&a, &b| {
+                    let r = |t: usize| horiz(poses[t][LEFT_FOOT] - poses[t][RIGHT_FOOT]).dot(fwd);
+                    r(a).total_cmp(&r(b))
+                })
+                .map(|t| (t as f64 / period).rem_euclid(1.0))
+        })
+        .collect()
+}
+
+impl Evaluation {
+    /// Record the gait phase of every test point; only meaningful on retimed data
+    /// (every cycle exactly one period, starting at a right-foot placement).
+    pub fn set_phases(&mut self, seqs: &[Sequence]) -> anyhow::Result<()> {
+        let mut periods = BTreeMap::new();
+        let mut phase = Vec::with_capacity(self.points.len());
+        for pt in &self.points {
+            let seq = &seqs[pt.sample.seq];
+            let p = seq
+                .period_25hz
+                .with_context(|| format!("{}: no cycle period known", seq.path.display()))?;
+            anyhow::ensure!(
+                p.is_finite() && p >= 1.0,
+                "{}: cycle period {p} is not usable",
+                seq.path.display()
+            );
+            periods.insert(format!("{}_{}", pt.action, pt.subaction), p);
+            let first = (pt.sample.start + self.history) as f64;
+            phase.push((first / p).fract());
+        }
+        let mut left = Vec::new();
+        let mut seen = std::collections::BTreeSet::new();
+        for pt in &self.points {
+            if seen.insert(pt.sample.seq) {
+                let seq = &seqs[pt.sample.seq];
+                left.extend(left_foot_phases(&seq.poses, seq.period_25hz.unwrap_or(1.0)));
+            }
+        }
+        self.phases = Some(PhaseInfo {
+            periods,
+            phase,
+            right_foot_phase: 0.0,
+            left_foot_phase: circular_mean(&left),
+        });
+        Ok(())
+    }
 }
 
 /// Evaluate a network on the test sequences.
@@ -206,14 +312,19 @@ pub fn evaluate(net: &Net, seqs: &[Sequence], protocol: Protocol) -> anyhow::Res
     let samples: Vec<Sample> = points.iter().map(|p| p.sample).collect();
     let predictions = predict_samples(net, seqs, &samples)?;
     let mut sums: BTreeMap<String, (Vec<f64>, usize)> = BTreeMap::new();
+    let mut errors = Vec::with_capacity(points.len());
     for (pt, pred) in points.iter().zip(&predictions) {
         let e = sums
             .entry(pt.action.clone())
             .or_insert((vec![0.0; cfg.future], 0));
         let seq = &seqs[pt.sample.seq];
+        let mut per_frame = Vec::with_capacity(cfg.future);
         for (k, pose) in pred.iter().enumerate() {
-            e.0[k] += pose_error(pose, &seq.poses[pt.sample.start + cfg.history + k]);
+            let err = pose_error(pose, &seq.poses[pt.sample.start + cfg.history + k]);
+            e.0[k] += err;
+            per_frame.push(err);
         }
+        errors.push(per_frame);
         e.1 += 1;
     }
     let actions: BTreeMap<String, Vec<f64>> = sums
@@ -236,7 +347,40 @@ pub fn evaluate(net: &Net, seqs: &[Sequence], protocol: Protocol) -> anyhow::Res
         },
         points,
         predictions,
+        history: cfg.history,
+        errors,
+        phases: None,
     })
+}
+
+/// samples.csv: one row per test point: action, subaction, start frame, first
+/// predicted frame (25 Hz), gait phase of that frame (empty where unknown), and the
+/// MPJPE (mm) at each future frame.
+pub fn samples_csv(ev: &Evaluation) -> String {
+    let future = ev.errors.first().map(|e| e.len()).unwrap_or(0);
+    let mut s = String::from("action,subaction,start,first_future,phase");
+    for k in 1..=future {
+        let _ = write!(s, ",mpjpe_{k}");
+    }
+    s.push('\n');
+    for (i, (pt, errs)) in ev.points.iter().zip(&ev.errors).enumerate() {
+        let _ = write!(
+            s,
+            "{},{},{},{},",
+            pt.action,
+            pt.subaction,
+            pt.sample.start,
+            pt.sample.start + ev.history
+        );
+        if let Some(ph) = &ev.phases {
+            let _ = write!(s, "{:.4}", ph.phase[i]);
+        }
+        for e in errs {
+            let _ = write!(s, ",{e:.3}");
+        }
+        s.push('\n');
+    }
+    s
 }
 
 /// Markdown table of a report: one row per action and the average.
@@ -321,6 +465,10 @@ pub fn write_evaluation(out: &Path, ev: &Evaluation) -> anyhow::Result<()> {
     std::fs::write(p.join("mpjpe.csv"), mpjpe_csv(&ev.report))?;
     std::fs::write(p.join("mpjpe.md"), markdown_table(&ev.report))?;
     std::fs::write(p.join("predictions.csv"), predictions_csv(ev))?;
+    std::fs::write(p.join("samples.csv"), samples_csv(ev))?;
+    if let Some(ph) = &ev.phases {
+        std::fs::write(p.join("phase.json"), serde_json::to_string_pretty(ph)?)?;
+    }
     let series = vec![(ev.report.model.clone(), ev.report.average.clone())];
     crate::plot::mpjpe_per_frame(
         &p.join("mpjpe.png"),

@@ -10,7 +10,7 @@ use std::path::Path;
 /// "MPJPE") in plotters' TrueType rasteriser, so labels are drawn at 18 px.
 const LABEL_FONT: (&str, u32) = ("sans-serif", 18);
 
-const COLORS: [RGBColor; 8] = [
+const COLORS: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
@@ -19,6 +19,8 @@ const COLORS: [RGBColor; 8] = [
     RGBColor(140, 86, 75),
     RGBColor(227, 119, 194),
     RGBColor(23, 190, 207),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
 ];
 
 fn range_of(values: impl Iterator<Item = f64>) -> (f64, f64) {
@@ -139,6 +141,138 @@ pub fn mpjpe_per_frame(
         .configure_series_labels()
         .label_font(LABEL_FONT)
         .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(plot_err)?;
+    root.present().map_err(plot_err)?;
+    Ok(())
+}
+
+/// One curve per model on two panels: training loss (left) and validation MPJPE
+/// (right) per epoch, as the paper's Fig. 4.
+pub fn training_comparison(
+    path: &Path,
+    series: &[(String, Vec<f64>, Vec<f64>)],
+) -> anyhow::Result<()> {
+    let root = BitMapBackend::new(path, (1400, 560)).into_drawing_area();
+    root.fill(&WHITE).map_err(plot_err)?;
+    let panels = root.split_evenly((1, 2));
+    for (p, (area, title)) in panels
+        .iter()
+        .zip([
+            "training loss (mean per-joint L2, mm)",
+            "validation MPJPE (S11, mm)",
+        ])
+        .enumerate()
+    {
+        let pick =
+            |s: &(String, Vec<f64>, Vec<f64>)| if p == 0 { s.1.clone() } else { s.2.clone() };
+        let n = series
+            .iter()
+            .map(|s| pick(s).len())
+            .max()
+            .unwrap_or(1)
+            .max(2);
+        let (lo, hi) = range_of(series.iter().flat_map(|s| pick(s).into_iter()));
+        let mut chart = ChartBuilder::on(area)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(1f64..n as f64, lo..hi)
+            .map_err(plot_err)?;
+        chart
+            .configure_mesh()
+            .x_desc("epoch")
+            .y_desc("mm")
+            .label_style(LABEL_FONT)
+            .axis_desc_style(LABEL_FONT)
+            .draw()
+            .map_err(plot_err)?;
+        for (k, s) in series.iter().enumerate() {
+            let c = COLORS[k % COLORS.len()];
+            let ys = pick(s);
+            chart
+                .draw_series(LineSeries::new(
+                    ys.iter().enumerate().map(|(i, &y)| ((i + 1) as f64, y)),
+                    c.stroke_width(2),
+                ))
+                .map_err(plot_err)?
+                .label(s.0.clone())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .label_font(LABEL_FONT)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(plot_err)?;
+    }
+    root.present().map_err(plot_err)?;
+    Ok(())
+}
+
+/// MPJPE (mm) against the gait phase of the first predicted frame, one curve per
+/// model, with the foot placements marked as vertical lines (the paper's Fig. 5).
+pub fn mpjpe_by_phase(
+    path: &Path,
+    title: &str,
+    bin_centres: &[f64],
+    series: &[(String, Vec<f64>)],
+    placements: &[(String, f64)],
+) -> anyhow::Result<()> {
+    let root = BitMapBackend::new(path, (1000, 560)).into_drawing_area();
+    root.fill(&WHITE).map_err(plot_err)?;
+    let (lo, hi) = range_of(series.iter().flat_map(|(_, v)| v.iter().copied()));
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0f64..1f64, lo..hi)
+        .map_err(plot_err)?;
+    chart
+        .configure_mesh()
+        .x_desc("gait phase of the first predicted frame (0 = right-foot placement)")
+        .y_desc("MPJPE, mean over 400 ms (mm)")
+        .label_style(LABEL_FONT)
+        .axis_desc_style(LABEL_FONT)
+        .draw()
+        .map_err(plot_err)?;
+    for (label, x) in placements {
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(*x, lo), (*x, hi)],
+                BLACK.mix(0.5).stroke_width(1),
+            )))
+            .map_err(plot_err)?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                label.clone(),
+                ((*x + 0.01).min(0.8), hi - (hi - lo) * 0.04),
+                LABEL_FONT,
+            )))
+            .map_err(plot_err)?;
+    }
+    for (k, (label, ys)) in series.iter().enumerate() {
+        let c = COLORS[k % COLORS.len()];
+        chart
+            .draw_series(LineSeries::new(
+                bin_centres.iter().copied().zip(ys.iter().copied()),
+                c.stroke_width(2),
+            ))
+            .map_err(plot_err)?
+            .label(label.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .label_font(LABEL_FONT)
+        .position(SeriesLabelPosition::LowerRight)
         .background_style(WHITE.mix(0.8))
         .border_style(BLACK)
         .draw()

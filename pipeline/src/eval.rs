@@ -76,6 +76,10 @@ pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
     let periods = model::data::PeriodSource::for_folder(data_dir, a.anchors.as_deref())?;
     let seqs = model::data::load(data_dir, &retime::skeleton::TEST_SUBJECTS, &periods)?;
     let mut ev = eval::evaluate(&net, &seqs, protocol)?;
+    // Gait phases only mean something where every cycle lasts exactly one period.
+    if matches!(periods, model::data::PeriodSource::Manifest(..)) {
+        ev.set_phases(&seqs)?;
+    }
     ev.report.checkpoint = ckpt.display().to_string();
     ev.report.data = data_dir.display().to_string();
     eval::write_evaluation(out, &ev)?;

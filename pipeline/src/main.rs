@@ -13,6 +13,7 @@ mod eval;
 mod export_cmd;
 mod model_cmds;
 mod render;
+mod results;
 mod sheets;
 mod torch_ref;
 mod train;
@@ -59,6 +60,9 @@ enum Command {
     /// Benchmarks (throughput and latency; not tests).
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Committed results: collect a finished run, regenerate docs/results.md's tables and figures.
+    #[command(subcommand)]
+    Results(results::ResultsCommand),
     /// Run the whole pipeline with caching.
     All(all::AllArgs),
     /// The pipeline configuration.
@@ -126,6 +130,7 @@ fn main() {
         Command::Bench(BenchCommand::Data(a)) => bench_data::run(&a),
         Command::Bench(BenchCommand::Model(a)) => model_cmds::bench(&a),
         Command::Bench(BenchCommand::Render(a)) => render::bench(&a),
+        Command::Results(c) => results::run(&c),
         Command::All(a) => all::run(&a),
         Command::Config(c) => config::run(&c),
     };
