@@ -44,7 +44,7 @@ fn write_net(dir: &Path, net: &Net) -> anyhow::Result<()> {
 
 /// Save a bare model (config + weights) as the folder `dir`, atomically.
 pub fn save_model(dir: &Path, net: &Net) -> anyhow::Result<()> {
-    let staging = retime::atomic::StagingDir::new(dir)
+    let staging = retime::atomic::StagingDir::for_stage(dir, "train", &[])
         .with_context(|| format!("creating {}", dir.display()))?;
     write_net(staging.path(), net)?;
     staging
@@ -55,7 +55,7 @@ pub fn save_model(dir: &Path, net: &Net) -> anyhow::Result<()> {
 
 /// Save a training checkpoint as the folder `dir`, atomically.
 pub fn save_training(dir: &Path, net: &Net, adam: &Adam, state: &TrainState) -> anyhow::Result<()> {
-    let staging = retime::atomic::StagingDir::new(dir)
+    let staging = retime::atomic::StagingDir::for_stage(dir, "train", &[])
         .with_context(|| format!("creating {}", dir.display()))?;
     let p = staging.path();
     write_net(p, net)?;
@@ -95,7 +95,12 @@ fn read_config(dir: &Path) -> anyhow::Result<ModelConfig> {
     let path = dir.join(CONFIG_FILE);
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("checkpoint {}: cannot read {CONFIG_FILE}", dir.display()))?;
-    let cfg: ModelConfig = serde_json::from_str(&text)
+    parse_config(&text, &path)
+}
+
+/// Parse and check a checkpoint's `config.json`; `path` names it in errors.
+pub fn parse_config(text: &str, path: &Path) -> anyhow::Result<ModelConfig> {
+    let cfg: ModelConfig = serde_json::from_str(text)
         .map_err(|e| anyhow::anyhow!("{}:{}: field config: {e}", path.display(), e.line()))?;
     cfg.validate()
         .with_context(|| format!("{}", path.display()))?;

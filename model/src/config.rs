@@ -88,9 +88,50 @@ impl Default for ModelConfig {
 pub const CONV_K1: usize = 6;
 pub const CONV_K2: usize = 5;
 
+/// Longest cycle period accepted (25 Hz frames; 40 s, walking takes about 1.5 s).
+pub const MAX_PERIOD_25HZ: f64 = 1000.0;
+/// Largest model sizes accepted (hidden features, convolution channels, GCN
+/// blocks, windows): far above the paper's, low enough that no product overflows.
+pub const MAX_WIDTH: usize = 4096;
+pub const MAX_STAGES: usize = 256;
+pub const MAX_WINDOWS: usize = 16;
+
+/// Check a cycle period (25 Hz frames) before it sizes a history.
+pub fn check_period(period_25hz: f64) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        period_25hz.is_finite() && period_25hz > 0.0 && period_25hz <= MAX_PERIOD_25HZ,
+        "cycle period {period_25hz}: must be a finite number of 25 Hz frames above 0 and at most {MAX_PERIOD_25HZ}"
+    );
+    Ok(())
+}
+
 impl ModelConfig {
     pub fn validate(&self) -> anyhow::Result<()> {
-        anyhow::ensure!(self.windows >= 1, "config: windows must be >= 1");
+        let within = |name: &str, v: usize, lo: usize, hi: usize| {
+            anyhow::ensure!(
+                (lo..=hi).contains(&v),
+                "config: {name} {v} is out of range: from {lo} to {hi}"
+            );
+            Ok(())
+        };
+        within("windows", self.windows, 1, MAX_WINDOWS)?;
+        within("hidden", self.hidden, 1, MAX_WIDTH)?;
+        within("conv_channels", self.conv_channels, 1, MAX_WIDTH)?;
+        within("stages", self.stages, 1, MAX_STAGES)?;
+        within("history", self.history, 1, 1000)?;
+        within("future", self.future, 1, 100)?;
+        within("dct_n", self.dct_n, 1, 1000)?;
+        within("features", self.features, 3, 3 * 32)?;
+        anyhow::ensure!(
+            self.offset.abs() <= 1000,
+            "config: offset {} is out of range: from -1000 to 1000",
+            self.offset
+        );
+        anyhow::ensure!(
+            self.tau.is_finite(),
+            "config: tau must be a finite number, found {}",
+            self.tau
+        );
         anyhow::ensure!(
             self.features.is_multiple_of(3) && self.features > 0,
             "config: features must be 3 × joints"
@@ -139,7 +180,14 @@ impl ModelConfig {
     /// Window shift in 25 Hz frames for a period: round(p) + offset, at least 1.
     /// The period is rounded half away from zero to whole 25 Hz frames.
     pub fn shift(&self, period_25hz: f64) -> usize {
-        (period_25hz.round() as i64 + self.offset).max(1) as usize
+        // Bounded so that no period sizes an absurd history (callers check with
+        // [`check_period`] and report; this only keeps the arithmetic in range).
+        let p = if period_25hz.is_finite() {
+            period_25hz.clamp(0.0, MAX_PERIOD_25HZ)
+        } else {
+            0.0
+        };
+        (p.round() as i64 + self.offset).max(1) as usize
     }
     /// 25 Hz frames of history needed, including older windows.
     pub fn history_frames(&self, period_25hz: f64) -> usize {

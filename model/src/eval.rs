@@ -312,7 +312,7 @@ pub fn predictions_csv(ev: &Evaluation) -> String {
 
 /// Write an evaluation folder atomically: mpjpe.json, mpjpe.csv, mpjpe.md, predictions.csv.
 pub fn write_evaluation(out: &Path, ev: &Evaluation) -> anyhow::Result<()> {
-    let staging = retime::atomic::StagingDir::new(out)?;
+    let staging = retime::atomic::StagingDir::for_stage(out, "eval", &[])?;
     let p = staging.path();
     std::fs::write(
         p.join("mpjpe.json"),

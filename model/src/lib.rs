@@ -80,11 +80,19 @@ impl Predictor {
             history.len(),
             cfg.name()
         );
-        anyhow::ensure!(
-            cfg.windows == 1 || (period_25hz.is_finite() && period_25hz > 0.0),
-            "a {}-window model needs a positive cycle period, got {period_25hz}",
-            cfg.windows
-        );
+        if cfg.windows > 1 {
+            config::check_period(period_25hz)?;
+        }
+        if let Some((t, j)) = history.iter().enumerate().find_map(|(t, p)| {
+            p.iter()
+                .position(|q| !q.is_finite() || q.abs().max_element() > 1e7)
+                .map(|j| (t, j))
+        }) {
+            anyhow::bail!(
+                "history frame {}: joint {j}: position is not finite or beyond ±1e7 mm",
+                t + 1
+            );
+        }
         let shift = if cfg.windows > 1 {
             cfg.shift(period_25hz)
         } else {
@@ -106,12 +114,14 @@ impl Predictor {
         }
         let fwd = self.net.forward(&windows, Mode::Eval, true)?;
         let v = fwd.frames.flatten_all()?.to_vec1::<f32>()?;
-        Ok(eval::fill_poses(
-            &v,
-            cfg.kernel,
-            cfg.future,
-            &history[end - 1],
-        ))
+        let poses = eval::fill_poses(&v, cfg.kernel, cfg.future, &history[end - 1]);
+        // A prediction that overflowed is an error, never an output.
+        anyhow::ensure!(
+            poses.iter().all(|p| p.iter().all(|q| q.is_finite())),
+            "the {} model predicted a non-finite position (weights or input out of range)",
+            cfg.name()
+        );
+        Ok(poses)
     }
 }
 

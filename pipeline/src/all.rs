@@ -23,9 +23,9 @@ pub const STAGES: &[&str] = &[
 
 #[derive(clap::Args, Clone, Debug)]
 pub struct AllArgs {
-    /// Configuration file (default: ./neft.toml, else the built-in one).
-    #[arg(long, default_value = "neft.toml")]
-    pub config: PathBuf,
+    /// Configuration file, which must exist (default: ./neft.toml if present, else the built-in one).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Human3.6M folder instead of the synthetic data.
     #[arg(long)]
     pub data: Option<PathBuf>,
@@ -71,7 +71,7 @@ fn command_of<T: Args>(name: &'static str) -> clap::Command {
     T::augment_args(clap::Command::new(name).no_binary_name(true))
 }
 
-fn stage_command(stage: &str) -> clap::Command {
+pub fn stage_command(stage: &str) -> clap::Command {
     match stage {
         "synth" => command_of::<crate::data_cmds::SynthArgs>("synth"),
         "retime" => command_of::<crate::data_cmds::RetimeArgs>("retime"),
@@ -156,9 +156,9 @@ fn collect_files(dir: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
     Ok(())
 }
 
-struct Plan {
-    stage: &'static str,
-    argv: Vec<String>,
+pub(crate) struct Plan {
+    pub(crate) stage: &'static str,
+    pub(crate) argv: Vec<String>,
     inputs: Vec<PathBuf>,
     out: PathBuf,
 }
@@ -167,7 +167,7 @@ fn s(p: &Path) -> String {
     p.display().to_string()
 }
 
-fn plan(cfg: &Config, root: &Path) -> Result<Vec<Plan>> {
+pub(crate) fn plan(cfg: &Config, root: &Path) -> Result<Vec<Plan>> {
     let dir = |stage: &str| root.join(stage);
     let mut plans = Vec::new();
     let (data, anchors): (PathBuf, Option<PathBuf>) = if cfg.run.data == "synth" {
@@ -317,7 +317,7 @@ fn key_of(p: &Plan) -> Result<String> {
 
 pub fn run(a: &AllArgs) -> Result<()> {
     let started = Instant::now();
-    let mut cfg = Config::load(&a.config)?;
+    let mut cfg = Config::load(a.config.as_deref())?;
     for s in &a.set {
         cfg.set(s)?;
     }
@@ -331,6 +331,7 @@ pub fn run(a: &AllArgs) -> Result<()> {
         cfg.run.anchors = x.display().to_string();
     }
     if let Some(n) = &a.name {
+        retime::names::safe_component(n, "--name").map_err(|e| anyhow::anyhow!("{e}"))?;
         cfg.run.name = n.clone();
     }
     if let Some(u) = &a.until {
@@ -342,10 +343,35 @@ pub fn run(a: &AllArgs) -> Result<()> {
         }
     }
     let root = cfg.run.runs.join(&cfg.run.name);
+    // Every stage's parameters are checked before the run folder is touched.
+    let plans = plan(&cfg, &root)?;
+    for p in &plans {
+        stage_command(p.stage)
+            .try_get_matches_from(&p.argv)
+            .map_err(|e| {
+                let text = e.to_string();
+                let first = text
+                    .lines()
+                    .next()
+                    .unwrap_or("")
+                    .trim_start_matches("error: ");
+                anyhow::anyhow!("[{}] {first} (from {})", p.stage, cfg.source)
+            })?;
+    }
+    // The run folder: new, empty, or an earlier run's; never an input's.
+    let mut inputs: Vec<PathBuf> = Vec::new();
+    if cfg.run.data != "synth" {
+        inputs.push(PathBuf::from(&cfg.run.data));
+    }
+    if !cfg.run.anchors.is_empty() {
+        inputs.push(PathBuf::from(&cfg.run.anchors));
+    }
+    let inputs: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
+    retime::atomic::claim_in_place(&root, "all", &inputs)?;
     let state = root.join(".state");
     std::fs::create_dir_all(&state)
         .with_context(|| format!("cannot create {}", state.display()))?;
-    let plans = plan(&cfg, &root)?;
+    let _lock = crate::lock::RunLock::acquire(&root.join(".state").join("lock"))?;
     let mut summary: Vec<(String, &'static str, f64)> = Vec::new();
     let mut upstream_ran = false;
     for p in &plans {

@@ -12,6 +12,9 @@ use std::path::{Path, PathBuf};
 /// The configuration shipped with the project (also the defaults of `neft all`).
 pub const DEFAULT_CONFIG: &str = include_str!("../../neft.toml");
 
+/// The configuration read when no --config is given (optional).
+pub const DEFAULT_FILE: &str = "neft.toml";
+
 /// Flags the orchestrator sets itself (paths between stages).
 pub const MANAGED: &[&str] = &[
     "data",
@@ -81,7 +84,12 @@ impl Config {
                         .with_context(|| format!("{origin}: [run] {k}: unsupported value"))?;
                     match k.as_str() {
                         "runs" => run.runs = PathBuf::from(s),
-                        "name" => run.name = s,
+                        "name" => {
+                            // The run name becomes one folder under `runs`.
+                            retime::names::safe_component(&s, "[run] name")
+                                .map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+                            run.name = s
+                        }
                         "seed" => {
                             run.seed = s
                                 .parse()
@@ -120,27 +128,59 @@ impl Config {
         Ok(cfg)
     }
 
-    /// Load `path` if it exists, else the built-in defaults.
-    pub fn load(path: &Path) -> Result<Config> {
-        if path.exists() {
+    /// Load `path` when given (it must exist), else `./neft.toml` if it exists,
+    /// else the built-in defaults.
+    pub fn load(path: Option<&Path>) -> Result<Config> {
+        let (path, required) = match path {
+            Some(p) => (p, true),
+            None => (Path::new(DEFAULT_FILE), false),
+        };
+        if path.exists() || required {
             let text = std::fs::read_to_string(path)
-                .with_context(|| format!("reading {}", path.display()))?;
+                .with_context(|| format!("--config {}: cannot read", path.display()))?;
             Config::parse(&text, &path.display().to_string())
         } else {
             Config::parse(DEFAULT_CONFIG, "built-in neft.toml")
         }
     }
 
-    /// Every configured flag must exist on its stage.
+    /// Every configured flag must exist on its stage and its value must parse as
+    /// that flag's type and range (switches take `true` or `false`).
     fn check_flags(&self) -> Result<()> {
         for (stage, flags) in &self.stages {
-            let known = crate::all::stage_flags(stage);
-            for k in flags.keys() {
-                if !known.iter().any(|(name, _, _)| name == k) {
+            let cmd = crate::all::stage_command(stage);
+            for (k, v) in flags {
+                let Some(arg) = cmd
+                    .get_arguments()
+                    .find(|a| a.get_long() == Some(k.as_str()))
+                else {
                     bail!(
                         "{}: [{stage}] {k}: `neft {stage}` has no flag --{k} (see `neft {stage} --help`)",
                         self.source
                     );
+                };
+                if !arg.get_action().takes_values() {
+                    if v != "true" && v != "false" {
+                        bail!(
+                            "{}: [{stage}] {k}: expected true or false, found {v:?}",
+                            self.source
+                        );
+                    }
+                    continue;
+                }
+                // The flag alone through the stage's own parser: its type and range.
+                // Missing required flags and conflicts are the pipeline's business.
+                if let Err(e) = cmd.clone().try_get_matches_from([format!("--{k}={v}")]) {
+                    use clap::error::ErrorKind::*;
+                    if !matches!(e.kind(), MissingRequiredArgument | ArgumentConflict) {
+                        let text = e.to_string();
+                        let first = text
+                            .lines()
+                            .next()
+                            .unwrap_or("")
+                            .trim_start_matches("error: ");
+                        bail!("{}: [{stage}] {k} = {v:?}: {first}", self.source);
+                    }
                 }
             }
         }
@@ -202,9 +242,9 @@ impl Config {
 pub enum ConfigCommand {
     /// Print the effective configuration: every stage parameter with its value.
     Show {
-        /// Configuration file (default: ./neft.toml, else the built-in one).
-        #[arg(long, default_value = "neft.toml")]
-        config: PathBuf,
+        /// Configuration file, which must exist (default: ./neft.toml if present, else the built-in one).
+        #[arg(long)]
+        config: Option<PathBuf>,
         /// Override a value: section.key=value (repeatable).
         #[arg(long = "set")]
         set: Vec<String>,
@@ -213,7 +253,7 @@ pub enum ConfigCommand {
 
 pub fn run(c: &ConfigCommand) -> Result<()> {
     let ConfigCommand::Show { config, set } = c;
-    let mut cfg = Config::load(config)?;
+    let mut cfg = Config::load(config.as_deref())?;
     for s in set {
         cfg.set(s)?;
     }

@@ -68,6 +68,13 @@ pub trait PosePredictor {
     fn predict(&self, history: &[Pose], period_25hz: f64) -> Result<Vec<Pose>>;
 }
 
+/// The folders the export reads (its output may not overlap them).
+fn export_inputs(a: &ExportArgs) -> Vec<&Path> {
+    let mut v = vec![a.data.as_path()];
+    v.extend(a.checkpoint.as_deref());
+    v
+}
+
 /// Load a checkpoint as a predictor.
 pub fn load_predictor(checkpoint: &Path) -> Result<Box<dyn PosePredictor>> {
     let p = model::Predictor::load(checkpoint)
@@ -167,6 +174,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
             formats.push(*f);
         }
     }
+    retime::atomic::check_output(&a.out, "export", &export_inputs(a))?;
     let src = a.sequence.path_in(&a.data);
     let motion = retime::format::read_motion(&src)?;
     anyhow::ensure!(!motion.is_empty(), "{}: no frames", src.display());
@@ -180,7 +188,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         None => None,
     };
 
-    let staging = retime::atomic::StagingDir::new(&a.out)
+    let staging = retime::atomic::StagingDir::for_stage(&a.out, "export", &export_inputs(a))
         .with_context(|| format!("{}: cannot create the output folder", a.out.display()))?;
     let root = staging.path().to_path_buf();
     let seq_dir = root.join(a.sequence.relative_path().with_extension(""));

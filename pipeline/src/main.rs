@@ -11,7 +11,11 @@ mod config;
 mod data_cmds;
 mod eval;
 mod export_cmd;
+mod limits;
+mod lock;
 mod model_cmds;
+#[cfg(test)]
+mod mutation_tests;
 mod render;
 mod sheets;
 mod torch_ref;

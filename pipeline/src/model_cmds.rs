@@ -14,39 +14,40 @@ pub struct PredictArgs {
     /// Checkpoint folder (config.json + model.safetensors).
     #[arg(long)]
     pub checkpoint: PathBuf,
-    /// Cycle period in 25 Hz frames (needed by multi-window models).
-    #[arg(long)]
+    /// Cycle period in 25 Hz frames (needed by multi-window models; above 0, at most 1000).
+    #[arg(long, value_parser = crate::limits::positive(model::config::MAX_PERIOD_25HZ))]
     pub period: Option<f64>,
     /// Compute device: cpu, or cuda[:N] in builds with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Threads of one CPU prediction (1 or 2).
-    #[arg(long, default_value_t = 2)]
+    /// Threads of one CPU prediction (1 or 2; at most 1024).
+    #[arg(long, default_value_t = 2, value_parser = crate::limits::count(1, 1024))]
     pub threads: usize,
 }
 
 #[derive(clap::Args, Clone, Debug)]
 pub struct BenchModelArgs {
-    /// Timed training steps per model (after warm-up).
-    #[arg(long, default_value_t = 10)]
+    /// Timed training steps per model (after warm-up; 1 to 100000).
+    #[arg(long, default_value_t = 10, value_parser = crate::limits::count(1, 100_000))]
     pub steps: usize,
-    /// Warm-up steps per model.
-    #[arg(long, default_value_t = 2)]
+    /// Warm-up steps per model (0 to 100000).
+    #[arg(long, default_value_t = 2, value_parser = crate::limits::count(0, 100_000))]
     pub warmup: usize,
-    /// Batch-1 predictions timed per model.
-    #[arg(long, default_value_t = 50)]
+    /// Batch-1 predictions timed per model (1 to 100000).
+    #[arg(long, default_value_t = 50, value_parser = crate::limits::count(1, 100_000))]
     pub predictions: usize,
-    #[arg(long, default_value_t = 32)]
+    /// Samples per training batch (1 to 65536).
+    #[arg(long, default_value_t = 32, value_parser = crate::limits::count(1, 65_536))]
     pub batch: usize,
-    /// Data-parallel training workers.
-    #[arg(long, default_value_t = 2)]
+    /// Data-parallel training workers (1 to 1024).
+    #[arg(long, default_value_t = 2, value_parser = crate::limits::count(1, 1024))]
     pub workers: usize,
     /// Compute device: cpu, or cuda[:N] in builds with the `cuda` feature
     /// (one worker there).
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Threads of one batch-1 prediction on the CPU (1 or 2).
-    #[arg(long, default_value_t = 2)]
+    /// Threads of one batch-1 prediction on the CPU (1 or 2; at most 1024).
+    #[arg(long, default_value_t = 2, value_parser = crate::limits::count(1, 1024))]
     pub predict_threads: usize,
     /// Models to measure (comma-separated subset of 1w,3w-stack,3w-attend).
     #[arg(long, default_value = "1w,3w-stack,3w-attend")]
@@ -61,19 +62,45 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[i]
 }
 
+/// Largest joint position accepted on stdin (mm).
+pub const MAX_POSITION_MM: f64 = 1e7;
+
 /// One stdin line: 99 expmap values (converted by forward kinematics, root
-/// zeroed) or 96 joint positions (mm).
-fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
-    let vals: Vec<f64> = line
+/// zeroed) or 96 joint positions (mm). Values must be finite and within
+/// ±[`retime::format::MAX_ABS_VALUE`] (expmap) or ±[`MAX_POSITION_MM`].
+pub fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
+    let mut vals: Vec<f64> = Vec::with_capacity(99);
+    for (i, s) in line
         .split(|c: char| c == ',' || c.is_whitespace())
         .filter(|s| !s.is_empty())
         .enumerate()
-        .map(|(i, s)| {
-            s.parse::<f64>().map_err(|_| {
-                anyhow::anyhow!("stdin:{lineno}: field {}: `{s}` is not a number", i + 1)
-            })
-        })
-        .collect::<anyhow::Result<_>>()?;
+    {
+        anyhow::ensure!(
+            i < 99,
+            "stdin:{lineno}: more than 99 values, expected 99 (expmap) or 96 (positions)"
+        );
+        let v = s.parse::<f64>().map_err(|_| {
+            anyhow::anyhow!("stdin:{lineno}: field {}: `{s}` is not a number", i + 1)
+        })?;
+        anyhow::ensure!(
+            v.is_finite(),
+            "stdin:{lineno}: field {}: `{s}` is not finite",
+            i + 1
+        );
+        vals.push(v);
+    }
+    let limit = if vals.len() == 99 {
+        retime::format::MAX_ABS_VALUE
+    } else {
+        MAX_POSITION_MM
+    };
+    if let Some(i) = vals.iter().position(|v| v.abs() > limit) {
+        anyhow::bail!(
+            "stdin:{lineno}: field {}: {} is beyond ±{limit:e}",
+            i + 1,
+            vals[i]
+        );
+    }
     match vals.len() {
         99 => {
             let mut f = [0.0; 99];
@@ -96,7 +123,10 @@ pub fn predict(a: &PredictArgs) -> anyhow::Result<()> {
     let pred = Predictor::load(&a.checkpoint)?.on_device(&model::select_device(&a.device)?)?;
     pred.net().set_eval_threads(a.threads);
     let period = match a.period {
-        Some(p) => p,
+        Some(p) => {
+            model::config::check_period(p)?;
+            p
+        }
         None if pred.config().windows == 1 => 0.0,
         None => anyhow::bail!(
             "{}: a {}-window model needs --period (cycle period in 25 Hz frames)",

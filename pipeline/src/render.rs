@@ -47,8 +47,8 @@ pub struct RenderArgs {
     pub out: PathBuf,
     #[arg(long, value_enum, default_value_t = Engine::Auto)]
     pub engine: Engine,
-    /// Image side in pixels (square images).
-    #[arg(long, default_value_t = 512)]
+    /// Image side in pixels (square images), 16 to 4096.
+    #[arg(long, default_value_t = 512, value_parser = clap::value_parser!(u32).range(16..=4096))]
     pub size: u32,
     /// Frames to render (25 Hz indices): a..b (b excluded), a..=b or a single index.
     /// Camera and depth range always cover the whole sequence.
@@ -58,8 +58,8 @@ pub struct RenderArgs {
     /// facing one way, as in the benchmark protocol and the predictions).
     #[arg(long)]
     pub keep_root: bool,
-    /// Render threads (0 = all cores).
-    #[arg(long, default_value_t = 0)]
+    /// Render threads (0 = all cores, at most 1024).
+    #[arg(long, default_value_t = 0, value_parser = crate::limits::count(0, 1024))]
     pub threads: usize,
 }
 
@@ -70,10 +70,11 @@ pub struct BenchRenderArgs {
     pub data: Option<PathBuf>,
     #[arg(long, default_value = "S5/walking_1")]
     pub sequence: String,
-    #[arg(long, default_value_t = 512)]
+    /// Image side in pixels, 16 to 4096.
+    #[arg(long, default_value_t = 512, value_parser = clap::value_parser!(u32).range(16..=4096))]
     pub size: u32,
-    /// Frames rendered per engine.
-    #[arg(long, default_value_t = 48)]
+    /// Frames rendered per engine (1 to 100000).
+    #[arg(long, default_value_t = 48, value_parser = crate::limits::count(1, 100_000))]
     pub frames: usize,
     /// Skip Blender even if it is installed.
     #[arg(long)]
@@ -352,7 +353,13 @@ pub fn run(a: &RenderArgs) -> Result<()> {
             }
         }
     }
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let inputs: Vec<&Path> = a
+        .input
+        .iter()
+        .chain(&a.data)
+        .map(PathBuf::as_path)
+        .collect();
+    retime::atomic::claim_in_place(&a.out, "render", &inputs)?;
 
     let mut inputs = Vec::new();
     let mut seq_entries = Vec::new();

@@ -133,6 +133,10 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
             .and_then(Value::as_str)
             .with_context(|| format!("{}: sequences[{si}].name missing", manifest_path.display()))?
             .to_string();
+        // The name becomes a folder here and in the output: it must stay inside both.
+        retime::names::safe_relative(&name, "sequence name").map_err(|e| {
+            anyhow::anyhow!("{}: sequences[{si}].name: {e}", manifest_path.display())
+        })?;
         let kinds = seq
             .get("kinds")
             .and_then(Value::as_object)
@@ -204,7 +208,7 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         }
     }
 
-    let staging = retime::atomic::StagingDir::new(&a.out)?;
+    let staging = retime::atomic::StagingDir::for_stage(&a.out, "sheets", &[&a.render])?;
     let root = staging.path().to_path_buf();
     let pb = ProgressBar::new(jobs.len() as u64);
     pb.set_style(

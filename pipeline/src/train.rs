@@ -18,47 +18,52 @@ pub struct TrainArgs {
     /// `quick` (a few minutes) or `paper` (50 epochs, every start frame).
     #[arg(long, default_value = "quick")]
     pub preset: String,
-    /// Number of windows N.
-    #[arg(long, default_value_t = 1)]
+    /// Number of windows N (1 to 16).
+    #[arg(long, default_value_t = 1, value_parser = crate::limits::count(1, model::config::MAX_WINDOWS))]
     pub windows: usize,
     /// Fusion of N >= 2 windows: stack or attend.
     #[arg(long, default_value = "stack")]
     pub fusion: String,
     /// Extra shift (25 Hz frames) of each older window beyond the period.
-    #[arg(long, default_value_t = 0, allow_hyphen_values = true)]
+    #[arg(long, default_value_t = 0, allow_hyphen_values = true, value_parser = crate::limits::signed(-1000, 1000))]
     pub offset: i64,
-    /// Gate scale τ (mm) of the stack fusion.
-    #[arg(long, default_value_t = 1.0)]
+    /// Gate scale τ (mm) of the stack fusion (above 0, at most 1e6).
+    #[arg(long, default_value_t = 1.0, value_parser = crate::limits::positive(1e6))]
     pub tau: f64,
     /// Stack control: older windows replaced by zeros.
     #[arg(long)]
     pub zero_older: bool,
-    /// GCN hidden features (256 in the paper).
-    #[arg(long)]
+    /// GCN hidden features (256 in the paper; 1 to 4096).
+    #[arg(long, value_parser = crate::limits::count(1, model::config::MAX_WIDTH))]
     pub hidden: Option<usize>,
-    /// Residual GCN blocks (12 in the paper).
-    #[arg(long)]
+    /// Residual GCN blocks (12 in the paper; 1 to 256).
+    #[arg(long, value_parser = crate::limits::count(1, model::config::MAX_STAGES))]
     pub stages: Option<usize>,
-    /// Key/query convolution channels (256 in the paper).
-    #[arg(long)]
+    /// Key/query convolution channels (256 in the paper; 1 to 4096).
+    #[arg(long, value_parser = crate::limits::count(1, model::config::MAX_WIDTH))]
     pub conv_channels: Option<usize>,
-    #[arg(long)]
+    /// Epochs (1 to 100000).
+    #[arg(long, value_parser = crate::limits::count(1, 100_000))]
     pub epochs: Option<usize>,
-    #[arg(long)]
+    /// Step between training start frames (1 to 100000).
+    #[arg(long, value_parser = crate::limits::count(1, 100_000))]
     pub skip: Option<usize>,
-    #[arg(long)]
+    /// Step between validation start frames (1 to 100000).
+    #[arg(long, value_parser = crate::limits::count(1, 100_000))]
     pub val_skip: Option<usize>,
-    #[arg(long)]
+    /// Samples per batch (1 to 65536).
+    #[arg(long, value_parser = crate::limits::count(1, 65_536))]
     pub batch: Option<usize>,
-    #[arg(long)]
+    /// Learning rate (finite, above 0, at most 10).
+    #[arg(long, value_parser = crate::limits::positive(10.0))]
     pub lr: Option<f64>,
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Data-parallel workers (one per core).
-    #[arg(long)]
+    /// Data-parallel workers (one per core; 1 to 1024).
+    #[arg(long, value_parser = crate::limits::count(1, 1024))]
     pub workers: Option<usize>,
-    /// Stop after this many epochs in total (checkpointed; continue with --resume).
-    #[arg(long)]
+    /// Stop after this many epochs in total (checkpointed; continue with --resume; 1 to 100000).
+    #[arg(long, value_parser = crate::limits::count(1, 100_000))]
     pub stop_after: Option<usize>,
     /// Compute device: cpu, or cuda[:N] in builds with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
@@ -118,9 +123,18 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
     let cfg = a.model_config()?;
     let tc = a.train_config()?;
     anyhow::ensure!(
-        tc.epochs >= 1 && tc.batch >= 1,
-        "--epochs and --batch must be >= 1"
+        tc.epochs >= 1 && tc.batch >= 1 && tc.skip >= 1 && tc.val_skip >= 1 && tc.workers >= 1,
+        "--epochs, --batch, --skip, --val-skip and --workers must be >= 1"
     );
+    anyhow::ensure!(
+        tc.lr.is_finite() && tc.lr > 0.0,
+        "--lr {}: must be a finite number above 0",
+        tc.lr
+    );
+    // The checkpoint folder is rewritten every epoch: claim it before any work.
+    let mut inputs = vec![a.data.as_path()];
+    inputs.extend(a.anchors.as_deref());
+    retime::atomic::check_output(&a.out, "train", &inputs)?;
     let periods = data::PeriodSource::for_folder(&a.data, a.anchors.as_deref())?;
     if cfg.windows > 1 {
         anyhow::ensure!(

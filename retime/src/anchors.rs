@@ -40,6 +40,11 @@ impl AnchorTable {
     }
 }
 
+/// Longest period accepted from an anchor CSV (50 Hz frames).
+pub const MAX_PERIOD: f64 = 10_000.0;
+/// Largest frame number accepted from an anchor CSV.
+pub const MAX_FRAME: usize = 100_000_000;
+
 /// Read the authors' CSV.
 pub fn read_csv(path: &Path) -> Result<AnchorTable, DataError> {
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
@@ -112,6 +117,14 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<AnchorTable, DataError> {
                 format!("period must be a positive number of frames, found {period_text}"),
             ));
         }
+        if period > MAX_PERIOD {
+            return Err(DataError::field(
+                path,
+                line_no,
+                "Period",
+                format!("period {period_text} is beyond {MAX_PERIOD} frames (200 s at 50 Hz)"),
+            ));
+        }
         let mut frames = Vec::new();
         let mut seen_empty = None;
         for (k, f) in fields.iter().enumerate().skip(4) {
@@ -135,6 +148,14 @@ pub fn parse_csv(text: &str, path: &Path) -> Result<AnchorTable, DataError> {
                     format!("expected a frame number, found {f:?}"),
                 )
             })?;
+            if v > MAX_FRAME {
+                return Err(DataError::field(
+                    path,
+                    line_no,
+                    format!("column {}", k + 1),
+                    format!("frame {v} is beyond {MAX_FRAME}"),
+                ));
+            }
             frames.push(v);
         }
         if frames.len() < 3 {

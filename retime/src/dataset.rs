@@ -50,6 +50,7 @@ impl SequenceId {
             return None;
         }
         let (action, sub) = left.split_at(left.len() - digits);
+        crate::names::safe_component(action, "action").ok()?;
         Some(SequenceId::new(subject, action, sub.parse().ok()?))
     }
 }
@@ -75,6 +76,9 @@ impl std::str::FromStr for SequenceId {
         if action.is_empty() {
             return Err(bad());
         }
+        // The action becomes a file name: it must stay one name inside its folder.
+        crate::names::safe_component(action, "sequence action")
+            .map_err(|e| format!("{s:?} is not a sequence name like S5/walking_1: {e}"))?;
         Ok(SequenceId::new(
             subject,
             action,
@@ -129,6 +133,21 @@ pub fn discover(dir: &Path) -> Result<Vec<(SequenceId, PathBuf)>, DataError> {
         ));
     }
     out.sort();
+    // `walking_1.txt` and `walking_01.txt` are one sequence: which one wins must
+    // not depend on the order the folder lists them in.
+    for w in out.windows(2) {
+        if w[0].0 == w[1].0 {
+            return Err(DataError::invalid(
+                dir,
+                format!(
+                    "{} and {} are both sequence {} (rename or remove one)",
+                    w[0].1.display(),
+                    w[1].1.display(),
+                    w[0].0
+                ),
+            ));
+        }
+    }
     Ok(out)
 }
 
@@ -147,6 +166,17 @@ mod tests {
             SequenceId::new(5, "walking", 1)
         );
         assert!("S5walking_1".parse::<SequenceId>().is_err());
+        for bad in [
+            "S5/../../victim/evil_1",
+            "S5/a/b_1",
+            "S5/.._1",
+            "S5/a\\b_1",
+            "S5/_1",
+        ] {
+            assert!(bad.parse::<SequenceId>().is_err(), "{bad}");
+        }
+        assert!(SequenceId::from_csv_name("../../x1_s5.txt").is_none());
+        assert!(SequenceId::from_csv_name("a/b1_s5.txt").is_none());
         assert!(SequenceId::from_csv_name("walking_s5.txt").is_none());
         assert!(SequenceId::from_csv_name("walking1_s5.csv").is_none());
         assert_eq!(
@@ -165,5 +195,11 @@ mod tests {
         let found = discover(d.path()).unwrap();
         assert_eq!(found.len(), 1);
         assert_eq!(found[0].0.to_string(), "S5/walking_1");
+        std::fs::write(d.path().join("S5/walking_01.txt"), "x").unwrap();
+        let e = discover(d.path()).unwrap_err().to_string();
+        assert!(
+            e.contains("walking_1.txt") && e.contains("walking_01.txt") && e.contains("both"),
+            "{e}"
+        );
     }
 }

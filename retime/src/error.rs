@@ -40,6 +40,14 @@ pub enum DataError {
         column: usize,
         text: String,
     },
+    #[error("{}:{line}: column {column}: value {text:?} is beyond ±{limit:e} (rotations in radians, positions in mm)", path.display())]
+    OutOfRange {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        text: String,
+        limit: f64,
+    },
     #[error("{}:{line}: {field}: {message}", path.display())]
     Field {
         path: PathBuf,

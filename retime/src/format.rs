@@ -10,6 +10,10 @@ use crate::error::DataError;
 use crate::skeleton::COLUMNS;
 use std::path::Path;
 
+/// Largest magnitude of a value read (radians for rotations, mm for positions):
+/// far beyond any motion, small enough that no rotation or sum of them overflows.
+pub const MAX_ABS_VALUE: f64 = 1e6;
+
 /// One frame: the 99 columns.
 pub type Frame = [f64; COLUMNS];
 
@@ -80,6 +84,15 @@ pub fn parse_motion(bytes: &[u8], path: &Path) -> Result<Motion, DataError> {
                     line: line_no,
                     column: n + 1,
                     text: f.to_string(),
+                });
+            }
+            if v.abs() > MAX_ABS_VALUE {
+                return Err(DataError::OutOfRange {
+                    path: path.into(),
+                    line: line_no,
+                    column: n + 1,
+                    text: f.to_string(),
+                    limit: MAX_ABS_VALUE,
                 });
             }
             frame[n] = v;
@@ -158,6 +171,22 @@ pub fn format_motion(motion: &Motion) -> String {
 
 /// Write a motion atomically (temporary file in the same folder, then rename).
 pub fn write_motion(path: &Path, motion: &Motion) -> Result<(), DataError> {
+    // A computation that overflowed is an error, never a file.
+    if let Some((t, c)) = motion
+        .frames
+        .iter()
+        .enumerate()
+        .find_map(|(t, f)| f.iter().position(|v| !v.is_finite()).map(|c| (t, c)))
+    {
+        return Err(DataError::invalid(
+            path,
+            format!(
+                "frame {} column {}: the computed value is not finite; nothing was written",
+                t + 1,
+                c + 1
+            ),
+        ));
+    }
     crate::atomic::write_file(path, format_motion(motion).as_bytes())
         .map_err(|e| DataError::write(path, e))
 }
@@ -297,6 +326,29 @@ mod tests {
 
     #[test]
     fn nan_and_inf_are_rejected() {
+        for bad in ["1e7", "-2e154", "1e300"] {
+            let mut vals = zeros(99);
+            vals[7] = bad;
+            let e = parse_motion(line(&vals).as_bytes(), &p()).unwrap_err();
+            assert!(
+                matches!(
+                    e,
+                    DataError::OutOfRange {
+                        line: 1,
+                        column: 8,
+                        ..
+                    }
+                ),
+                "{bad}: {e}"
+            );
+        }
+        let mut m = parse_motion(line(&zeros(99)).as_bytes(), &p()).unwrap();
+        m.frames[0][3] = f64::NAN;
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path().join("x.txt");
+        let e = write_motion(&out, &m).unwrap_err().to_string();
+        assert!(e.contains("not finite") && e.contains("column 4"), "{e}");
+        assert!(!out.exists());
         for bad in ["NaN", "nan", "inf", "-inf", "1e999"] {
             let mut vals = zeros(99);
             vals[10] = bad;

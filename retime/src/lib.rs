@@ -10,6 +10,7 @@ pub mod error;
 pub mod fk;
 pub mod format;
 pub mod manifest;
+pub mod names;
 pub mod rotation;
 pub mod skeleton;
 pub mod synth;

@@ -1056,7 +1056,8 @@ pub fn write_dataset(dir: &Path, opts: &SynthOptions) -> Result<Vec<SynthSequenc
     opts.validate()
         .map_err(|e| DataError::invalid(dir, format!("synthetic-data options: {e}")))?;
     let seqs = generate(opts);
-    let staging = crate::atomic::StagingDir::new(dir).map_err(|e| DataError::write(dir, e))?;
+    let staging = crate::atomic::StagingDir::for_stage(dir, "synth", &[])
+        .map_err(|e| DataError::write(dir, e))?;
     let hashes: Vec<String> = seqs
         .par_iter()
         .map(|q| {

@@ -60,3 +60,99 @@ pub fn anchors_csv() -> Option<PathBuf> {
         require(&p.display().to_string())
     }
 }
+
+/// Numbers that break readers which take them as given.
+const HOSTILE_NUMBERS: &[&str] = &[
+    "1e308",
+    "-1e308",
+    "2e154",
+    "1e300",
+    "1e17",
+    "1e20",
+    "1e30",
+    "NaN",
+    "nan",
+    "inf",
+    "-inf",
+    "1e999",
+    "18446744073709551615",
+    "99999999999999999999999",
+    "-1",
+    "0",
+    "-0",
+    "1e-320",
+    "",
+    "0x10",
+];
+
+/// `count` seeded mutations of `base` for readers' robustness tests: bytes flipped,
+/// inserted or deleted, the text truncated, lines duplicated or dropped, and
+/// numbers replaced by huge, tiny, negative or non-finite ones.
+pub fn mutations(base: &[u8], count: usize, seed: u64) -> Vec<Vec<u8>> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::with_capacity(count);
+    for _ in 0..count {
+        let mut m = base.to_vec();
+        for _ in 0..rng.gen_range(1..=3) {
+            let len = m.len();
+            match rng.gen_range(0..7) {
+                0 if len > 0 => {
+                    let i = rng.gen_range(0..len);
+                    m[i] ^= 1 << rng.gen_range(0..8);
+                }
+                1 => {
+                    let i = rng.gen_range(0..=len);
+                    let b = *[
+                        b',', b'\n', b'.', b'-', b'e', b'9', b'"', b'[', b'=', b' ', 0xff,
+                    ]
+                    .get(rng.gen_range(0..11))
+                    .unwrap();
+                    m.insert(i, b);
+                }
+                2 if len > 0 => {
+                    let i = rng.gen_range(0..len);
+                    let n = rng.gen_range(1..=8.min(len - i));
+                    m.drain(i..i + n);
+                }
+                3 => m.truncate(rng.gen_range(0..=len)),
+                4 => {
+                    // A line dropped or doubled.
+                    let lines: Vec<&[u8]> = m.split(|&b| b == b'\n').collect();
+                    if lines.len() > 1 {
+                        let k = rng.gen_range(0..lines.len());
+                        let mut v: Vec<&[u8]> = lines.clone();
+                        if rng.gen_bool(0.5) {
+                            v.remove(k);
+                        } else {
+                            v.insert(k, lines[k]);
+                        }
+                        m = v.join(&b'\n');
+                    }
+                }
+                _ => {
+                    // A number replaced by a hostile one.
+                    let starts: Vec<usize> = (0..len)
+                        .filter(|&i| m[i].is_ascii_digit() && (i == 0 || !is_number_byte(m[i - 1])))
+                        .collect();
+                    if starts.is_empty() {
+                        continue;
+                    }
+                    let s = starts[rng.gen_range(0..starts.len())];
+                    let mut e = s;
+                    while e < len && is_number_byte(m[e]) {
+                        e += 1;
+                    }
+                    let rep = HOSTILE_NUMBERS[rng.gen_range(0..HOSTILE_NUMBERS.len())];
+                    m.splice(s..e, rep.bytes());
+                }
+            }
+        }
+        out.push(m);
+    }
+    out
+}
+
+fn is_number_byte(b: u8) -> bool {
+    b.is_ascii_digit() || matches!(b, b'.' | b'e' | b'E' | b'+' | b'-')
+}

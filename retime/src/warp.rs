@@ -215,7 +215,29 @@ pub fn retime_sequence(
             format!("{id}: no period could be estimated"),
         ));
     }
+    if requested > anchors::MAX_PERIOD {
+        return Err(DataError::invalid(
+            source,
+            format!(
+                "{id}: period {requested} is beyond {} frames",
+                anchors::MAX_PERIOD
+            ),
+        ));
+    }
     let period = opts.rounding.apply(requested);
+    // Bounded before allocating: a period can stretch a sequence, not explode it.
+    let n_out = output_frames(repaired.anchors.len() - 1, period);
+    let max_out = 10 * motion.len() + 10_000;
+    if n_out > max_out || n_out == 0 {
+        return Err(DataError::invalid(
+            source,
+            format!(
+                "{id}: period {period} over {} cycles gives {n_out} frames; expected 1 to {max_out} (10 × the {} input frames + 10000)",
+                repaired.anchors.len() - 1,
+                motion.len()
+            ),
+        ));
+    }
     let out = warp(motion, &repaired.anchors, period);
     let cycles = repaired.anchors.len() - 1;
     Ok((
@@ -285,7 +307,12 @@ pub fn retime_dataset(
             }
         }
     }
-    let staging = StagingDir::new(out).map_err(|e| DataError::write(out, e))?;
+    let mut inputs: Vec<&Path> = vec![data];
+    if let AnchorSource::Csv(p) = &opts.anchors {
+        inputs.push(p);
+    }
+    let staging =
+        StagingDir::for_stage(out, "retime", &inputs).map_err(|e| DataError::write(out, e))?;
     let results: Result<Vec<RetimedSequence>, DataError> = files
         .par_iter()
         .map(|(id, path)| {

@@ -1,0 +1,55 @@
+//! Seeded mutation test of the checkpoint `config.json` reader: thousands of
+//! mutated files (bytes flipped, inserted, deleted, truncation, huge and
+//! non-finite numbers) never panic, and a configuration that is accepted is within
+//! its bounds, so sizing a model or a history from it cannot overflow.
+
+use model::checkpoint::parse_config;
+use model::config::{MAX_STAGES, MAX_WIDTH, MAX_WINDOWS};
+use model::ModelConfig;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::Path;
+
+#[test]
+fn mutated_checkpoint_configs_never_panic() {
+    let cfg = ModelConfig {
+        windows: 3,
+        ..Default::default()
+    };
+    let base = serde_json::to_string_pretty(&cfg).unwrap();
+    let path = Path::new("ckpt/config.json");
+    let (mut accepted, mut rejected) = (0, 0);
+    for (k, m) in retime::testdata::mutations(base.as_bytes(), 2000, 3)
+        .into_iter()
+        .enumerate()
+    {
+        let text = String::from_utf8_lossy(&m).into_owned();
+        let r = catch_unwind(AssertUnwindSafe(|| match parse_config(&text, path) {
+            Ok(c) => {
+                assert!((1..=MAX_WINDOWS).contains(&c.windows));
+                assert!((1..=MAX_WIDTH).contains(&c.hidden));
+                assert!((1..=MAX_WIDTH).contains(&c.conv_channels));
+                assert!((1..=MAX_STAGES).contains(&c.stages));
+                assert!(c.tau.is_finite() && c.tau > 0.0);
+                for p in [0.0, 1.0, 40.0, 1e30, f64::NAN, f64::INFINITY, -5.0] {
+                    let h = c.history_frames(p);
+                    assert!(h >= c.history && h < 100_000, "{p}: {h}");
+                }
+                let _ = (c.positions(), c.nodes(), c.name());
+                true
+            }
+            Err(e) => {
+                assert!(e.to_string().contains("config.json"), "{e}");
+                false
+            }
+        }));
+        match r {
+            Ok(true) => accepted += 1,
+            Ok(false) => rejected += 1,
+            Err(_) => panic!("case {k} panicked on {text:?}"),
+        }
+    }
+    assert!(
+        accepted > 20 && rejected > 500,
+        "{accepted} accepted, {rejected} rejected"
+    );
+}

@@ -1,0 +1,98 @@
+//! Seeded mutation tests of two readers of outside input: the pipeline
+//! configuration (TOML) and `neft predict`'s stdin frames. Thousands of mutated
+//! inputs each; none may panic, and what is accepted is usable as a whole: an
+//! accepted configuration gives every stage parameters its flag parser accepts, an
+//! accepted frame holds only finite positions.
+
+use crate::config::Config;
+use retime::testdata::mutations;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+
+const CASES: usize = 2000;
+
+#[test]
+fn mutated_configurations_never_panic_and_accepted_ones_parse_as_flags() {
+    let base = format!(
+        "{}\n[retime]\nstrict = false\n[render]\nsize = 256\nthreads = 2\n",
+        crate::config::DEFAULT_CONFIG
+    );
+    let (mut accepted, mut rejected) = (0, 0);
+    for (k, m) in mutations(base.as_bytes(), CASES, 21)
+        .into_iter()
+        .enumerate()
+    {
+        let text = String::from_utf8_lossy(&m).into_owned();
+        let r = catch_unwind(AssertUnwindSafe(|| match Config::parse(&text, "m.toml") {
+            Ok(mut cfg) => {
+                retime::names::safe_component(&cfg.run.name, "name").unwrap();
+                // Every stage's full argument list, as `neft all` would run it.
+                cfg.run.data = "synth".into();
+                let plans = crate::all::plan(&cfg, std::path::Path::new("runs/x")).unwrap();
+                for p in &plans {
+                    if let Err(e) = crate::all::stage_command(p.stage).try_get_matches_from(&p.argv)
+                    {
+                        panic!(
+                            "accepted configuration, but [{}] {:?}: {e}",
+                            p.stage, p.argv
+                        );
+                    }
+                }
+                true
+            }
+            Err(e) => {
+                assert!(e.to_string().contains("m.toml"), "{e}");
+                false
+            }
+        }));
+        match r {
+            Ok(true) => accepted += 1,
+            Ok(false) => rejected += 1,
+            Err(_) => panic!("case {k} panicked on {text:?}"),
+        }
+    }
+    assert!(
+        accepted > 50 && rejected > 300,
+        "{accepted} accepted, {rejected} rejected"
+    );
+}
+
+#[test]
+fn mutated_predict_frames_never_panic() {
+    let expmap: Vec<String> = (0..99)
+        .map(|c| format!("{:.7}", 0.2 * (c as f64).sin()))
+        .collect();
+    let positions: Vec<String> = (0..96)
+        .map(|c| format!("{:.3}", 100.0 * (c as f64).cos()))
+        .collect();
+    let (mut accepted, mut rejected) = (0, 0);
+    for (seed, base) in [(1, expmap.join(",")), (2, positions.join(" "))] {
+        for (k, m) in mutations(base.as_bytes(), CASES / 2, seed)
+            .into_iter()
+            .enumerate()
+        {
+            let text = String::from_utf8_lossy(&m).into_owned();
+            let line = text.lines().next().unwrap_or("");
+            let r = catch_unwind(AssertUnwindSafe(|| {
+                match crate::model_cmds::parse_frame(line, 7) {
+                    Ok(p) => {
+                        assert!(p.iter().all(|q| q.is_finite()));
+                        true
+                    }
+                    Err(e) => {
+                        assert!(e.to_string().starts_with("stdin:7:"), "{e}");
+                        false
+                    }
+                }
+            }));
+            match r {
+                Ok(true) => accepted += 1,
+                Ok(false) => rejected += 1,
+                Err(_) => panic!("case {k} panicked on {line:?}"),
+            }
+        }
+    }
+    assert!(
+        accepted > 50 && rejected > 500,
+        "{accepted} accepted, {rejected} rejected"
+    );
+}

@@ -1,0 +1,711 @@
+//! Hostile inputs through the `neft` binary, one test per class: outputs never
+//! replace what the user owns, names from outside stay inside their folder,
+//! numbers are bounded before use, non-finite values never reach an output, two
+//! files of one sequence are an error, the configuration is checked whole before
+//! any stage, one writer per run folder, and OS errors name their path. Each case
+//! asserts the exit code, the message, and that nothing outside `--out` changed
+//! and no partial output remains.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::sync::OnceLock;
+
+fn neft() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_neft"))
+}
+
+fn synth() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("synth-hostile");
+        let o = neft()
+            .args(["synth", "--out", dir.to_str().unwrap(), "--seed", "9"])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        dir
+    })
+}
+
+/// Every file and folder under `root` (hidden ones too) with its contents.
+fn snapshot(root: &Path) -> BTreeMap<PathBuf, Option<Vec<u8>>> {
+    fn walk(d: &Path, root: &Path, out: &mut BTreeMap<PathBuf, Option<Vec<u8>>>) {
+        for e in std::fs::read_dir(d).unwrap().flatten() {
+            let p = e.path();
+            let rel = p.strip_prefix(root).unwrap().to_path_buf();
+            if p.is_dir() && !p.is_symlink() {
+                out.insert(rel, None);
+                walk(&p, root, out);
+            } else {
+                out.insert(rel, Some(std::fs::read(&p).unwrap_or_default()));
+            }
+        }
+    }
+    let mut m = BTreeMap::new();
+    walk(root, root, &mut m);
+    m
+}
+
+/// A sandbox: `data/` (S5/walking_1 and S5/walking_2 of the synthetic set with
+/// their CSV rows in `anchors.csv`), and a user's `home/` with notes.
+struct Sandbox {
+    dir: tempfile::TempDir,
+}
+
+impl Sandbox {
+    fn new() -> Sandbox {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        std::fs::create_dir_all(d.join("data/S5")).unwrap();
+        for s in ["walking_1", "walking_2"] {
+            std::fs::copy(
+                synth().join(format!("S5/{s}.txt")),
+                d.join(format!("data/S5/{s}.txt")),
+            )
+            .unwrap();
+        }
+        std::fs::write(d.join("data/NOTES.md"), "the user's notes\n").unwrap();
+        let csv = std::fs::read_to_string(synth().join("anchors.csv")).unwrap();
+        let mut lines = csv.lines();
+        let mut out = vec![lines.next().unwrap().to_string()];
+        out.extend(
+            lines
+                .filter(|l| l.starts_with("walking1_s5.txt,") || l.starts_with("walking2_s5.txt,"))
+                .map(str::to_string),
+        );
+        std::fs::write(d.join("anchors.csv"), out.join("\n") + "\n").unwrap();
+        std::fs::create_dir_all(d.join("home/docs")).unwrap();
+        std::fs::write(d.join("home/docs/thesis.tex"), "chapter 1\n").unwrap();
+        Sandbox { dir }
+    }
+    fn p(&self, rel: &str) -> PathBuf {
+        self.dir.path().join(rel)
+    }
+    fn s(&self, rel: &str) -> String {
+        self.p(rel).display().to_string()
+    }
+    /// Run `neft args` (in the sandbox) and expect exit `code` with every `wants`
+    /// in stderr and the sandbox exactly as before.
+    fn refused(&self, args: &[&str], code: i32, wants: &[&str]) -> Output {
+        self.refused_with(args, None, code, wants)
+    }
+    fn refused_with(
+        &self,
+        args: &[&str],
+        stdin: Option<&str>,
+        code: i32,
+        wants: &[&str],
+    ) -> Output {
+        let before = snapshot(self.dir.path());
+        let mut c = neft();
+        c.args(args).current_dir(self.dir.path());
+        c.stdin(if stdin.is_some() {
+            Stdio::piped()
+        } else {
+            Stdio::null()
+        });
+        c.stdout(Stdio::piped()).stderr(Stdio::piped());
+        let mut child = c.spawn().unwrap();
+        if let Some(text) = stdin {
+            use std::io::Write;
+            let _ = child.stdin.take().unwrap().write_all(text.as_bytes());
+        }
+        let o = child.wait_with_output().unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(code), "{args:?}: {e}");
+        assert!(!e.contains("panicked"), "{args:?}: {e}");
+        for w in wants {
+            assert!(e.contains(w), "{args:?}: error {e:?} lacks {w:?}");
+        }
+        let after = snapshot(self.dir.path());
+        assert_eq!(
+            before.keys().collect::<Vec<_>>(),
+            after.keys().collect::<Vec<_>>(),
+            "{args:?} changed the files"
+        );
+        assert!(before == after, "{args:?} changed a file's contents");
+        o
+    }
+    fn ok(&self, args: &[&str]) -> Output {
+        let o = neft()
+            .args(args)
+            .current_dir(self.dir.path())
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        o
+    }
+}
+
+fn retime<'a>(sb: &'a Sandbox, data: &'a str, out: &'a str) -> Vec<String> {
+    vec![
+        "retime".into(),
+        "--data".into(),
+        sb.s(data),
+        "--anchors".into(),
+        sb.s("anchors.csv"),
+        "--out".into(),
+        out.into(),
+    ]
+}
+
+fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}
+
+/// A tiny trained checkpoint (one epoch of a very small model).
+fn checkpoint() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("ckpt-hostile");
+        let _ = std::fs::remove_dir_all(&dir);
+        let o = neft()
+            .args([
+                "train",
+                "--data",
+                synth().to_str().unwrap(),
+                "--out",
+                dir.to_str().unwrap(),
+            ])
+            .args([
+                "--epochs",
+                "1",
+                "--skip",
+                "400",
+                "--val-skip",
+                "400",
+                "--hidden",
+                "8",
+            ])
+            .args([
+                "--stages",
+                "1",
+                "--conv-channels",
+                "8",
+                "--batch",
+                "16",
+                "--quiet",
+            ])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        dir
+    })
+}
+
+#[test]
+fn outputs_never_replace_what_the_user_owns() {
+    let sb = Sandbox::new();
+    let data = sb.s("data");
+    // --out equal to, inside, or containing an input.
+    sb.refused(
+        &strs(&retime(&sb, "data", &data)),
+        1,
+        &["the output folder is the input"],
+    );
+    sb.refused(
+        &strs(&retime(&sb, "data", &sb.s("data/S5/out"))),
+        1,
+        &["is inside the input"],
+    );
+    sb.refused(
+        &strs(&retime(&sb, "data", &sb.s(""))),
+        1,
+        &["contains the input"],
+    );
+    // An existing folder that no stage wrote, or that another stage wrote.
+    sb.refused(
+        &strs(&retime(&sb, "data", &sb.s("home"))),
+        1,
+        &[
+            "home already exists and is not a previous output of `neft retime`",
+            "nothing was changed",
+        ],
+    );
+    sb.refused(
+        &[
+            "export",
+            "--data",
+            &data,
+            "--sequence",
+            "S5/walking_1",
+            "--out",
+            &sb.s("home"),
+        ],
+        1,
+        &["home already exists and is not a previous output of `neft export`"],
+    );
+    sb.refused(
+        &["synth", "--out", "."],
+        1,
+        &["is not a previous output of `neft synth`"],
+    );
+    sb.refused(
+        &[
+            "train",
+            "--data",
+            &data,
+            "--out",
+            &sb.s("home"),
+            "--epochs",
+            "1",
+        ],
+        1,
+        &["home already exists and is not a previous output of `neft train`"],
+    );
+    sb.refused(
+        &[
+            "render",
+            "--data",
+            &data,
+            "--sequence",
+            "S5/walking_1",
+            "--out",
+            &sb.s("home"),
+            "--engine",
+            "builtin",
+        ],
+        1,
+        &["not a previous output of `neft render`"],
+    );
+    sb.refused(
+        &[
+            "all",
+            "--set",
+            &format!("run.runs={}", sb.s("")),
+            "--name",
+            "home",
+        ],
+        1,
+        &["not a previous output of `neft all`"],
+    );
+    // A previous output of the same stage is replaced; of another stage, refused.
+    sb.ok(&strs(&retime(&sb, "data", &sb.s("retimed"))));
+    sb.ok(&strs(&retime(&sb, "data", &sb.s("retimed"))));
+    assert!(sb.p("retimed/S5/walking_1.txt").is_file());
+    sb.refused(
+        &["synth", "--out", &sb.s("retimed")],
+        1,
+        &["it is an output of `neft retime`"],
+    );
+    // An empty folder the user made is fine.
+    std::fs::create_dir_all(sb.p("empty")).unwrap();
+    sb.ok(&strs(&retime(&sb, "data", &sb.s("empty"))));
+}
+
+#[test]
+fn names_from_outside_stay_inside_their_folder() {
+    let sb = Sandbox::new();
+    std::fs::create_dir_all(sb.p("victim")).unwrap();
+    std::fs::copy(sb.p("data/S5/walking_1.txt"), sb.p("victim/evil_1.txt")).unwrap();
+    let data = sb.s("data");
+    sb.refused(
+        &[
+            "export",
+            "--data",
+            &data,
+            "--sequence",
+            "S5/../../victim/evil_1",
+            "--out",
+            &sb.s("out"),
+        ],
+        2,
+        &["is not a sequence name", "one name expected"],
+    );
+    sb.refused(
+        &[
+            "render",
+            "--data",
+            &data,
+            "--sequence",
+            "S5/../../victim/evil_1",
+            "--out",
+            &sb.s("out"),
+            "--engine",
+            "builtin",
+        ],
+        1,
+        &["is not a sequence name"],
+    );
+    for name in ["..", ".", "a/b", "/tmp/x"] {
+        sb.refused(
+            &[
+                "all",
+                "--set",
+                &format!("run.runs={}", sb.s("runs")),
+                "--name",
+                name,
+            ],
+            1,
+            &["--name"],
+        );
+    }
+    sb.refused(
+        &[
+            "all",
+            "--set",
+            "run.name=..",
+            "--set",
+            &format!("run.runs={}", sb.s("runs")),
+        ],
+        1,
+        &["[run] name \"..\""],
+    );
+    // A CSV row naming a path.
+    let csv = std::fs::read_to_string(sb.p("anchors.csv")).unwrap();
+    std::fs::write(
+        sb.p("evil.csv"),
+        csv.replace("walking2_s5.txt", "../../evil2_s5.txt"),
+    )
+    .unwrap();
+    sb.refused(
+        &[
+            "retime",
+            "--data",
+            &data,
+            "--anchors",
+            &sb.s("evil.csv"),
+            "--out",
+            &sb.s("out"),
+        ],
+        1,
+        &["evil.csv:3: Dataset", "is not a sequence name"],
+    );
+    // A render manifest naming a folder outside the render folder.
+    std::fs::create_dir_all(sb.p("render")).unwrap();
+    std::fs::write(
+        sb.p("render/manifest.json"),
+        r#"{"stage":"render","sequences":[{"name":"../../victim","kinds":{"gt":{"frames":[0,4]}}}]}"#,
+    )
+    .unwrap();
+    sb.refused(
+        &[
+            "sheets",
+            "--render",
+            &sb.s("render"),
+            "--out",
+            &sb.s("sheets"),
+        ],
+        1,
+        &["sequences[0].name", "`.` and `..` are not names"],
+    );
+}
+
+#[test]
+fn numbers_are_bounded_before_use() {
+    let sb = Sandbox::new();
+    let data = sb.s("data");
+    let csv = std::fs::read_to_string(sb.p("anchors.csv")).unwrap();
+    let set_period = |p: &str| {
+        let lines: Vec<String> = csv
+            .lines()
+            .map(|l| {
+                let mut f: Vec<&str> = l.split(',').collect();
+                if l.starts_with("walking1_s5") {
+                    f[1] = p;
+                }
+                f.join(",")
+            })
+            .collect();
+        lines.join("\n") + "\n"
+    };
+    for (p, want) in [
+        ("1e17", "is beyond 10000 frames"),
+        ("1e20", "is beyond"),
+        ("inf", "positive"),
+    ] {
+        std::fs::write(sb.p("big.csv"), set_period(p)).unwrap();
+        sb.refused(
+            &[
+                "retime",
+                "--data",
+                &data,
+                "--anchors",
+                &sb.s("big.csv"),
+                "--out",
+                &sb.s("out"),
+            ],
+            1,
+            &["big.csv:2: Period", want],
+        );
+    }
+    std::fs::write(
+        sb.p("big.csv"),
+        csv.replacen(",mp4,mp4,0,", ",mp4,mp4,0,99999999999,", 1),
+    )
+    .unwrap();
+    sb.refused(
+        &[
+            "retime",
+            "--data",
+            &data,
+            "--anchors",
+            &sb.s("big.csv"),
+            "--out",
+            &sb.s("out"),
+        ],
+        1,
+        &["big.csv:2: column 6", "is beyond"],
+    );
+    let out = sb.s("out");
+    for size in ["65536", "100000", "0", "4294967295"] {
+        sb.refused(
+            &[
+                "render",
+                "--data",
+                &data,
+                "--sequence",
+                "S5/walking_1",
+                "--out",
+                &out,
+                "--size",
+                size,
+            ],
+            2,
+            &["--size", "16..=4096"],
+        );
+    }
+    let train = |flag: &str, v: &str| {
+        vec![
+            "train".to_string(),
+            "--data".into(),
+            data.clone(),
+            "--out".into(),
+            out.clone(),
+            format!("--{flag}={v}"),
+        ]
+    };
+    for (flag, v) in [
+        ("hidden", "0"),
+        ("stages", "0"),
+        ("conv-channels", "0"),
+        ("batch", "0"),
+        ("epochs", "0"),
+        ("workers", "0"),
+        ("hidden", "99999999"),
+        ("lr", "-1"),
+        ("lr", "NaN"),
+        ("lr", "inf"),
+        ("lr", "0"),
+        ("windows", "1000"),
+    ] {
+        sb.refused(
+            &strs(&train(flag, v)),
+            2,
+            &[&format!("--{flag}"), "out of range"],
+        );
+    }
+    let ck = checkpoint().display().to_string();
+    for p in ["1e30", "-1", "NaN", "0"] {
+        sb.refused(
+            &["predict", "--checkpoint", &ck, &format!("--period={p}")],
+            2,
+            &["--period", "out of range"],
+        );
+    }
+    sb.refused(
+        &["predict", "--checkpoint", &ck, "--threads", "0"],
+        2,
+        &["--threads"],
+    );
+    sb.refused(
+        &["fk", &sb.s("data/S5/walking_1.txt"), "--every", "0"],
+        2,
+        &["--every"],
+    );
+}
+
+#[test]
+fn non_finite_values_never_reach_an_output() {
+    let sb = Sandbox::new();
+    let text = std::fs::read_to_string(sb.p("data/S5/walking_1.txt")).unwrap();
+    let poison = |v: &str| {
+        let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+        let mut f: Vec<String> = lines[4].split(',').map(str::to_string).collect();
+        f[10] = v.to_string();
+        lines[4] = f.join(",");
+        lines.join("\n") + "\n"
+    };
+    std::fs::write(sb.p("data/S5/walking_1.txt"), poison("2e154")).unwrap();
+    let f = sb.s("data/S5/walking_1.txt");
+    sb.refused(
+        &strs(&retime(&sb, "data", &sb.s("out"))),
+        1,
+        &["walking_1.txt:5: column 11", "\"2e154\" is beyond"],
+    );
+    sb.refused(
+        &["anchors", "detect", &f],
+        1,
+        &["walking_1.txt:5: column 11"],
+    );
+    std::fs::write(sb.p("data/S5/walking_1.txt"), poison("1e300")).unwrap();
+    let o = sb.refused(&["fk", &f], 1, &["walking_1.txt:5: column 11", "is beyond"]);
+    assert!(o.stdout.is_empty(), "fk printed before failing");
+    // `neft predict`: NaN, inf and huge values on stdin.
+    let ck = checkpoint().display().to_string();
+    let line: Vec<String> = (0..96)
+        .map(|c| format!("{}", (c as f64).sin() * 100.0))
+        .collect();
+    for bad in ["NaN", "inf", "1e300"] {
+        let mut l = line.clone();
+        l[3] = bad.into();
+        let input = format!("{}\n{}\n", line.join(","), l.join(","));
+        let o = sb.refused_with(
+            &["predict", "--checkpoint", &ck],
+            Some(&input),
+            1,
+            &["stdin:2: field 4"],
+        );
+        assert!(o.stdout.is_empty());
+    }
+}
+
+#[test]
+fn two_files_of_one_sequence_are_an_error() {
+    let sb = Sandbox::new();
+    std::fs::copy(
+        sb.p("data/S5/walking_1.txt"),
+        sb.p("data/S5/walking_01.txt"),
+    )
+    .unwrap();
+    for args in [
+        retime(&sb, "data", &sb.s("out")),
+        vec![
+            "train".into(),
+            "--data".into(),
+            sb.s("data"),
+            "--out".into(),
+            sb.s("out"),
+        ],
+    ] {
+        sb.refused(
+            &strs(&args),
+            1,
+            &[
+                "walking_1.txt",
+                "walking_01.txt",
+                "are both sequence S5/walking_1",
+            ],
+        );
+    }
+}
+
+#[test]
+fn configuration_is_checked_whole_before_any_stage() {
+    let sb = Sandbox::new();
+    let runs = format!("run.runs={}", sb.s("runs"));
+    for (toml, want) in [
+        (
+            "[retime]\nstrict = \"yes\"\n",
+            "[retime] strict: expected true or false, found \"yes\"",
+        ),
+        (
+            "[retime]\nstrict = 1\n",
+            "[retime] strict: expected true or false",
+        ),
+        ("[sheets]\nk = \"many\"\n", "[sheets] k = \"many\""),
+        ("[train]\nhidden = 0\n", "[train] hidden = \"0\""),
+        ("[train]\nlr = -1.0\n", "[train] lr"),
+        ("[render]\nsize = 65536\n", "[render] size"),
+        ("[export]\nformat = \"bvh,obj\"\n", "[export] format"),
+        ("[run]\nname = \"../x\"\n", "[run] name"),
+    ] {
+        std::fs::write(sb.p("bad.toml"), toml).unwrap();
+        sb.refused(
+            &["all", "--config", &sb.s("bad.toml"), "--set", &runs],
+            1,
+            &["bad.toml", want],
+        );
+        sb.refused(
+            &["config", "show", "--config", &sb.s("bad.toml")],
+            1,
+            &[want],
+        );
+    }
+    sb.refused(
+        &["all", "--config", &sb.s("missing.toml"), "--set", &runs],
+        1,
+        &["missing.toml", "cannot read"],
+    );
+    sb.refused(
+        &["config", "show", "--config", &sb.s("missing.toml")],
+        1,
+        &["missing.toml"],
+    );
+    sb.refused(
+        &["all", "--set", &runs, "--set", "sheets.k=x"],
+        1,
+        &["sheets.k=x"],
+    );
+    // Only the default neft.toml may be absent (the sandbox has none).
+    sb.ok(&["config", "show"]);
+}
+
+#[test]
+fn one_writer_per_run_folder() {
+    let sb = Sandbox::new();
+    let runs = format!("run.runs={}", sb.s("runs"));
+    let args = ["all", "--set", &runs, "--name", "r", "--until", "synth"];
+    sb.ok(&args);
+    let lock = sb.p("runs/r/.state/lock");
+    assert!(!lock.exists(), "the lock outlived the run");
+    // A live holder: refused with its pid.
+    let mut holder = Command::new("sleep").arg("60").spawn().unwrap();
+    std::fs::write(&lock, format!("{}\n", holder.id())).unwrap();
+    sb.refused(
+        &args,
+        1,
+        &[
+            &format!("pid {}", holder.id()),
+            "in use by another `neft all`",
+        ],
+    );
+    // The holder killed: its stale lock is taken over.
+    holder.kill().unwrap();
+    holder.wait().unwrap();
+    let o = sb.ok(&args);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unchanged, skipped"));
+    assert!(!lock.exists());
+}
+
+#[test]
+fn os_errors_name_their_path() {
+    let sb = Sandbox::new();
+    std::fs::write(sb.p("blocker"), "a file where a folder is needed").unwrap();
+    let inside_file = sb.s("blocker/out");
+    for args in [
+        retime(&sb, "data", &inside_file),
+        vec!["synth".into(), "--out".into(), inside_file.clone()],
+        vec![
+            "render".into(),
+            "--data".into(),
+            sb.s("data"),
+            "--sequence".into(),
+            "S5/walking_1".into(),
+            "--out".into(),
+            inside_file.clone(),
+            "--engine".into(),
+            "builtin".into(),
+        ],
+        vec![
+            "export".into(),
+            "--data".into(),
+            sb.s("data"),
+            "--sequence".into(),
+            "S5/walking_1".into(),
+            "--out".into(),
+            inside_file.clone(),
+        ],
+    ] {
+        sb.refused(&strs(&args), 1, &["blocker"]);
+    }
+    // A folder no one may write into, even root.
+    sb.refused(&["synth", "--out", "/proc/neft-out"], 1, &["/proc"]);
+    // `--out .` names the folder it resolved to.
+    sb.refused(&strs(&retime(&sb, "data", ".")), 1, &[". ("]);
+}

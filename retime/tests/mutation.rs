@@ -1,0 +1,116 @@
+//! Seeded mutation tests of the readers that take outside input: the expmap text
+//! format and the anchor CSV. Thousands of mutated inputs each (bytes flipped,
+//! inserted, deleted, truncation, huge and non-finite numbers): none may panic, an
+//! accepted input holds only values in range, and retiming what was accepted never
+//! panics nor yields a non-finite frame.
+
+use retime::anchors::{parse_csv, MAX_FRAME, MAX_PERIOD};
+use retime::dataset::SequenceId;
+use retime::format::{format_motion, parse_motion, Motion, MAX_ABS_VALUE};
+use retime::skeleton::COLUMNS;
+use retime::testdata::mutations;
+use retime::warp::{retime_sequence, AnchorSource, RetimeOptions};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::Path;
+
+const CASES: usize = 2000;
+
+/// A short walking-like motion: every joint swinging, the root moving forward.
+fn motion(frames: usize) -> Motion {
+    Motion {
+        frames: (0..frames)
+            .map(|t| {
+                let mut f = [0.0; COLUMNS];
+                for (c, v) in f.iter_mut().enumerate() {
+                    *v = 0.3 * ((t as f64) * 0.17 + c as f64).sin();
+                }
+                f[0] = 2.0;
+                f
+            })
+            .collect(),
+    }
+}
+
+#[test]
+fn mutated_expmap_files_never_panic() {
+    let base = format_motion(&motion(4));
+    let path = Path::new("m.txt");
+    let (mut accepted, mut rejected) = (0, 0);
+    for (k, m) in mutations(base.as_bytes(), CASES, 12)
+        .into_iter()
+        .enumerate()
+    {
+        let r = catch_unwind(AssertUnwindSafe(|| {
+            let parsed = parse_motion(&m, path);
+            if let Ok(mo) = &parsed {
+                for f in &mo.frames {
+                    assert!(f.iter().all(|v| v.is_finite() && v.abs() <= MAX_ABS_VALUE));
+                }
+                // What was accepted goes through forward kinematics and detection.
+                let p = retime::fk::positions(
+                    mo,
+                    retime::fk::FkOptions {
+                        every: 1,
+                        keep_root: true,
+                    },
+                );
+                assert!(p.iter().all(|q| q.iter().all(|x| x.is_finite())));
+                let _ = retime::anchors::detect(mo, Default::default());
+            }
+            parsed.is_ok()
+        }));
+        match r {
+            Ok(true) => accepted += 1,
+            Ok(false) => rejected += 1,
+            Err(_) => panic!("case {k} panicked on {:?}", String::from_utf8_lossy(&m)),
+        }
+    }
+    assert!(
+        accepted > 50 && rejected > 500,
+        "{accepted} accepted, {rejected} rejected"
+    );
+}
+
+#[test]
+fn mutated_anchor_csvs_never_panic_and_retime_in_bounds() {
+    let base = "Dataset,Period,OurDualWindowDCT,HisRepFixedDCT,Start Frame\n\
+                walking1_s5.txt,40,mp4,mp4,0,10,50,90,130,\n\
+                walking2_s5.txt,41.5,mp4,mp4,0,5,47,88,,\n";
+    let path = Path::new("a.csv");
+    let mo = motion(200);
+    let bytes = format_motion(&mo).into_bytes();
+    let opts = RetimeOptions {
+        anchors: AnchorSource::Csv(path.to_path_buf()),
+        ..Default::default()
+    };
+    let (mut accepted, mut rejected) = (0, 0);
+    for (k, m) in mutations(base.as_bytes(), CASES, 7).into_iter().enumerate() {
+        let text = String::from_utf8_lossy(&m).into_owned();
+        let r = catch_unwind(AssertUnwindSafe(|| {
+            let Ok(table) = parse_csv(&text, path) else {
+                return false;
+            };
+            for e in &table.entries {
+                assert!(e.period.is_finite() && e.period > 0.0 && e.period <= MAX_PERIOD);
+                assert!(e.start <= MAX_FRAME && e.anchors.iter().all(|&a| a <= MAX_FRAME));
+                let id = SequenceId::new(5, "walking", 1);
+                if let Ok((_, out)) =
+                    retime_sequence(&id, Path::new("m.txt"), &bytes, &mo, Some((e, path)), &opts)
+                {
+                    assert!(!out.is_empty() && out.len() <= 10 * mo.len() + 10_000);
+                    assert!(out.frames.iter().all(|f| f.iter().all(|v| v.is_finite())));
+                }
+            }
+            true
+        }));
+        match r {
+            Ok(true) => accepted += 1,
+            Ok(false) => rejected += 1,
+            Err(_) => panic!("case {k} panicked on {text:?}"),
+        }
+    }
+    assert!(
+        accepted > 50 && rejected > 200,
+        "{accepted} accepted, {rejected} rejected"
+    );
+}
