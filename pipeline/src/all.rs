@@ -315,6 +315,19 @@ fn key_of(p: &Plan) -> Result<String> {
     Ok(hex::encode(h.finalize()))
 }
 
+/// A flag parser's error on one line, without its usage hints.
+pub fn clap_message(e: &clap::Error) -> String {
+    e.to_string()
+        .lines()
+        .map(str::trim)
+        .take_while(|l| !l.starts_with("Usage:") && !l.starts_with("For more information"))
+        .filter(|l| !l.is_empty())
+        .collect::<Vec<_>>()
+        .join(" ")
+        .trim_start_matches("error: ")
+        .to_string()
+}
+
 pub fn run(a: &AllArgs) -> Result<()> {
     let started = Instant::now();
     let mut cfg = Config::load(a.config.as_deref())?;
@@ -349,13 +362,7 @@ pub fn run(a: &AllArgs) -> Result<()> {
         stage_command(p.stage)
             .try_get_matches_from(&p.argv)
             .map_err(|e| {
-                let text = e.to_string();
-                let first = text
-                    .lines()
-                    .next()
-                    .unwrap_or("")
-                    .trim_start_matches("error: ");
-                anyhow::anyhow!("[{}] {first} (from {})", p.stage, cfg.source)
+                anyhow::anyhow!("[{}] {} (from {})", p.stage, clap_message(&e), cfg.source)
             })?;
     }
     // The run folder: new, empty, or an earlier run's; never an input's.

@@ -173,13 +173,11 @@ impl Config {
                 if let Err(e) = cmd.clone().try_get_matches_from([format!("--{k}={v}")]) {
                     use clap::error::ErrorKind::*;
                     if !matches!(e.kind(), MissingRequiredArgument | ArgumentConflict) {
-                        let text = e.to_string();
-                        let first = text
-                            .lines()
-                            .next()
-                            .unwrap_or("")
-                            .trim_start_matches("error: ");
-                        bail!("{}: [{stage}] {k} = {v:?}: {first}", self.source);
+                        bail!(
+                            "{}: [{stage}] {k} = {v:?}: {}",
+                            self.source,
+                            crate::all::clap_message(&e)
+                        );
                     }
                 }
             }

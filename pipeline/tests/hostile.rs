@@ -627,6 +627,13 @@ fn configuration_is_checked_whole_before_any_stage() {
             &[want],
         );
     }
+    // A later stage's required flag missing: reported before the first stage runs.
+    std::fs::write(sb.p("bad.toml"), "[train]\nepochs = 1\n").unwrap();
+    sb.refused(
+        &["all", "--config", &sb.s("bad.toml"), "--set", &runs],
+        1,
+        &["[export]", "--sequence", "bad.toml"],
+    );
     sb.refused(
         &["all", "--config", &sb.s("missing.toml"), "--set", &runs],
         1,

@@ -5,17 +5,17 @@ use std::path::PathBuf;
 /// A problem with an input file, located as precisely as possible.
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
-    #[error("{}: cannot read: {source}", path.display())]
+    // The I/O error is part of the message, not a separate source, so that a
+    // chain of errors prints it once.
+    #[error("{}: cannot read: {error}", path.display())]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
-    #[error("{}: cannot write: {source}", path.display())]
+    #[error("{}: cannot write: {error}", path.display())]
     Write {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("{}: empty file (expected frames of {expected} comma-separated numbers)", path.display())]
     Empty { path: PathBuf, expected: usize },
@@ -63,13 +63,13 @@ impl DataError {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         DataError::Io {
             path: path.into(),
-            source,
+            error: source,
         }
     }
     pub fn write(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         DataError::Write {
             path: path.into(),
-            source,
+            error: source,
         }
     }
     pub fn field(
