@@ -36,7 +36,7 @@ pub struct TrainState {
 
 fn write_net(dir: &Path, net: &Net) -> anyhow::Result<()> {
     let cfg = serde_json::to_string_pretty(&net.cfg)?;
-    std::fs::write(dir.join(CONFIG_FILE), cfg)?;
+    retime::atomic::write_file(&dir.join(CONFIG_FILE), cfg.as_bytes())?;
     let tensors: HashMap<String, Tensor> = net.tensors()?.into_iter().collect();
     candle_core::safetensors::save(&tensors, dir.join(WEIGHTS_FILE))?;
     Ok(())
@@ -76,7 +76,10 @@ pub fn save_training(dir: &Path, net: &Net, adam: &Adam, state: &TrainState) -> 
         Tensor::from_vec(vec![adam.step as i64], 1, &Device::Cpu)?,
     );
     candle_core::safetensors::save(&opt, p.join(OPTIMIZER_FILE))?;
-    std::fs::write(p.join(STATE_FILE), serde_json::to_string_pretty(state)?)?;
+    retime::atomic::write_file(
+        &p.join(STATE_FILE),
+        serde_json::to_string_pretty(state)?.as_bytes(),
+    )?;
     if !state.train_loss.is_empty() {
         crate::plot::training_curves(&p.join(PLOT_FILE), &net.cfg.name(), state)?;
     }

@@ -314,13 +314,13 @@ pub fn predictions_csv(ev: &Evaluation) -> String {
 pub fn write_evaluation(out: &Path, ev: &Evaluation) -> anyhow::Result<()> {
     let staging = retime::atomic::StagingDir::for_stage(out, "eval", &[])?;
     let p = staging.path();
-    std::fs::write(
-        p.join("mpjpe.json"),
-        serde_json::to_string_pretty(&ev.report)?,
-    )?;
-    std::fs::write(p.join("mpjpe.csv"), mpjpe_csv(&ev.report))?;
-    std::fs::write(p.join("mpjpe.md"), markdown_table(&ev.report))?;
-    std::fs::write(p.join("predictions.csv"), predictions_csv(ev))?;
+    // Errors name the file (the standard library's do not).
+    let write =
+        |name: &str, text: String| retime::atomic::write_file(&p.join(name), text.as_bytes());
+    write("mpjpe.json", serde_json::to_string_pretty(&ev.report)?)?;
+    write("mpjpe.csv", mpjpe_csv(&ev.report))?;
+    write("mpjpe.md", markdown_table(&ev.report))?;
+    write("predictions.csv", predictions_csv(ev))?;
     let series = vec![(ev.report.model.clone(), ev.report.average.clone())];
     crate::plot::mpjpe_per_frame(
         &p.join("mpjpe.png"),

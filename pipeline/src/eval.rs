@@ -22,8 +22,8 @@ pub struct EvalArgs {
     /// srnn256 (the benchmark) or dense.
     #[arg(long, default_value = "srnn256")]
     pub protocol: String,
-    /// Start-frame step of the dense protocol.
-    #[arg(long, default_value_t = 5)]
+    /// Start-frame step of the dense protocol (1 to 100000).
+    #[arg(long, default_value_t = 5, value_parser = crate::limits::count(1, 100_000))]
     pub dense_step: usize,
     /// Compare evaluated runs (folders with mpjpe.json) instead.
     #[arg(long, num_args = 1..)]
@@ -72,6 +72,10 @@ pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
         "dense" => Protocol::Dense { step: a.dense_step },
         p => anyhow::bail!("unknown --protocol `{p}` (expected srnn256 or dense)"),
     };
+    // Claimed before the work: never over a folder the user owns or an input.
+    let mut inputs = vec![ckpt.as_path(), data_dir.as_path()];
+    inputs.extend(a.anchors.as_deref());
+    retime::atomic::check_output(out, "eval", &inputs)?;
     let net = model::checkpoint::load_model(ckpt)?;
     let periods = model::data::PeriodSource::for_folder(data_dir, a.anchors.as_deref())?;
     let seqs = model::data::load(data_dir, &retime::skeleton::TEST_SUBJECTS, &periods)?;

@@ -48,8 +48,8 @@ pub struct ExportArgs {
     #[arg(long, default_value_t = 25)]
     pub rate: u32,
     /// The sequence's cycle period in 25 Hz frames, when the data folder has no
-    /// retiming manifest (needed by multi-window models).
-    #[arg(long)]
+    /// retiming manifest (needed by multi-window models; above 0, at most 1000).
+    #[arg(long, value_parser = crate::limits::positive(model::config::MAX_PERIOD_25HZ))]
     pub period: Option<f64>,
     /// Keep the root trajectory instead of zeroing it.
     #[arg(long)]

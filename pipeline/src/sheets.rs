@@ -31,8 +31,8 @@ pub struct SheetsArgs {
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
-    /// Frames per sheet.
-    #[arg(long, default_value_t = 4)]
+    /// Frames per sheet (1 to 64).
+    #[arg(long, default_value_t = 4, value_parser = crate::limits::count(1, 64))]
     pub k: usize,
     /// Workflow template (ComfyUI API format with {{placeholders}}); default: the
     /// project's comfy_workflows/depth_sheet.json.

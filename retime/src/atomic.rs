@@ -342,6 +342,67 @@ mod tests {
     }
 
     #[test]
+    fn claims_refuse_what_the_stage_did_not_write() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let input = d.join("data");
+        std::fs::create_dir_all(input.join("S5")).unwrap();
+        for (out, want) in [
+            (input.clone(), "is the input"),
+            (input.join("S5/x"), "is inside the input"),
+            (d.to_path_buf(), "contains the input"),
+        ] {
+            let e = check_output(&out, "retime", &[&input])
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(want), "{e}");
+        }
+        let home = d.join("home");
+        std::fs::create_dir_all(&home).unwrap();
+        std::fs::write(home.join("notes.md"), "mine").unwrap();
+        let e = StagingDir::for_stage(&home, "export", &[])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("is not a previous output of `neft export`"),
+            "{e}"
+        );
+        assert_eq!(
+            std::fs::read_to_string(home.join("notes.md")).unwrap(),
+            "mine"
+        );
+        std::fs::write(d.join("file"), "x").unwrap();
+        assert!(check_output(&d.join("file"), "export", &[]).is_err());
+        // What a stage wrote, it may replace; another stage may not.
+        let out = d.join("out");
+        let s = StagingDir::for_stage(&out, "export", &[&input]).unwrap();
+        s.commit().unwrap();
+        assert!(out.join(OUTPUT_MARKER).is_file());
+        assert!(StagingDir::for_stage(&out, "export", &[&input]).is_ok());
+        let e = check_output(&out, "render", &[]).unwrap_err().to_string();
+        assert!(e.contains("it is an output of `neft export`"), "{e}");
+        // An empty folder is no one's loss.
+        std::fs::create_dir_all(d.join("empty")).unwrap();
+        assert!(check_output(&d.join("empty"), "render", &[]).is_ok());
+        // The file-system root is never an output folder.
+        let e = check_output(Path::new("/"), "x", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("root"), "{e}");
+    }
+
+    #[test]
+    fn resolve_handles_missing_parts_and_dots() {
+        let dir = tempfile::tempdir().unwrap();
+        let base = dir.path().canonicalize().unwrap();
+        assert_eq!(
+            resolve(&dir.path().join("a/./b/../c")).unwrap(),
+            base.join("a/c")
+        );
+    }
+
+    #[test]
     fn stale_staging_of_dead_process_is_removed() {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("out");
