@@ -38,7 +38,9 @@ fn write_net(dir: &Path, net: &Net) -> anyhow::Result<()> {
     let cfg = serde_json::to_string_pretty(&net.cfg)?;
     retime::atomic::write_file(&dir.join(CONFIG_FILE), cfg.as_bytes())?;
     let tensors: HashMap<String, Tensor> = net.tensors()?.into_iter().collect();
-    candle_core::safetensors::save(&tensors, dir.join(WEIGHTS_FILE))?;
+    let wpath = dir.join(WEIGHTS_FILE);
+    candle_core::safetensors::save(&tensors, &wpath)
+        .with_context(|| format!("{}: cannot write", wpath.display()))?;
     Ok(())
 }
 
@@ -75,7 +77,9 @@ pub fn save_training(dir: &Path, net: &Net, adam: &Adam, state: &TrainState) -> 
         "step".into(),
         Tensor::from_vec(vec![adam.step as i64], 1, &Device::Cpu)?,
     );
-    candle_core::safetensors::save(&opt, p.join(OPTIMIZER_FILE))?;
+    let opath = p.join(OPTIMIZER_FILE);
+    candle_core::safetensors::save(&opt, &opath)
+        .with_context(|| format!("{}: cannot write", opath.display()))?;
     retime::atomic::write_file(
         &p.join(STATE_FILE),
         serde_json::to_string_pretty(state)?.as_bytes(),
