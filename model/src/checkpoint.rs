@@ -36,15 +36,17 @@ pub struct TrainState {
 
 fn write_net(dir: &Path, net: &Net) -> anyhow::Result<()> {
     let cfg = serde_json::to_string_pretty(&net.cfg)?;
-    std::fs::write(dir.join(CONFIG_FILE), cfg)?;
+    retime::atomic::write_file(&dir.join(CONFIG_FILE), cfg.as_bytes())?;
     let tensors: HashMap<String, Tensor> = net.tensors()?.into_iter().collect();
-    candle_core::safetensors::save(&tensors, dir.join(WEIGHTS_FILE))?;
+    let wpath = dir.join(WEIGHTS_FILE);
+    candle_core::safetensors::save(&tensors, &wpath)
+        .with_context(|| format!("{}: cannot write", wpath.display()))?;
     Ok(())
 }
 
 /// Save a bare model (config + weights) as the folder `dir`, atomically.
 pub fn save_model(dir: &Path, net: &Net) -> anyhow::Result<()> {
-    let staging = retime::atomic::StagingDir::new(dir)
+    let staging = retime::atomic::StagingDir::for_stage(dir, "train", &[])
         .with_context(|| format!("creating {}", dir.display()))?;
     write_net(staging.path(), net)?;
     staging
@@ -55,7 +57,7 @@ pub fn save_model(dir: &Path, net: &Net) -> anyhow::Result<()> {
 
 /// Save a training checkpoint as the folder `dir`, atomically.
 pub fn save_training(dir: &Path, net: &Net, adam: &Adam, state: &TrainState) -> anyhow::Result<()> {
-    let staging = retime::atomic::StagingDir::new(dir)
+    let staging = retime::atomic::StagingDir::for_stage(dir, "train", &[])
         .with_context(|| format!("creating {}", dir.display()))?;
     let p = staging.path();
     write_net(p, net)?;
@@ -75,8 +77,13 @@ pub fn save_training(dir: &Path, net: &Net, adam: &Adam, state: &TrainState) -> 
         "step".into(),
         Tensor::from_vec(vec![adam.step as i64], 1, &Device::Cpu)?,
     );
-    candle_core::safetensors::save(&opt, p.join(OPTIMIZER_FILE))?;
-    std::fs::write(p.join(STATE_FILE), serde_json::to_string_pretty(state)?)?;
+    let opath = p.join(OPTIMIZER_FILE);
+    candle_core::safetensors::save(&opt, &opath)
+        .with_context(|| format!("{}: cannot write", opath.display()))?;
+    retime::atomic::write_file(
+        &p.join(STATE_FILE),
+        serde_json::to_string_pretty(state)?.as_bytes(),
+    )?;
     if !state.train_loss.is_empty() {
         crate::plot::training_curves(&p.join(PLOT_FILE), &net.cfg.name(), state)?;
     }
@@ -95,7 +102,12 @@ fn read_config(dir: &Path) -> anyhow::Result<ModelConfig> {
     let path = dir.join(CONFIG_FILE);
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("checkpoint {}: cannot read {CONFIG_FILE}", dir.display()))?;
-    let cfg: ModelConfig = serde_json::from_str(&text)
+    parse_config(&text, &path)
+}
+
+/// Parse and check a checkpoint's `config.json`; `path` names it in errors.
+pub fn parse_config(text: &str, path: &Path) -> anyhow::Result<ModelConfig> {
+    let cfg: ModelConfig = serde_json::from_str(text)
         .map_err(|e| anyhow::anyhow!("{}:{}: field config: {e}", path.display(), e.line()))?;
     cfg.validate()
         .with_context(|| format!("{}", path.display()))?;

@@ -48,8 +48,8 @@ pub struct ExportArgs {
     #[arg(long, default_value_t = 25)]
     pub rate: u32,
     /// The sequence's cycle period in 25 Hz frames, when the data folder has no
-    /// retiming manifest (needed by multi-window models).
-    #[arg(long)]
+    /// retiming manifest (needed by multi-window models; above 0, at most 1000).
+    #[arg(long, value_parser = crate::limits::positive(model::config::MAX_PERIOD_25HZ))]
     pub period: Option<f64>,
     /// Keep the root trajectory instead of zeroing it.
     #[arg(long)]
@@ -66,6 +66,13 @@ pub trait PosePredictor {
     fn needs_period(&self) -> bool;
     /// The next `future_frames()` poses (root zeroed, mm) after `history`.
     fn predict(&self, history: &[Pose], period_25hz: f64) -> Result<Vec<Pose>>;
+}
+
+/// The folders the export reads (its output may not overlap them).
+fn export_inputs(a: &ExportArgs) -> Vec<&Path> {
+    let mut v = vec![a.data.as_path()];
+    v.extend(a.checkpoint.as_deref());
+    v
 }
 
 /// Load a checkpoint as a predictor.
@@ -167,6 +174,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
             formats.push(*f);
         }
     }
+    retime::atomic::check_output(&a.out, "export", &export_inputs(a))?;
     let src = a.sequence.path_in(&a.data);
     let motion = retime::format::read_motion(&src)?;
     anyhow::ensure!(!motion.is_empty(), "{}: no frames", src.display());
@@ -180,7 +188,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         None => None,
     };
 
-    let staging = retime::atomic::StagingDir::new(&a.out)
+    let staging = retime::atomic::StagingDir::for_stage(&a.out, "export", &export_inputs(a))
         .with_context(|| format!("{}: cannot create the output folder", a.out.display()))?;
     let root = staging.path().to_path_buf();
     let seq_dir = root.join(a.sequence.relative_path().with_extension(""));
