@@ -1,154 +1,216 @@
-//! The ComfyUI client against a local HTTP server that checks the requests.
+//! The ComfyUI client against a local stand-in server speaking ComfyUI's endpoints.
 
-use export::comfy::Server;
+#[path = "support/comfy_standin.rs"]
+mod standin;
+
+use export::comfy::client::{Client, ClientOptions, Outcome};
 use serde_json::{json, Value};
-use std::io::{Read, Write};
-use std::net::TcpListener;
+use standin::{Mode, StandIn};
+use std::time::{Duration, Instant};
 
-/// Read one HTTP request: (request line, headers, body).
-fn read_request(s: &mut std::net::TcpStream) -> (String, String, Vec<u8>) {
-    let mut buf = Vec::new();
-    let mut tmp = [0u8; 4096];
-    let head_end = loop {
-        let n = s.read(&mut tmp).unwrap();
-        assert!(n > 0, "connection closed before the headers ended");
-        buf.extend_from_slice(&tmp[..n]);
-        if let Some(p) = buf.windows(4).position(|w| w == b"\r\n\r\n") {
-            break p;
-        }
-    };
-    let head = String::from_utf8_lossy(&buf[..head_end]).into_owned();
-    let len: usize = head
-        .lines()
-        .find_map(|l| {
-            l.to_ascii_lowercase()
-                .strip_prefix("content-length:")
-                .map(|v| v.trim().parse().unwrap())
-        })
-        .expect("a Content-Length header");
-    let mut body = buf[head_end + 4..].to_vec();
-    while body.len() < len {
-        let n = s.read(&mut tmp).unwrap();
-        assert!(n > 0);
-        body.extend_from_slice(&tmp[..n]);
+fn client(url: &str) -> Client {
+    Client::new(url, &ClientOptions::default()).unwrap()
+}
+
+fn workflow(image: &str, seed: u64) -> Value {
+    json!({
+        "1": {"class_type": "CheckpointLoaderSimple", "inputs": {"ckpt_name": "ckpt.safetensors"}},
+        "3": {"class_type": "LoadImage", "inputs": {"image": image}},
+        "8": {"class_type": "KSampler", "inputs": {"seed": seed}},
+        "10": {"class_type": "SaveImage", "inputs": {"filename_prefix": "neft/S5_walking_1_sheet_0000"}}
+    })
+}
+
+fn png(dir: &std::path::Path) -> std::path::PathBuf {
+    let p = dir.join("S5_walking_1_sheet_0000.png");
+    let mut bytes = b"\x89PNG\r\n\x1a\n".to_vec();
+    bytes.extend((0..3000u32).map(|i| (i * 7 % 251) as u8));
+    std::fs::write(&p, &bytes).unwrap();
+    p
+}
+
+#[test]
+fn upload_queue_wait_view() {
+    let srv = StandIn::start(Mode::Http);
+    srv.state.lock().unwrap().fail_seeds = vec![9];
+    let dir = tempfile::tempdir().unwrap();
+    let file = png(dir.path());
+    let c = client(&srv.url);
+    // Uploaded under the given name; a second upload replaces it.
+    for _ in 0..2 {
+        let name = c
+            .upload_image(&file, "S5_walking_1_sheet_0000.png")
+            .unwrap();
+        assert_eq!(name, "S5_walking_1_sheet_0000.png");
     }
-    let line = head.lines().next().unwrap().to_string();
-    (line, head, body)
-}
-
-/// Serve `n` requests with `handler`, which checks each and returns (status, body).
-fn serve(
-    n: usize,
-    handler: impl Fn(&str, &str, &[u8]) -> (u16, String) + Send + 'static,
-) -> (String, std::thread::JoinHandle<()>) {
-    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
-    let url = format!("http://{}", listener.local_addr().unwrap());
-    let h = std::thread::spawn(move || {
-        for _ in 0..n {
-            let (mut s, _) = listener.accept().unwrap();
-            let (line, head, body) = read_request(&mut s);
-            let (status, reply) = handler(&line, &head, &body);
-            write!(s, "HTTP/1.1 {status} X\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{reply}", reply.len()).unwrap();
-        }
-    });
-    (url, h)
-}
-
-fn workflow() -> Value {
-    json!({"1": {"class_type": "CheckpointLoaderSimple", "inputs": {"ckpt_name": "m.safetensors"}}})
-}
-
-#[test]
-fn queue_prompt_posts_the_api_format() {
-    let (url, h) = serve(1, |line, head, body| {
-        assert_eq!(line, "POST /prompt HTTP/1.0");
-        assert!(head
-            .to_ascii_lowercase()
-            .contains("content-type: application/json"));
-        let v: Value = serde_json::from_slice(body).unwrap();
-        assert_eq!(v["client_id"], "neft-test");
-        assert_eq!(v["prompt"]["1"]["class_type"], "CheckpointLoaderSimple");
-        (
-            200,
-            json!({"prompt_id": "5b0d-42", "number": 3, "node_errors": {}}).to_string(),
-        )
-    });
-    let id = Server::parse(&url)
-        .unwrap()
-        .queue_prompt(&workflow(), "neft-test")
+    {
+        let s = srv.state.lock().unwrap();
+        assert_eq!(s.inputs.len(), 1);
+        assert_eq!(
+            s.inputs["S5_walking_1_sheet_0000.png"],
+            std::fs::read(&file).unwrap()
+        );
+    }
+    let ok = c
+        .queue_prompt(&workflow("S5_walking_1_sheet_0000.png", 7), "t")
         .unwrap();
-    assert_eq!(id, "5b0d-42");
-    h.join().unwrap();
+    let bad = c
+        .queue_prompt(&workflow("S5_walking_1_sheet_0000.png", 9), "t")
+        .unwrap();
+    // Running at first, then done.
+    assert_eq!(c.history(&ok).unwrap(), None);
+    let Some(Outcome::Success(images)) = c.history(&ok).unwrap() else {
+        panic!("prompt {ok} did not succeed")
+    };
+    assert_eq!(images.len(), 1);
+    assert_eq!(images[0].subfolder, "neft");
+    assert_eq!(c.view(&images[0]).unwrap(), std::fs::read(&file).unwrap());
+    assert_eq!(c.history(&bad).unwrap(), None);
+    assert_eq!(
+        c.history(&bad).unwrap(),
+        Some(Outcome::Failed {
+            node: "8".into(),
+            node_type: "KSampler".into(),
+            message: "torch.OutOfMemoryError: Allocation on device \nThis error means you ran out of memory on your GPU.".into()
+        })
+    );
+    let m = c.models().unwrap();
+    assert_eq!(m.controlnets, ["depth.pth"]);
+    assert!(m.checkpoints.contains(&"ckpt.safetensors".to_string()));
 }
 
 #[test]
-fn comfy_errors_are_reported() {
-    let (url, h) = serve(1, |_, _, _| {
-        let reply = json!({
-            "error": {"type": "prompt_outputs_failed_validation", "message": "Prompt outputs failed validation", "details": ""},
-            "node_errors": {"1": {"class_type": "CheckpointLoaderSimple",
-                "errors": [{"message": "Value not in list", "details": "ckpt_name: 'm.safetensors' not in []"}]}}
-        });
-        (400, reply.to_string())
-    });
-    let e = Server::parse(&url)
-        .unwrap()
-        .queue_prompt(&workflow(), "c")
+fn comfy_refusals_are_reported() {
+    let srv = StandIn::start(Mode::Http);
+    let e = client(&srv.url)
+        .queue_prompt(&workflow("absent.png", 1), "c")
         .unwrap_err()
         .to_string();
     assert!(
-        e.contains("HTTP 400") && e.contains("Value not in list") && e.contains("ckpt_name"),
+        e.contains("HTTP 400")
+            && e.contains("Value not in list")
+            && e.contains("node 3 (LoadImage)")
+            && e.contains("absent.png"),
         "{e}"
     );
-    h.join().unwrap();
-}
-
-#[test]
-fn upload_sends_the_image_as_multipart() {
-    let dir = tempfile::tempdir().unwrap();
-    let png = dir.path().join("S5_walking_1_sheet_0000.png");
-    let bytes: Vec<u8> = (0..3000u32).map(|i| (i * 7 % 251) as u8).collect();
-    std::fs::write(&png, &bytes).unwrap();
-    let expect = bytes.clone();
-    let (url, h) = serve(1, move |line, head, body| {
-        assert_eq!(line, "POST /upload/image HTTP/1.0");
-        let boundary = head
-            .lines()
-            .find_map(|l| l.split_once("boundary=").map(|(_, b)| b.trim().to_string()))
-            .expect("a multipart boundary");
-        let text = String::from_utf8_lossy(body);
-        assert!(text.contains("name=\"image\"; filename=\"S5_walking_1_sheet_0000.png\""));
-        assert!(text.contains(&format!("--{boundary}--")));
-        assert!(
-            body.windows(expect.len()).any(|w| w == expect.as_slice()),
-            "the file bytes are not in the body"
-        );
-        (
-            200,
-            json!({"name": "S5_walking_1_sheet_0000.png", "subfolder": "", "type": "input"})
-                .to_string(),
-        )
-    });
-    let name = Server::parse(&url).unwrap().upload_image(&png).unwrap();
-    assert_eq!(name, "S5_walking_1_sheet_0000.png");
-    h.join().unwrap();
 }
 
 #[test]
 fn unreachable_server_is_a_clear_error() {
     // A port that was just free: nothing listens there.
-    let port = TcpListener::bind("127.0.0.1:0")
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
         .unwrap()
         .port();
-    let e = Server::parse(&format!("http://127.0.0.1:{port}"))
-        .unwrap()
-        .queue_prompt(&workflow(), "c")
+    let e = client(&format!("http://127.0.0.1:{port}"))
+        .models()
         .unwrap_err()
         .to_string();
     assert!(
         e.contains("cannot reach the ComfyUI server") && e.contains(&port.to_string()),
         "{e}"
     );
+}
+
+#[test]
+fn a_dripping_server_meets_the_request_deadline() {
+    // One byte every 200 ms: without a deadline this reply takes days.
+    let srv = StandIn::start(Mode::Drip(200));
+    let opts = ClientOptions {
+        request_timeout: Duration::from_millis(800),
+        ..Default::default()
+    };
+    let t = Instant::now();
+    let e = Client::new(&srv.url, &opts)
+        .unwrap()
+        .models()
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no complete reply within 0.8 s"), "{e}");
+    assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+
+    // The whole-submit deadline cuts a request short too, and then refuses new ones.
+    let mut c = client(&srv.url);
+    c.set_deadline(Duration::from_millis(600));
+    let t = Instant::now();
+    let e = c.models().unwrap_err().to_string();
+    assert!(e.contains("no complete reply within"), "{e}");
+    assert!(t.elapsed() < Duration::from_secs(5));
+    let e = c.models().unwrap_err().to_string();
+    assert!(e.contains("submit deadline"), "{e}");
+}
+
+#[test]
+fn a_reply_above_the_cap_is_refused() {
+    let srv = StandIn::start(Mode::Huge(3 << 20));
+    let opts = ClientOptions {
+        max_reply_bytes: 1 << 20,
+        ..Default::default()
+    };
+    let e = Client::new(&srv.url, &opts)
+        .unwrap()
+        .history("x")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("larger than the cap of 1048576 bytes"), "{e}");
+}
+
+#[test]
+fn https_with_a_self_made_certificate() {
+    let srv = StandIn::start(Mode::Https);
+    assert!(srv.url.starts_with("https://127.0.0.1:"));
+    let dir = tempfile::tempdir().unwrap();
+    // Not trusted by default: the public roots do not know it.
+    let e = client(&srv.url).models().unwrap_err().to_string();
+    assert!(
+        e.to_lowercase().contains("certificate") || e.to_lowercase().contains("unknownissuer"),
+        "{e}"
+    );
+    let ca = dir.path().join("ca.pem");
+    std::fs::write(&ca, srv.cert_pem.as_ref().unwrap()).unwrap();
+    let c = Client::new(
+        &srv.url,
+        &ClientOptions {
+            ca_cert: Some(ca.clone()),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let file = png(dir.path());
+    assert_eq!(
+        c.upload_image(&file, "S5_walking_1_sheet_0000.png")
+            .unwrap(),
+        "S5_walking_1_sheet_0000.png"
+    );
+    let id = c
+        .queue_prompt(&workflow("S5_walking_1_sheet_0000.png", 1), "c")
+        .unwrap();
+    assert_eq!(c.history(&id).unwrap(), None);
+    assert!(matches!(c.history(&id).unwrap(), Some(Outcome::Success(_))));
+    // A file that is no certificate is a clear error.
+    std::fs::write(&ca, "not a certificate").unwrap();
+    let e = Client::new(
+        &srv.url,
+        &ClientOptions {
+            ca_cert: Some(ca),
+            ..Default::default()
+        },
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("ca.pem") && e.contains("certificate"), "{e}");
+}
+
+#[test]
+fn upload_names_are_one_file_name() {
+    let srv = StandIn::start(Mode::Http);
+    let dir = tempfile::tempdir().unwrap();
+    let file = png(dir.path());
+    for bad in ["../x.png", "a/b.png", "", ".."] {
+        let e = client(&srv.url).upload_image(&file, bad).unwrap_err();
+        assert!(e.to_string().contains("one file name"), "{e}");
+    }
+    assert!(srv.state.lock().unwrap().inputs.is_empty());
 }
