@@ -75,7 +75,7 @@ fn upload_queue_wait_view() {
         })
     );
     let m = c.models().unwrap();
-    assert_eq!(m.controlnets, ["depth.pth"]);
+    assert!(m.controlnets.contains(&"depth.pth".to_string()));
     assert!(m.checkpoints.contains(&"ckpt.safetensors".to_string()));
 }
 

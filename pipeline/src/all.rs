@@ -17,8 +17,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Stages in pipeline order (synth runs only for the synthetic data).
+/// `diffuse` runs only when a ComfyUI server is configured (`[comfy] server = …`).
 pub const STAGES: &[&str] = &[
-    "synth", "retime", "train", "eval", "export", "render", "sheets",
+    "synth", "retime", "train", "eval", "export", "render", "sheets", "diffuse",
 ];
 
 #[derive(clap::Args, Clone, Debug)]
@@ -80,6 +81,7 @@ fn stage_command(stage: &str) -> clap::Command {
         "export" => command_of::<crate::export_cmd::ExportArgs>("export"),
         "render" => command_of::<crate::render::RenderArgs>("render"),
         "sheets" => command_of::<crate::sheets::SheetsArgs>("sheets"),
+        "diffuse" => command_of::<crate::comfy::SubmitArgs>("diffuse"),
         _ => unreachable!("unknown stage {stage}"),
     }
 }
@@ -100,6 +102,7 @@ fn run_stage(stage: &'static str, argv: &[String]) -> Result<()> {
         "export" => crate::export_cmd::run(&parse(stage, argv)?),
         "render" => crate::render::run(&parse(stage, argv)?),
         "sheets" => crate::sheets::run(&parse(stage, argv)?),
+        "diffuse" => crate::comfy::submit_cmd(&parse(stage, argv)?),
         _ => unreachable!(),
     }
 }
@@ -296,6 +299,21 @@ fn plan(cfg: &Config, root: &Path) -> Result<Vec<Plan>> {
         inputs: vec![dir("render")],
         out: dir("sheets"),
     });
+    if cfg.comfy_server().is_some() {
+        let mut argv = vec![
+            "--dir".into(),
+            s(&dir("sheets")),
+            "--out".into(),
+            s(&dir("diffuse")),
+        ];
+        argv.extend(cfg.stage_args("diffuse"));
+        plans.push(Plan {
+            stage: "diffuse",
+            argv,
+            inputs: vec![dir("sheets")],
+            out: dir("diffuse"),
+        });
+    }
     Ok(plans)
 }
 
@@ -400,6 +418,10 @@ pub fn run(a: &AllArgs) -> Result<()> {
             break;
         }
     }
+    if cfg.comfy_server().is_none() && a.until.as_deref().is_none_or(|u| u == "diffuse") {
+        eprintln!("[diffuse] off: no ComfyUI server configured ([comfy] server = \"http://…\")");
+        summary.push(("diffuse".into(), "off", 0.0));
+    }
     println!(
         "\nrun {} ({:.1} s)",
         root.display(),
@@ -427,5 +449,6 @@ pub fn run(a: &AllArgs) -> Result<()> {
     show("exports (BVH, glb)", root.join("export"));
     show("depth maps", root.join("render"));
     show("sheets + workflows", root.join("sheets"));
+    show("generated images", root.join("diffuse"));
     Ok(())
 }

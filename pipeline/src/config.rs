@@ -22,7 +22,26 @@ pub const MANAGED: &[&str] = &[
     "anchors",
     "detect",
     "resume",
+    "dir",
 ];
+
+/// The configuration section of a stage: the diffusion stage's is `[comfy]`.
+pub fn section_of(stage: &str) -> &str {
+    if stage == "diffuse" {
+        "comfy"
+    } else {
+        stage
+    }
+}
+
+/// The stage a configuration section configures.
+fn stage_of_section(section: &str) -> &str {
+    if section == "comfy" {
+        "diffuse"
+    } else {
+        section
+    }
+}
 
 /// Parsed configuration.
 #[derive(Clone, Debug)]
@@ -94,22 +113,29 @@ impl Config {
                 }
                 continue;
             }
-            if !crate::all::STAGES.contains(&section.as_str()) {
+            let section_name = section;
+            let section = stage_of_section(section);
+            if !crate::all::STAGES.contains(&section) || section_name.as_str() == "diffuse" {
                 bail!(
-                    "{origin}: [{section}]: unknown stage (expected one of {})",
-                    crate::all::STAGES.join(", ")
+                    "{origin}: [{section_name}]: unknown stage (expected run or one of {})",
+                    crate::all::STAGES
+                        .iter()
+                        .map(|s| section_of(s))
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 );
             }
             let mut flags = BTreeMap::new();
             for (k, v) in t {
                 if MANAGED.contains(&k.as_str()) {
-                    bail!("{origin}: [{section}] {k}: set by the pipeline itself, not by the configuration");
+                    bail!("{origin}: [{section_name}] {k}: set by the pipeline itself, not by the configuration");
                 }
-                let s = value_text(v)
-                    .with_context(|| format!("{origin}: [{section}] {k}: unsupported value"))?;
+                let s = value_text(v).with_context(|| {
+                    format!("{origin}: [{section_name}] {k}: unsupported value")
+                })?;
                 flags.insert(k.clone(), s);
             }
-            stages.insert(section.clone(), flags);
+            stages.insert(section.to_string(), flags);
         }
         let cfg = Config {
             run,
@@ -135,11 +161,17 @@ impl Config {
     fn check_flags(&self) -> Result<()> {
         for (stage, flags) in &self.stages {
             let known = crate::all::stage_flags(stage);
+            let command = if stage == "diffuse" {
+                "comfy submit"
+            } else {
+                stage
+            };
             for k in flags.keys() {
                 if !known.iter().any(|(name, _, _)| name == k) {
                     bail!(
-                        "{}: [{stage}] {k}: `neft {stage}` has no flag --{k} (see `neft {stage} --help`)",
-                        self.source
+                        "{}: [{}] {k}: `neft {command}` has no flag --{k} (see `neft {command} --help`)",
+                        self.source,
+                        section_of(stage)
                     );
                 }
             }
@@ -170,11 +202,20 @@ impl Config {
             }
         } else {
             self.stages
-                .entry(section.to_string())
+                .entry(stage_of_section(section).to_string())
                 .or_default()
                 .insert(k.to_string(), value.to_string());
         }
         Ok(())
+    }
+
+    /// The ComfyUI server of the diffusion stage, if one is configured.
+    pub fn comfy_server(&self) -> Option<&str> {
+        self.stages
+            .get("diffuse")
+            .and_then(|f| f.get("server"))
+            .map(String::as_str)
+            .filter(|s| !s.is_empty())
     }
 
     /// Flags of a stage as command-line arguments.
@@ -225,7 +266,7 @@ pub fn run(c: &ConfigCommand) -> Result<()> {
     println!("data = {:?}", cfg.run.data);
     println!("anchors = {:?}", cfg.run.anchors);
     for stage in crate::all::STAGES {
-        println!("\n[{stage}]");
+        println!("\n[{}]", section_of(stage));
         let set_here = cfg.stages.get(*stage);
         for (name, default, takes_value) in crate::all::stage_flags(stage) {
             if MANAGED.contains(&name.as_str()) || name == "help" {

@@ -70,7 +70,7 @@ impl StandIn {
                 "v1-5-pruned-emaonly.safetensors".into(),
                 "ckpt.safetensors".into(),
             ],
-            controlnets: vec!["depth.pth".into()],
+            controlnets: vec!["depth.pth".into(), "control_v11f1p_sd15_depth.pth".into()],
             ..Default::default()
         }));
         let mut cert_pem = None;
