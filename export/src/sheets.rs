@@ -92,6 +92,50 @@ pub fn compose(rows: &[(&str, &[usize], &[DepthImage])]) -> anyhow::Result<Sheet
     Ok(Sheet { image, cells })
 }
 
+/// `img` resampled so that its longer side is `side` pixels. Each output pixel
+/// averages the hits (non-zero depths) of its footprint when at least half of the
+/// footprint is hit, and is background otherwise: silhouettes stay sharp and no
+/// depth between the figure and the background is made up.
+pub fn resample(img: &DepthImage, side: u32) -> DepthImage {
+    let long = img.width.max(img.height).max(1);
+    if long == side || img.width == 0 || img.height == 0 {
+        return img.clone();
+    }
+    let scale = side as f64 / long as f64;
+    let w = ((img.width as f64 * scale).round() as u32).max(1);
+    let h = ((img.height as f64 * scale).round() as u32).max(1);
+    let mut data = Vec::with_capacity((w * h) as usize);
+    for j in 0..h {
+        let y0 = (j as u64 * img.height as u64 / h as u64) as u32;
+        let y1 = (((j + 1) as u64 * img.height as u64).div_ceil(h as u64) as u32).max(y0 + 1);
+        for i in 0..w {
+            let x0 = (i as u64 * img.width as u64 / w as u64) as u32;
+            let x1 = (((i + 1) as u64 * img.width as u64).div_ceil(w as u64) as u32).max(x0 + 1);
+            let (mut sum, mut hits, mut all) = (0u64, 0u64, 0u64);
+            for y in y0..y1.min(img.height) {
+                for x in x0..x1.min(img.width) {
+                    let v = img.get(x, y);
+                    all += 1;
+                    if v != 0 {
+                        sum += v as u64;
+                        hits += 1;
+                    }
+                }
+            }
+            data.push(if hits * 2 >= all && hits > 0 {
+                (sum / hits) as u16
+            } else {
+                0
+            });
+        }
+    }
+    DepthImage {
+        width: w,
+        height: h,
+        data,
+    }
+}
+
 /// The windows of `k` consecutive frames among `frames` (sorted): only complete
 /// windows of consecutive indices.
 pub fn windows(frames: &[usize], k: usize) -> Vec<Vec<usize>> {
@@ -123,6 +167,25 @@ mod tests {
         assert_eq!(to_8bit(1), 1);
         assert_eq!(to_8bit(65535), 255);
         assert_eq!(to_8bit(32896), 128);
+    }
+
+    #[test]
+    fn resampling_keeps_depths_and_silhouettes() {
+        // A 4×4 image: left half hit at depth 1000, right half background.
+        let data = (0..16).map(|k| if k % 4 < 2 { 1000 } else { 0 }).collect();
+        let img = DepthImage {
+            width: 4,
+            height: 4,
+            data,
+        };
+        let half = resample(&img, 2);
+        assert_eq!((half.width, half.height), (2, 2));
+        assert_eq!(half.data, [1000, 0, 1000, 0]);
+        let double = resample(&img, 8);
+        assert_eq!((double.width, double.height), (8, 8));
+        assert_eq!(double.get(3, 5), 1000);
+        assert_eq!(double.get(4, 5), 0);
+        assert_eq!(resample(&img, 4).data, img.data);
     }
 
     #[test]

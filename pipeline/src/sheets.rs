@@ -22,6 +22,61 @@ use std::time::Instant;
 
 /// The template shipped with the project, used unless --template names another.
 pub const DEFAULT_TEMPLATE: &str = include_str!("../../comfy_workflows/depth_sheet.json");
+/// The SDXL depth-ControlNet template (`--preset sdxl`).
+pub const SDXL_TEMPLATE: &str = include_str!("../../comfy_workflows/depth_sheet_sdxl.json");
+
+/// A model family: its template and the defaults that suit it.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
+pub enum Preset {
+    /// Stable Diffusion 1.5 with its depth ControlNet: 256-px cells, so a sheet of
+    /// two rows of four is 1024×512, near the model's 512-px training size.
+    Sd15,
+    /// SDXL with a depth ControlNet: 384-px cells (1536×768, about the one
+    /// megapixel SDXL was trained at).
+    Sdxl,
+}
+
+/// The defaults of a preset.
+pub struct PresetDefaults {
+    pub template: (&'static str, &'static str),
+    pub cell: u32,
+    pub checkpoint: &'static str,
+    pub controlnet: &'static str,
+    pub strength: f64,
+    pub steps: u32,
+    pub cfg: f64,
+    pub sampler: &'static str,
+    pub scheduler: &'static str,
+}
+
+impl Preset {
+    pub fn defaults(self) -> PresetDefaults {
+        match self {
+            Preset::Sd15 => PresetDefaults {
+                template: ("comfy_workflows/depth_sheet.json", DEFAULT_TEMPLATE),
+                cell: 256,
+                checkpoint: "v1-5-pruned-emaonly.safetensors",
+                controlnet: "control_v11f1p_sd15_depth.pth",
+                strength: 1.0,
+                steps: 25,
+                cfg: 7.0,
+                sampler: "euler",
+                scheduler: "normal",
+            },
+            Preset::Sdxl => PresetDefaults {
+                template: ("comfy_workflows/depth_sheet_sdxl.json", SDXL_TEMPLATE),
+                cell: 384,
+                checkpoint: "sd_xl_base_1.0.safetensors",
+                controlnet: "diffusers_xl_depth_full.safetensors",
+                strength: 0.8,
+                steps: 30,
+                cfg: 6.0,
+                sampler: "dpmpp_2m",
+                scheduler: "karras",
+            },
+        }
+    }
+}
 
 #[derive(clap::Args, Clone, Debug)]
 pub struct SheetsArgs {
@@ -41,16 +96,28 @@ pub struct SheetsArgs {
     /// Seeds to sample each sheet with (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "1,2,3,4")]
     pub seeds: Vec<u64>,
-    #[arg(long, default_value = "v1-5-pruned-emaonly.safetensors")]
-    pub checkpoint: String,
-    #[arg(long, default_value = "control_v11f1p_sd15_depth.pth")]
-    pub controlnet: String,
-    #[arg(long, default_value_t = 1.0)]
-    pub strength: f64,
-    #[arg(long, default_value_t = 25)]
-    pub steps: u32,
-    #[arg(long, default_value_t = 7.0)]
-    pub cfg: f64,
+    /// Model family: its template and defaults for the cell size, models and sampler.
+    #[arg(long, value_enum, default_value_t = Preset::Sd15)]
+    pub preset: Preset,
+    /// Side of one cell in pixels (each render frame is resampled to it; 16 to 2048);
+    /// default: the preset's (sd15 256, sdxl 384).
+    #[arg(long)]
+    pub cell: Option<u32>,
+    /// Checkpoint file name on the ComfyUI server (default: the preset's).
+    #[arg(long)]
+    pub checkpoint: Option<String>,
+    /// ControlNet file name on the ComfyUI server (default: the preset's).
+    #[arg(long)]
+    pub controlnet: Option<String>,
+    /// ControlNet strength (default: the preset's, sd15 1.0, sdxl 0.8).
+    #[arg(long)]
+    pub strength: Option<f64>,
+    /// Sampling steps (default: the preset's, sd15 25, sdxl 30).
+    #[arg(long)]
+    pub steps: Option<u32>,
+    /// Classifier-free guidance scale (default: the preset's, sd15 7, sdxl 6).
+    #[arg(long)]
+    pub cfg: Option<f64>,
     #[arg(long, default_value = POSITIVE_PROMPT)]
     pub positive: String,
     #[arg(long, default_value = NEGATIVE_PROMPT)]
@@ -68,10 +135,11 @@ fn load_template(a: &SheetsArgs) -> Result<Template> {
     match &a.template {
         Some(p) => Template::load(p),
         None => {
-            let value: Value = serde_json::from_str(DEFAULT_TEMPLATE)?;
+            let (path, text) = a.preset.defaults().template;
+            let value: Value = serde_json::from_str(text)?;
             let t = Template {
-                path: PathBuf::from("comfy_workflows/depth_sheet.json"),
-                text: DEFAULT_TEMPLATE.to_string(),
+                path: PathBuf::from(path),
+                text: text.to_string(),
                 value,
             };
             t.check_placeholders()?;
@@ -112,6 +180,29 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
     let t0 = Instant::now();
     anyhow::ensure!(a.k >= 1, "--k must be at least 1");
     anyhow::ensure!(!a.seeds.is_empty(), "--seeds: give at least one seed");
+    let d = a.preset.defaults();
+    let cell = a.cell.unwrap_or(d.cell);
+    anyhow::ensure!(
+        (16..=2048).contains(&cell),
+        "--cell {cell}: expected 16 to 2048 pixels"
+    );
+    let checkpoint = a.checkpoint.clone().unwrap_or_else(|| d.checkpoint.into());
+    let controlnet = a.controlnet.clone().unwrap_or_else(|| d.controlnet.into());
+    let strength = a.strength.unwrap_or(d.strength);
+    let steps = a.steps.unwrap_or(d.steps);
+    let cfg = a.cfg.unwrap_or(d.cfg);
+    anyhow::ensure!(
+        strength.is_finite() && (0.0..=10.0).contains(&strength),
+        "--strength {strength}: expected 0 to 10"
+    );
+    anyhow::ensure!(
+        (1..=10_000).contains(&steps),
+        "--steps {steps}: expected 1 to 10000"
+    );
+    anyhow::ensure!(
+        cfg.is_finite() && (0.0..=100.0).contains(&cfg),
+        "--cfg {cfg}: expected 0 to 100"
+    );
     let template = load_template(a)?;
     let (manifest_path, manifest) =
         read_manifest(&a.render, "no render manifest (run `neft render` first)")?;
@@ -221,7 +312,10 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
                 let imgs = job
                     .frames
                     .iter()
-                    .map(|f| DepthImage::read_png(&dir.join(format!("frame_{f:04}.png"))))
+                    .map(|f| {
+                        DepthImage::read_png(&dir.join(format!("frame_{f:04}.png")))
+                            .map(|img| export::sheets::resample(&img, cell))
+                    })
                     .collect::<Result<Vec<_>>>()?;
                 images.push(imgs);
             }
@@ -245,13 +339,13 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
                 ("height", json!(sheet.image.height())),
                 ("positive", json!(a.positive)),
                 ("negative", json!(a.negative)),
-                ("checkpoint", json!(a.checkpoint)),
-                ("controlnet", json!(a.controlnet)),
-                ("strength", json!(a.strength)),
-                ("steps", json!(a.steps)),
-                ("cfg", json!(a.cfg)),
-                ("sampler", json!("euler")),
-                ("scheduler", json!("normal")),
+                ("checkpoint", json!(checkpoint)),
+                ("controlnet", json!(controlnet)),
+                ("strength", json!(strength)),
+                ("steps", json!(steps)),
+                ("cfg", json!(cfg)),
+                ("sampler", json!(d.sampler)),
+                ("scheduler", json!(d.scheduler)),
                 ("prefix", json!(format!("{}_{stem}", job.sequence.replace('/', "_")))),
             ]
             .into_iter()
@@ -291,8 +385,10 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         "version": env!("CARGO_PKG_VERSION"),
         "inputs": [{"path": manifest_path, "sha256": render_manifest_sha}],
         "template": {"path": template.path, "sha256": sha256_hex(template.text.as_bytes())},
-        "params": {"k": a.k, "seeds": a.seeds, "checkpoint": a.checkpoint, "controlnet": a.controlnet,
-                   "strength": a.strength, "steps": a.steps, "cfg": a.cfg,
+        "params": {"k": a.k, "seeds": a.seeds, "preset": format!("{:?}", a.preset).to_lowercase(),
+                   "cell": cell, "checkpoint": checkpoint, "controlnet": controlnet,
+                   "strength": strength, "steps": steps, "cfg": cfg,
+                   "sampler": d.sampler, "scheduler": d.scheduler,
                    "positive": a.positive, "negative": a.negative},
         "model": model,
         "sheets": entries,

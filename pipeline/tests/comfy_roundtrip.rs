@@ -370,3 +370,121 @@ fn bad_client_limits_are_named() {
         .1
         .contains("expected http://HOST:PORT or https://HOST:PORT"));
 }
+
+/// `neft all` runs the diffuse stage when `[comfy] server` is set, caches it like the
+/// other stages, and leaves it off otherwise.
+#[test]
+fn all_runs_the_diffuse_stage_when_a_server_is_configured() {
+    let tmp = tempfile::tempdir().unwrap();
+    let runs = tmp.path().join("runs");
+    let srv = StandIn::start(Mode::Http);
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../neft.toml");
+    let all = |extra: &[&str]| {
+        let mut args = vec![
+            "all".to_string(),
+            "--config".into(),
+            config.display().to_string(),
+            "--name".into(),
+            "c".into(),
+            "--set".into(),
+            format!("run.runs={}", runs.display()),
+        ];
+        for s in [
+            "train.epochs=1",
+            "train.skip=60",
+            "train.hidden=32",
+            "train.stages=1",
+            "train.conv-channels=32",
+            "render.size=64",
+            // One window of four frames: one sheet.
+            "render.frames=60..64",
+            "sheets.seeds=5",
+        ] {
+            args.extend(["--set".into(), s.into()]);
+        }
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = neft(&args);
+        let (out, err) = text(&o);
+        assert!(o.status.success(), "{out}\n{err}");
+        out
+    };
+    let summary = all(&[]);
+    assert!(summary.contains("diffuse  off"), "{summary}");
+    assert!(srv.state.lock().unwrap().requests.is_empty());
+    let server = format!("comfy.server={}", srv.url);
+    let with = ["--set", &server, "--set", "comfy.poll-ms=20"];
+    let summary = all(&with);
+    assert!(summary.contains("sheets   skipped"), "{summary}");
+    assert!(summary.contains("diffuse  ran"), "{summary}");
+    let diffuse = runs.join("c/diffuse");
+    let made = files(&diffuse);
+    assert!(
+        made == ["S5_walking_1_sheet_0000_seed5.png", "manifest.json"],
+        "{made:?}"
+    );
+    let queued = srv.state.lock().unwrap().prompts.len();
+    let summary = all(&with);
+    assert!(summary.contains("diffuse  skipped"), "{summary}");
+    assert_eq!(
+        srv.state.lock().unwrap().prompts.len(),
+        queued,
+        "a cached stage queued again"
+    );
+}
+
+/// The presets: SD1.5 sheets of 256-px cells by default, SDXL of 384-px cells with
+/// its own template and model names; `--cell` overrides either.
+#[test]
+fn presets_set_the_cell_size_template_and_models() {
+    let tmp = tempfile::tempdir().unwrap();
+    let render = sheets_template().parent().unwrap().join("render");
+    let size = |dir: &Path| {
+        let img = image::open(dir.join("S5/walking_1/sheet_0000.png")).unwrap();
+        (img.width(), img.height())
+    };
+    // The shared sheets: defaults (sd15), one ground-truth row of four 256-px cells.
+    assert_eq!(size(sheets_template()), (1024, 256));
+    let sdxl = tmp.path().join("sdxl");
+    let o = neft(&[
+        "sheets",
+        "--render",
+        render.to_str().unwrap(),
+        "--out",
+        sdxl.to_str().unwrap(),
+        "--preset",
+        "sdxl",
+    ]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    assert_eq!(size(&sdxl), (1536, 384));
+    let wf: Value = serde_json::from_str(
+        &std::fs::read_to_string(sdxl.join("S5/walking_1/sheet_0000.workflow.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(wf["1"]["inputs"]["ckpt_name"], "sd_xl_base_1.0.safetensors");
+    assert_eq!(wf["8"]["inputs"]["sampler_name"], "dpmpp_2m");
+    assert_eq!(wf["7"]["inputs"]["width"], 1536);
+    let cell = tmp.path().join("cell");
+    let o = neft(&[
+        "sheets",
+        "--render",
+        render.to_str().unwrap(),
+        "--out",
+        cell.to_str().unwrap(),
+        "--cell",
+        "96",
+    ]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    assert_eq!(size(&cell), (384, 128));
+    let o = neft(&[
+        "sheets",
+        "--render",
+        render.to_str().unwrap(),
+        "--out",
+        tmp.path().join("x").to_str().unwrap(),
+        "--cell",
+        "100000",
+    ]);
+    assert!(text(&o).1.contains("--cell 100000: expected 16 to 2048"));
+    assert!(!tmp.path().join("x").exists());
+}
