@@ -215,19 +215,86 @@ pub fn h36m_channel_count() -> usize {
     3 + 3 * channel_joints().len()
 }
 
+/// The length unit of a written BVH. Files are in mm by default (the data's unit,
+/// and what CI's `neft check-bvh` compares); importers that assume metres or
+/// centimetres (Blender at its default scale) want `m` or `cm`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Units {
+    #[default]
+    Mm,
+    Cm,
+    M,
+}
+
+impl Units {
+    /// File units per millimetre.
+    pub fn per_mm(self) -> f64 {
+        match self {
+            Units::Mm => 1.0,
+            Units::Cm => 0.1,
+            Units::M => 0.001,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Units::Mm => "mm",
+            Units::Cm => "cm",
+            Units::M => "m",
+        }
+    }
+}
+
+impl std::str::FromStr for Units {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Units, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "mm" => Ok(Units::Mm),
+            "cm" => Ok(Units::Cm),
+            "m" => Ok(Units::M),
+            _ => Err(format!("unknown unit {s:?} (expected mm, cm or m)")),
+        }
+    }
+}
+
+impl std::fmt::Display for Units {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// How a BVH is written.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct WriteOptions {
+    pub units: Units,
+}
+
 /// The BVH text of `motion` (see the module documentation for the conventions).
 pub fn to_bvh_string(motion: &SkeletalMotion) -> String {
+    to_bvh_string_with(motion, &WriteOptions::default())
+}
+
+/// The BVH text of `motion` with `opts`: lengths (offsets and the root's
+/// positions) in `opts.units`; the rotations do not depend on the unit.
+pub fn to_bvh_string_with(motion: &SkeletalMotion, opts: &WriteOptions) -> String {
+    let scale = opts.units.per_mm();
+    // Six decimals of a metre are a micrometre: keep the file's precision in mm.
+    let digits = match opts.units {
+        Units::Mm => 6,
+        Units::Cm => 7,
+        Units::M => 9,
+    };
     let mut s = String::with_capacity(2000 + motion.len() * 80 * 12);
     s.push_str("HIERARCHY\n");
-    write_joint(&mut s, 0, 0);
+    write_joint(&mut s, 0, 0, scale, digits);
     s.push_str("MOTION\n");
     let _ = writeln!(s, "Frames: {}", motion.len());
     let _ = writeln!(s, "Frame Time: {:.6}", motion.frame_time);
     let joints = channel_joints();
     let mut prev = vec![[0.0f64; 3]; NUM_JOINTS];
     for f in &motion.frames {
-        let t = f.root_translation;
-        let _ = write!(s, "{:.6} {:.6} {:.6}", t.x, t.y, t.z);
+        let t = f.root_translation * scale;
+        let _ = write!(s, "{:.digits$} {:.digits$} {:.digits$}", t.x, t.y, t.z);
         for &j in &joints {
             let e = zxy_near(DMat3::from_quat(f.rotations[j]), prev[j]);
             prev[j] = e;
@@ -240,16 +307,20 @@ pub fn to_bvh_string(motion: &SkeletalMotion) -> String {
     s
 }
 
-fn write_joint(s: &mut String, j: usize, depth: usize) {
+fn write_joint(s: &mut String, j: usize, depth: usize, scale: f64, digits: usize) {
     let ind = "  ".repeat(depth);
-    let o = OFFSETS_MM[j];
+    let o = OFFSETS_MM[j].map(|x| x * scale);
     if j == 0 {
         let _ = writeln!(s, "ROOT {}", JOINT_NAMES[j]);
     } else {
         let _ = writeln!(s, "{ind}JOINT {}", JOINT_NAMES[j]);
     }
     let _ = writeln!(s, "{ind}{{");
-    let _ = writeln!(s, "{ind}  OFFSET {:.6} {:.6} {:.6}", o[0], o[1], o[2]);
+    let _ = writeln!(
+        s,
+        "{ind}  OFFSET {:.digits$} {:.digits$} {:.digits$}",
+        o[0], o[1], o[2]
+    );
     let rot = ROTATION_ORDER.map(Channel::name).join(" ");
     if j == 0 {
         let _ = writeln!(s, "{ind}  CHANNELS 6 Xposition Yposition Zposition {rot}");
@@ -258,16 +329,29 @@ fn write_joint(s: &mut String, j: usize, depth: usize) {
     }
     for c in children(j) {
         if children(c).is_empty() {
-            let o = OFFSETS_MM[c];
+            let o = OFFSETS_MM[c].map(|x| x * scale);
             let _ = writeln!(s, "{ind}  End Site");
             let _ = writeln!(s, "{ind}  {{");
-            let _ = writeln!(s, "{ind}    OFFSET {:.6} {:.6} {:.6}", o[0], o[1], o[2]);
+            let _ = writeln!(
+                s,
+                "{ind}    OFFSET {:.digits$} {:.digits$} {:.digits$}",
+                o[0], o[1], o[2]
+            );
             let _ = writeln!(s, "{ind}  }}");
         } else {
-            write_joint(s, c, depth + 1);
+            write_joint(s, c, depth + 1, scale, digits);
         }
     }
     let _ = writeln!(s, "{ind}}}");
+}
+
+/// Write `motion` to `path` with `opts`, atomically.
+pub fn write_bvh_with(
+    path: &Path,
+    motion: &SkeletalMotion,
+    opts: &WriteOptions,
+) -> std::io::Result<()> {
+    retime::atomic::write_file(path, to_bvh_string_with(motion, opts).as_bytes())
 }
 
 /// Write `motion` to `path` atomically (temporary file + rename).

@@ -30,6 +30,23 @@ pub struct CheckBvhArgs {
     /// Print every frame's error, not only the worst ones.
     #[arg(long)]
     pub per_frame: bool,
+    /// Also fail when the mean joint error over all frames exceeds this (mm): a
+    /// gate for prediction BVHs, whose worst frame is not the point.
+    #[arg(long)]
+    pub mean_tolerance_mm: Option<f64>,
+    /// The length unit of the BVH's offsets and root positions (`neft export --units`).
+    #[arg(long, default_value = "mm")]
+    pub units: export::bvh::Units,
+    /// Report format on stdout: a table, JSON, or JUnit XML for CI services.
+    #[arg(long, value_enum, default_value_t = Report::Text)]
+    pub report: Report,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
+pub enum Report {
+    Text,
+    Json,
+    Junit,
 }
 
 /// The outcome of a check.
@@ -38,6 +55,9 @@ pub struct CheckOutcome {
     pub comparison: export::check::Comparison,
     pub every: usize,
     pub passed: bool,
+    /// The worst-frame gate and the mean gate (true when none was asked for).
+    pub worst_ok: bool,
+    pub mean_ok: bool,
 }
 
 fn is_bvh(p: &Path) -> bool {
@@ -51,8 +71,20 @@ pub fn check(a: &CheckBvhArgs) -> Result<CheckOutcome> {
         "--tolerance-mm {} must be a number ≥ 0",
         a.tolerance_mm
     );
+    if let Some(m) = a.mean_tolerance_mm {
+        anyhow::ensure!(
+            m.is_finite() && m >= 0.0,
+            "--mean-tolerance-mm {m} must be a number ≥ 0"
+        );
+    }
     let bvh = Bvh::read(&a.file)?;
-    let ours = bvh.h36m_positions()?;
+    // Positions in mm whatever unit the file was written in.
+    let to_mm = 1.0 / a.units.per_mm();
+    let ours: Vec<Pose> = bvh
+        .h36m_positions()?
+        .into_iter()
+        .map(|p| p.map(|v| v * to_mm))
+        .collect();
     let (ref_dt, reference_all): (f64, Option<Vec<Pose>>) = if is_bvh(&a.against) {
         if a.keep_root {
             bail!("--keep-root applies to .txt ground truth; a BVH's root is used as it is");
@@ -115,16 +147,130 @@ pub fn check(a: &CheckBvhArgs) -> Result<CheckOutcome> {
     }
     anyhow::ensure!(!ours.is_empty(), "{}: no frames", a.file.display());
     let comparison = compare(&ours, &reference);
-    let passed = comparison.max <= a.tolerance_mm;
+    anyhow::ensure!(
+        comparison.max.is_finite() && comparison.mean.is_finite(),
+        "{}: its joint positions are not finite",
+        a.file.display()
+    );
+    let worst_ok = comparison.max <= a.tolerance_mm;
+    let mean_ok = a.mean_tolerance_mm.is_none_or(|m| comparison.mean <= m);
     Ok(CheckOutcome {
         comparison,
         every,
-        passed,
+        passed: worst_ok && mean_ok,
+        worst_ok,
+        mean_ok,
     })
+}
+
+fn worst_message(o: &CheckOutcome, a: &CheckBvhArgs) -> String {
+    format!(
+        "largest error {:.6} mm (frame {}, joint {}) exceeds the tolerance of {} mm",
+        o.comparison.max,
+        o.comparison.worst.0,
+        retime::skeleton::JOINT_NAMES[o.comparison.worst.1],
+        a.tolerance_mm
+    )
+}
+
+fn mean_message(o: &CheckOutcome, m: f64) -> String {
+    format!(
+        "mean error {:.6} mm exceeds the mean tolerance of {m} mm",
+        o.comparison.mean
+    )
+}
+
+/// The outcome as JSON: the gates, the totals and every joint's mean and max.
+pub fn json_report(o: &CheckOutcome, a: &CheckBvhArgs) -> serde_json::Value {
+    let c = &o.comparison;
+    serde_json::json!({
+        "file": a.file, "against": a.against, "every": o.every, "units": a.units.name(),
+        "frames": c.frame_max.len(),
+        "mean_mm": c.mean, "max_mm": c.max,
+        "worst": {"frame": c.worst.0, "joint": retime::skeleton::JOINT_NAMES[c.worst.1]},
+        "tolerance_mm": a.tolerance_mm, "mean_tolerance_mm": a.mean_tolerance_mm,
+        "passed": o.passed, "worst_passed": o.worst_ok, "mean_passed": o.mean_ok,
+        "joints": (0..retime::skeleton::NUM_JOINTS).map(|j| serde_json::json!({
+            "joint": retime::skeleton::JOINT_NAMES[j], "mean_mm": c.joint_mean[j], "max_mm": c.joint_max[j]})).collect::<Vec<_>>(),
+        "frame_max_mm": c.frame_max,
+    })
+}
+
+fn xml_escape(s: &str) -> String {
+    s.chars()
+        .map(|c| match c {
+            '&' => "&amp;".into(),
+            '<' => "&lt;".into(),
+            '>' => "&gt;".into(),
+            '"' => "&quot;".into(),
+            '\'' => "&apos;".into(),
+            c if (c as u32) < 0x20 && !matches!(c, '\n' | '\t' | '\r') => " ".into(),
+            c => c.to_string(),
+        })
+        .collect()
+}
+
+/// The outcome as JUnit XML: one test case per gate, the table as system-out.
+pub fn junit_report(o: &CheckOutcome, a: &CheckBvhArgs) -> String {
+    let file = a.file.display().to_string();
+    let mut cases = vec![(
+        format!("worst frame within {} mm", a.tolerance_mm),
+        (!o.worst_ok).then(|| worst_message(o, a)),
+    )];
+    if let Some(m) = a.mean_tolerance_mm {
+        cases.push((
+            format!("mean within {m} mm"),
+            (!o.mean_ok).then(|| mean_message(o, m)),
+        ));
+    }
+    let failures = cases.iter().filter(|c| c.1.is_some()).count();
+    let mut x = String::from("<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n");
+    x += &format!(
+        "<testsuites tests=\"{n}\" failures=\"{failures}\">\n  <testsuite name=\"neft check-bvh\" tests=\"{n}\" failures=\"{failures}\" errors=\"0\">\n",
+        n = cases.len()
+    );
+    for (name, failure) in &cases {
+        x += &format!(
+            "    <testcase classname=\"{}\" name=\"{}\">\n",
+            xml_escape(&file),
+            xml_escape(name)
+        );
+        if let Some(f) = failure {
+            x += &format!(
+                "      <failure message=\"{}\" type=\"tolerance\">{}</failure>\n",
+                xml_escape(f),
+                xml_escape(f)
+            );
+        }
+        x += "    </testcase>\n";
+    }
+    x += &format!(
+        "    <system-out>{}</system-out>\n  </testsuite>\n</testsuites>\n",
+        xml_escape(&o.comparison.report(10, a.per_frame))
+    );
+    x
 }
 
 pub fn run(a: &CheckBvhArgs) -> Result<()> {
     let o = check(a).with_context(|| format!("check-bvh {}", a.file.display()))?;
+    let mut failures = Vec::new();
+    if !o.worst_ok {
+        failures.push(worst_message(&o, a));
+    }
+    if let (false, Some(m)) = (o.mean_ok, a.mean_tolerance_mm) {
+        failures.push(mean_message(&o, m));
+    }
+    match a.report {
+        Report::Text => {}
+        Report::Json => println!("{}", serde_json::to_string_pretty(&json_report(&o, a))?),
+        Report::Junit => print!("{}", junit_report(&o, a)),
+    }
+    if a.report != Report::Text {
+        if !failures.is_empty() {
+            bail!("{}", failures.join("; "));
+        }
+        return Ok(());
+    }
     println!(
         "{} against {} (one every {} ground-truth frames{}):",
         a.file.display(),
@@ -137,16 +283,13 @@ pub fn run(a: &CheckBvhArgs) -> Result<()> {
         }
     );
     print!("{}", o.comparison.report(10, a.per_frame));
-    if !o.passed {
-        bail!(
-            "largest error {:.6} mm (frame {}, joint {}) exceeds the tolerance of {} mm",
-            o.comparison.max,
-            o.comparison.worst.0,
-            retime::skeleton::JOINT_NAMES[o.comparison.worst.1],
-            a.tolerance_mm
-        );
+    if !failures.is_empty() {
+        bail!("{}", failures.join("; "));
     }
-    println!("ok: within {} mm", a.tolerance_mm);
+    match a.mean_tolerance_mm {
+        Some(m) => println!("ok: within {} mm, mean within {m} mm", a.tolerance_mm),
+        None => println!("ok: within {} mm", a.tolerance_mm),
+    }
     Ok(())
 }
 
@@ -163,6 +306,9 @@ mod tests {
             every: None,
             keep_root: false,
             per_frame: false,
+            mean_tolerance_mm: None,
+            units: export::bvh::Units::Mm,
+            report: Report::Text,
         }
     }
 

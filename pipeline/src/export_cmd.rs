@@ -54,6 +54,29 @@ pub struct ExportArgs {
     /// Keep the root trajectory instead of zeroing it.
     #[arg(long)]
     pub keep_root: bool,
+    /// Length unit of the BVH files: mm (the data's, and what `neft check-bvh`
+    /// expects by default), cm, or m (Blender's importer at its default scale).
+    #[arg(long, default_value = "mm")]
+    pub units: export::bvh::Units,
+}
+
+/// Rewrite the BVH among `files` with the chosen options (the shared writers write mm).
+fn rewrite_bvh(
+    files: &[PathBuf],
+    motion: &export::skeletal::SkeletalMotion,
+    opts: &export::bvh::WriteOptions,
+) -> Result<()> {
+    if *opts == export::bvh::WriteOptions::default() {
+        return Ok(());
+    }
+    for f in files
+        .iter()
+        .filter(|f| f.extension().is_some_and(|e| e == "bvh"))
+    {
+        export::bvh::write_bvh_with(f, motion, opts)
+            .with_context(|| format!("writing {}", f.display()))?;
+    }
+    Ok(())
 }
 
 /// What the export needs from a trained model.
@@ -185,8 +208,10 @@ pub fn run(a: &ExportArgs) -> Result<()> {
     let root = staging.path().to_path_buf();
     let seq_dir = root.join(a.sequence.relative_path().with_extension(""));
     std::fs::create_dir_all(&seq_dir)?;
+    let bvh_opts = export::bvh::WriteOptions { units: a.units };
     let (gt, gt_files) =
         export_ground_truth(&motion, every, a.keep_root, &seq_dir.join("gt"), &formats)?;
+    rewrite_bvh(&gt_files, &gt, &bvh_opts)?;
     let mut files = Vec::new();
     for f in &gt_files {
         files.push(file_entry(&root, f, gt.len())?);
@@ -237,6 +262,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         }
         let (solved, pred_files) =
             export_prediction(&poses, 0.04, &seq_dir.join("pred"), &formats)?;
+        rewrite_bvh(&pred_files, &solved.motion, &bvh_opts)?;
         for f in &pred_files {
             files.push(file_entry(&root, f, poses.len())?);
         }
@@ -272,7 +298,8 @@ pub fn run(a: &ExportArgs) -> Result<()> {
             "frame_time_s": gt.frame_time,
             "formats": formats.iter().map(|f| f.extension()).collect::<Vec<_>>(),
             "keep_root": a.keep_root,
-            "units": "mm, Y up (BVH); m, Y up (glTF)",
+            "bvh_units": a.units.name(),
+            "units": format!("{}, Y up (BVH); m, Y up (glTF)", a.units),
             "bvh_rotation_order": "ZXY (Zrotation Xrotation Yrotation, R = Rz·Rx·Ry)",
         },
         "files": files,
@@ -336,6 +363,7 @@ mod tests {
             rate: 25,
             period: None,
             keep_root: false,
+            units: export::bvh::Units::Mm,
         }
     }
 

@@ -1,0 +1,194 @@
+//! BVH lengths in mm, cm or m (`neft export --units`) read back by `neft check-bvh
+//! --units`; `--report json|junit` for CI; the mean-error gate beside the worst-frame one.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn neft(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_neft"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn ok(o: &Output) -> String {
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// Ground truth of S5/walking_1 exported in `units`; returns (bvh, the .txt).
+fn export(tmp: &Path, units: &str) -> (PathBuf, PathBuf) {
+    let data = tmp.join("data");
+    if !data.exists() {
+        ok(&neft(&[
+            "synth",
+            "--out",
+            data.to_str().unwrap(),
+            "--seed",
+            "4",
+        ]));
+    }
+    let out = tmp.join(format!("export-{units}"));
+    ok(&neft(&[
+        "export",
+        "--data",
+        data.to_str().unwrap(),
+        "--sequence",
+        "S5/walking_1",
+        "--format",
+        "bvh",
+        "--out",
+        out.to_str().unwrap(),
+        "--units",
+        units,
+    ]));
+    (
+        out.join("S5/walking_1/gt.bvh"),
+        data.join("S5/walking_1.txt"),
+    )
+}
+
+/// The first OFFSET of the hierarchy below the root (the right hip), as written.
+fn first_child_offset(bvh: &Path) -> Vec<f64> {
+    let text = std::fs::read_to_string(bvh).unwrap();
+    text.lines()
+        .filter(|l| l.trim_start().starts_with("OFFSET"))
+        .nth(1)
+        .unwrap()
+        .split_whitespace()
+        .skip(1)
+        .map(|x| x.parse().unwrap())
+        .collect()
+}
+
+#[test]
+fn units_scale_lengths_and_check_bvh_reads_them_back() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (mm, txt) = export(tmp.path(), "mm");
+    let (m, _) = export(tmp.path(), "m");
+    let (cm, _) = export(tmp.path(), "cm");
+    let (a, b, c) = (
+        first_child_offset(&mm),
+        first_child_offset(&m),
+        first_child_offset(&cm),
+    );
+    for k in 0..3 {
+        assert!((a[k] * 0.001 - b[k]).abs() < 1e-9, "{a:?} {b:?}");
+        assert!((a[k] * 0.1 - c[k]).abs() < 1e-7, "{a:?} {c:?}");
+    }
+    assert!(a.iter().any(|x| x.abs() > 10.0), "{a:?}");
+    let against = txt.to_str().unwrap();
+    for (file, units) in [(&mm, "mm"), (&m, "m"), (&cm, "cm")] {
+        ok(&neft(&[
+            "check-bvh",
+            file.to_str().unwrap(),
+            "--against",
+            against,
+            "--units",
+            units,
+            "--tolerance-mm",
+            "0.01",
+        ]));
+    }
+    // Read as mm, a file in metres is a figure a thousand times too small: it fails.
+    let o = neft(&["check-bvh", m.to_str().unwrap(), "--against", against]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("exceeds the tolerance"));
+    let o = neft(&[
+        "export",
+        "--data",
+        "x",
+        "--sequence",
+        "S5/walking_1",
+        "--out",
+        "y",
+        "--units",
+        "ft",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("expected mm, cm or m"));
+}
+
+#[test]
+fn reports_for_ci_and_the_mean_gate() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (bvh, txt) = export(tmp.path(), "mm");
+    let (file, against) = (bvh.to_str().unwrap(), txt.to_str().unwrap());
+    let out = ok(&neft(&[
+        "check-bvh",
+        file,
+        "--against",
+        against,
+        "--report",
+        "json",
+        "--mean-tolerance-mm",
+        "0.01",
+    ]));
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["passed"], true);
+    assert_eq!(v["joints"].as_array().unwrap().len(), 32);
+    let mean = v["mean_mm"].as_f64().unwrap();
+    assert!(mean > 0.0 && mean < 0.01, "{mean}");
+    assert!(v["max_mm"].as_f64().unwrap() >= mean);
+    assert_eq!(v["frames"], v["frame_max_mm"].as_array().unwrap().len());
+
+    let junit = ok(&neft(&[
+        "check-bvh",
+        file,
+        "--against",
+        against,
+        "--report",
+        "junit",
+    ]));
+    assert!(junit.starts_with("<?xml"), "{junit}");
+    assert!(
+        junit.contains("<testsuite name=\"neft check-bvh\" tests=\"1\" failures=\"0\""),
+        "{junit}"
+    );
+    assert!(!junit.contains("<failure"));
+
+    // A mean gate below the file's rounding error: the mean fails, the worst frame passes.
+    let gate = format!("{}", mean / 2.0);
+    let o = neft(&[
+        "check-bvh",
+        file,
+        "--against",
+        against,
+        "--report",
+        "junit",
+        "--mean-tolerance-mm",
+        &gate,
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let junit = String::from_utf8_lossy(&o.stdout);
+    assert!(junit.contains("tests=\"2\" failures=\"1\""), "{junit}");
+    assert!(junit.contains("<failure message=\"mean error"), "{junit}");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("exceeds the mean tolerance"));
+    let o = neft(&[
+        "check-bvh",
+        file,
+        "--against",
+        against,
+        "--mean-tolerance-mm=-1",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--mean-tolerance-mm -1 must be a number ≥ 0")
+    );
+    // Text output names both gates.
+    let text = ok(&neft(&[
+        "check-bvh",
+        file,
+        "--against",
+        against,
+        "--mean-tolerance-mm",
+        "1",
+    ]));
+    assert!(text.contains("mean within 1 mm"), "{text}");
+}
