@@ -67,11 +67,11 @@ impl Comparison {
     pub fn report(&self, worst_frames: usize, all_frames: bool) -> String {
         let mut s = String::new();
         let _ = writeln!(s, "{:<16} {:>12} {:>12}", "joint", "mean mm", "max mm");
-        for j in 0..NUM_JOINTS {
+        for (j, name) in JOINT_NAMES.iter().enumerate() {
             let _ = writeln!(
                 s,
                 "{:<16} {:>12.6} {:>12.6}",
-                JOINT_NAMES[j], self.joint_mean[j], self.joint_max[j]
+                name, self.joint_mean[j], self.joint_max[j]
             );
         }
         let mut order: Vec<usize> = (0..self.frame_max.len()).collect();

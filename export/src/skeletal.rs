@@ -77,7 +77,7 @@ impl SkeletalMotion {
 /// Joints whose rotation moves something: every joint with a child. Leaves (the
 /// `…Site` joints) carry no rotation in BVH (End Site) or glTF animations.
 pub fn has_children(joint: usize) -> bool {
-    PARENTS.iter().any(|p| *p == Some(joint))
+    PARENTS.contains(&Some(joint))
 }
 
 /// The leaf joints of the skeleton (BVH End Sites).

@@ -25,10 +25,9 @@ pub fn synth(a: &SynthArgs) -> Result<()> {
     let seqs = retime::synth::write_dataset(&a.out, &opts)?;
     let frames: usize = seqs.iter().map(|s| s.motion.len()).sum();
     eprintln!(
-        "wrote {} synthetic sequences ({} frames at 50 Hz) and {} to {}",
+        "wrote {} synthetic sequences ({} frames at 50 Hz) and anchors.csv to {}",
         seqs.len(),
         frames,
-        "anchors.csv",
         a.out.display()
     );
     Ok(())

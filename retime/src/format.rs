@@ -109,8 +109,8 @@ pub fn parse_motion(bytes: &[u8], path: &Path) -> Result<Motion, DataError> {
 /// formatting machinery, which dominates writing time otherwise.
 fn push_fixed7(out: &mut Vec<u8>, v: f64) {
     let scaled = (v.abs() * 1e7).round();
-    if !(scaled < 9.0e15) {
-        // Too large for the integer path (never in joint data): exact formatter.
+    if scaled.is_nan() || scaled >= 9.0e15 {
+        // Too large (or not a number) for the integer path (never in joint data): exact formatter.
         out.extend_from_slice(format!("{v:.7}").as_bytes());
         return;
     }

@@ -218,8 +218,8 @@ mod tests {
 
     #[test]
     fn parents_precede_children() {
-        for j in 1..NUM_JOINTS {
-            assert!(PARENTS[j].unwrap() < j);
+        for (j, parent) in PARENTS.iter().enumerate().skip(1) {
+            assert!(parent.unwrap() < j);
         }
         assert!(PARENTS[0].is_none());
     }
