@@ -151,10 +151,11 @@ fn drip_reply(mut tcp: TcpStream, ms: u64) {
     }
 }
 
-/// One request: (method, target, headers lower-cased, body); None at the end of the stream.
-fn read_request<R: BufRead>(
-    r: &mut R,
-) -> Option<(String, String, BTreeMap<String, String>, Vec<u8>)> {
+/// One request: (method, target, headers lower-cased, body).
+type Request = (String, String, BTreeMap<String, String>, Vec<u8>);
+
+/// The next request; None at the end of the stream.
+fn read_request<R: BufRead>(r: &mut R) -> Option<Request> {
     let mut line = String::new();
     if r.read_line(&mut line).ok()? == 0 {
         return None;
