@@ -263,10 +263,71 @@ impl std::fmt::Display for Units {
     }
 }
 
+/// The rest pose a BVH's hierarchy describes (its pose with every rotation zero).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Rest {
+    /// The H3.6M skeleton's own: arms straight up.
+    #[default]
+    H36m,
+    /// A T-pose: arms straight out to the sides, what retargeting tools expect.
+    /// The motion is the same in world space; only offsets and rotations change.
+    TPose,
+}
+
+impl std::str::FromStr for Rest {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Rest, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "h36m" => Ok(Rest::H36m),
+            "tpose" => Ok(Rest::TPose),
+            _ => Err(format!("unknown rest pose {s:?} (expected h36m or tpose)")),
+        }
+    }
+}
+
+impl std::fmt::Display for Rest {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Rest::H36m => "h36m",
+            Rest::TPose => "tpose",
+        })
+    }
+}
+
 /// How a BVH is written.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct WriteOptions {
     pub units: Units,
+    pub rest: Rest,
+}
+
+/// Per joint, the rotation `B[j]` from the written rest frame to the skeleton's:
+/// the written offset of a child `c` is `B[j]⁻¹ · offset[c]` and the written local
+/// rotation `B[parent]⁻¹ · R · B[j]`, so every world position is unchanged.
+fn rest_frames(rest: Rest) -> [DQuat; NUM_JOINTS] {
+    let mut b = [DQuat::IDENTITY; NUM_JOINTS];
+    if rest == Rest::TPose {
+        // The arms hang from the shoulders along +Y (up) in the skeleton's rest;
+        // rotated about the forward axis they point along +X (left) and −X (right).
+        let arm = |name: &str| JOINT_NAMES.iter().position(|n| *n == name);
+        for (root, angle) in [
+            ("LeftShoulder", std::f64::consts::FRAC_PI_2),
+            ("RightShoulder", -std::f64::consts::FRAC_PI_2),
+        ] {
+            let Some(r) = arm(root) else { continue };
+            let q = DQuat::from_rotation_z(angle);
+            let mut stack = vec![r];
+            while let Some(j) = stack.pop() {
+                b[j] = q;
+                stack.extend(children(j));
+            }
+        }
+    }
+    b
+}
+
+fn parent_of(j: usize) -> Option<usize> {
+    retime::skeleton::PARENTS[j]
 }
 
 /// The BVH text of `motion` (see the module documentation for the conventions).
@@ -284,9 +345,10 @@ pub fn to_bvh_string_with(motion: &SkeletalMotion, opts: &WriteOptions) -> Strin
         Units::Cm => 7,
         Units::M => 9,
     };
+    let b = rest_frames(opts.rest);
     let mut s = String::with_capacity(2000 + motion.len() * 80 * 12);
     s.push_str("HIERARCHY\n");
-    write_joint(&mut s, 0, 0, scale, digits);
+    write_joint(&mut s, 0, 0, scale, digits, &b);
     s.push_str("MOTION\n");
     let _ = writeln!(s, "Frames: {}", motion.len());
     let _ = writeln!(s, "Frame Time: {:.6}", motion.frame_time);
@@ -296,7 +358,9 @@ pub fn to_bvh_string_with(motion: &SkeletalMotion, opts: &WriteOptions) -> Strin
         let t = f.root_translation * scale;
         let _ = write!(s, "{:.digits$} {:.digits$} {:.digits$}", t.x, t.y, t.z);
         for &j in &joints {
-            let e = zxy_near(DMat3::from_quat(f.rotations[j]), prev[j]);
+            let bp = parent_of(j).map_or(DQuat::IDENTITY, |p| b[p]);
+            let r = bp.inverse() * f.rotations[j] * b[j];
+            let e = zxy_near(DMat3::from_quat(r), prev[j]);
             prev[j] = e;
             for a in e {
                 let _ = write!(s, " {:.6}", a.to_degrees());
@@ -307,9 +371,25 @@ pub fn to_bvh_string_with(motion: &SkeletalMotion, opts: &WriteOptions) -> Strin
     s
 }
 
-fn write_joint(s: &mut String, j: usize, depth: usize, scale: f64, digits: usize) {
+/// Offset of joint `j` as written: in its parent's written rest frame, in file units.
+fn written_offset(j: usize, scale: f64, b: &[DQuat; NUM_JOINTS]) -> DVec3 {
+    let bp = parent_of(j).map_or(DQuat::IDENTITY, |p| b[p]);
+    bp.inverse() * DVec3::from_array(OFFSETS_MM[j]) * scale
+}
+
+fn write_joint(
+    s: &mut String,
+    j: usize,
+    depth: usize,
+    scale: f64,
+    digits: usize,
+    b: &[DQuat; NUM_JOINTS],
+) {
     let ind = "  ".repeat(depth);
-    let o = OFFSETS_MM[j].map(|x| x * scale);
+    // Tiny rounding residue of the rest rotation would print as -0.000000.
+    let o = written_offset(j, scale, b)
+        .to_array()
+        .map(|x| if x.abs() < 1e-9 { 0.0 } else { x });
     if j == 0 {
         let _ = writeln!(s, "ROOT {}", JOINT_NAMES[j]);
     } else {
@@ -329,7 +409,10 @@ fn write_joint(s: &mut String, j: usize, depth: usize, scale: f64, digits: usize
     }
     for c in children(j) {
         if children(c).is_empty() {
-            let o = OFFSETS_MM[c].map(|x| x * scale);
+            let o =
+                written_offset(c, scale, b)
+                    .to_array()
+                    .map(|x| if x.abs() < 1e-9 { 0.0 } else { x });
             let _ = writeln!(s, "{ind}  End Site");
             let _ = writeln!(s, "{ind}  {{");
             let _ = writeln!(
@@ -339,7 +422,7 @@ fn write_joint(s: &mut String, j: usize, depth: usize, scale: f64, digits: usize
             );
             let _ = writeln!(s, "{ind}  }}");
         } else {
-            write_joint(s, c, depth + 1, scale, digits);
+            write_joint(s, c, depth + 1, scale, digits, b);
         }
     }
     let _ = writeln!(s, "{ind}}}");

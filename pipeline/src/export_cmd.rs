@@ -58,6 +58,10 @@ pub struct ExportArgs {
     /// expects by default), cm, or m (Blender's importer at its default scale).
     #[arg(long, default_value = "mm")]
     pub units: export::bvh::Units,
+    /// Rest pose of the BVH hierarchy: h36m (the skeleton's own, arms up) or tpose
+    /// (arms out to the sides, for retargeting); the motion is the same in world space.
+    #[arg(long, default_value = "h36m")]
+    pub rest: export::bvh::Rest,
 }
 
 /// Rewrite the BVH among `files` with the chosen options (the shared writers write mm).
@@ -208,7 +212,10 @@ pub fn run(a: &ExportArgs) -> Result<()> {
     let root = staging.path().to_path_buf();
     let seq_dir = root.join(a.sequence.relative_path().with_extension(""));
     std::fs::create_dir_all(&seq_dir)?;
-    let bvh_opts = export::bvh::WriteOptions { units: a.units };
+    let bvh_opts = export::bvh::WriteOptions {
+        units: a.units,
+        rest: a.rest,
+    };
     let (gt, gt_files) =
         export_ground_truth(&motion, every, a.keep_root, &seq_dir.join("gt"), &formats)?;
     rewrite_bvh(&gt_files, &gt, &bvh_opts)?;
@@ -299,6 +306,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
             "formats": formats.iter().map(|f| f.extension()).collect::<Vec<_>>(),
             "keep_root": a.keep_root,
             "bvh_units": a.units.name(),
+            "bvh_rest": a.rest.to_string(),
             "units": format!("{}, Y up (BVH); m, Y up (glTF)", a.units),
             "bvh_rotation_order": "ZXY (Zrotation Xrotation Yrotation, R = Rz·Rx·Ry)",
         },
@@ -364,6 +372,7 @@ mod tests {
             period: None,
             keep_root: false,
             units: export::bvh::Units::Mm,
+            rest: export::bvh::Rest::H36m,
         }
     }
 

@@ -192,3 +192,76 @@ fn reports_for_ci_and_the_mean_gate() {
     ]));
     assert!(text.contains("mean within 1 mm"), "{text}");
 }
+
+/// `--rest tpose`: the hierarchy's rest has the arms out to the sides (left +X,
+/// right −X), and the motion is unchanged in world space (check-bvh against the
+/// ground truth at 0.01 mm), in mm and in m.
+#[test]
+fn tpose_rest_keeps_the_motion() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_, txt) = export(tmp.path(), "mm");
+    let data = tmp.path().join("data");
+    for units in ["mm", "m"] {
+        let out = tmp.path().join(format!("tpose-{units}"));
+        ok(&neft(&[
+            "export",
+            "--data",
+            data.to_str().unwrap(),
+            "--sequence",
+            "S5/walking_1",
+            "--format",
+            "bvh",
+            "--out",
+            out.to_str().unwrap(),
+            "--units",
+            units,
+            "--rest",
+            "tpose",
+        ]));
+        let bvh = out.join("S5/walking_1/gt.bvh");
+        ok(&neft(&[
+            "check-bvh",
+            bvh.to_str().unwrap(),
+            "--against",
+            txt.to_str().unwrap(),
+            "--units",
+            units,
+            "--tolerance-mm",
+            "0.01",
+        ]));
+        let parsed = export::bvh::Bvh::read(&bvh).unwrap();
+        let offset = |name: &str| {
+            parsed
+                .joints
+                .iter()
+                .find(|j| j.name == name)
+                .unwrap()
+                .offset
+                .to_array()
+        };
+        let per_mm = if units == "m" { 0.001 } else { 1.0 };
+        for (name, sign) in [("LeftForeArm", 1.0), ("RightForeArm", -1.0)] {
+            let o = offset(name);
+            assert!(
+                (o[0] - sign * 278.88 * per_mm).abs() < 0.05 * per_mm && o[1].abs() < 1e-9,
+                "{name}: {o:?}"
+            );
+        }
+        // Legs and spine keep the skeleton's rest.
+        assert!(offset("RightLeg")[1] < -400.0 * per_mm);
+        assert!(offset("Neck")[1] > 200.0 * per_mm);
+    }
+    let o = neft(&[
+        "export",
+        "--data",
+        "x",
+        "--sequence",
+        "S5/walking_1",
+        "--out",
+        "y",
+        "--rest",
+        "apose",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("expected h36m or tpose"));
+}
