@@ -299,7 +299,10 @@ fn plan(cfg: &Config, root: &Path) -> Result<Vec<Plan>> {
         inputs: vec![dir("render")],
         out: dir("sheets"),
     });
-    if cfg.comfy_server().is_some() {
+    if let Some(server) = cfg.comfy_server() {
+        // Checked now, not after the stages before it have run.
+        export::comfy::client::check_url(server)
+            .with_context(|| format!("{}: [comfy] server", cfg.source))?;
         let mut argv = vec![
             "--dir".into(),
             s(&dir("sheets")),

@@ -409,6 +409,27 @@ fn all_runs_the_diffuse_stage_when_a_server_is_configured() {
         assert!(o.status.success(), "{out}\n{err}");
         out
     };
+    // A bad server URL is refused before the first stage runs.
+    let o = neft(&[
+        "all",
+        "--config",
+        config.to_str().unwrap(),
+        "--name",
+        "c",
+        "--set",
+        &format!("run.runs={}", runs.display()),
+        "--set",
+        "comfy.server=ftp://gpu",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        text(&o)
+            .1
+            .contains("[comfy] server: ComfyUI server URL \"ftp://gpu\""),
+        "{:?}",
+        text(&o)
+    );
+    assert!(!runs.join("c/synth").exists());
     let summary = all(&[]);
     assert!(summary.contains("diffuse  off"), "{summary}");
     assert!(srv.state.lock().unwrap().requests.is_empty());
