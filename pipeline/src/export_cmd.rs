@@ -54,6 +54,33 @@ pub struct ExportArgs {
     /// Keep the root trajectory instead of zeroing it.
     #[arg(long)]
     pub keep_root: bool,
+    /// Length unit of the BVH files: mm (the data's, and what `neft check-bvh`
+    /// expects by default), cm, or m (Blender's importer at its default scale).
+    #[arg(long, default_value = "mm")]
+    pub units: export::bvh::Units,
+    /// Rest pose of the BVH hierarchy: h36m (the skeleton's own, arms up) or tpose
+    /// (arms out to the sides, for retargeting); the motion is the same in world space.
+    #[arg(long, default_value = "h36m")]
+    pub rest: export::bvh::Rest,
+}
+
+/// Rewrite the BVH among `files` with the chosen options (the shared writers write mm).
+fn rewrite_bvh(
+    files: &[PathBuf],
+    motion: &export::skeletal::SkeletalMotion,
+    opts: &export::bvh::WriteOptions,
+) -> Result<()> {
+    if *opts == export::bvh::WriteOptions::default() {
+        return Ok(());
+    }
+    for f in files
+        .iter()
+        .filter(|f| f.extension().is_some_and(|e| e == "bvh"))
+    {
+        export::bvh::write_bvh_with(f, motion, opts)
+            .with_context(|| format!("writing {}", f.display()))?;
+    }
+    Ok(())
 }
 
 /// What the export needs from a trained model.
@@ -193,8 +220,13 @@ pub fn run(a: &ExportArgs) -> Result<()> {
     let root = staging.path().to_path_buf();
     let seq_dir = root.join(a.sequence.relative_path().with_extension(""));
     std::fs::create_dir_all(&seq_dir)?;
+    let bvh_opts = export::bvh::WriteOptions {
+        units: a.units,
+        rest: a.rest,
+    };
     let (gt, gt_files) =
         export_ground_truth(&motion, every, a.keep_root, &seq_dir.join("gt"), &formats)?;
+    rewrite_bvh(&gt_files, &gt, &bvh_opts)?;
     let mut files = Vec::new();
     for f in &gt_files {
         files.push(file_entry(&root, f, gt.len())?);
@@ -245,6 +277,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         }
         let (solved, pred_files) =
             export_prediction(&poses, 0.04, &seq_dir.join("pred"), &formats)?;
+        rewrite_bvh(&pred_files, &solved.motion, &bvh_opts)?;
         for f in &pred_files {
             files.push(file_entry(&root, f, poses.len())?);
         }
@@ -280,7 +313,9 @@ pub fn run(a: &ExportArgs) -> Result<()> {
             "frame_time_s": gt.frame_time,
             "formats": formats.iter().map(|f| f.extension()).collect::<Vec<_>>(),
             "keep_root": a.keep_root,
-            "units": "mm, Y up (BVH); m, Y up (glTF)",
+            "bvh_units": a.units.name(),
+            "bvh_rest": a.rest.to_string(),
+            "units": format!("{}, Y up (BVH); m, Y up (glTF)", a.units),
             "bvh_rotation_order": "ZXY (Zrotation Xrotation Yrotation, R = Rz·Rx·Ry)",
         },
         "files": files,
@@ -344,6 +379,8 @@ mod tests {
             rate: 25,
             period: None,
             keep_root: false,
+            units: export::bvh::Units::Mm,
+            rest: export::bvh::Rest::H36m,
         }
     }
 
