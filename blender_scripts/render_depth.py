@@ -14,6 +14,10 @@ JOB.json is written by `neft render --engine blender`:
   check        {frame: {joint: [x, y, z]}} reference positions from the pipeline's
                own forward kinematics; the import must agree with them
   threads      render threads (0 = automatic)
+  placement    null, or for a rig in other units or with its travel removed:
+               {"scale": mm per file unit, "shifts": [[x, y, z] per BVH frame]};
+               the armature's world matrix at frame f is then
+               Translation(-shifts[f]) @ Scale(scale)
 
 Depth is rendered with Cycles (works without a display, unlike EEVEE and
 Workbench), one sample per pixel through the pixel centre, by an emission
@@ -118,8 +122,15 @@ def main(job_path):
     # BVH frame 0 is the action's first key (the importer starts at frame 1).
     first_key = int(round(action.frame_range[0])) if action is not None else 1
 
+    placement = job.get("placement")
+
     def go_to(bvh_frame):
         scene.frame_set(first_key + bvh_frame)
+        if placement:
+            shift = placement["shifts"][bvh_frame]
+            arm.matrix_world = Matrix.Translation(-Vector(shift)) @ Matrix.Scale(
+                float(placement["scale"]), 4
+            )
 
     if job.get("zero_root"):
         root = next(b.name for b in arm.pose.bones if b.parent is None)

@@ -119,6 +119,43 @@ pub struct Job<'a> {
     pub check: BTreeMap<usize, Pose>,
     pub check_tolerance: f64,
     pub threads: usize,
+    /// A rig other than Human3.6M (a BVH an artist brought): its joints, units and
+    /// root handling. `check` is then ignored for `rig.check`.
+    pub rig: Option<RigJob>,
+}
+
+/// How Blender places a foreign rig: world = Translation(−shift[f]) · Scale(scale) ·
+/// (the file's own positions), the same map that gives [`crate::rig::Rig::poses`].
+#[derive(Clone, Debug, Default)]
+pub struct RigJob {
+    /// Every joint and End Site (names as in the scene's body) with its parent.
+    pub joints: Vec<(String, Option<String>)>,
+    /// Millimetres per file unit.
+    pub scale: f64,
+    /// Per BVH frame, the shift (mm) subtracted after scaling.
+    pub shifts: Vec<DVec3>,
+    /// Our joint positions (mm, after the map) at some frames, in `joints` order.
+    pub check: BTreeMap<usize, Vec<DVec3>>,
+}
+
+impl RigJob {
+    pub fn from_rig(rig: &crate::rig::Rig, check_frames: &[usize]) -> RigJob {
+        let names = rig.names();
+        RigJob {
+            joints: rig
+                .joints
+                .iter()
+                .map(|j| (j.name.clone(), j.parent.map(|p| names[p].clone())))
+                .collect(),
+            scale: rig.units.mm(),
+            shifts: rig.shifts.clone(),
+            check: check_frames
+                .iter()
+                .filter(|&&f| f < rig.poses.len())
+                .map(|&f| (f, rig.poses[f].clone()))
+                .collect(),
+        }
+    }
 }
 
 fn vec3(v: DVec3) -> [f64; 3] {
@@ -131,15 +168,6 @@ pub fn render(job: &Job, mut on_event: impl FnMut(&Event)) -> anyhow::Result<()>
     let python = find_python()?;
     std::fs::create_dir_all(job.out_dir)
         .with_context(|| format!("creating {}", job.out_dir.display()))?;
-    let joints: serde_json::Map<String, serde_json::Value> = (0..NUM_JOINTS)
-        .map(|j| {
-            let parent = PARENTS[j].map(|p| JOINT_NAMES[p].into());
-            (
-                JOINT_NAMES[j].to_string(),
-                parent.unwrap_or(serde_json::Value::Null),
-            )
-        })
-        .collect();
     // Only the joints the body uses are checked: end sites the file does not
     // name (and Blender cannot see) are irrelevant to the picture.
     let used: std::collections::BTreeSet<&str> = job
@@ -149,20 +177,60 @@ pub fn render(job: &Job, mut on_event: impl FnMut(&Event)) -> anyhow::Result<()>
         .iter()
         .flat_map(|p| p.joint_names())
         .collect();
-    let check: serde_json::Map<String, serde_json::Value> = job
-        .check
-        .iter()
-        .map(|(f, pose)| {
-            let m: serde_json::Map<String, serde_json::Value> = used
-                .iter()
-                .map(|&n| {
-                    let j = retime::skeleton::joint_index(n).expect("validated body");
-                    (n.to_string(), serde_json::json!(vec3(pose[j])))
+    let (joints, check): (serde_json::Map<_, _>, serde_json::Map<_, _>) = match &job.rig {
+        None => (
+            (0..NUM_JOINTS)
+                .map(|j| {
+                    let parent = PARENTS[j].map(|p| JOINT_NAMES[p].into());
+                    (
+                        JOINT_NAMES[j].to_string(),
+                        parent.unwrap_or(serde_json::Value::Null),
+                    )
                 })
-                .collect();
-            (f.to_string(), serde_json::Value::Object(m))
+                .collect(),
+            job.check
+                .iter()
+                .map(|(f, pose)| {
+                    let m: serde_json::Map<String, serde_json::Value> = used
+                        .iter()
+                        .map(|&n| {
+                            let j = retime::skeleton::joint_index(n).expect("validated body");
+                            (n.to_string(), serde_json::json!(vec3(pose[j])))
+                        })
+                        .collect();
+                    (f.to_string(), serde_json::Value::Object(m))
+                })
+                .collect(),
+        ),
+        Some(rig) => (
+            rig.joints
+                .iter()
+                .map(|(n, p)| (n.clone(), serde_json::json!(p)))
+                .collect(),
+            rig.check
+                .iter()
+                .map(|(f, pose)| {
+                    let m: serde_json::Map<String, serde_json::Value> = rig
+                        .joints
+                        .iter()
+                        .zip(pose)
+                        // Every joint (Blender's bone heads) and the End Sites the body uses.
+                        .filter(|((n, _), _)| {
+                            used.contains(n.as_str()) || !n.ends_with(" End Site")
+                        })
+                        .map(|((n, _), p)| (n.clone(), serde_json::json!(vec3(*p))))
+                        .collect();
+                    (f.to_string(), serde_json::Value::Object(m))
+                })
+                .collect(),
+        ),
+    };
+    let placement = job.rig.as_ref().map(|r| {
+        serde_json::json!({
+            "scale": r.scale,
+            "shifts": r.shifts.iter().map(|v| vec3(*v)).collect::<Vec<_>>(),
         })
-        .collect();
+    });
     let spec = serde_json::json!({
         "scene": job.scene,
         "bvh": job.bvh,
@@ -173,6 +241,7 @@ pub fn render(job: &Job, mut on_event: impl FnMut(&Event)) -> anyhow::Result<()>
         "check": check,
         "check_tolerance": job.check_tolerance,
         "threads": job.threads,
+        "placement": placement,
     });
     let pid = std::process::id();
     let job_path = job.out_dir.join(format!(".blender-job-{pid}.json"));

@@ -124,13 +124,21 @@ impl BodySpec {
 
     /// Every joint name the body refers to must exist in the skeleton.
     pub fn validate(&self) -> anyhow::Result<()> {
+        let names: Vec<String> = JOINT_NAMES.iter().map(|n| n.to_string()).collect();
+        self.validate_names(&names)
+    }
+
+    /// Every joint name the body refers to must be one of `names`.
+    pub fn validate_names(&self, names: &[String]) -> anyhow::Result<()> {
         for part in &self.parts {
             for name in part.joint_names() {
-                if joint_index(name).is_none() {
+                if !names.iter().any(|n| n == name) {
+                    let shown: Vec<&str> = names.iter().take(40).map(String::as_str).collect();
                     anyhow::bail!(
-                        "body part {:?}: unknown joint {name:?} (known: {})",
+                        "body part {:?}: unknown joint {name:?} (known: {}{})",
                         part.name(),
-                        JOINT_NAMES.join(", ")
+                        shown.join(", "),
+                        if names.len() > 40 { ", …" } else { "" }
                     );
                 }
             }
@@ -140,7 +148,20 @@ impl BodySpec {
 
     /// The solids of one pose (joint positions in mm, skeleton order).
     pub fn primitives(&self, pose: &[DVec3; NUM_JOINTS]) -> Vec<Primitive> {
-        let p = |name: &str| pose[joint_index(name).expect("validated joint name")];
+        self.primitives_by(|name| pose[joint_index(name).expect("validated joint name")])
+    }
+
+    /// The solids of one pose of a rig whose joints are `names` (validated).
+    pub fn primitives_named(&self, names: &[String], pose: &[DVec3]) -> Vec<Primitive> {
+        let index: std::collections::HashMap<&str, usize> = names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (n.as_str(), i))
+            .collect();
+        self.primitives_by(|name| pose[index[name]])
+    }
+
+    fn primitives_by(&self, p: impl Fn(&str) -> DVec3) -> Vec<Primitive> {
         self.parts
             .iter()
             .map(|part| match part {

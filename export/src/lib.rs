@@ -4,11 +4,13 @@
 pub mod blender;
 pub mod body;
 pub mod bvh;
+pub mod bvh_reader;
 pub mod check;
 pub mod comfy;
 pub mod gltf;
 pub mod ik;
 pub mod render;
+pub mod rig;
 pub mod scene;
 pub mod sequence;
 pub mod sheets;

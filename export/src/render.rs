@@ -6,8 +6,8 @@
 
 use crate::scene::Scene;
 use anyhow::Context;
+use glam::DVec3;
 use image::{ImageBuffer, Luma};
-use retime::fk::Pose;
 use std::path::Path;
 
 /// A 16-bit depth map (row-major, top row first; 0 = background).
@@ -58,7 +58,7 @@ impl DepthImage {
 }
 
 /// Render one pose.
-pub fn render_pose(scene: &Scene, pose: &Pose) -> DepthImage {
+pub fn render_pose(scene: &Scene, pose: &[DVec3]) -> DepthImage {
     let (w, h) = (scene.camera.width_px, scene.camera.height_px);
     let mut zbuf = vec![f64::INFINITY; (w * h) as usize];
     let cam = &scene.camera;

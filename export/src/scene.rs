@@ -1,10 +1,12 @@
 //! The scene shared by both depth renderers: body, camera and depth range.
 //!
-//! The camera is **orthographic** and looks at the walker from the right side (the
-//! walker faces image right), with the world's up axis as image up. It frames every
-//! frame of every clip of a sequence (ground truth and prediction together), and the
-//! depth range (near, far) is fixed for the whole sequence, so nothing moves or
-//! flickers from frame to frame except the body. Orthographic projection keeps the
+//! The camera is **orthographic** and by default looks at the walker from the right
+//! side (the walker faces image right), with the world's up axis as image up; other
+//! [`View`]s turn it about the up axis. It frames every frame of every clip of a
+//! sequence (ground truth and prediction together) with one fixed box, the subject
+//! centred and its larger side filling [`FILL`] of the image, and the depth range
+//! (near, far) is fixed for the whole sequence, so nothing moves or flickers from
+//! frame to frame except the body. Orthographic projection keeps the
 //! scale of the figure independent of its distance and makes the built-in renderer
 //! and Blender agree pixel for pixel.
 //!
@@ -46,68 +48,160 @@ pub struct Scene {
     pub body: BodySpec,
     /// A plain statement of the encoding, for readers of the JSON.
     pub depth_encoding: String,
+    /// The joint names poses are listed in (absent: the Human3.6M skeleton's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joints: Option<Vec<String>>,
+}
+
+/// Where the camera stands around the subject.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum View {
+    /// Side-on to the walking direction, on the walker's right (walker faces image right).
+    Side,
+    Front,
+    Back,
+    /// Between front and the walker's right.
+    ThreeQuarter,
+    /// Degrees about the up axis from the front, towards the walker's right (90 = side).
+    Azimuth(f64),
+}
+
+impl View {
+    /// `side`, `front`, `back`, `three-quarter` or `azimuth=DEG`.
+    pub fn parse(s: &str) -> anyhow::Result<View> {
+        Ok(match s.trim() {
+            "side" => View::Side,
+            "front" => View::Front,
+            "back" => View::Back,
+            "three-quarter" | "three_quarter" | "3/4" => View::ThreeQuarter,
+            other => {
+                let deg = other
+                    .strip_prefix("azimuth=")
+                    .and_then(|d| d.trim().parse::<f64>().ok())
+                    .filter(|d| d.is_finite() && d.abs() <= 3600.0)
+                    .ok_or_else(|| {
+                        anyhow::anyhow!(
+                            "--view {s:?}: expected side, front, back, three-quarter or azimuth=DEG (|DEG| ≤ 3600)"
+                        )
+                    })?;
+                View::Azimuth(deg)
+            }
+        })
+    }
+
+    pub fn azimuth_deg(self) -> f64 {
+        match self {
+            View::Front => 0.0,
+            View::ThreeQuarter => 45.0,
+            View::Side => 90.0,
+            View::Back => 180.0,
+            View::Azimuth(d) => d,
+        }
+    }
+
+    /// Image right, up and viewing direction for a subject standing along `up`
+    /// and facing (or walking) `forward` (horizontal).
+    pub fn axes(self, up: DVec3, forward: DVec3) -> (DVec3, DVec3, DVec3) {
+        let up = up.normalize();
+        let fwd = (forward - up * forward.dot(up))
+            .try_normalize()
+            .unwrap_or_else(|| up.any_orthonormal_vector());
+        let char_right = fwd.cross(up);
+        let a = self.azimuth_deg().to_radians();
+        let towards_camera = fwd * a.cos() + char_right * a.sin();
+        let view = -towards_camera;
+        (view.cross(up), up, view)
+    }
 }
 
 /// Depth-range margin beyond the body's nearest and farthest points (fraction of the range).
 const DEPTH_MARGIN: f64 = 0.06;
-/// Frame margin around the motion's silhouette (fraction of its larger side, each side).
-const FRAME_MARGIN: f64 = 0.06;
+/// Fraction of the image side the motion's box fills along its larger side.
+pub const FILL: f64 = 0.85;
+/// Largest image side (pixels) a scene may have.
+pub const MAX_SIZE: u32 = 8192;
 /// Distance of the camera plane in front of the nearest possible surface (mm).
 const CAMERA_CLEARANCE: f64 = 500.0;
 
 impl Scene {
-    /// Frame all `clips` (each a list of poses, mm) with a square `size`×`size` image.
+    /// Frame all `clips` (each a list of Human3.6M poses, mm) with a square
+    /// `size`×`size` image, seen from the walker's right side.
     pub fn frame(body: &BodySpec, clips: &[&[Pose]], size: u32) -> anyhow::Result<Scene> {
         body.validate()?;
-        anyhow::ensure!(
-            size >= 8,
-            "image size {size} is too small (at least 8 pixels)"
-        );
         let poses: Vec<&Pose> = clips.iter().flat_map(|c| c.iter()).collect();
         anyhow::ensure!(!poses.is_empty(), "the sequence has no frames to render");
-        let (right, up, view) = side_view_axes(&poses);
+        let axes = side_view_axes(&poses);
+        Scene::frame_axes(body, None, clips, size, axes)
+    }
 
-        let mut lo = DVec3::splat(f64::INFINITY);
-        let mut hi = DVec3::splat(f64::NEG_INFINITY);
-        for pose in &poses {
-            for prim in body.primitives(pose) {
-                for (k, axis) in [right, up, view].into_iter().enumerate() {
-                    let (a, b) = prim.extent_along(axis);
-                    lo[k] = lo[k].min(a);
-                    hi[k] = hi[k].max(b);
-                }
-            }
+    /// Frame all `clips` of a rig whose joints are `joints` (None: Human3.6M) with
+    /// the camera axes `(right, up, view)`: one box over every frame of every clip.
+    pub fn frame_axes<P: AsRef<[DVec3]>>(
+        body: &BodySpec,
+        joints: Option<Vec<String>>,
+        clips: &[&[P]],
+        size: u32,
+        (right, up, view): (DVec3, DVec3, DVec3),
+    ) -> anyhow::Result<Scene> {
+        match &joints {
+            Some(n) => body.validate_names(n)?,
+            None => body.validate()?,
         }
         anyhow::ensure!(
-            lo.is_finite() && hi.is_finite(),
-            "the poses contain non-finite joint positions"
+            (8..=MAX_SIZE).contains(&size),
+            "image size {size}: must be between 8 and {MAX_SIZE} pixels"
         );
-        let side = (hi.x - lo.x).max(hi.y - lo.y) * (1.0 + 2.0 * FRAME_MARGIN);
-        let centre_r = 0.5 * (lo.x + hi.x);
-        let centre_u = 0.5 * (lo.y + hi.y);
-        let plane = lo.z - CAMERA_CLEARANCE;
-        let range = (hi.z - lo.z).max(1.0);
-        let near = lo.z - DEPTH_MARGIN * range - plane;
-        let far = hi.z + DEPTH_MARGIN * range - plane;
-        Ok(Scene {
+        let mut scene = Scene {
             camera: Camera {
                 projection: "orthographic".into(),
-                position: right * centre_r + up * centre_u + view * plane,
+                position: DVec3::ZERO,
                 right,
                 up,
                 view,
-                width_mm: side,
-                height_mm: side,
+                width_mm: 1.0,
+                height_mm: 1.0,
                 width_px: size,
                 height_px: size,
             },
-            near,
-            far,
+            near: 0.0,
+            far: 1.0,
             body: body.clone(),
             depth_encoding: "value = (far - z) / (far - near), z = distance from the camera \
                              plane along the view axis; 16-bit grayscale; background 0, hits >= 1"
                 .into(),
-        })
+            joints,
+        };
+        let mut lo = DVec3::splat(f64::INFINITY);
+        let mut hi = DVec3::splat(f64::NEG_INFINITY);
+        let mut any = false;
+        for clip in clips {
+            for pose in clip.iter() {
+                any = true;
+                for prim in scene.primitives(pose.as_ref()) {
+                    for (k, axis) in [right, up, view].into_iter().enumerate() {
+                        let (a, b) = prim.extent_along(axis);
+                        lo[k] = lo[k].min(a);
+                        hi[k] = hi[k].max(b);
+                    }
+                }
+            }
+        }
+        anyhow::ensure!(any, "the sequence has no frames to render");
+        anyhow::ensure!(
+            lo.is_finite() && hi.is_finite(),
+            "the poses contain non-finite joint positions"
+        );
+        let side = (hi.x - lo.x).max(hi.y - lo.y).max(1e-6) / FILL;
+        let centre_r = 0.5 * (lo.x + hi.x);
+        let centre_u = 0.5 * (lo.y + hi.y);
+        let plane = lo.z - CAMERA_CLEARANCE;
+        let range = (hi.z - lo.z).max(1.0);
+        scene.near = lo.z - DEPTH_MARGIN * range - plane;
+        scene.far = hi.z + DEPTH_MARGIN * range - plane;
+        scene.camera.position = right * centre_r + up * centre_u + view * plane;
+        scene.camera.width_mm = side;
+        scene.camera.height_mm = side;
+        Ok(scene)
     }
 
     /// The 16-bit value of a surface at depth `z` (near = bright; never 0, which is background).
@@ -144,9 +238,15 @@ impl Scene {
         (p - self.camera.position).dot(self.camera.view)
     }
 
-    /// The solids of one pose.
-    pub fn primitives(&self, pose: &Pose) -> Vec<Primitive> {
-        self.body.primitives(pose)
+    /// The solids of one pose (joints in the order of [`Scene::joints`]).
+    pub fn primitives(&self, pose: &[DVec3]) -> Vec<Primitive> {
+        match &self.joints {
+            Some(names) => self.body.primitives_named(names, pose),
+            None => {
+                let p: &Pose = pose.try_into().expect("a Human3.6M pose has 32 joints");
+                self.body.primitives(p)
+            }
+        }
     }
 }
 

@@ -49,6 +49,7 @@ fn cross_check(motion: &retime::Motion, frames: &[usize], size: u32) {
             .collect::<BTreeMap<_, _>>(),
         check_tolerance: 0.5,
         threads: 2,
+        rig: None,
     };
     blender::render(&job, |e| events.push(e.clone())).unwrap();
     assert!(events

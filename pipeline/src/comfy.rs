@@ -202,6 +202,7 @@ mod tests {
             frames: Some(frames.into()),
             keep_root: false,
             threads: 2,
+            artist: Default::default(),
         }
     }
 

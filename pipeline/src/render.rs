@@ -12,7 +12,9 @@ use export::blender;
 use export::body::BodySpec;
 use export::bvh::Bvh;
 use export::render::render_pose;
-use export::scene::Scene;
+use export::rig::{Rig, Units};
+use export::scene::{side_view_axes, Scene, View};
+use glam::DVec3;
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use retime::dataset::SequenceId;
@@ -34,7 +36,7 @@ pub enum Engine {
 #[derive(clap::Args, Clone, Debug)]
 pub struct RenderArgs {
     /// An export folder (BVH files of ground truth and predictions, from `neft export`).
-    #[arg(long, conflicts_with = "data", required_unless_present = "data")]
+    #[arg(long, conflicts_with = "data", required_unless_present_any = ["data", "bvh"])]
     pub input: Option<PathBuf>,
     /// A data folder in the Human3.6M layout (ground truth only); needs --sequence.
     #[arg(long)]
@@ -50,8 +52,10 @@ pub struct RenderArgs {
     /// Image side in pixels (square images).
     #[arg(long, default_value_t = 512)]
     pub size: u32,
-    /// Frames to render (25 Hz indices): a..b (b excluded), a..=b or a single index.
-    /// Camera and depth range always cover the whole sequence.
+    /// Frames to render: `cycle` (or `cycle=K`: K frames spread evenly over each
+    /// whole gait cycle, K = 4 by default), `every=N`, a..b (b excluded), a..=b or a
+    /// single index (25 Hz indices for exports and data, the file's own frames for
+    /// --bvh). Default: every frame. Camera and depth range always cover the whole sequence.
     #[arg(long)]
     pub frames: Option<String>,
     /// Keep the root trajectory (default: root zeroed, the walker stays in place
@@ -61,6 +65,35 @@ pub struct RenderArgs {
     /// Render threads (0 = all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    #[command(flatten)]
+    pub artist: ArtistArgs,
+}
+
+/// Any motion an artist brings, and how to look at it.
+#[derive(clap::Args, Clone, Debug)]
+pub struct ArtistArgs {
+    /// BVH files of any rig (Mixamo, CMU, MotionBuilder, Rokoko, Blender …), each
+    /// rendered as its own sequence named after the file.
+    #[arg(long, num_args = 1.., value_name = "FILE")]
+    pub bvh: Vec<PathBuf>,
+    /// Length units of the --bvh files: auto (from the figure's height), mm, cm, m or in.
+    #[arg(long, default_value = "auto")]
+    pub units: String,
+    /// Camera: side (side-on to the walking direction, or to the facing when the
+    /// figure does not travel), front, back, three-quarter or azimuth=DEG (from the
+    /// front towards the figure's right; 90 = side).
+    #[arg(long, default_value = "side")]
+    pub view: String,
+}
+
+impl Default for ArtistArgs {
+    fn default() -> Self {
+        ArtistArgs {
+            bvh: Vec::new(),
+            units: "auto".into(),
+            view: "side".into(),
+        }
+    }
 }
 
 #[derive(clap::Args, Clone, Debug)]
@@ -80,10 +113,10 @@ pub struct BenchRenderArgs {
     pub no_blender: bool,
 }
 
-/// One animation to render: its poses (file units, mm) and, for Blender, a BVH.
+/// One animation to render: its poses (mm) and, for Blender, a BVH.
 pub struct Source {
     pub kind: &'static str,
-    pub poses: Vec<Pose>,
+    pub poses: Vec<Vec<DVec3>>,
     pub bvh: Option<PathBuf>,
     /// The file it came from (hashed into the manifest).
     pub file: PathBuf,
@@ -94,6 +127,103 @@ pub struct Source {
 pub struct Clip {
     pub name: String,
     pub sources: Vec<Source>,
+    /// A rig other than Human3.6M (from --bvh).
+    pub rig: Option<Rig>,
+    /// The gait cycle: first frame, period (frames), where it came from.
+    pub cycle: Option<(usize, f64, String)>,
+}
+
+/// Which frames to render.
+#[derive(Clone, Debug, PartialEq)]
+pub enum FrameSelection {
+    All,
+    Range(std::ops::Range<usize>),
+    Every(usize),
+    /// K frames spread evenly over each whole gait cycle.
+    Cycle(usize),
+}
+
+/// Most frames per cycle `--frames cycle=K` may ask for.
+pub const MAX_CYCLE_FRAMES: usize = 64;
+
+impl FrameSelection {
+    pub fn parse(spec: Option<&str>) -> Result<FrameSelection> {
+        let Some(s) = spec.map(str::trim) else {
+            return Ok(FrameSelection::All);
+        };
+        if s == "cycle" {
+            return Ok(FrameSelection::Cycle(4));
+        }
+        if let Some(k) = s.strip_prefix("cycle=") {
+            let k: usize = k
+                .trim()
+                .parse()
+                .ok()
+                .filter(|k| (1..=MAX_CYCLE_FRAMES).contains(k))
+                .with_context(|| {
+                    format!("--frames {s:?}: cycle=K needs a whole K from 1 to {MAX_CYCLE_FRAMES}")
+                })?;
+            return Ok(FrameSelection::Cycle(k));
+        }
+        if let Some(n) = s.strip_prefix("every=") {
+            let n: usize = n
+                .trim()
+                .parse()
+                .ok()
+                .filter(|n| *n >= 1)
+                .with_context(|| format!("--frames {s:?}: every=N needs a whole N ≥ 1"))?;
+            return Ok(FrameSelection::Every(n));
+        }
+        Ok(FrameSelection::Range(parse_frames(s)?))
+    }
+
+    /// The frames of a clip of `n` frames with gait `cycle` (start, period).
+    pub fn frames(&self, n: usize, cycle: Option<(usize, f64)>, what: &str) -> Result<Vec<usize>> {
+        Ok(match self {
+            FrameSelection::All => (0..n).collect(),
+            FrameSelection::Every(k) => (0..n).step_by(*k).collect(),
+            FrameSelection::Range(r) => {
+                anyhow::ensure!(
+                    r.end <= n,
+                    "--frames {}..{}: {what} has only {n} frames",
+                    r.start,
+                    r.end
+                );
+                r.clone().collect()
+            }
+            FrameSelection::Cycle(k) => {
+                let (start, period) = cycle.with_context(|| {
+                    format!("--frames cycle: no gait cycle found in {what} (no retiming period and no regular foot contacts); use --frames every=N or a range")
+                })?;
+                let f = cycle_frames(start, period, *k, n);
+                anyhow::ensure!(
+                    !f.is_empty(),
+                    "--frames cycle: {what} ({n} frames) holds no whole gait cycle of {period} frames from frame {start}"
+                );
+                f
+            }
+        })
+    }
+}
+
+/// K frames spread evenly over each whole cycle of `period` frames from `start`.
+pub fn cycle_frames(start: usize, period: f64, k: usize, n: usize) -> Vec<usize> {
+    let mut out = Vec::new();
+    if !(period >= 1.0) || k == 0 {
+        return out;
+    }
+    let mut c = 0usize;
+    while (start as f64 + (c + 1) as f64 * period) <= n as f64 {
+        let base = start as f64 + c as f64 * period;
+        for j in 0..k {
+            let f = (base + j as f64 * period / k as f64).round() as usize;
+            if out.last() != Some(&f) && f < n {
+                out.push(f);
+            }
+        }
+        c += 1;
+    }
+    out
 }
 
 /// Parse `a..b`, `a..=b` or `a` into a half-open range.
@@ -196,8 +326,159 @@ fn bvh_poses(path: &Path, keep_root: bool) -> Result<Vec<Pose>> {
     Ok(bvh.h36m_positions()?)
 }
 
-/// The clips of an export folder or of a data folder.
+fn to_vecs(poses: Vec<Pose>) -> Vec<Vec<DVec3>> {
+    poses.into_iter().map(|p| p.to_vec()).collect()
+}
+
+/// Up axis of Human3.6M poses (as the side view takes it).
+fn h36m_up(poses: &[Vec<DVec3>]) -> DVec3 {
+    let p: Vec<&Pose> = poses
+        .iter()
+        .filter_map(|p| p.as_slice().try_into().ok())
+        .collect();
+    side_view_axes(&p).1
+}
+
+/// The gait cycle of Human3.6M poses: `period` (25 Hz frames) when known, else
+/// from the right foot's contacts; the start is the first right-foot contact.
+fn h36m_cycle(poses: &[Vec<DVec3>], period: Option<(f64, String)>) -> Option<(usize, f64, String)> {
+    let up = h36m_up(poses);
+    let toe = retime::skeleton::RIGHT_TOE;
+    let h: Vec<f64> = poses.iter().map(|p| p[toe].dot(up)).collect();
+    let found = export::rig::contact_cycle(&h);
+    match period {
+        Some((p, src)) if p.is_finite() && p >= 1.0 => Some((found.map_or(0, |(s, _)| s), p, src)),
+        _ => found.map(|(s, p)| (s, p, "right-foot contacts".to_string())),
+    }
+}
+
+/// The cycle period (25 Hz frames) an export folder's manifest gives, if any.
+fn export_period(dir: &Path, name: &str) -> Option<(f64, String)> {
+    let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    if let Some(p) = v
+        .get("prediction")
+        .and_then(|p| p.get("period_25hz"))
+        .and_then(|p| p.as_f64())
+    {
+        return Some((p, "export manifest (retiming period)".into()));
+    }
+    // The retiming manifest the export read.
+    let inputs = v.get("inputs")?.as_array()?;
+    let m = inputs
+        .iter()
+        .find(|i| i.get("kind").and_then(|k| k.as_str()) == Some("retiming manifest"))?;
+    let path = PathBuf::from(m.get("path")?.as_str()?);
+    let id: SequenceId = name.parse().ok()?;
+    let rm = retime::manifest::RetimeManifest::read(path.parent()?).ok()?;
+    Some((rm.sequence(&id)?.period_25hz(), "retiming manifest".into()))
+}
+
+/// A sequence name for a --bvh file: its stem, with anything but letters, digits,
+/// `-`, `_` and `.` replaced by `_`.
+fn bvh_sequence_name(path: &Path) -> String {
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let clean: String = stem
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "-_.".contains(c) {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let clean = clean.trim_start_matches('.').to_string();
+    if clean.is_empty() {
+        "motion".into()
+    } else {
+        clean
+    }
+}
+
+/// The clips of --bvh files of any rig.
+fn load_bvh_clips(a: &RenderArgs) -> Result<Vec<Clip>> {
+    let units = Units::parse(&a.artist.units)?;
+    let mut clips: Vec<Clip> = Vec::new();
+    let mut names: BTreeMap<String, PathBuf> = BTreeMap::new();
+    for f in &a.artist.bvh {
+        let name = bvh_sequence_name(f);
+        if let Some(other) = names.get(&name) {
+            bail!(
+                "--bvh {} and {}: both would be sequence {name:?}; rename one",
+                other.display(),
+                f.display()
+            );
+        }
+        names.insert(name.clone(), f.clone());
+        let bvh = Bvh::read(f)?;
+        let rig = Rig::from_bvh(&bvh, units, a.keep_root)?;
+        eprintln!(
+            "{}: {} joints, {:.0} fps, {} frames, units {} ({}), figure {:.2} m tall, {}",
+            f.display(),
+            rig.joints.len(),
+            1.0 / rig.frame_time,
+            rig.poses.len(),
+            rig.units.name(),
+            if rig.units_detected {
+                "from its height"
+            } else {
+                "--units"
+            },
+            rig.height_mm / 1000.0,
+            if rig.h36m {
+                "Human3.6M body"
+            } else {
+                "body from its hierarchy"
+            }
+        );
+        let cycle = rig
+            .cycle()
+            .map(|(s, p)| (s, p, "foot contacts".to_string()));
+        clips.push(Clip {
+            name,
+            sources: vec![Source {
+                kind: "gt",
+                poses: rig.poses.clone(),
+                bvh: Some(f.clone()),
+                file: f.clone(),
+                zero_root: false,
+            }],
+            rig: Some(rig),
+            cycle,
+        });
+    }
+    Ok(clips)
+}
+
+/// The clips of an export folder, a data folder and --bvh files.
 pub fn load_clips(a: &RenderArgs, work: &Path) -> Result<Vec<Clip>> {
+    let mut clips = if a.input.is_some() || a.data.is_some() {
+        load_h36m_clips(a, work)?
+    } else {
+        Vec::new()
+    };
+    for c in load_bvh_clips(a)? {
+        if clips.iter().any(|o| o.name == c.name) {
+            bail!(
+                "--bvh {}: sequence name {:?} is already taken by the export or data input",
+                c.sources[0].file.display(),
+                c.name
+            );
+        }
+        clips.push(c);
+    }
+    anyhow::ensure!(
+        !clips.is_empty(),
+        "nothing to render: give --input EXPORT_DIR, --data DIR or --bvh FILE…"
+    );
+    Ok(clips)
+}
+
+fn load_h36m_clips(a: &RenderArgs, work: &Path) -> Result<Vec<Clip>> {
     if let Some(input) = &a.input {
         anyhow::ensure!(input.is_dir(), "--input {}: not a folder", input.display());
         let mut files = Vec::new();
@@ -214,7 +495,7 @@ pub fn load_clips(a: &RenderArgs, work: &Path) -> Result<Vec<Clip>> {
             if !a.sequence.is_empty() && !a.sequence.contains(&name) {
                 continue;
             }
-            let poses = bvh_poses(&f, a.keep_root)?;
+            let poses = to_vecs(bvh_poses(&f, a.keep_root)?);
             let list = by_name.entry(name.clone()).or_default();
             if list.iter().any(|s| s.kind == kind) {
                 bail!(
@@ -245,7 +526,13 @@ pub fn load_clips(a: &RenderArgs, work: &Path) -> Result<Vec<Clip>> {
                 input.display()
             );
             sources.sort_by_key(|s| if s.kind == "gt" { 0 } else { 1 });
-            clips.push(Clip { name, sources });
+            let cycle = h36m_cycle(&sources[0].poses, export_period(input, &name));
+            clips.push(Clip {
+                name,
+                sources,
+                rig: None,
+                cycle,
+            });
         }
         return Ok(clips);
     }
@@ -257,6 +544,11 @@ pub fn load_clips(a: &RenderArgs, work: &Path) -> Result<Vec<Clip>> {
         !a.sequence.is_empty(),
         "--data needs --sequence (e.g. S5/walking_1)"
     );
+    let retimed = if data.join(MANIFEST_FILE).is_file() {
+        retime::manifest::RetimeManifest::read(data).ok()
+    } else {
+        None
+    };
     let mut clips = Vec::new();
     for s in &a.sequence {
         let id: SequenceId = s
@@ -272,15 +564,23 @@ pub fn load_clips(a: &RenderArgs, work: &Path) -> Result<Vec<Clip>> {
         let sk = export::skeletal::from_motion(&motion, 2, a.keep_root);
         let bvh = work.join(format!("{}.gt.bvh", id.to_string().replace('/', "_")));
         export::bvh::write_bvh(&bvh, &sk).with_context(|| format!("writing {}", bvh.display()))?;
+        let poses = to_vecs(sk.positions());
+        let period = retimed
+            .as_ref()
+            .and_then(|m| m.sequence(&id))
+            .map(|q| (q.period_25hz(), "retiming manifest".to_string()));
+        let cycle = h36m_cycle(&poses, period);
         clips.push(Clip {
             name: id.to_string(),
             sources: vec![Source {
                 kind: "gt",
-                poses: sk.positions(),
+                poses,
                 bvh: Some(bvh),
                 file: path,
                 zero_root: false,
             }],
+            rig: None,
+            cycle,
         });
     }
     Ok(clips)
@@ -326,7 +626,8 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     } else {
         "builtin"
     };
-    let range = a.frames.as_deref().map(parse_frames).transpose()?;
+    let selection = FrameSelection::parse(a.frames.as_deref())?;
+    let view = View::parse(&a.artist.view)?;
     // Scratch space (BVH files of --data input), removed however the run ends.
     let work = retime::atomic::StagingDir::new(&std::env::temp_dir().join(format!(
         "neft-render-{}-{}",
@@ -334,23 +635,18 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         RUNS.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
     )))?;
     let clips = load_clips(a, work.path())?;
-    let body = BodySpec::h36m_default();
-    // Check every input before anything is written.
+    let h36m_body = BodySpec::h36m_default();
+    // Check every input (and choose every frame) before anything is written.
+    let mut chosen: Vec<Vec<Vec<usize>>> = Vec::new();
     for clip in &clips {
+        let mut per = Vec::new();
         for s in &clip.sources {
             let n = s.poses.len();
             anyhow::ensure!(n > 0, "{}: the sequence has no frames", s.file.display());
-            if let Some(r) = &range {
-                anyhow::ensure!(
-                    r.end <= n,
-                    "--frames {}..{}: sequence {} ({}) has only {n} frames",
-                    r.start,
-                    r.end,
-                    clip.name,
-                    s.kind
-                );
-            }
+            let what = format!("sequence {} ({})", clip.name, s.kind);
+            per.push(selection.frames(n, clip.cycle.as_ref().map(|c| (c.0, c.1)), &what)?);
         }
+        chosen.push(per);
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
 
@@ -358,17 +654,31 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     let mut seq_entries = Vec::new();
     let mut rendered_total = 0usize;
     let mut render_secs = 0.0;
-    for clip in &clips {
-        let all: Vec<&[Pose]> = clip.sources.iter().map(|s| s.poses.as_slice()).collect();
-        for s in &clip.sources {
-            anyhow::ensure!(
-                !s.poses.is_empty(),
-                "{}: the sequence has no frames",
-                s.file.display()
-            );
+    for (clip, clip_frames) in clips.iter().zip(&chosen) {
+        let all: Vec<&[Vec<DVec3>]> = clip.sources.iter().map(|s| s.poses.as_slice()).collect();
+        let scene = match &clip.rig {
+            Some(rig) => {
+                let joints = Some(rig.names()).filter(|_| !rig.h36m);
+                Scene::frame_axes(
+                    &rig.body(),
+                    joints,
+                    &all,
+                    a.size,
+                    view.axes(rig.up, rig.forward),
+                )
+            }
+            None => {
+                let poses: Vec<&Pose> = all
+                    .iter()
+                    .flat_map(|c| c.iter())
+                    .filter_map(|p| p.as_slice().try_into().ok())
+                    .collect();
+                // The side view's image right is the walker's facing.
+                let (right, up, _) = side_view_axes(&poses);
+                Scene::frame_axes(&h36m_body, None, &all, a.size, view.axes(up, right))
+            }
         }
-        let scene =
-            Scene::frame(&body, &all, a.size).with_context(|| format!("sequence {}", clip.name))?;
+        .with_context(|| format!("sequence {}", clip.name))?;
         let seq_dir = a.out.join(&clip.name);
         std::fs::create_dir_all(&seq_dir)?;
         let mut hashes = BTreeMap::new();
@@ -385,6 +695,7 @@ pub fn run(a: &RenderArgs) -> Result<()> {
             "scene": scene,
             "inputs": hashes,
             "keep_root": a.keep_root,
+            "units": clip.rig.as_ref().map(|r| r.units.name()),
             "script_sha256": if engine == Engine::Blender { Some(sha256_hex(blender::SCRIPT.as_bytes())) } else { None },
         });
         let scene_text = serde_json::to_string_pretty(&scene_doc)?;
@@ -402,26 +713,23 @@ pub fn run(a: &RenderArgs) -> Result<()> {
             }
             retime::atomic::write_file(&scene_path, scene_text.as_bytes())?;
         }
+        let bones: Vec<(usize, usize)> = match &clip.rig {
+            Some(rig) => rig
+                .joints
+                .iter()
+                .enumerate()
+                .filter_map(|(c, j)| j.parent.map(|p| (p, c)))
+                .collect(),
+            None => (0..retime::skeleton::NUM_JOINTS)
+                .filter_map(|c| retime::skeleton::PARENTS[c].map(|p| (p, c)))
+                .collect(),
+        };
         let mut kinds = serde_json::Map::new();
-        for s in &clip.sources {
+        for (s, frames) in clip.sources.iter().zip(clip_frames) {
             let n = s.poses.len();
-            let r = match &range {
-                Some(r) => {
-                    anyhow::ensure!(
-                        r.end <= n,
-                        "--frames {}..{}: sequence {} ({}) has only {n} frames",
-                        r.start,
-                        r.end,
-                        clip.name,
-                        s.kind
-                    );
-                    r.clone()
-                }
-                None => 0..n,
-            };
+            let frames = frames.clone();
             let dir = seq_dir.join(s.kind);
             std::fs::create_dir_all(&dir)?;
-            let frames: Vec<usize> = r.clone().collect();
             let todo: Vec<usize> = frames
                 .iter()
                 .copied()
@@ -433,10 +741,20 @@ pub fn run(a: &RenderArgs) -> Result<()> {
             match engine {
                 Engine::Blender => {
                     let bvh = s.bvh.as_ref().context("Blender needs a BVH file")?;
-                    let check = [0, n / 2, n - 1]
-                        .into_iter()
-                        .map(|f| (f, s.poses[f]))
-                        .collect();
+                    let check_frames = [0, n / 2, n - 1];
+                    let (check, rig) = match &clip.rig {
+                        Some(rig) => (
+                            BTreeMap::new(),
+                            Some(blender::RigJob::from_rig(rig, &check_frames)),
+                        ),
+                        None => (
+                            check_frames
+                                .into_iter()
+                                .filter_map(|f| Some((f, s.poses[f].as_slice().try_into().ok()?)))
+                                .collect(),
+                            None,
+                        ),
+                    };
                     let job = blender::Job {
                         scene: &scene,
                         bvh,
@@ -446,6 +764,7 @@ pub fn run(a: &RenderArgs) -> Result<()> {
                         check,
                         check_tolerance: 1.0,
                         threads: a.threads,
+                        rig,
                     };
                     blender::render(&job, |e| {
                         if let blender::Event::Frame { done, .. } = e {
@@ -469,8 +788,31 @@ pub fn run(a: &RenderArgs) -> Result<()> {
             render_secs += t.elapsed().as_secs_f64();
             rendered_total += todo.len();
             pb.finish_and_clear();
-            let mut entry = json!({"frames": [r.start, r.end], "total_frames": n,
+            // The skeleton seen by the same camera, for the prediction/ground-truth overlay.
+            let joints2d: serde_json::Map<String, serde_json::Value> = frames
+                .iter()
+                .map(|&f| {
+                    let pts: Vec<[f64; 2]> = s.poses[f]
+                        .iter()
+                        .map(|p| {
+                            let (i, j) = scene.project(*p);
+                            [(i * 10.0).round() / 10.0, (j * 10.0).round() / 10.0]
+                        })
+                        .collect();
+                    (f.to_string(), json!(pts))
+                })
+                .collect();
+            retime::atomic::write_file(
+                &dir.join("skeleton.json"),
+                serde_json::to_string(&json!({"bones": bones, "width": a.size, "height": a.size, "joints2d": joints2d}))?
+                    .as_bytes(),
+            )?;
+            let contiguous = frames.windows(2).all(|w| w[1] == w[0] + 1);
+            let mut entry = json!({"frame_list": frames, "total_frames": n,
                 "rendered_now": todo.len(), "dir": format!("{}/{}", clip.name, s.kind)});
+            if contiguous {
+                entry["frames"] = json!([frames[0], frames[frames.len() - 1] + 1]);
+            }
             if s.kind == "pred" {
                 // Frames before the first full history are ground truth copied into
                 // the prediction; sheets leave them out.
@@ -483,6 +825,11 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         seq_entries.push(json!({
             "name": clip.name,
             "kinds": kinds,
+            "cycle": clip.cycle.as_ref().map(|(start, period, source)| json!({"start": start, "period": period, "source": source})),
+            "rig": clip.rig.as_ref().map(|r| json!({"units": r.units.name(), "units_detected": r.units_detected,
+                "height_mm": r.height_mm, "up": r.up, "forward": r.forward, "travels": r.travels,
+                "fps": 1.0 / r.frame_time, "joints": r.joints, "h36m_body": r.h36m})),
+            "view": a.artist.view,
             "near": scene.near,
             "far": scene.far,
             "camera": scene.camera,
@@ -614,6 +961,7 @@ pub fn bench(a: &BenchRenderArgs) -> Result<()> {
                     check: BTreeMap::new(),
                     check_tolerance: 1.0,
                     threads: 0,
+                    rig: None,
                 };
                 blender::render(&job, |e| {
                     if let blender::Event::Frame { done: 1, .. } = e {

@@ -1,0 +1,742 @@
+//! Any BVH rig as a depth-rendering subject: units, up axis, walking direction, a
+//! body built from the file's own hierarchy, and the gait cycle from foot contacts.
+//!
+//! Joint roles come from the names real exporters write (Mixamo `mixamorig:LeftUpLeg`,
+//! CMU/cgspeed `LHipJoint LeftUpLeg`, CMU/Daz `lThigh lShldr`, MocapBank/MotionBuilder
+//! `LeftHip LeftKnee LeftCollar LeftShoulder LeftElbow`, Rokoko `LeftThigh LeftShin`,
+//! Blender/Rigify `thigh.L DEF-upper_arm.L`, Human3.6M): a prefix up to `:` or `|` is
+//! dropped, the side is read from `Left…`/`…_L`/`l…`-style markers, the rest matched
+//! against keywords. A bone (joint → child) takes the role of the joint it starts
+//! at; its radius is the Human3.6M body's radius for that part scaled by the figure's
+//! height. An unrecognised bone is a capsule of radius proportional to its length;
+//! bones shorter than 0.5 % of the figure's height are skipped.
+//!
+//! A file whose hierarchy is the Human3.6M one keeps the Human3.6M body as it is.
+
+use crate::body::{BodySpec, JointPoint, PartSpec};
+use crate::bvh::{Bvh, Channel};
+use anyhow::{bail, Result};
+use glam::DVec3;
+use retime::skeleton::{joint_index, JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
+use std::collections::BTreeMap;
+
+/// Length units of a BVH file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Units {
+    Mm,
+    Cm,
+    M,
+    Inch,
+}
+
+impl Units {
+    /// Millimetres per file unit.
+    pub fn mm(self) -> f64 {
+        match self {
+            Units::Mm => 1.0,
+            Units::Cm => 10.0,
+            Units::M => 1000.0,
+            Units::Inch => 25.4,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Units::Mm => "mm",
+            Units::Cm => "cm",
+            Units::M => "m",
+            Units::Inch => "in",
+        }
+    }
+
+    /// `auto` (None), `mm`, `cm`, `m` or `in`.
+    pub fn parse(s: &str) -> Result<Option<Units>> {
+        Ok(Some(match s {
+            "auto" => return Ok(None),
+            "mm" => Units::Mm,
+            "cm" => Units::Cm,
+            "m" => Units::M,
+            "in" | "inch" | "inches" => Units::Inch,
+            _ => bail!("--units {s:?}: expected auto, mm, cm, m or in"),
+        }))
+    }
+
+    /// The unit in which a figure `height` units tall is closest (in ratio) to an
+    /// adult's 1.7 m.
+    pub fn detect(height: f64) -> Units {
+        [Units::Mm, Units::Cm, Units::M, Units::Inch]
+            .into_iter()
+            .min_by(|a, b| {
+                let d = |u: Units| (height * u.mm() / 1700.0).ln().abs();
+                d(*a).total_cmp(&d(*b))
+            })
+            .unwrap_or(Units::Mm)
+    }
+}
+
+/// Which body part a joint starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    Pelvis,
+    Spine,
+    Neck,
+    Head,
+    Clavicle,
+    UpperArm,
+    Forearm,
+    Hand,
+    Finger,
+    /// The short bone from the pelvis centre to a hip (CMU `LHipJoint`).
+    HipBone,
+    Thigh,
+    Shin,
+    Foot,
+    Toe,
+    Other,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Side {
+    Left,
+    Right,
+    Centre,
+}
+
+/// The side marker of a name and the name without it (lower case, no separators).
+pub fn split_side(raw: &str) -> (Side, String) {
+    // Drop namespace prefixes (`mixamorig:`, `Armature|`) and Rigify layer prefixes.
+    let base = raw.rsplit([':', '|']).next().unwrap_or(raw);
+    let base = ["DEF-", "ORG-", "MCH-", "Bip01 ", "Bip001 "]
+        .iter()
+        .fold(base, |s, p| s.strip_prefix(p).unwrap_or(s));
+    let lower = base.to_ascii_lowercase();
+    let tokens: Vec<&str> = lower
+        .split([' ', '_', '.', '-'])
+        .filter(|t| !t.is_empty())
+        .collect();
+    let join = |skip: &dyn Fn(usize, &str) -> bool| -> String {
+        tokens
+            .iter()
+            .enumerate()
+            .filter(|(i, t)| !skip(*i, t))
+            .map(|(_, t)| *t)
+            .collect()
+    };
+    let side_of = |t: &str| match t {
+        "l" | "left" => Some(Side::Left),
+        "r" | "right" => Some(Side::Right),
+        _ => None,
+    };
+    // A whole token: `thigh.L`, `L_Thigh`, `Bip01 L Thigh`.
+    if let Some((i, s)) = tokens
+        .iter()
+        .enumerate()
+        .find_map(|(i, t)| side_of(t).map(|s| (i, s)))
+    {
+        if tokens.len() > 1 {
+            return (s, join(&|k, _| k == i));
+        }
+    }
+    let flat: String = tokens.concat();
+    for (word, side) in [("left", Side::Left), ("right", Side::Right)] {
+        if let Some(rest) = flat.strip_prefix(word) {
+            return (side, rest.to_string());
+        }
+        if let Some(rest) = flat.strip_suffix(word) {
+            return (side, rest.to_string());
+        }
+    }
+    // CMU style: `lShldr`, `LHipJoint`, `rThigh` (a side letter, then an upper-case letter).
+    let b = base.as_bytes();
+    if b.len() >= 2 && b[1].is_ascii_uppercase() {
+        match b[0] {
+            b'l' | b'L' => return (Side::Left, flat[1..].to_string()),
+            b'r' | b'R' => return (Side::Right, flat[1..].to_string()),
+            _ => {}
+        }
+    }
+    (Side::Centre, flat)
+}
+
+/// The role a name says, before structural corrections.
+fn role_of_name(s: &str, side: Side) -> Role {
+    let has = |w: &[&str]| w.iter().any(|k| s.contains(k));
+    if has(&[
+        "thumb", "index", "middle", "ring", "pinky", "little", "finger", "carpal",
+    ]) {
+        return Role::Finger;
+    }
+    if has(&["toe"]) {
+        return Role::Toe;
+    }
+    if has(&["hipjoint", "buttock"]) {
+        return Role::HipBone;
+    }
+    if has(&["hand", "wrist", "palm"]) {
+        return Role::Hand;
+    }
+    if has(&["forearm", "lowerarm", "lowarm", "elbow"]) {
+        return Role::Forearm;
+    }
+    if has(&["collar", "clavicle"]) {
+        return Role::Clavicle;
+    }
+    if has(&["shoulder"]) {
+        // Corrected to the upper arm when the rig also has a collar bone.
+        return Role::Clavicle;
+    }
+    if has(&["upperarm", "uparm", "shldr", "arm"]) {
+        return Role::UpperArm;
+    }
+    if has(&["upleg", "upperleg", "thigh"]) {
+        return Role::Thigh;
+    }
+    if side != Side::Centre && has(&["hip"]) {
+        return Role::Thigh;
+    }
+    if has(&["shin", "calf", "knee", "lowerleg", "lowleg", "leg"]) {
+        return Role::Shin;
+    }
+    if has(&["foot", "ankle"]) {
+        return Role::Foot;
+    }
+    if has(&["neck"]) {
+        return Role::Neck;
+    }
+    if has(&["headtop", "headend", "headsite", "headnub"]) {
+        return Role::Other;
+    }
+    if has(&["head"]) {
+        return Role::Head;
+    }
+    if has(&["hips", "hip", "pelvis"]) {
+        return Role::Pelvis;
+    }
+    if has(&["spine", "chest", "abdomen", "back", "torso", "waist"]) {
+        return Role::Spine;
+    }
+    Role::Other
+}
+
+/// One joint (or End Site) of a rig.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct RigJoint {
+    /// The file's name; End Sites `"<parent> End Site"` (Human3.6M files: the skeleton's names).
+    pub name: String,
+    pub parent: Option<usize>,
+    pub role: Role,
+    pub side: Side,
+    pub end_site: bool,
+}
+
+/// A BVH file ready to render: joints, poses in mm, and how they were obtained.
+#[derive(Clone, Debug)]
+pub struct Rig {
+    pub joints: Vec<RigJoint>,
+    pub units: Units,
+    /// Whether the unit was detected (not given).
+    pub units_detected: bool,
+    /// Figure height in the rest pose (mm).
+    pub height_mm: f64,
+    /// The file's up axis (a unit axis).
+    pub up: DVec3,
+    /// Horizontal walking direction over the clip, or the character's facing when it
+    /// does not travel (unit vector).
+    pub forward: DVec3,
+    /// Whether `forward` is the travel direction (else the facing).
+    pub travels: bool,
+    /// Joint positions per frame (mm), root travel removed unless kept.
+    pub poses: Vec<Vec<DVec3>>,
+    /// Per frame, the shift (mm) subtracted after scaling the file's positions.
+    pub shifts: Vec<DVec3>,
+    pub frame_time: f64,
+    /// Whether the file has the Human3.6M hierarchy (its body is the Human3.6M one).
+    pub h36m: bool,
+}
+
+/// The first joint with a role (and side).
+fn find(joints: &[RigJoint], role: Role, side: Side) -> Option<usize> {
+    joints
+        .iter()
+        .position(|j| j.role == role && j.side == side && !j.end_site)
+}
+
+impl Rig {
+    /// Read a parsed BVH as a rig. `units` None: detected from the figure's height.
+    /// `keep_root` false: the root's horizontal travel is removed (the figure walks
+    /// in place), its height and rotation kept.
+    pub fn from_bvh(bvh: &Bvh, units: Option<Units>, keep_root: bool) -> Result<Rig> {
+        let path = bvh.path.display();
+        anyhow::ensure!(
+            !bvh.frames.is_empty(),
+            "{path}: the file has no frames (Frames: 0): nothing to render"
+        );
+        let root = bvh.root();
+        let has_pos = root.channels.iter().any(|c| {
+            matches!(
+                c,
+                Channel::Xposition | Channel::Yposition | Channel::Zposition
+            )
+        });
+        anyhow::ensure!(
+            has_pos,
+            "{path}:{}: the root joint {:?} has no position channels (Xposition Yposition Zposition): \
+             the figure's place in the world is unknown",
+            root.line,
+            root.name
+        );
+        let h36m_map = bvh.h36m_joints().ok();
+        let mut joints: Vec<RigJoint> = bvh
+            .joints
+            .iter()
+            .map(|j| {
+                let (side, rest) = split_side(&j.name);
+                let role = if j.end_site {
+                    Role::Other
+                } else {
+                    role_of_name(&rest, side)
+                };
+                RigJoint {
+                    name: j.name.clone(),
+                    parent: j.parent,
+                    role,
+                    side,
+                    end_site: j.end_site,
+                }
+            })
+            .collect();
+        if let Some(map) = &h36m_map {
+            // The skeleton's own names (the Human3.6M body refers to them).
+            for (k, &i) in map.iter().enumerate() {
+                joints[i].name = JOINT_NAMES[k].to_string();
+            }
+        }
+        let mut seen: BTreeMap<&str, usize> = BTreeMap::new();
+        for (i, j) in bvh.joints.iter().enumerate() {
+            if let Some(&first) = seen.get(j.name.as_str()) {
+                bail!(
+                    "{path}:{}: joint name {:?} is used twice (first at line {}): joints must have distinct names",
+                    j.line,
+                    j.name,
+                    bvh.joints[first].line
+                );
+            }
+            seen.insert(&j.name, i);
+        }
+        // Structural corrections of roles.
+        for side in [Side::Left, Side::Right] {
+            let has_collar = bvh.joints.iter().zip(&joints).any(|(b, j)| {
+                j.side == side && {
+                    let (_, rest) = split_side(&b.name);
+                    rest.contains("collar") || rest.contains("clavicle")
+                }
+            });
+            for (b, j) in bvh.joints.iter().zip(joints.iter_mut()) {
+                let (_, rest) = split_side(&b.name);
+                if j.side == side && has_collar && rest.contains("shoulder") {
+                    j.role = Role::UpperArm;
+                }
+            }
+        }
+        if joints[0].role == Role::Other {
+            joints[0].role = Role::Pelvis;
+        }
+
+        let rest = bvh.rest_positions();
+        let pelvis = find(&joints, Role::Pelvis, Side::Centre).unwrap_or(0);
+        let head = find(&joints, Role::Head, Side::Centre);
+        // Up: the world axis closest to pelvis → head in the rest pose; else BVH's Y.
+        let up = head
+            .map(|h| snap_to_axis(rest[h] - rest[pelvis]))
+            .filter(|v| v.length_squared() > 0.5)
+            .unwrap_or(DVec3::Y);
+        let (lo, hi) = rest.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| {
+            (lo.min(p.dot(up)), hi.max(p.dot(up)))
+        });
+        let height = hi - lo;
+        anyhow::ensure!(
+            height.is_finite() && height > 0.0,
+            "{path}: the rest pose has no height along the up axis: cannot size the figure"
+        );
+        let units_detected = units.is_none();
+        let units = units.unwrap_or_else(|| Units::detect(height));
+        let scale = units.mm();
+
+        let raw: Vec<Vec<DVec3>> = (0..bvh.frames.len())
+            .map(|f| bvh.positions(f).into_iter().map(|p| p * scale).collect())
+            .collect();
+        for (f, p) in raw.iter().enumerate() {
+            anyhow::ensure!(
+                p.iter()
+                    .all(|v| v.is_finite() && v.abs().max_element() < 1e12),
+                "{path}: frame {f}: the joint positions overflow (values too large)"
+            );
+        }
+        let flat = |v: DVec3| v - up * v.dot(up);
+        let travel = flat(raw[raw.len() - 1][0] - raw[0][0]);
+        let travels = travel.length() > 0.25 * height * scale;
+        let forward = if travels {
+            travel.normalize()
+        } else {
+            facing(&joints, &raw, up)
+        };
+        let shifts: Vec<DVec3> = raw
+            .iter()
+            .map(|p| if keep_root { DVec3::ZERO } else { flat(p[0]) })
+            .collect();
+        let poses = raw
+            .iter()
+            .zip(&shifts)
+            .map(|(p, s)| p.iter().map(|v| *v - *s).collect())
+            .collect();
+        Ok(Rig {
+            joints,
+            units,
+            units_detected,
+            height_mm: height * scale,
+            up,
+            forward,
+            travels,
+            poses,
+            shifts,
+            frame_time: bvh.frame_time,
+            h36m: h36m_map.is_some(),
+        })
+    }
+
+    pub fn names(&self) -> Vec<String> {
+        self.joints.iter().map(|j| j.name.clone()).collect()
+    }
+
+    /// The depth body: the Human3.6M one for a Human3.6M hierarchy, else built from
+    /// the hierarchy.
+    pub fn body(&self) -> BodySpec {
+        if self.h36m {
+            return BodySpec::h36m_default();
+        }
+        build_body(&self.joints, &self.poses[0], self.height_mm, self.up)
+    }
+
+    /// The two lowest foot joints (left, right) whose contacts give the gait cycle:
+    /// recognised toes or feet, else the lowest joints on each side.
+    pub fn feet(&self) -> Option<(usize, usize)> {
+        let mean_h = |j: usize| {
+            self.poses.iter().map(|p| p[j].dot(self.up)).sum::<f64>() / self.poses.len() as f64
+        };
+        let pick = |side: Side| -> Option<usize> {
+            let cands: Vec<usize> = (0..self.joints.len())
+                .filter(|&j| {
+                    self.joints[j].side == side
+                        && matches!(self.joints[j].role, Role::Foot | Role::Toe)
+                })
+                .collect();
+            let cands = if cands.is_empty() {
+                (0..self.joints.len())
+                    .filter(|&j| self.joints[j].side == side)
+                    .collect()
+            } else {
+                cands
+            };
+            cands
+                .into_iter()
+                .min_by(|&a, &b| mean_h(a).total_cmp(&mean_h(b)))
+        };
+        Some((pick(Side::Left)?, pick(Side::Right)?))
+    }
+
+    /// The gait cycle (first right-foot contact, period in frames) from foot
+    /// contacts: the right foot's height is the lowest of its foot and toe joints
+    /// (and their End Sites), so heel strike to toe-off is one contact.
+    pub fn cycle(&self) -> Option<(usize, f64)> {
+        let (_, right) = self.feet()?;
+        let is_foot = |j: usize| {
+            let r = |k: usize| matches!(self.joints[k].role, Role::Foot | Role::Toe);
+            self.joints[j].side == Side::Right
+                && (r(j) || (self.joints[j].end_site && self.joints[j].parent.is_some_and(r)))
+        };
+        let mut parts: Vec<usize> = (0..self.joints.len()).filter(|&j| is_foot(j)).collect();
+        if parts.is_empty() {
+            parts.push(right);
+        }
+        let h: Vec<f64> = self
+            .poses
+            .iter()
+            .map(|p| {
+                parts
+                    .iter()
+                    .map(|&j| p[j].dot(self.up))
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .collect();
+        contact_cycle(&h)
+    }
+}
+
+/// The first contact onset and the median onset interval of a foot-height signal:
+/// contact = within 15 % of the height range above its minimum.
+pub fn contact_cycle(height: &[f64]) -> Option<(usize, f64)> {
+    let (lo, hi) = height
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(l, h), v| (l.min(*v), h.max(*v)));
+    let range = hi - lo;
+    if !(range > 1.0) {
+        return None;
+    }
+    let thr = lo + 0.15 * range;
+    // Onsets: a contact frame after a frame well off the ground (hysteresis at 30 %).
+    let lift = lo + 0.3 * range;
+    let mut onsets = Vec::new();
+    let mut airborne = false;
+    for (i, &v) in height.iter().enumerate() {
+        if v > lift {
+            airborne = true;
+        } else if v <= thr && airborne {
+            onsets.push(i);
+            airborne = false;
+        }
+    }
+    if onsets.len() < 2 {
+        return None;
+    }
+    let mut d: Vec<usize> = onsets.windows(2).map(|w| w[1] - w[0]).collect();
+    d.sort_unstable();
+    let period = d[d.len() / 2] as f64;
+    Some((onsets[0], period))
+}
+
+/// The character's facing (horizontal): forward = left × up, left from the hips,
+/// else the shoulders.
+fn facing(joints: &[RigJoint], poses: &[Vec<DVec3>], up: DVec3) -> DVec3 {
+    let pair = [Role::Thigh, Role::UpperArm, Role::Clavicle, Role::HipBone]
+        .into_iter()
+        .find_map(|r| Some((find(joints, r, Side::Left)?, find(joints, r, Side::Right)?)));
+    let mut left = DVec3::ZERO;
+    if let Some((l, r)) = pair {
+        for p in poses {
+            left += (p[l] - p[r]).normalize_or_zero();
+        }
+    }
+    let left = left - up * left.dot(up);
+    let left = left
+        .try_normalize()
+        .unwrap_or_else(|| up.any_orthonormal_vector());
+    left.cross(up).normalize()
+}
+
+fn snap_to_axis(v: DVec3) -> DVec3 {
+    let a = v.abs();
+    if a.x >= a.y && a.x >= a.z {
+        DVec3::X * v.x.signum()
+    } else if a.y >= a.z {
+        DVec3::Y * v.y.signum()
+    } else {
+        DVec3::Z * v.z.signum()
+    }
+}
+
+/// The Human3.6M skeleton's rest height (mm, along Y) and hip-to-neck distance,
+/// to which the body's radii belong.
+fn h36m_measures() -> (f64, f64) {
+    let mut p = [DVec3::ZERO; NUM_JOINTS];
+    for j in 0..NUM_JOINTS {
+        let o = DVec3::from_array(OFFSETS_MM[j]);
+        p[j] = PARENTS[j].map_or(DVec3::ZERO, |q| p[q]) + o;
+    }
+    let (lo, hi) = p
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(l, h), v| (l.min(v.y), h.max(v.y)));
+    let j = |n: &str| p[joint_index(n).expect("skeleton joint")];
+    (hi - lo, (j("Neck") - j("Hips")).length())
+}
+
+/// Human3.6M body radius (mm) of a bone starting at a joint of `role`.
+fn bone_radius(role: Role) -> Option<f64> {
+    Some(match role {
+        Role::Pelvis => 80.0,
+        Role::Spine => 70.0,
+        Role::Neck => 50.0,
+        Role::Head => 90.0,
+        Role::Clavicle => 50.0,
+        Role::UpperArm => 45.0,
+        Role::Forearm => 37.0,
+        Role::Hand => 33.0,
+        Role::Finger => 9.0,
+        Role::HipBone => 80.0,
+        Role::Thigh => 72.0,
+        Role::Shin => 52.0,
+        Role::Foot => 42.0,
+        Role::Toe => 22.0,
+        Role::Other => return None,
+    })
+}
+
+/// The body of a rig from its hierarchy (see the module documentation); `pose` is
+/// one frame's joint positions (mm) for the proportions.
+pub fn build_body(joints: &[RigJoint], pose: &[DVec3], height_mm: f64, up: DVec3) -> BodySpec {
+    let (_, h_torso) = h36m_measures();
+    // The Human3.6M body is an adult of average build, about 1.7 m tall.
+    let s = height_mm / 1700.0;
+    let name = |i: usize| joints[i].name.clone();
+    let mut parts = Vec::new();
+    let pelvis = find(joints, Role::Pelvis, Side::Centre);
+    let neck = find(joints, Role::Neck, Side::Centre);
+    let head = find(joints, Role::Head, Side::Centre);
+    let arm = |side| find(joints, Role::UpperArm, side);
+    let thigh = |side| find(joints, Role::Thigh, side);
+    let children = |j: usize| -> Vec<usize> {
+        (0..joints.len())
+            .filter(|&c| joints[c].parent == Some(j))
+            .collect()
+    };
+    // An End Site is usable only as the single child of its parent: Blender's
+    // importer puts a bone's tail at the mean of its children.
+    let usable =
+        |c: usize| !joints[c].end_site || joints[c].parent.is_some_and(|p| children(p).len() == 1);
+    let mut torso = false;
+    if let (Some(p), Some(top), Some(l), Some(r)) =
+        (pelvis, neck.or(head), arm(Side::Left), arm(Side::Right))
+    {
+        let len = (pose[top] - pose[p]).length();
+        let width = (pose[l] - pose[r]).length();
+        if len > 0.05 * height_mm && width > 0.05 * height_mm {
+            parts.push(PartSpec::Ellipsoid {
+                name: "torso".into(),
+                center: JointPoint {
+                    a: name(p),
+                    b: name(top),
+                    t: 0.45,
+                },
+                up_from: name(p),
+                up_to: name(top),
+                side_from: name(r),
+                side_to: name(l),
+                // Half the shoulder joints' spacing, within the usual builds.
+                radii: [
+                    (0.48 * width).clamp(120.0 * s, 200.0 * s),
+                    290.0 * len / h_torso,
+                    115.0 * s,
+                ],
+            });
+            parts.push(PartSpec::Capsule {
+                name: "shoulders".into(),
+                from: name(r),
+                to: name(l),
+                radius: 58.0 * s,
+            });
+            torso = true;
+        }
+    }
+    let mut head_done = false;
+    if let Some(h) = head {
+        let tops: Vec<usize> = children(h).into_iter().filter(|&c| usable(c)).collect();
+        if let (Some(&top), Some(l), Some(r)) = (tops.first(), arm(Side::Left), arm(Side::Right)) {
+            if (pose[top] - pose[h]).length() > 0.03 * height_mm {
+                parts.push(PartSpec::Ellipsoid {
+                    name: "head".into(),
+                    center: JointPoint {
+                        a: name(h),
+                        b: name(top),
+                        t: 0.35,
+                    },
+                    up_from: name(h),
+                    up_to: name(top),
+                    side_from: name(r),
+                    side_to: name(l),
+                    radii: [78.0 * s, 112.0 * s, 98.0 * s],
+                });
+                head_done = true;
+            }
+        }
+    }
+    if let (Some(l), Some(r)) = (thigh(Side::Left), thigh(Side::Right)) {
+        parts.push(PartSpec::Capsule {
+            name: "pelvis".into(),
+            from: name(r),
+            to: name(l),
+            radius: 95.0 * s,
+        });
+    }
+    for (c, j) in joints.iter().enumerate() {
+        let Some(p) = j.parent else { continue };
+        if !usable(c) {
+            continue;
+        }
+        let len = (pose[c] - pose[p]).length();
+        if len < 0.005 * height_mm {
+            continue; // zero-length bones (CMU's Hips → LHipJoint) add nothing
+        }
+        let role = joints[p].role;
+        if (role == Role::Head && head_done)
+            || (role == Role::Spine && torso && j.role == Role::Spine)
+        {
+            continue;
+        }
+        let radius = match bone_radius(role) {
+            Some(r) => r * s,
+            None => (0.15 * len).min(60.0 * s),
+        };
+        parts.push(PartSpec::Capsule {
+            name: format!("{} → {}", joints[p].name, j.name),
+            from: name(p),
+            to: name(c),
+            radius,
+        });
+    }
+    let _ = up;
+    BodySpec { parts }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sides_and_roles_of_common_schemes() {
+        let cases = [
+            ("mixamorig:LeftUpLeg", Side::Left, Role::Thigh),
+            ("mixamorig:RightForeArm", Side::Right, Role::Forearm),
+            ("mixamorig:LeftHandIndex1", Side::Left, Role::Finger),
+            ("mixamorig:Spine2", Side::Centre, Role::Spine),
+            ("LHipJoint", Side::Left, Role::HipBone),
+            ("lShldr", Side::Left, Role::UpperArm),
+            ("rThigh", Side::Right, Role::Thigh),
+            ("rShin", Side::Right, Role::Shin),
+            ("LeftKnee", Side::Left, Role::Shin),
+            ("LeftElbow", Side::Left, Role::Forearm),
+            ("LeftAnkle", Side::Left, Role::Foot),
+            ("LeftCollar", Side::Left, Role::Clavicle),
+            ("thigh.L", Side::Left, Role::Thigh),
+            ("DEF-upper_arm.R", Side::Right, Role::UpperArm),
+            ("LowerBack", Side::Centre, Role::Spine),
+            ("LeftToeBase", Side::Left, Role::Toe),
+            ("HeadTop_End", Side::Centre, Role::Other),
+            ("Head", Side::Centre, Role::Head),
+        ];
+        for (n, side, role) in cases {
+            let (s, rest) = split_side(n);
+            assert_eq!((s, role_of_name(&rest, s)), (side, role), "{n}");
+        }
+    }
+
+    #[test]
+    fn units_from_height() {
+        assert_eq!(Units::detect(1.75), Units::M);
+        assert_eq!(Units::detect(68.0), Units::Inch);
+        assert_eq!(Units::detect(172.0), Units::Cm);
+        assert_eq!(Units::detect(1650.0), Units::Mm);
+    }
+
+    #[test]
+    fn cycle_from_contacts() {
+        let h: Vec<f64> = (0..200)
+            .map(|i| (i as f64 / 37.0 * std::f64::consts::TAU).sin().max(0.0) * 100.0)
+            .collect();
+        let (start, p) = contact_cycle(&h).unwrap();
+        assert!((p - 37.0).abs() <= 1.0, "{p}");
+        assert!(start > 15 && start < 25, "{start}");
+        assert!(contact_cycle(&[5.0; 50]).is_none());
+    }
+}
