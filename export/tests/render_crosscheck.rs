@@ -122,6 +122,7 @@ fn blender_failure_is_reported() {
         check: BTreeMap::new(),
         check_tolerance: 1.0,
         threads: 1,
+        rig: None,
     };
     let e = format!("{:#}", blender::render(&job, |_| {}).unwrap_err());
     assert!(e.contains("broken.bvh") && e.contains("Blender"), "{e}");
