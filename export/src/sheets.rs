@@ -105,6 +105,101 @@ pub fn windows(frames: &[usize], k: usize) -> Vec<Vec<usize>> {
         .collect()
 }
 
+/// For each whole gait cycle of `period` frames from `start` within `0..n`, the
+/// `k` frames spread evenly over it: `start + c·period + round(j·period/k)`.
+pub fn cycle_windows(start: usize, period: f64, k: usize, n: usize) -> Vec<Vec<usize>> {
+    let mut out = Vec::new();
+    if !(period >= 1.0) || k == 0 || !period.is_finite() {
+        return out;
+    }
+    let mut c = 0usize;
+    while start as f64 + (c + 1) as f64 * period <= n as f64 {
+        let base = start as f64 + c as f64 * period;
+        let mut w: Vec<usize> = (0..k)
+            .map(|j| (base + j as f64 * period / k as f64).round() as usize)
+            .collect();
+        w.dedup();
+        if w.len() == k && w.iter().all(|&f| f < n) {
+            out.push(w);
+        }
+        c += 1;
+    }
+    out
+}
+
+/// Skeleton colours of the overlay (the paper's Fig. 6(a)).
+pub const GROUND_TRUTH_GREEN: [u8; 3] = [40, 200, 60];
+pub const PREDICTION_RED: [u8; 3] = [230, 40, 40];
+
+/// One skeleton to draw: 2-D joint positions (pixels), bones, colour.
+pub struct Skeleton<'a> {
+    pub joints: &'a [[f64; 2]],
+    pub bones: &'a [(usize, usize)],
+    pub colour: [u8; 3],
+}
+
+/// A cell of `width`×`height` with the skeletons drawn in order (later ones on
+/// top) on a dark background.
+pub fn draw_skeletons(width: u32, height: u32, skeletons: &[Skeleton]) -> image::RgbImage {
+    let mut img = image::RgbImage::from_pixel(width, height, image::Rgb([24, 24, 24]));
+    let r = (width.min(height) as f64 / 160.0).max(1.0);
+    for sk in skeletons {
+        let mut dot = |x: f64, y: f64, rad: f64| {
+            let (x0, x1) = ((x - rad).floor() as i64, (x + rad).ceil() as i64);
+            let (y0, y1) = ((y - rad).floor() as i64, (y + rad).ceil() as i64);
+            for yy in y0.max(0)..=y1.min(height as i64 - 1) {
+                for xx in x0.max(0)..=x1.min(width as i64 - 1) {
+                    let (dx, dy) = (xx as f64 + 0.5 - x, yy as f64 + 0.5 - y);
+                    if dx * dx + dy * dy <= rad * rad {
+                        img.put_pixel(xx as u32, yy as u32, image::Rgb(sk.colour));
+                    }
+                }
+            }
+        };
+        for &(a, b) in sk.bones {
+            let (Some(pa), Some(pb)) = (sk.joints.get(a), sk.joints.get(b)) else {
+                continue;
+            };
+            if !(pa.iter().chain(pb).all(|v| v.is_finite())) {
+                continue;
+            }
+            let len = ((pb[0] - pa[0]).powi(2) + (pb[1] - pa[1]).powi(2)).sqrt();
+            // Bounded: a bone off the image costs at most a few image diagonals.
+            let steps = (len / (0.5 * r)).ceil().min(4.0 * (width + height) as f64) as usize;
+            for k in 0..=steps {
+                let t = k as f64 / steps.max(1) as f64;
+                dot(pa[0] + t * (pb[0] - pa[0]), pa[1] + t * (pb[1] - pa[1]), r);
+            }
+        }
+        for p in sk.joints {
+            if p.iter().all(|v| v.is_finite()) {
+                dot(p[0], p[1], 1.6 * r);
+            }
+        }
+    }
+    img
+}
+
+/// PNG bytes of a colour image.
+pub fn rgb_png(img: &image::RgbImage) -> anyhow::Result<Vec<u8>> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png)?;
+    Ok(out.into_inner())
+}
+
+/// Cells side by side in one image.
+pub fn strip(cells: &[image::RgbImage]) -> image::RgbImage {
+    let w: u32 = cells.iter().map(|c| c.width()).sum();
+    let h = cells.iter().map(|c| c.height()).max().unwrap_or(0);
+    let mut out = image::RgbImage::new(w.max(1), h.max(1));
+    let mut x = 0;
+    for c in cells {
+        image::imageops::replace(&mut out, c, x as i64, 0);
+        x += c.width();
+    }
+    out
+}
+
 impl Sheet {
     pub fn to_png(&self) -> anyhow::Result<Vec<u8>> {
         let mut out = std::io::Cursor::new(Vec::new());
@@ -130,5 +225,42 @@ mod tests {
         let f: Vec<usize> = (0..10).collect();
         assert_eq!(windows(&f, 4), vec![vec![0, 1, 2, 3], vec![4, 5, 6, 7]]);
         assert!(windows(&[0, 1, 3, 4], 4).is_empty());
+    }
+
+    #[test]
+    fn cycle_windows_spread_over_one_cycle() {
+        let w = cycle_windows(5, 33.0, 4, 80);
+        assert_eq!(w, vec![vec![5, 13, 22, 30], vec![38, 46, 55, 63]]);
+        for win in &w {
+            assert!(win[3] - win[0] < 33);
+        }
+        assert!(cycle_windows(5, 33.0, 4, 37).is_empty());
+        assert!(cycle_windows(0, f64::NAN, 4, 100).is_empty());
+    }
+
+    #[test]
+    fn overlay_draws_both_colours() {
+        let gt = [[10.0, 10.0], [10.0, 50.0]];
+        let pred = [[30.0, 10.0], [30.0, 50.0]];
+        let bones = [(0, 1)];
+        let img = draw_skeletons(
+            64,
+            64,
+            &[
+                Skeleton {
+                    joints: &gt,
+                    bones: &bones,
+                    colour: GROUND_TRUTH_GREEN,
+                },
+                Skeleton {
+                    joints: &pred,
+                    bones: &bones,
+                    colour: PREDICTION_RED,
+                },
+            ],
+        );
+        assert_eq!(img.get_pixel(10, 30).0, GROUND_TRUTH_GREEN);
+        assert_eq!(img.get_pixel(30, 30).0, PREDICTION_RED);
+        assert_eq!(img.get_pixel(50, 30).0, [24, 24, 24]);
     }
 }

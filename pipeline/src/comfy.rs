@@ -211,6 +211,7 @@ mod tests {
             render: render.to_path_buf(),
             out: out.to_path_buf(),
             k: 4,
+            selection: Default::default(),
             template: None,
             seeds: vec![7, 8],
             checkpoint: "ckpt.safetensors".into(),

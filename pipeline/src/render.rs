@@ -208,22 +208,10 @@ impl FrameSelection {
 
 /// K frames spread evenly over each whole cycle of `period` frames from `start`.
 pub fn cycle_frames(start: usize, period: f64, k: usize, n: usize) -> Vec<usize> {
-    let mut out = Vec::new();
-    if !(period >= 1.0) || k == 0 {
-        return out;
-    }
-    let mut c = 0usize;
-    while (start as f64 + (c + 1) as f64 * period) <= n as f64 {
-        let base = start as f64 + c as f64 * period;
-        for j in 0..k {
-            let f = (base + j as f64 * period / k as f64).round() as usize;
-            if out.last() != Some(&f) && f < n {
-                out.push(f);
-            }
-        }
-        c += 1;
-    }
-    out
+    export::sheets::cycle_windows(start, period, k, n)
+        .into_iter()
+        .flatten()
+        .collect()
 }
 
 /// Parse `a..b`, `a..=b` or `a` into a half-open range.

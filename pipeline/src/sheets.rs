@@ -34,6 +34,8 @@ pub struct SheetsArgs {
     /// Frames per sheet.
     #[arg(long, default_value_t = 4)]
     pub k: usize,
+    #[command(flatten)]
+    pub selection: SheetFrames,
     /// Workflow template (ComfyUI API format with {{placeholders}}); default: the
     /// project's comfy_workflows/depth_sheet.json.
     #[arg(long)]
@@ -57,11 +59,120 @@ pub struct SheetsArgs {
     pub negative: String,
 }
 
+/// Which frames make a sheet.
+#[derive(clap::Args, Clone, Debug)]
+pub struct SheetFrames {
+    /// `cycle`: each sheet holds K frames spread evenly over one gait cycle (the
+    /// cycle the render manifest records); `consecutive`: K consecutive frames.
+    /// `cycle` falls back to `consecutive`, saying so, where the render has no cycle
+    /// or not its frames.
+    #[arg(long = "frames", default_value = "cycle", value_parser = ["cycle", "consecutive"])]
+    pub frames: String,
+}
+
+impl Default for SheetFrames {
+    fn default() -> Self {
+        SheetFrames {
+            frames: "cycle".into(),
+        }
+    }
+}
+
 struct Job {
     sequence: String,
     index: usize,
     frames: Vec<usize>,
     rows: Vec<(String, PathBuf)>,
+}
+
+/// A render folder's skeleton file: bones and the joints' pixel positions per frame.
+struct Skeleton2d {
+    bones: Vec<(usize, usize)>,
+    width: u32,
+    height: u32,
+    frames: BTreeMap<usize, Vec<[f64; 2]>>,
+}
+
+/// Largest overlay cell side (pixels) read from a skeleton file.
+const MAX_OVERLAY_SIDE: u64 = 8192;
+
+fn read_skeleton(dir: &Path) -> Result<Skeleton2d> {
+    let path = dir.join("skeleton.json");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let v: Value = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}:{}: not valid JSON: {e}", path.display(), e.line()))?;
+    let bad =
+        |what: &str| anyhow::anyhow!("{}: field {what:?} missing or malformed", path.display());
+    let side = |k: &str| -> Result<u32> {
+        let n = v.get(k).and_then(Value::as_u64).ok_or_else(|| bad(k))?;
+        anyhow::ensure!(
+            (1..=MAX_OVERLAY_SIDE).contains(&n),
+            "{}: {k} {n} out of range 1..={MAX_OVERLAY_SIDE}",
+            path.display()
+        );
+        Ok(n as u32)
+    };
+    let (width, height) = (side("width")?, side("height")?);
+    let bones = v
+        .get("bones")
+        .and_then(Value::as_array)
+        .ok_or_else(|| bad("bones"))?
+        .iter()
+        .map(|b| Some((b.get(0)?.as_u64()? as usize, b.get(1)?.as_u64()? as usize)))
+        .collect::<Option<Vec<_>>>()
+        .ok_or_else(|| bad("bones"))?;
+    let mut frames = BTreeMap::new();
+    for (k, pts) in v
+        .get("joints2d")
+        .and_then(Value::as_object)
+        .ok_or_else(|| bad("joints2d"))?
+    {
+        let f: usize = k.parse().map_err(|_| bad("joints2d"))?;
+        let pts = pts
+            .as_array()
+            .ok_or_else(|| bad("joints2d"))?
+            .iter()
+            .map(|p| Some([p.get(0)?.as_f64()?, p.get(1)?.as_f64()?]))
+            .collect::<Option<Vec<_>>>()
+            .ok_or_else(|| bad("joints2d"))?;
+        frames.insert(f, pts);
+    }
+    Ok(Skeleton2d {
+        bones,
+        width,
+        height,
+        frames,
+    })
+}
+
+/// The overlay of one set of frames: per frame, the prediction (red) over the
+/// ground truth (green), cells side by side.
+fn overlay(gt: &Skeleton2d, pred: &Skeleton2d, frames: &[usize]) -> Result<Vec<u8>> {
+    use export::sheets::{draw_skeletons, strip, Skeleton, GROUND_TRUTH_GREEN, PREDICTION_RED};
+    let mut cells = Vec::new();
+    for f in frames {
+        let (Some(g), Some(p)) = (gt.frames.get(f), pred.frames.get(f)) else {
+            bail!("frame {f}: no skeleton in the render's skeleton.json (rerun `neft render`)");
+        };
+        cells.push(draw_skeletons(
+            gt.width,
+            gt.height,
+            &[
+                Skeleton {
+                    joints: g,
+                    bones: &gt.bones,
+                    colour: GROUND_TRUTH_GREEN,
+                },
+                Skeleton {
+                    joints: p,
+                    bones: &pred.bones,
+                    colour: PREDICTION_RED,
+                },
+            ],
+        ));
+    }
+    export::sheets::rgb_png(&strip(&cells))
 }
 
 fn load_template(a: &SheetsArgs) -> Result<Template> {
@@ -127,6 +238,7 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
     let model = manifest.get("model").cloned().unwrap_or(Value::Null);
 
     let mut jobs = Vec::new();
+    let mut selections = Vec::new();
     for (si, seq) in sequences.iter().enumerate() {
         let name = seq
             .get("name")
@@ -145,25 +257,44 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
             let Some(info) = kinds.get(kind) else {
                 continue;
             };
-            let range = info
-                .get("frames")
-                .and_then(Value::as_array)
-                .and_then(|r| Some((r.first()?.as_u64()? as usize, r.get(1)?.as_u64()? as usize)))
-                .with_context(|| {
-                    format!(
-                        "{}: sequences[{si}].kinds.{kind}.frames missing",
-                        manifest_path.display()
-                    )
-                })?;
+            // The frames rendered: a list, or (older manifests) a range.
+            let listed_all: Vec<usize> = match info.get("frame_list").and_then(Value::as_array) {
+                Some(l) => l
+                    .iter()
+                    .map(|f| f.as_u64().map(|f| f as usize))
+                    .collect::<Option<Vec<_>>>()
+                    .with_context(|| {
+                        format!(
+                            "{}: sequences[{si}].kinds.{kind}.frame_list: expected frame numbers",
+                            manifest_path.display()
+                        )
+                    })?,
+                None => {
+                    let range = info
+                        .get("frames")
+                        .and_then(Value::as_array)
+                        .and_then(|r| {
+                            Some((r.first()?.as_u64()? as usize, r.get(1)?.as_u64()? as usize))
+                        })
+                        .with_context(|| {
+                            format!(
+                                "{}: sequences[{si}].kinds.{kind}.frames missing",
+                                manifest_path.display()
+                            )
+                        })?;
+                    (range.0..range.1).collect()
+                }
+            };
             let dir = a.render.join(&name).join(kind);
             let present = frames_in(&dir)?;
             // The manifest promises these frames; a missing one is an error, not a gap.
-            if let Some(m) = (range.0..range.1).find(|f| present.binary_search(f).is_err()) {
+            if let Some(m) = listed_all
+                .iter()
+                .find(|f| present.binary_search(f).is_err())
+            {
                 bail!(
-                    "{}: frame {m} of {name} ({kind}) is missing (the render manifest lists frames {}..{}); rerun `neft render`",
+                    "{}: frame {m} of {name} ({kind}) is missing (the render manifest lists it); rerun `neft render`",
                     dir.join(format!("frame_{m:04}.png")).display(),
-                    range.0,
-                    range.1
                 );
             }
             // Leading prediction frames that are copied ground truth make no comparison.
@@ -171,7 +302,7 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
                 .get("copied_frames")
                 .and_then(Value::as_u64)
                 .unwrap_or(0) as usize;
-            let listed: Vec<usize> = (range.0.max(first)..range.1).collect();
+            let listed: Vec<usize> = listed_all.into_iter().filter(|&f| f >= first).collect();
             common = Some(match common {
                 None => listed,
                 Some(c) => c
@@ -187,7 +318,42 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
             manifest_path.display()
         );
         let frames = common.unwrap_or_default();
-        let wins = windows(&frames, a.k);
+        let total = kinds
+            .get("gt")
+            .and_then(|g| g.get("total_frames"))
+            .and_then(Value::as_u64)
+            .unwrap_or(0) as usize;
+        let cycle = seq.get("cycle").and_then(|c| {
+            Some((
+                c.get("start")?.as_u64()? as usize,
+                c.get("period")?.as_f64()?,
+            ))
+        });
+        let mut wins = Vec::new();
+        if a.selection.frames == "cycle" {
+            match cycle {
+                Some((start, period)) => {
+                    wins = export::sheets::cycle_windows(start, period, a.k, total)
+                        .into_iter()
+                        .filter(|w| w.iter().all(|f| frames.binary_search(f).is_ok()))
+                        .collect();
+                    if wins.is_empty() {
+                        eprintln!("sequence {name}: no whole gait cycle of {period} frames among the rendered frames; sheets of consecutive frames instead");
+                    }
+                }
+                None => eprintln!(
+                    "sequence {name}: the render manifest records no gait cycle; sheets of consecutive frames instead"
+                ),
+            }
+        }
+        let by_cycle = !wins.is_empty();
+        if !by_cycle {
+            wins = windows(&frames, a.k);
+        }
+        selections.push(
+            json!({"sequence": name, "frames": if by_cycle { "cycle" } else { "consecutive" },
+            "cycle": cycle.map(|(s, p)| json!({"start": s, "period": p}))}),
+        );
         anyhow::ensure!(
             !wins.is_empty(),
             "sequence {name}: {} rendered frame(s) in common, fewer than one window of --k {}",
@@ -235,6 +401,16 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
             let dir = root.join(&job.sequence);
             std::fs::create_dir_all(&dir)?;
             let stem = format!("sheet_{:04}", job.index);
+            // Fig. 6(a): the prediction over the ground truth, same camera.
+            let overlay_name = match (job.rows.iter().find(|r| r.0 == "gt"), job.rows.iter().find(|r| r.0 == "pred")) {
+                (Some(g), Some(p)) => {
+                    let png = overlay(&read_skeleton(&g.1)?, &read_skeleton(&p.1)?, &job.frames)
+                        .with_context(|| format!("sequence {} sheet {}: overlay", job.sequence, job.index))?;
+                    retime::atomic::write_file(&dir.join(format!("{stem}.overlay.png")), &png)?;
+                    Some(format!("{stem}.overlay.png"))
+                }
+                _ => None,
+            };
             let png = sheet.to_png()?;
             retime::atomic::write_file(&dir.join(format!("{stem}.png")), &png)?;
             let upload_name = format!("{}_{stem}.png", job.sequence.replace('/', "_"));
@@ -270,6 +446,7 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
                 "height": sheet.image.height(),
                 "cells": sheet.cells,
                 "sheet": format!("{stem}.png"),
+                "overlay": overlay_name,
                 "sheet_sha256": sha256_hex(&png),
                 "upload_name": upload_name,
                 "workflow": format!("{stem}.workflow.json"),
@@ -286,16 +463,56 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         })
         .collect::<Result<Vec<_>>>()?;
     pb.finish_and_clear();
+    // The whole sequence's overlay as one image strip (at most 16 frames, evenly spread).
+    let mut strips = Vec::new();
+    let mut seen = std::collections::BTreeSet::new();
+    for job in &jobs {
+        if !seen.insert(job.sequence.clone()) {
+            continue;
+        }
+        let (Some(g), Some(p)) = (
+            job.rows.iter().find(|r| r.0 == "gt"),
+            job.rows.iter().find(|r| r.0 == "pred"),
+        ) else {
+            continue;
+        };
+        let (gs, ps) = (read_skeleton(&g.1)?, read_skeleton(&p.1)?);
+        let common: Vec<usize> = gs
+            .frames
+            .keys()
+            .copied()
+            .filter(|f| ps.frames.contains_key(f))
+            .collect();
+        let copied = jobs
+            .iter()
+            .filter(|j| j.sequence == job.sequence)
+            .flat_map(|j| j.frames.iter())
+            .min()
+            .copied()
+            .unwrap_or(0);
+        let common: Vec<usize> = common.into_iter().filter(|&f| f >= copied).collect();
+        let n = common.len().min(16);
+        let picked: Vec<usize> = (0..n)
+            .map(|i| common[i * (common.len() - 1) / (n - 1).max(1)])
+            .collect();
+        let png = overlay(&gs, &ps, &picked)
+            .with_context(|| format!("sequence {}: overlay strip", job.sequence))?;
+        let rel = format!("{}/overlay_strip.png", job.sequence);
+        retime::atomic::write_file(&root.join(&rel), &png)?;
+        strips.push(json!({"sequence": job.sequence, "strip": rel, "frames": picked}));
+    }
     let manifest = json!({
         "stage": "sheets",
         "version": env!("CARGO_PKG_VERSION"),
         "inputs": [{"path": manifest_path, "sha256": render_manifest_sha}],
         "template": {"path": template.path, "sha256": sha256_hex(template.text.as_bytes())},
-        "params": {"k": a.k, "seeds": a.seeds, "checkpoint": a.checkpoint, "controlnet": a.controlnet,
+        "params": {"k": a.k, "frames": a.selection.frames, "seeds": a.seeds, "checkpoint": a.checkpoint, "controlnet": a.controlnet,
                    "strength": a.strength, "steps": a.steps, "cfg": a.cfg,
                    "positive": a.positive, "negative": a.negative},
         "model": model,
         "sheets": entries,
+        "selection": selections,
+        "overlays": strips,
         "timings": {"total_s": t0.elapsed().as_secs_f64()},
     });
     retime::atomic::write_file(

@@ -1,0 +1,348 @@
+//! From any BVH an artist brings to sheets: `neft render --bvh` on three rigs'
+//! files (framing, the gait cycle, the sheets' frames), the prediction/ground-truth
+//! overlay, and bad input through the command line.
+
+#[path = "../../export/tests/rigs/mod.rs"]
+mod rigs;
+
+use serde_json::Value;
+use std::path::Path;
+use std::process::Command;
+
+fn neft() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_neft"))
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{cmd:?} failed:\n{err}");
+    err
+}
+
+/// Exit status and stderr of a command that must fail cleanly (1 or 2, no panic).
+fn run_err(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    let code = out.status.code();
+    assert!(
+        matches!(code, Some(1) | Some(2)),
+        "{cmd:?}: expected exit 1 or 2, got {code:?}:\n{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    err
+}
+
+fn json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn bvh_of_three_rigs_to_cycle_sheets() {
+    let dir = tempfile::tempdir().unwrap();
+    let walks = [
+        ("mixamo_walk", rigs::mixamo(3.2)),
+        ("cmu_walk", rigs::cmu(3.2)),
+        ("mb_walk", rigs::motionbuilder(3.2)),
+    ];
+    let mut cmd = neft();
+    cmd.args([
+        "render", "--engine", "builtin", "--size", "64", "--frames", "cycle",
+    ]);
+    cmd.arg("--bvh");
+    for (name, w) in &walks {
+        let p = dir.path().join(format!("{name}.bvh"));
+        std::fs::write(&p, &w.text).unwrap();
+        cmd.arg(p);
+    }
+    let out = dir.path().join("render");
+    cmd.arg("--out").arg(&out);
+    let log = run_ok(&mut cmd);
+    assert!(log.contains("units cm (from its height)"), "{log}");
+    let m = json(&out.join("manifest.json"));
+    for (name, w) in &walks {
+        let seq = m["sequences"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["name"] == *name)
+            .unwrap_or_else(|| panic!("no sequence {name}"));
+        let period = seq["cycle"]["period"].as_f64().unwrap();
+        assert!(
+            (period - w.period_frames).abs() <= 0.03 * w.period_frames + 1.0,
+            "{name}: period {period}, true {}",
+            w.period_frames
+        );
+        let frames: Vec<usize> = seq["kinds"]["gt"]["frame_list"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|f| f.as_u64().unwrap() as usize)
+            .collect();
+        // Two whole cycles fit: 4 frames each, evenly spaced a quarter cycle apart.
+        assert_eq!(frames.len(), 8, "{name}: {frames:?}");
+        for w4 in frames.chunks(4) {
+            assert!(((w4[3] - w4[0]) as f64) < period, "{name}: {w4:?}");
+            for p in w4.windows(2) {
+                let d = (p[1] - p[0]) as f64;
+                assert!((d - period / 4.0).abs() <= 1.0, "{name}: {w4:?}");
+            }
+        }
+        // Framing: the body inside every cell, filling 70–95 % of its height over the clip.
+        let (mut y0, mut y1) = (u32::MAX, 0);
+        for f in &frames {
+            let img = image::open(out.join(name).join("gt").join(format!("frame_{f:04}.png")))
+                .unwrap()
+                .into_luma16();
+            for (x, y, p) in img.enumerate_pixels() {
+                if p.0[0] > 0 {
+                    assert!(
+                        x > 0 && y > 0 && x < 63 && y < 63,
+                        "{name} frame {f}: touches the border"
+                    );
+                    y0 = y0.min(y);
+                    y1 = y1.max(y);
+                }
+            }
+        }
+        let fill = (y1 - y0 + 1) as f64 / 64.0;
+        assert!((0.70..=0.95).contains(&fill), "{name}: fills {fill}");
+    }
+    // Sheets: each sheet's frames span one cycle.
+    let sheets = dir.path().join("sheets");
+    run_ok(
+        neft()
+            .args(["sheets", "--render"])
+            .arg(&out)
+            .arg("--out")
+            .arg(&sheets),
+    );
+    let sm = json(&sheets.join("manifest.json"));
+    assert!(sm["selection"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|s| s["frames"] == "cycle"));
+    let s0 = json(&sheets.join("mixamo_walk/sheet_0000.json"));
+    let f: Vec<u64> = s0["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    assert_eq!(f.len(), 4);
+    assert!(((f[3] - f[0]) as f64) < walks[0].1.period_frames);
+    assert!(sheets.join("mixamo_walk/sheet_0001.png").is_file());
+}
+
+#[test]
+fn views_and_units_flags() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("walk.bvh");
+    std::fs::write(&p, rigs::mixamo_in(1.2, 1.0 / 25.4, 24.0).text).unwrap();
+    for view in ["front", "back", "three-quarter", "azimuth=200"] {
+        let out = dir.path().join(format!("r_{view}"));
+        run_ok(
+            neft()
+                .args([
+                    "render", "--engine", "builtin", "--size", "32", "--frames", "0..2", "--view",
+                    view, "--bvh",
+                ])
+                .arg(&p)
+                .arg("--out")
+                .arg(&out),
+        );
+        let m = json(&out.join("manifest.json"));
+        assert_eq!(m["sequences"][0]["rig"]["units"], "in", "{view}");
+        assert_eq!(m["sequences"][0]["view"], view);
+    }
+    // --units overrides the detection.
+    let out = dir.path().join("r_cm");
+    run_ok(
+        neft()
+            .args([
+                "render", "--engine", "builtin", "--size", "32", "--frames", "every=10", "--units",
+                "cm", "--bvh",
+            ])
+            .arg(&p)
+            .arg("--out")
+            .arg(&out),
+    );
+    let m = json(&out.join("manifest.json"));
+    assert_eq!(m["sequences"][0]["rig"]["units"], "cm");
+    assert_eq!(
+        m["sequences"][0]["kinds"]["gt"]["frame_list"],
+        serde_json::json!([0, 10, 20, 30])
+    );
+}
+
+#[test]
+fn bad_artist_input_is_a_clear_error_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = rigs::mixamo(1.0).text;
+    let write = |name: &str, text: &str| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    };
+    let head = &w[..w.find("Frames:").unwrap()];
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (
+            vec![
+                "--bvh".into(),
+                write(
+                    "empty.bvh",
+                    &format!("{head}Frames: 0\nFrame Time: 0.0333\n"),
+                )
+                .display()
+                .to_string(),
+            ],
+            "no frames",
+        ),
+        (
+            vec![
+                "--bvh".into(),
+                write(
+                    "huge.bvh",
+                    &w.replacen("Frames: 33", "Frames: 18446744073709551615", 1),
+                )
+                .display()
+                .to_string(),
+            ],
+            "Frames: 18446744073709551615 is more than",
+        ),
+        (
+            vec![
+                "--bvh".into(),
+                write(
+                    "nan.bvh",
+                    &w.replacen(
+                        "Frame Time: 0.03333333\n0.000000",
+                        "Frame Time: 0.03333333\nnan",
+                        1,
+                    ),
+                )
+                .display()
+                .to_string(),
+            ],
+            "not finite",
+        ),
+        (
+            vec![
+                "--bvh".into(),
+                write("ok.bvh", &w).display().to_string(),
+                "--units".into(),
+                "furlong".into(),
+            ],
+            "--units \"furlong\"",
+        ),
+        (
+            vec![
+                "--bvh".into(),
+                dir.path().join("ok.bvh").display().to_string(),
+                "--view".into(),
+                "top".into(),
+            ],
+            "--view \"top\"",
+        ),
+        (
+            vec![
+                "--bvh".into(),
+                dir.path().join("ok.bvh").display().to_string(),
+                "--frames".into(),
+                "every=0".into(),
+            ],
+            "every=N",
+        ),
+        (
+            {
+                std::fs::create_dir_all(dir.path().join("a")).unwrap();
+                vec![
+                    "--bvh".into(),
+                    write("a/ok.bvh", &w).display().to_string(),
+                    dir.path().join("ok.bvh").display().to_string(),
+                ]
+            },
+            "both would be sequence \"ok\"",
+        ),
+    ];
+    for (k, (args, want)) in cases.iter().enumerate() {
+        let out = dir.path().join(format!("out{k}"));
+        let mut cmd = neft();
+        cmd.args(["render", "--engine", "builtin", "--size", "32"])
+            .args(args)
+            .arg("--out")
+            .arg(&out);
+        let err = run_err(&mut cmd);
+        assert!(err.contains(want), "case {k}: want {want:?} in:\n{err}");
+        assert!(!out.exists(), "case {k}: {} was created", out.display());
+    }
+    // check-bvh reads the same header bounds.
+    let huge = dir.path().join("huge.bvh");
+    let err = run_err(
+        neft()
+            .arg("check-bvh")
+            .arg(&huge)
+            .arg("--against")
+            .arg(&huge),
+    );
+    assert!(err.contains("huge.bvh:") && err.contains("Frames"), "{err}");
+}
+
+#[test]
+fn overlay_of_prediction_over_ground_truth() {
+    use export::sequence::{export_ground_truth, Format};
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("export/S5/walking_1");
+    std::fs::create_dir_all(&input).unwrap();
+    let id: retime::dataset::SequenceId = "S5/walking_1".parse().unwrap();
+    let opts = retime::synth::SynthOptions {
+        min_frames: 400,
+        max_frames: 400,
+        ..Default::default()
+    };
+    let motion = retime::synth::generate_sequence(&id, &opts).motion;
+    export_ground_truth(&motion, 2, false, &input.join("gt"), &[Format::Bvh]).unwrap();
+    // A "prediction": the same walk a few frames late.
+    let mut late = motion.clone();
+    late.frames.rotate_right(6);
+    export_ground_truth(&late, 2, false, &input.join("pred"), &[Format::Bvh]).unwrap();
+    let out = dir.path().join("render");
+    run_ok(
+        neft()
+            .args([
+                "render", "--engine", "builtin", "--size", "48", "--frames", "cycle", "--input",
+            ])
+            .arg(dir.path().join("export"))
+            .arg("--out")
+            .arg(&out),
+    );
+    let sheets = dir.path().join("sheets");
+    run_ok(
+        neft()
+            .args(["sheets", "--render"])
+            .arg(&out)
+            .arg("--out")
+            .arg(&sheets),
+    );
+    let s = sheets.join("S5/walking_1");
+    let info = json(&s.join("sheet_0000.json"));
+    assert_eq!(info["overlay"], "sheet_0000.overlay.png");
+    for f in ["sheet_0000.overlay.png", "overlay_strip.png"] {
+        let img = image::open(s.join(f)).unwrap().into_rgb8();
+        let red = img
+            .pixels()
+            .filter(|p| p.0 == export::sheets::PREDICTION_RED)
+            .count();
+        let green = img
+            .pixels()
+            .filter(|p| p.0 == export::sheets::GROUND_TRUTH_GREEN)
+            .count();
+        assert!(
+            red > 50 && green > 50,
+            "{f}: {red} red, {green} green pixels"
+        );
+    }
+    let overlay = image::open(s.join("sheet_0000.overlay.png")).unwrap();
+    assert_eq!(overlay.width(), 4 * 48);
+}
