@@ -28,6 +28,31 @@ build:
 all: build
     {{neft}} all --config {{config}} {{ if data != "" { "--data " + data } else { "" } }} {{ if anchors != "" { "--anchors " + anchors } else { "" } }} {{ if name != "" { "--name " + name } else { "" } }} {{flags}}
 
+# Depth sheets and ComfyUI workflows from any BVH, no Human3.6M and no training:
+# `just sheets bvh=walk.bvh` (also out=DIR view=front units=cm engine=builtin size=512 k=4).
+sheets +args: build
+    #!/usr/bin/env bash
+    set -euo pipefail
+    bvh=(); out=""; view=side; units=auto; engine=auto; size=512; k=4
+    for a in {{args}}; do
+      case "$a" in
+        bvh=*) IFS=, read -ra more <<< "${a#bvh=}"; bvh+=("${more[@]}") ;;
+        out=*) out="${a#out=}" ;;
+        view=*) view="${a#view=}" ;;
+        units=*) units="${a#units=}" ;;
+        engine=*) engine="${a#engine=}" ;;
+        size=*) size="${a#size=}" ;;
+        k=*) k="${a#k=}" ;;
+        *=*) echo "just sheets: unknown setting ${a%%=*} (bvh out view units engine size k)" >&2; exit 2 ;;
+        *) bvh+=("$a") ;;
+      esac
+    done
+    [ ${#bvh[@]} -gt 0 ] || { echo "just sheets: give bvh=FILE.bvh" >&2; exit 2; }
+    [ -n "$out" ] || out="runs/artist/$(basename "${bvh[0]%.*}")"
+    {{neft}} render --bvh "${bvh[@]}" --frames "cycle=$k" --view "$view" --units "$units" --engine "$engine" --size "$size" --out "$out/render"
+    {{neft}} sheets --render "$out/render" --k "$k" --out "$out/sheets"
+    echo "sheets and ComfyUI workflows in $out/sheets (submit: {{neft}} comfy submit --server http://127.0.0.1:8188 --dir $out/sheets)"
+
 # Every test. Tests that need Human3.6M read NEFT_H36M (default: ../shared/data/h36m when present).
 test:
     #!/usr/bin/env bash

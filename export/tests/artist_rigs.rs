@@ -467,3 +467,24 @@ fn blender_importer_agrees_with_our_joints() {
         assert!(worst < 0.5, "{name}: {worst} mm");
     }
 }
+
+/// `docs/examples/walk_mixamo.bvh` (the README's example) is this generator's
+/// Mixamo walk; `NEFT_WRITE_EXAMPLES=1` rewrites it.
+#[test]
+fn example_walk_in_docs_is_the_generated_one() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/examples/walk_mixamo.bvh");
+    let text = rigs::mixamo(2.2).text;
+    if std::env::var("NEFT_WRITE_EXAMPLES").as_deref() == Ok("1") {
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(&path, &text).unwrap();
+    }
+    let on_disk = std::fs::read_to_string(&path).unwrap();
+    assert_eq!(
+        on_disk,
+        text,
+        "{} is stale: rerun with NEFT_WRITE_EXAMPLES=1",
+        path.display()
+    );
+    let rig = Rig::from_bvh(&Bvh::read(&path).unwrap(), None, false).unwrap();
+    assert_eq!(rig.units, Units::Cm);
+}

@@ -73,8 +73,9 @@ pub struct RenderArgs {
 #[derive(clap::Args, Clone, Debug)]
 pub struct ArtistArgs {
     /// BVH files of any rig (Mixamo, CMU, MotionBuilder, Rokoko, Blender …), each
-    /// rendered as its own sequence named after the file.
-    #[arg(long, num_args = 1.., value_name = "FILE")]
+    /// rendered as its own sequence named after the file (space- or comma-separated;
+    /// in neft.toml `[render] bvh = ["walk.bvh"]`).
+    #[arg(long, num_args = 1.., value_delimiter = ',', value_name = "FILE")]
     pub bvh: Vec<PathBuf>,
     /// Length units of the --bvh files: auto (from the figure's height), mm, cm, m or in.
     #[arg(long, default_value = "auto")]

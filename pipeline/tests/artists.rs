@@ -277,6 +277,61 @@ fn bad_artist_input_is_a_clear_error_and_writes_nothing() {
         assert!(err.contains(want), "case {k}: want {want:?} in:\n{err}");
         assert!(!out.exists(), "case {k}: {} was created", out.display());
     }
+    // A figure that stands still has no gait cycle: `--frames cycle` says so, and
+    // sheets fall back to consecutive frames, saying so too.
+    let lines: Vec<&str> = w.lines().collect();
+    let ft = lines
+        .iter()
+        .position(|l| l.starts_with("Frame Time"))
+        .unwrap();
+    let still: Vec<&str> = lines[..=ft]
+        .iter()
+        .copied()
+        .chain(std::iter::repeat_n(lines[ft + 1], lines.len() - ft - 1))
+        .collect();
+    let still_path = write("still.bvh", &(still.join("\n") + "\n"));
+    let out = dir.path().join("still_cycle");
+    let err = run_err(
+        neft()
+            .args([
+                "render", "--engine", "builtin", "--size", "32", "--frames", "cycle", "--bvh",
+            ])
+            .arg(&still_path)
+            .arg("--out")
+            .arg(&out),
+    );
+    assert!(
+        err.contains("no gait cycle found in sequence still"),
+        "{err}"
+    );
+    assert!(!out.exists());
+    let out = dir.path().join("still_all");
+    run_ok(
+        neft()
+            .args([
+                "render", "--engine", "builtin", "--size", "32", "--frames", "0..8", "--bvh",
+            ])
+            .arg(&still_path)
+            .arg("--out")
+            .arg(&out),
+    );
+    let sheets = dir.path().join("still_sheets");
+    let log = run_ok(
+        neft()
+            .args(["sheets", "--render"])
+            .arg(&out)
+            .arg("--out")
+            .arg(&sheets),
+    );
+    assert!(
+        log.contains("records no gait cycle; sheets of consecutive frames instead"),
+        "{log}"
+    );
+    assert_eq!(
+        json(&sheets.join("manifest.json"))["selection"][0]["frames"],
+        "consecutive"
+    );
+
     // check-bvh reads the same header bounds.
     let huge = dir.path().join("huge.bvh");
     let err = run_err(
