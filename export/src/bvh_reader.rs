@@ -484,8 +484,8 @@ impl Bvh {
             .map(|f| {
                 let vals = &self.frames[f];
                 let mut out = SkeletalFrame::REST;
-                for j in 0..NUM_JOINTS {
-                    let b = &self.joints[map[j]];
+                for (j, &m) in map.iter().enumerate() {
+                    let b = &self.joints[m];
                     let mut r = DMat3::IDENTITY;
                     let mut t = DVec3::ZERO;
                     for (k, c) in b.channels.iter().enumerate() {

@@ -482,7 +482,7 @@ pub fn contact_cycle(height: &[f64]) -> Option<(usize, f64)> {
         .iter()
         .fold((f64::MAX, f64::MIN), |(l, h), v| (l.min(*v), h.max(*v)));
     let range = hi - lo;
-    if !(range > 1.0) {
+    if range.is_nan() || range <= 1.0 {
         return None;
     }
     let thr = lo + 0.15 * range;

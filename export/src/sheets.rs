@@ -109,7 +109,7 @@ pub fn windows(frames: &[usize], k: usize) -> Vec<Vec<usize>> {
 /// `k` frames spread evenly over it: `start + c·period + round(j·period/k)`.
 pub fn cycle_windows(start: usize, period: f64, k: usize, n: usize) -> Vec<Vec<usize>> {
     let mut out = Vec::new();
-    if !(period >= 1.0) || k == 0 || !period.is_finite() {
+    if !period.is_finite() || period < 1.0 || k == 0 {
         return out;
     }
     let mut c = 0usize;
@@ -160,7 +160,7 @@ pub fn draw_skeletons(width: u32, height: u32, skeletons: &[Skeleton]) -> image:
             let (Some(pa), Some(pb)) = (sk.joints.get(a), sk.joints.get(b)) else {
                 continue;
             };
-            if !(pa.iter().chain(pb).all(|v| v.is_finite())) {
+            if !pa.iter().chain(pb).all(|v| v.is_finite()) {
                 continue;
             }
             let len = ((pb[0] - pa[0]).powi(2) + (pb[1] - pa[1]).powi(2)).sqrt();

@@ -277,10 +277,15 @@ fn plan(cfg: &Config, root: &Path) -> Result<Vec<Plan>> {
         s(&dir("render")),
     ];
     argv.extend(cfg.stage_args("render"));
+    // BVH files an artist names in [render] bvh are inputs too: a changed file reruns the stage.
+    let mut render_inputs = vec![dir("export")];
+    if let Some(list) = cfg.stages.get("render").and_then(|f| f.get("bvh")) {
+        render_inputs.extend(list.split(',').filter(|f| !f.is_empty()).map(PathBuf::from));
+    }
     plans.push(Plan {
         stage: "render",
         argv,
-        inputs: vec![dir("export")],
+        inputs: render_inputs,
         out: dir("render"),
     });
     let mut argv = vec![
