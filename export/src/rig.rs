@@ -714,6 +714,23 @@ mod tests {
             ("LeftToeBase", Side::Left, Role::Toe),
             ("HeadTop_End", Side::Centre, Role::Other),
             ("Head", Side::Centre, Role::Head),
+            // Rokoko
+            ("LeftThigh", Side::Left, Role::Thigh),
+            ("RightShin", Side::Right, Role::Shin),
+            ("LeftToe", Side::Left, Role::Toe),
+            ("Spine4", Side::Centre, Role::Spine),
+            // Blender / Rigify
+            ("shin.R", Side::Right, Role::Shin),
+            ("forearm.L", Side::Left, Role::Forearm),
+            ("hand.L", Side::Left, Role::Hand),
+            ("shoulder.L", Side::Left, Role::Clavicle),
+            ("Armature|pelvis", Side::Centre, Role::Pelvis),
+            ("f_index.01.L", Side::Left, Role::Finger),
+            // CMU (Daz) and 3ds Max Biped
+            ("rButtock", Side::Right, Role::HipBone),
+            ("abdomen", Side::Centre, Role::Spine),
+            ("Bip01 L Calf", Side::Left, Role::Shin),
+            ("Bip01 R UpperArm", Side::Right, Role::UpperArm),
         ];
         for (n, side, role) in cases {
             let (s, rest) = split_side(n);

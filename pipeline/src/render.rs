@@ -647,7 +647,8 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         let all: Vec<&[Vec<DVec3>]> = clip.sources.iter().map(|s| s.poses.as_slice()).collect();
         let scene = match &clip.rig {
             Some(rig) => {
-                let joints = Some(rig.names()).filter(|_| !rig.h36m);
+                // By name: a Human3.6M file lists its joints in its own order.
+                let joints = Some(rig.names());
                 Scene::frame_axes(
                     &rig.body(),
                     joints,

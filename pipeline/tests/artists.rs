@@ -344,6 +344,49 @@ fn bad_artist_input_is_a_clear_error_and_writes_nothing() {
     assert!(err.contains("huge.bvh:") && err.contains("Frames"), "{err}");
 }
 
+/// A BVH of the Human3.6M hierarchy through --bvh keeps the Human3.6M body.
+#[test]
+fn a_human36m_bvh_keeps_its_body() {
+    use export::sequence::{export_ground_truth, Format};
+    let dir = tempfile::tempdir().unwrap();
+    let id: retime::dataset::SequenceId = "S5/walking_1".parse().unwrap();
+    let opts = retime::synth::SynthOptions {
+        min_frames: 400,
+        max_frames: 400,
+        ..Default::default()
+    };
+    let motion = retime::synth::generate_sequence(&id, &opts).motion;
+    let (_, files) =
+        export_ground_truth(&motion, 2, true, &dir.path().join("h36m"), &[Format::Bvh]).unwrap();
+    let out = dir.path().join("render");
+    let log = run_ok(
+        neft()
+            .args([
+                "render", "--engine", "builtin", "--size", "48", "--frames", "cycle", "--bvh",
+            ])
+            .arg(&files[0])
+            .arg("--out")
+            .arg(&out),
+    );
+    assert!(
+        log.contains("units mm") && log.contains("Human3.6M body"),
+        "{log}"
+    );
+    let m = json(&out.join("manifest.json"));
+    assert_eq!(m["sequences"][0]["rig"]["h36m_body"], true);
+    let name = m["sequences"][0]["name"].as_str().unwrap().to_string();
+    let scene = json(&out.join(&name).join("scene.json"));
+    let body = export::body::BodySpec::h36m_default();
+    assert_eq!(scene["scene"]["body"], serde_json::to_value(&body).unwrap());
+    let f = m["sequences"][0]["kinds"]["gt"]["frame_list"][0]
+        .as_u64()
+        .unwrap();
+    let img = image::open(out.join(&name).join(format!("gt/frame_{f:04}.png")))
+        .unwrap()
+        .into_luma16();
+    assert!(img.pixels().filter(|p| p.0[0] > 0).count() > 200);
+}
+
 #[test]
 fn overlay_of_prediction_over_ground_truth() {
     use export::sequence::{export_ground_truth, Format};
@@ -400,4 +443,66 @@ fn overlay_of_prediction_over_ground_truth() {
     }
     let overlay = image::open(s.join("sheet_0000.overlay.png")).unwrap();
     assert_eq!(overlay.width(), 4 * 48);
+}
+
+/// `neft render --bvh … --engine blender`: Blender's importer places the rig as we
+/// do (the script checks it) and renders the cycle frames. Skipped without bpy
+/// unless CI=true.
+#[test]
+fn blender_renders_a_bvh_through_the_cli() {
+    if !export::blender::available() {
+        let ci = std::env::var("CI")
+            .map(|v| v == "true" || v == "1")
+            .unwrap_or(false);
+        assert!(!ci, "CI=true but Blender's bpy is not available");
+        eprintln!("skipping: bpy not available");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("mb_walk.bvh");
+    std::fs::write(&p, rigs::motionbuilder(2.2).text).unwrap();
+    let out = dir.path().join("render");
+    run_ok(
+        neft()
+            .args([
+                "render",
+                "--engine",
+                "blender",
+                "--size",
+                "48",
+                "--frames",
+                "cycle=2",
+                "--threads",
+                "2",
+                "--bvh",
+            ])
+            .arg(&p)
+            .arg("--out")
+            .arg(&out),
+    );
+    let m = json(&out.join("manifest.json"));
+    assert_eq!(m["engine"], "blender");
+    let frames = m["sequences"][0]["kinds"]["gt"]["frame_list"]
+        .as_array()
+        .unwrap()
+        .clone();
+    assert!(frames.len() >= 2);
+    // The built-in renderer on the same frames: the same silhouettes.
+    let out2 = dir.path().join("render_builtin");
+    run_ok(
+        neft()
+            .args([
+                "render", "--engine", "builtin", "--size", "48", "--frames", "cycle=2", "--bvh",
+            ])
+            .arg(&p)
+            .arg("--out")
+            .arg(&out2),
+    );
+    for f in frames {
+        let name = format!("mb_walk/gt/frame_{:04}.png", f.as_u64().unwrap());
+        let a = export::render::DepthImage::read_png(&out.join(&name)).unwrap();
+        let b = export::render::DepthImage::read_png(&out2.join(&name)).unwrap();
+        let iou = export::render::silhouette_iou(&a, &b);
+        assert!(iou >= 0.95, "{name}: IoU {iou}");
+    }
 }
