@@ -1,11 +1,19 @@
 //! `neft render`: depth maps of ground truth (and predictions) per sequence, with
 //! Blender (`bpy`) or the built-in ray caster; `neft bench render`.
 //!
+//! Inputs: an export folder (`--input`), a Human3.6M data folder (`--data`), and/or
+//! BVH files of any rig (`--bvh`, see [`export::rig`]: units, body from the
+//! hierarchy, root travel removed). The camera ([`View`]) frames the whole clip;
+//! `--frames cycle` picks K frames over each gait cycle (retiming period, else foot
+//! contacts).
+//!
 //! Output: `OUT/<sequence>/<gt|pred>/frame_NNNN.png` (16-bit, near = bright,
-//! background 0), `OUT/<sequence>/scene.json` (camera, depth range, body) and
-//! `OUT/manifest.json`, written last. Every frame is written atomically; a rerun
-//! with the same scene renders only the frames that are missing, and a changed
-//! scene (size, body, inputs, engine) starts its sequence afresh.
+//! background 0), `OUT/<sequence>/<gt|pred>/skeleton.json` (bones and the joints'
+//! pixel positions per rendered frame, for the overlay), `OUT/<sequence>/scene.json`
+//! (camera, depth range, body) and `OUT/manifest.json` (with each sequence's gait
+//! cycle), written last. Every frame is written atomically; a rerun with the same
+//! scene renders only the frames that are missing, and a changed scene (size, body,
+//! inputs, engine) starts its sequence afresh.
 
 use anyhow::{bail, Context, Result};
 use export::blender;
@@ -49,7 +57,7 @@ pub struct RenderArgs {
     pub out: PathBuf,
     #[arg(long, value_enum, default_value_t = Engine::Auto)]
     pub engine: Engine,
-    /// Image side in pixels (square images).
+    /// Image side in pixels (square images, 8 to 8192).
     #[arg(long, default_value_t = 512)]
     pub size: u32,
     /// Frames to render: `cycle` (or `cycle=K`: K frames spread evenly over each
@@ -59,7 +67,8 @@ pub struct RenderArgs {
     #[arg(long)]
     pub frames: Option<String>,
     /// Keep the root trajectory (default: root zeroed, the walker stays in place
-    /// facing one way, as in the benchmark protocol and the predictions).
+    /// facing one way, as in the benchmark protocol and the predictions; for --bvh
+    /// files only the root's horizontal travel is removed).
     #[arg(long)]
     pub keep_root: bool,
     /// Render threads (0 = all cores).
@@ -381,8 +390,8 @@ fn bvh_sequence_name(path: &Path) -> String {
         })
         .collect();
     let clean = clean.trim_start_matches('.').to_string();
-    if clean.is_empty() {
-        "motion".into()
+    if clean.is_empty() || clean == MANIFEST_FILE {
+        format!("{clean}motion")
     } else {
         clean
     }
@@ -615,6 +624,12 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     } else {
         "builtin"
     };
+    anyhow::ensure!(
+        (8..=export::scene::MAX_SIZE).contains(&a.size),
+        "--size {}: must be between 8 and {} pixels",
+        a.size,
+        export::scene::MAX_SIZE
+    );
     let selection = FrameSelection::parse(a.frames.as_deref())?;
     let view = View::parse(&a.artist.view)?;
     // Scratch space (BVH files of --data input), removed however the run ends.

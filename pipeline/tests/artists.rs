@@ -332,6 +332,21 @@ fn bad_artist_input_is_a_clear_error_and_writes_nothing() {
         "consecutive"
     );
 
+    // An image size beyond the bound, before anything is written.
+    let out = dir.path().join("huge_size");
+    let err = run_err(
+        neft()
+            .args(["render", "--engine", "builtin", "--size", "65536", "--bvh"])
+            .arg(dir.path().join("ok.bvh"))
+            .arg("--out")
+            .arg(&out),
+    );
+    assert!(
+        err.contains("--size 65536: must be between 8 and 8192"),
+        "{err}"
+    );
+    assert!(!out.exists());
+
     // check-bvh reads the same header bounds.
     let huge = dir.path().join("huge.bvh");
     let err = run_err(
