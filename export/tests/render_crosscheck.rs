@@ -49,6 +49,7 @@ fn cross_check(motion: &retime::Motion, frames: &[usize], size: u32) {
             .collect::<BTreeMap<_, _>>(),
         check_tolerance: 0.5,
         threads: 2,
+        rig: None,
     };
     blender::render(&job, |e| events.push(e.clone())).unwrap();
     assert!(events
@@ -121,6 +122,7 @@ fn blender_failure_is_reported() {
         check: BTreeMap::new(),
         check_tolerance: 1.0,
         threads: 1,
+        rig: None,
     };
     let e = format!("{:#}", blender::render(&job, |_| {}).unwrap_err());
     assert!(e.contains("broken.bvh") && e.contains("Blender"), "{e}");

@@ -779,6 +779,7 @@ mod tests {
             frames: Some(frames.into()),
             keep_root: false,
             threads: 2,
+            artist: Default::default(),
         }
     }
 
@@ -787,6 +788,7 @@ mod tests {
             render: render.to_path_buf(),
             out: out.to_path_buf(),
             k: 4,
+            selection: Default::default(),
             template: None,
             seeds: vec![7, 8],
             preset: sheets::Preset::Sd15,
