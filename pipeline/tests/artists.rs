@@ -341,10 +341,7 @@ fn bad_artist_input_is_a_clear_error_and_writes_nothing() {
             .arg("--out")
             .arg(&out),
     );
-    assert!(
-        err.contains("65536 is not in 16..=4096"),
-        "{err}"
-    );
+    assert!(err.contains("65536 is not in 16..=4096"), "{err}");
     assert!(!out.exists());
 
     // check-bvh reads the same header bounds.
