@@ -119,97 +119,11 @@ pub fn generate_sequence(id: &SequenceId, opts: &SynthOptions) -> SynthSequence 
     let wob_hand = [Wobble::new(&mut rng, 0.06), Wobble::new(&mut rng, 0.06)];
     let wob_amp = Wobble::new(&mut rng, 0.08);
 
-    // Pass 1: pelvis in the ground plane, feet, and the pelvis height. The height
-    // passes through key values set by the supporting leg's planned knee flexion
-    // (nearly straight at its heel strike, flexed under the load, straighter at
-    // mid-stance), is interpolated smoothly between them and limited by what every
-    // leg can reach; the vertical bob emerges from that.
-    struct Pose1 {
-        g0: DMat3,
-        heading: f64,
-        root_xz: DVec3,
-        feet: [FootState; 2],
-    }
-    let legs = |side: Side| {
-        let [_, k, a, _] = side.joints();
-        (OFFSETS_MM[k][1].abs(), OFFSETS_MM[a][1].abs())
-    };
-    let mut pass1 = Vec::with_capacity(n);
-    let mut limit = Vec::with_capacity(n);
-    let mut keys: Vec<(f64, f64)> = Vec::new();
-    // Pelvic obliquity (the swing side drops) and tilt, plus a little noise. They are
-    // taken relative to frame 0, whose root frame is the integrated trajectory's
-    // frame: so that frame stays level and the ground stays at one height in it.
+    // Pass 1: pelvis in the ground plane, feet, and the pelvis height (the pelvis
+    // noise is drawn last, after the other noise sources).
     let wob_pelvis = Wobble::new(&mut rng, 0.01);
-    let pelvis = |ph: f64, t: f64| {
-        roll(-style.pelvis_roll * (TAU * (ph - 0.05)).sin())
-            * pitch(style.pelvis_tilt * (2.0 * TAU * (ph - 0.1)).cos())
-            * small_rotation(wob_pelvis.at(t))
-    };
-    let pelvis0_inv = pelvis(phases[0], 0.0).transpose();
-    for (t, &ph) in phases.iter().enumerate() {
-        let tf = t as f64;
-        let s = plan.stride * (ph + style.surge * (2.0 * TAU * (ph - 0.06)).sin() / (2.0 * TAU));
-        let h = path.heading(s);
-        let lateral = -style.sway * (TAU * (ph - 0.05)).sin();
-        let root_xz = path.point(s) + left_of(h) * lateral;
-        let g0 = yaw(h + style.pelvis_twist * (TAU * ph).cos()) * pelvis(ph, tf) * pelvis0_inv;
-        let fs = [feet[0].state(ph), feet[1].state(ph - 0.5)];
-        let mut lim = f64::INFINITY;
-        for (side, f) in [Side::Right, Side::Left].into_iter().zip(fs.iter()) {
-            let hip = g0 * DVec3::from(OFFSETS_MM[side.joints()[0]]);
-            let horiz2 = (f.ankle - root_xz - hip).with_y(0.0).length_squared();
-            let (l1, l2) = legs(side);
-            let r = REACH * (l1 + l2);
-            lim = lim.min(f.ankle.y - hip.y + (r * r - horiz2).max(0.0).sqrt());
-            // A key where this foot's phase crosses a key phase.
-            if t > 0 {
-                let (fp, prev) = (ph - side.offset(), phases[t - 1] - side.offset());
-                for (key_phase, knee) in [
-                    (0.0, style.knee_strike),
-                    (0.12, style.knee_loading),
-                    (0.30, style.knee_mid),
-                ] {
-                    if (prev - key_phase).floor() < (fp - key_phase).floor() {
-                        let d2 = l1 * l1 + l2 * l2 + 2.0 * l1 * l2 * knee.cos();
-                        keys.push((tf, f.ankle.y - hip.y + (d2 - horiz2).max(0.0).sqrt()));
-                    }
-                }
-            }
-        }
-        limit.push(lim);
-        pass1.push(Pose1 {
-            g0,
-            heading: h,
-            root_xz,
-            feet: fs,
-        });
-    }
-    keys.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let mut height: Vec<f64> = (0..n)
-        .map(|t| {
-            let t = t as f64;
-            let k = keys.partition_point(|k| k.0 <= t);
-            if k == 0 {
-                keys[0].1
-            } else if k == keys.len() {
-                keys[k - 1].1
-            } else {
-                let (a, b) = (keys[k - 1], keys[k]);
-                let u = (t - a.0) / (b.0 - a.0);
-                a.1 + (b.1 - a.1) * (0.5 - 0.5 * (PI * u).cos())
-            }
-        })
-        .zip(&limit)
-        .map(|(y, l)| y.min(*l))
-        .collect();
-    // Smooth the reach limit's kinks, staying within reach.
-    for _ in 0..2 {
-        height = smooth(&height, 2.0);
-        for (y, l) in height.iter_mut().zip(&limit) {
-            *y = y.min(*l);
-        }
-    }
+    let (pass1, limit, keys) = ground_pass(&phases, &path, &feet, &style, plan.stride, &wob_pelvis);
+    let height = pelvis_height(keys, &limit);
 
     // Pass 2: joint rotations.
     let mut frames = Vec::with_capacity(n);
@@ -323,15 +237,144 @@ pub fn generate_sequence(id: &SequenceId, opts: &SynthOptions) -> SynthSequence 
         frames.push(f);
     }
 
-    // Root columns: per-frame changes in the previous root frame; frame 0 is zero.
+    root_columns(&mut frames, &roots);
+
+    let anchors = placements(&plan.clock, n);
+    SynthSequence {
+        id: id.clone(),
+        motion: Motion { frames },
+        period: plan.period,
+        anchors,
+    }
+}
+
+/// A frame of pass 1: the pelvis in the ground plane and both feet.
+struct Pose1 {
+    g0: DMat3,
+    heading: f64,
+    root_xz: DVec3,
+    feet: [FootState; 2],
+}
+
+/// Pass 1: pelvis in the ground plane, feet, and the pelvis height. The height
+/// passes through key values set by the supporting leg's planned knee flexion
+/// (nearly straight at its heel strike, flexed under the load, straighter at
+/// mid-stance), is interpolated smoothly between them and limited by what every
+/// leg can reach; the vertical bob emerges from that.
+///
+/// Returns the frames, the highest pelvis each frame's legs can reach, and the
+/// height keys `(frame, height)`.
+fn ground_pass(
+    phases: &[f64],
+    path: &WalkPath,
+    feet: &[FootPlanner; 2],
+    style: &Style,
+    stride: f64,
+    wob_pelvis: &Wobble,
+) -> (Vec<Pose1>, Vec<f64>, Vec<(f64, f64)>) {
+    let n = phases.len();
+    let legs = |side: Side| {
+        let [_, k, a, _] = side.joints();
+        (OFFSETS_MM[k][1].abs(), OFFSETS_MM[a][1].abs())
+    };
+    let mut pass1 = Vec::with_capacity(n);
+    let mut limit = Vec::with_capacity(n);
+    let mut keys: Vec<(f64, f64)> = Vec::new();
+    // Pelvic obliquity (the swing side drops) and tilt, plus a little noise. They are
+    // taken relative to frame 0, whose root frame is the integrated trajectory's
+    // frame: so that frame stays level and the ground stays at one height in it.
+    let pelvis = |ph: f64, t: f64| {
+        roll(-style.pelvis_roll * (TAU * (ph - 0.05)).sin())
+            * pitch(style.pelvis_tilt * (2.0 * TAU * (ph - 0.1)).cos())
+            * small_rotation(wob_pelvis.at(t))
+    };
+    let pelvis0_inv = pelvis(phases[0], 0.0).transpose();
+    for (t, &ph) in phases.iter().enumerate() {
+        let tf = t as f64;
+        let s = stride * (ph + style.surge * (2.0 * TAU * (ph - 0.06)).sin() / (2.0 * TAU));
+        let h = path.heading(s);
+        let lateral = -style.sway * (TAU * (ph - 0.05)).sin();
+        let root_xz = path.point(s) + left_of(h) * lateral;
+        let g0 = yaw(h + style.pelvis_twist * (TAU * ph).cos()) * pelvis(ph, tf) * pelvis0_inv;
+        let fs = [feet[0].state(ph), feet[1].state(ph - 0.5)];
+        let mut lim = f64::INFINITY;
+        for (side, f) in [Side::Right, Side::Left].into_iter().zip(fs.iter()) {
+            let hip = g0 * DVec3::from(OFFSETS_MM[side.joints()[0]]);
+            let horiz2 = (f.ankle - root_xz - hip).with_y(0.0).length_squared();
+            let (l1, l2) = legs(side);
+            let r = REACH * (l1 + l2);
+            lim = lim.min(f.ankle.y - hip.y + (r * r - horiz2).max(0.0).sqrt());
+            // A key where this foot's phase crosses a key phase.
+            if t > 0 {
+                let (fp, prev) = (ph - side.offset(), phases[t - 1] - side.offset());
+                for (key_phase, knee) in [
+                    (0.0, style.knee_strike),
+                    (0.12, style.knee_loading),
+                    (0.30, style.knee_mid),
+                ] {
+                    if (prev - key_phase).floor() < (fp - key_phase).floor() {
+                        let d2 = l1 * l1 + l2 * l2 + 2.0 * l1 * l2 * knee.cos();
+                        keys.push((tf, f.ankle.y - hip.y + (d2 - horiz2).max(0.0).sqrt()));
+                    }
+                }
+            }
+        }
+        limit.push(lim);
+        pass1.push(Pose1 {
+            g0,
+            heading: h,
+            root_xz,
+            feet: fs,
+        });
+    }
+    (pass1, limit, keys)
+}
+
+/// The pelvis height through the keys, eased between them and kept within reach.
+fn pelvis_height(mut keys: Vec<(f64, f64)>, limit: &[f64]) -> Vec<f64> {
+    let n = limit.len();
+    keys.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut height: Vec<f64> = (0..n)
+        .map(|t| {
+            let t = t as f64;
+            let k = keys.partition_point(|k| k.0 <= t);
+            if k == 0 {
+                keys[0].1
+            } else if k == keys.len() {
+                keys[k - 1].1
+            } else {
+                let (a, b) = (keys[k - 1], keys[k]);
+                let u = (t - a.0) / (b.0 - a.0);
+                a.1 + (b.1 - a.1) * (0.5 - 0.5 * (PI * u).cos())
+            }
+        })
+        .zip(limit)
+        .map(|(y, l)| y.min(*l))
+        .collect();
+    // Smooth the reach limit's kinks, staying within reach.
+    for _ in 0..2 {
+        height = smooth(&height, 2.0);
+        for (y, l) in height.iter_mut().zip(limit) {
+            *y = y.min(*l);
+        }
+    }
+    height
+}
+
+/// Root columns: per-frame changes in the previous root frame; frame 0 is zero.
+fn root_columns(frames: &mut [Frame], roots: &[RootPose]) {
+    let n = frames.len();
     for t in 1..n {
         let (d, r) = root_delta(&roots[t - 1], &roots[t]);
         frames[t][..3].copy_from_slice(&d.to_array());
         frames[t][3..6].copy_from_slice(&r.to_array());
     }
+}
 
-    let anchors: Vec<usize> = plan
-        .clock
+/// The right-foot placements: the clock's heel strikes that are frames of the
+/// sequence.
+fn placements(clock: &Clock, n: usize) -> Vec<usize> {
+    clock
         .strikes()
         .iter()
         .map(|&s| s.round())
@@ -339,13 +382,7 @@ pub fn generate_sequence(id: &SequenceId, opts: &SynthOptions) -> SynthSequence 
         // frame is the sequence's end marker, so such a placement would be lost.
         .filter(|&s| s >= 1.0 && s < (n - 1) as f64)
         .map(|s| s as usize)
-        .collect();
-    SynthSequence {
-        id: id.clone(),
-        motion: Motion { frames },
-        period: plan.period,
-        anchors,
-    }
+        .collect()
 }
 
 /// Generate every sequence the options name (in [`SynthOptions::ids`] order), in
