@@ -110,14 +110,7 @@ pub fn generate_sequence(id: &SequenceId, opts: &SynthOptions) -> SynthSequence 
     ];
 
     // Noise sources (drawn in a fixed order).
-    let wob_lumbar = Wobble::new(&mut rng, 0.015);
-    let wob_chest = Wobble::new(&mut rng, 0.015);
-    let wob_neck = Wobble::new(&mut rng, 0.02);
-    let wob_head = Wobble::new(&mut rng, 0.05);
-    let wob_clav = [Wobble::new(&mut rng, 0.02), Wobble::new(&mut rng, 0.02)];
-    let wob_arm = [Wobble::new(&mut rng, 0.03), Wobble::new(&mut rng, 0.03)];
-    let wob_hand = [Wobble::new(&mut rng, 0.06), Wobble::new(&mut rng, 0.06)];
-    let wob_amp = Wobble::new(&mut rng, 0.08);
+    let noise = Noise::draw(&mut rng);
 
     // Pass 1: pelvis in the ground plane, feet, and the pelvis height (the pelvis
     // noise is drawn last, after the other noise sources).
@@ -126,117 +119,7 @@ pub fn generate_sequence(id: &SequenceId, opts: &SynthOptions) -> SynthSequence 
     let height = pelvis_height(keys, &limit);
 
     // Pass 2: joint rotations.
-    let mut frames = Vec::with_capacity(n);
-    let mut roots = Vec::with_capacity(n);
-    for (t, (p, &ph)) in pass1.iter().zip(&phases).enumerate() {
-        let tf = t as f64;
-        let cyc = TAU * ph;
-        let mut f: Frame = [0.0; COLUMNS];
-        let jitter = DVec3::new(
-            rng.gen_range(-JITTER_POS..JITTER_POS),
-            rng.gen_range(-JITTER_POS..JITTER_POS),
-            rng.gen_range(-JITTER_POS..JITTER_POS),
-        );
-        let root = p.root_xz + DVec3::Y * height[t];
-        let g0 = p.g0;
-        roots.push(RootPose {
-            rotation: g0.transpose(),
-            translation: root + jitter,
-        });
-
-        // Legs.
-        for (side, foot) in [Side::Right, Side::Left].into_iter().zip(p.feet.iter()) {
-            let [hj, kj, aj, tj] = side.joints();
-            let hip = root + g0 * DVec3::from(OFFSETS_MM[hj]);
-            let fwd = DVec3::new(foot.yaw.sin(), 0.0, foot.yaw.cos());
-            let (g_thigh, knee) = leg_ik(
-                hip,
-                foot.ankle,
-                fwd,
-                OFFSETS_MM[kj][1].abs(),
-                OFFSETS_MM[aj][1].abs(),
-            );
-            let g_shank = g_thigh * pitch(knee);
-            let g_foot = yaw(foot.yaw) * pitch(style.foot_pitch - foot.pitch);
-            set(&mut f, hj, stored(&g0, &g_thigh));
-            set(&mut f, kj, DVec3::new(-knee, 0.0, 0.0));
-            set(&mut f, aj, stored(&g_shank, &g_foot));
-            // The toes stay level: they bend back as much as the foot pitches down.
-            set(
-                &mut f,
-                tj,
-                DVec3::new(style.foot_pitch - foot.pitch, 0.0, 0.0),
-            );
-        }
-
-        // Trunk: the chest counter-rotates against the pelvis.
-        let h = p.heading;
-        let twist = cyc.cos();
-        let g_lumbar = yaw(h + 0.3 * (style.pelvis_twist - style.chest_twist) * twist)
-            * pitch(style.lean + 0.01 * (2.0 * cyc).cos())
-            * roll(0.5 * style.trunk_roll * cyc.sin())
-            * small_rotation(wob_lumbar.at(tf));
-        let g_chest = yaw(h - style.chest_twist * twist)
-            * pitch(style.lean + style.chest_lean)
-            * roll(style.trunk_roll * cyc.sin())
-            * small_rotation(wob_chest.at(tf));
-        let g_neck = yaw(h + 0.5 * plan.head_yaw - 0.5 * style.chest_twist * twist)
-            * pitch(style.neck_pitch)
-            * small_rotation(wob_neck.at(tf));
-        let g_head = yaw(h + plan.head_yaw)
-            * pitch(style.head_pitch + 0.01 * (2.0 * cyc).cos())
-            * small_rotation(wob_head.at(tf));
-        set(&mut f, 11, stored(&g0, &g_lumbar));
-        set(&mut f, 12, stored(&g_lumbar, &g_chest));
-        set(&mut f, 13, stored(&g_chest, &g_neck));
-        set(&mut f, 14, stored(&g_neck, &g_head));
-
-        // Arms swing against the legs: the right arm is back when the right foot is
-        // forward (at its heel strike).
-        let chest_fwd = g_chest * DVec3::Z;
-        let amp = style.arm_swing * plan.arm_scale * (1.0 + wob_amp.at(tf).x);
-        for (i, (side, [sj, aj, ej, hj])) in [
-            (Side::Left, [16, 17, 18, 19]),
-            (Side::Right, [24, 25, 26, 27]),
-        ]
-        .into_iter()
-        .enumerate()
-        {
-            let sgn = side.sign();
-            let swing_unit = sgn * (cyc - TAU * style.arm_lag).cos();
-            let swing = style.arm_forward + amp * swing_unit;
-            let clav_local =
-                DVec3::new(sgn, -style.clavicle_drop, -0.08 + 0.05 * swing_unit).normalize();
-            let g_clav =
-                frame_y(g_chest * clav_local, chest_fwd) * small_rotation(wob_clav[i].at(tf));
-            let arm_dir =
-                g_chest * (roll(sgn * style.arm_abduction) * pitch(-swing) * DVec3::NEG_Y);
-            let g_arm = frame_y(arm_dir, chest_fwd) * small_rotation(wob_arm[i].at(tf));
-            let elbow = style.elbow_flex + style.elbow_swing * swing_unit;
-            set(&mut f, sj, stored(&g_chest, &g_clav));
-            set(&mut f, aj, stored(&g_clav, &g_arm));
-            set(&mut f, ej, DVec3::new(-elbow, 0.0, 0.0));
-            let hand = DVec3::new(style.hand.x, sgn * style.hand.y, sgn * style.hand.z)
-                + wob_hand[i].at(tf);
-            set(&mut f, hj, hand);
-        }
-
-        // A little measurement jitter on every rotating joint (hinges stay hinges).
-        for j in [1, 3, 6, 8, 11, 12, 13, 14, 16, 17, 19, 24, 25, 27] {
-            let v = get(&f, j)
-                + DVec3::new(
-                    rng.gen_range(-JITTER_ROT..JITTER_ROT),
-                    rng.gen_range(-JITTER_ROT..JITTER_ROT),
-                    rng.gen_range(-JITTER_ROT..JITTER_ROT),
-                );
-            set(&mut f, j, v);
-        }
-        for j in [2, 4, 7, 9, 18, 26] {
-            f[3 + 3 * j] += rng.gen_range(-JITTER_ROT..JITTER_ROT);
-        }
-        frames.push(f);
-    }
-
+    let (mut frames, roots) = pose_pass(&pass1, &phases, &height, &style, &plan, &noise, &mut rng);
     root_columns(&mut frames, &roots);
 
     let anchors = placements(&plan.clock, n);
@@ -245,6 +128,42 @@ pub fn generate_sequence(id: &SequenceId, opts: &SynthOptions) -> SynthSequence 
         motion: Motion { frames },
         period: plan.period,
         anchors,
+    }
+}
+
+/// The smooth noise sources of a sequence's trunk, arms and arm-swing amplitude.
+struct Noise {
+    lumbar: Wobble,
+    chest: Wobble,
+    neck: Wobble,
+    head: Wobble,
+    clav: [Wobble; 2],
+    arm: [Wobble; 2],
+    hand: [Wobble; 2],
+    amp: Wobble,
+}
+
+impl Noise {
+    /// Draw the sources in a fixed order.
+    fn draw(rng: &mut ChaCha8Rng) -> Noise {
+        let lumbar = Wobble::new(rng, 0.015);
+        let chest = Wobble::new(rng, 0.015);
+        let neck = Wobble::new(rng, 0.02);
+        let head = Wobble::new(rng, 0.05);
+        let clav = [Wobble::new(rng, 0.02), Wobble::new(rng, 0.02)];
+        let arm = [Wobble::new(rng, 0.03), Wobble::new(rng, 0.03)];
+        let hand = [Wobble::new(rng, 0.06), Wobble::new(rng, 0.06)];
+        let amp = Wobble::new(rng, 0.08);
+        Noise {
+            lumbar,
+            chest,
+            neck,
+            head,
+            clav,
+            arm,
+            hand,
+            amp,
+        }
     }
 }
 
@@ -359,6 +278,131 @@ fn pelvis_height(mut keys: Vec<(f64, f64)>, limit: &[f64]) -> Vec<f64> {
         }
     }
     height
+}
+
+/// Pass 2: the joint rotations of every frame, and each frame's root pose (with a
+/// little position jitter).
+fn pose_pass(
+    pass1: &[Pose1],
+    phases: &[f64],
+    height: &[f64],
+    style: &Style,
+    plan: &SequencePlan,
+    noise: &Noise,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<Frame>, Vec<RootPose>) {
+    let n = pass1.len();
+    let mut frames = Vec::with_capacity(n);
+    let mut roots = Vec::with_capacity(n);
+    for (t, (p, &ph)) in pass1.iter().zip(phases).enumerate() {
+        let tf = t as f64;
+        let cyc = TAU * ph;
+        let mut f: Frame = [0.0; COLUMNS];
+        let jitter = DVec3::new(
+            rng.gen_range(-JITTER_POS..JITTER_POS),
+            rng.gen_range(-JITTER_POS..JITTER_POS),
+            rng.gen_range(-JITTER_POS..JITTER_POS),
+        );
+        let root = p.root_xz + DVec3::Y * height[t];
+        let g0 = p.g0;
+        roots.push(RootPose {
+            rotation: g0.transpose(),
+            translation: root + jitter,
+        });
+
+        // Legs.
+        for (side, foot) in [Side::Right, Side::Left].into_iter().zip(p.feet.iter()) {
+            let [hj, kj, aj, tj] = side.joints();
+            let hip = root + g0 * DVec3::from(OFFSETS_MM[hj]);
+            let fwd = DVec3::new(foot.yaw.sin(), 0.0, foot.yaw.cos());
+            let (g_thigh, knee) = leg_ik(
+                hip,
+                foot.ankle,
+                fwd,
+                OFFSETS_MM[kj][1].abs(),
+                OFFSETS_MM[aj][1].abs(),
+            );
+            let g_shank = g_thigh * pitch(knee);
+            let g_foot = yaw(foot.yaw) * pitch(style.foot_pitch - foot.pitch);
+            set(&mut f, hj, stored(&g0, &g_thigh));
+            set(&mut f, kj, DVec3::new(-knee, 0.0, 0.0));
+            set(&mut f, aj, stored(&g_shank, &g_foot));
+            // The toes stay level: they bend back as much as the foot pitches down.
+            set(
+                &mut f,
+                tj,
+                DVec3::new(style.foot_pitch - foot.pitch, 0.0, 0.0),
+            );
+        }
+
+        // Trunk: the chest counter-rotates against the pelvis.
+        let h = p.heading;
+        let twist = cyc.cos();
+        let g_lumbar = yaw(h + 0.3 * (style.pelvis_twist - style.chest_twist) * twist)
+            * pitch(style.lean + 0.01 * (2.0 * cyc).cos())
+            * roll(0.5 * style.trunk_roll * cyc.sin())
+            * small_rotation(noise.lumbar.at(tf));
+        let g_chest = yaw(h - style.chest_twist * twist)
+            * pitch(style.lean + style.chest_lean)
+            * roll(style.trunk_roll * cyc.sin())
+            * small_rotation(noise.chest.at(tf));
+        let g_neck = yaw(h + 0.5 * plan.head_yaw - 0.5 * style.chest_twist * twist)
+            * pitch(style.neck_pitch)
+            * small_rotation(noise.neck.at(tf));
+        let g_head = yaw(h + plan.head_yaw)
+            * pitch(style.head_pitch + 0.01 * (2.0 * cyc).cos())
+            * small_rotation(noise.head.at(tf));
+        set(&mut f, 11, stored(&g0, &g_lumbar));
+        set(&mut f, 12, stored(&g_lumbar, &g_chest));
+        set(&mut f, 13, stored(&g_chest, &g_neck));
+        set(&mut f, 14, stored(&g_neck, &g_head));
+
+        // Arms swing against the legs: the right arm is back when the right foot is
+        // forward (at its heel strike).
+        let chest_fwd = g_chest * DVec3::Z;
+        let amp = style.arm_swing * plan.arm_scale * (1.0 + noise.amp.at(tf).x);
+        for (i, (side, [sj, aj, ej, hj])) in [
+            (Side::Left, [16, 17, 18, 19]),
+            (Side::Right, [24, 25, 26, 27]),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let sgn = side.sign();
+            let swing_unit = sgn * (cyc - TAU * style.arm_lag).cos();
+            let swing = style.arm_forward + amp * swing_unit;
+            let clav_local =
+                DVec3::new(sgn, -style.clavicle_drop, -0.08 + 0.05 * swing_unit).normalize();
+            let g_clav =
+                frame_y(g_chest * clav_local, chest_fwd) * small_rotation(noise.clav[i].at(tf));
+            let arm_dir =
+                g_chest * (roll(sgn * style.arm_abduction) * pitch(-swing) * DVec3::NEG_Y);
+            let g_arm = frame_y(arm_dir, chest_fwd) * small_rotation(noise.arm[i].at(tf));
+            let elbow = style.elbow_flex + style.elbow_swing * swing_unit;
+            set(&mut f, sj, stored(&g_chest, &g_clav));
+            set(&mut f, aj, stored(&g_clav, &g_arm));
+            set(&mut f, ej, DVec3::new(-elbow, 0.0, 0.0));
+            let hand = DVec3::new(style.hand.x, sgn * style.hand.y, sgn * style.hand.z)
+                + noise.hand[i].at(tf);
+            set(&mut f, hj, hand);
+        }
+
+        // A little measurement jitter on every rotating joint (hinges stay hinges).
+        for j in [1, 3, 6, 8, 11, 12, 13, 14, 16, 17, 19, 24, 25, 27] {
+            let v = get(&f, j)
+                + DVec3::new(
+                    rng.gen_range(-JITTER_ROT..JITTER_ROT),
+                    rng.gen_range(-JITTER_ROT..JITTER_ROT),
+                    rng.gen_range(-JITTER_ROT..JITTER_ROT),
+                );
+            set(&mut f, j, v);
+        }
+        for j in [2, 4, 7, 9, 18, 26] {
+            f[3 + 3 * j] += rng.gen_range(-JITTER_ROT..JITTER_ROT);
+        }
+        frames.push(f);
+    }
+    (frames, roots)
 }
 
 /// Root columns: per-frame changes in the previous root frame; frame 0 is zero.
