@@ -432,7 +432,8 @@ const CONFIG: TileConfig = TileConfig {
 /// `col_blocks` (in units of [`BLOCK`]), written to `c`: row-major, row stride
 /// `c_rs` floats, block (i, j) at rows 32·i.. and columns 32·(j − first
 /// column block). The product runs over b's k, which may be less than a's:
-/// a's further columns are unused.
+/// a's further columns are unused. With `hi_only`, only the hi·hi term: a
+/// product of bf16-rounded operands (mixed precision, see `bf16.rs`).
 ///
 /// # Safety
 /// [`available`] must be true; `c` must be writable over every block written
@@ -446,6 +447,7 @@ pub(crate) unsafe fn matmul(
     b: RightRef,
     row_blocks: std::ops::Range<usize>,
     col_blocks: std::ops::Range<usize>,
+    hi_only: bool,
 ) {
     use std::arch::asm;
     let shape = a.shape;
@@ -472,6 +474,25 @@ pub(crate) unsafe fn matmul(
                 let bo = kt * (BLOCK / 2) * b.stride + j * BLOCK;
                 // Tiles 0..3 accumulate the 2 × 2 output tiles; 4, 5 hold the
                 // two row tiles of A, 6, 7 the two column tiles of B.
+                if hi_only {
+                    asm!(
+                        "tileloadd tmm4, [{ah0} + {sa}*1]",
+                        "tileloadd tmm6, [{bh} + {sb}*1]",
+                        "tdpbf16ps tmm0, tmm4, tmm6",
+                        "tileloadd tmm7, [{bh} + {sb}*1 + 64]",
+                        "tdpbf16ps tmm1, tmm4, tmm7",
+                        "tileloadd tmm5, [{ah1} + {sa}*1]",
+                        "tdpbf16ps tmm2, tmm5, tmm6",
+                        "tdpbf16ps tmm3, tmm5, tmm7",
+                        ah0 = in(reg) ah.add(ao),
+                        ah1 = in(reg) ah.add(ao + 16 * width),
+                        bh = in(reg) bh.add(bo),
+                        sa = in(reg) sa,
+                        sb = in(reg) sb,
+                        options(nostack, readonly)
+                    );
+                    continue;
+                }
                 asm!(
                     "tileloadd tmm4, [{ah0} + {sa}*1]",
                     "tileloadd tmm6, [{bh} + {sb}*1]",
@@ -530,6 +551,7 @@ pub(crate) unsafe fn matmul(
     _b: RightRef,
     _row_blocks: std::ops::Range<usize>,
     _col_blocks: std::ops::Range<usize>,
+    _hi_only: bool,
 ) {
     unreachable!("AMX products exist only on x86_64")
 }
@@ -592,6 +614,7 @@ mod tests {
                     rb.view(),
                     0..la.padded_rows() / BLOCK,
                     0..cs / BLOCK,
+                    false,
                 )
             };
             let mut worst = 0f64;
@@ -645,6 +668,7 @@ mod tests {
                     rb.view(),
                     0..l.padded_rows() / BLOCK,
                     0..n / BLOCK,
+                    false,
                 )
             };
             c
@@ -679,6 +703,7 @@ mod tests {
                                 rb.view(),
                                 0..la.padded_rows() / BLOCK,
                                 0..cs / BLOCK,
+                                false,
                             )
                         };
                         c

@@ -16,6 +16,7 @@
 //! and dropout. Layer order: `gcn.in`, `gcn.b{s}.1`, `gcn.b{s}.2` …, `gcn.out`.
 
 use crate::amx;
+use crate::bf16::Unit;
 use crate::ops::{self, BatchStats, Dropout};
 use candle_core::{CpuStorage, Layout, Shape, Tensor};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -141,11 +142,11 @@ impl BufferPool {
 /// memory it points into for `'a`.
 #[derive(Clone, Copy)]
 pub(crate) struct RawMat<'a> {
-    ptr: *const f32,
-    rows: usize,
-    cols: usize,
-    rs: usize,
-    cs: usize,
+    pub(crate) ptr: *const f32,
+    pub(crate) rows: usize,
+    pub(crate) cols: usize,
+    pub(crate) rs: usize,
+    pub(crate) cs: usize,
     _borrow: std::marker::PhantomData<&'a [f32]>,
 }
 
@@ -174,7 +175,7 @@ impl<'a> RawMat<'a> {
     ///
     /// # Safety
     /// `ptr` must stay readable over the view's span while the view is used.
-    unsafe fn raw(ptr: *const f32, rows: usize, cols: usize, rs: usize) -> RawMat<'a> {
+    pub(crate) unsafe fn raw(ptr: *const f32, rows: usize, cols: usize, rs: usize) -> RawMat<'a> {
         RawMat {
             ptr,
             rows,
@@ -185,7 +186,7 @@ impl<'a> RawMat<'a> {
         }
     }
 
-    fn t(self) -> RawMat<'a> {
+    pub(crate) fn t(self) -> RawMat<'a> {
         RawMat {
             rows: self.cols,
             cols: self.rows,
@@ -210,7 +211,13 @@ impl<'a> RawMat<'a> {
 /// `a` and `b` must point to readable memory covering their spans, `dst` to
 /// `(a.rows − 1)·dst_rs + b.cols` writable values that nothing else accesses
 /// during the call, and `dst_rs ≥ b.cols`.
-unsafe fn gemm_raw(dst: *mut f32, dst_rs: usize, accumulate: bool, a: RawMat, b: RawMat) {
+pub(crate) unsafe fn gemm_raw(
+    dst: *mut f32,
+    dst_rs: usize,
+    accumulate: bool,
+    a: RawMat,
+    b: RawMat,
+) {
     assert_eq!(a.cols, b.rows, "matmul inner dimensions");
     assert!(dst_rs >= b.cols);
     if a.rows == 0 || b.cols == 0 {
@@ -239,19 +246,6 @@ unsafe fn gemm_raw(dst: *mut f32, dst_rs: usize, accumulate: bool, a: RawMat, b:
     );
 }
 
-/// Safe form of [`gemm_raw`] for a whole destination slice.
-pub(crate) fn gemm_into(dst: &mut [f32], dst_rs: usize, accumulate: bool, a: RawMat, b: RawMat) {
-    if a.rows > 0 && b.cols > 0 {
-        assert!(
-            (a.rows - 1) * dst_rs + b.cols <= dst.len(),
-            "matmul output out of bounds"
-        );
-    }
-    // SAFETY: the views were bounds-checked when made from live slices that the
-    // caller still borrows; dst is an exclusive borrow of the checked size.
-    unsafe { gemm_raw(dst.as_mut_ptr(), dst_rs, accumulate, a, b) }
-}
-
 impl GcnWeights {
     fn out_layer(&self) -> &Layer {
         self.layers.last().unwrap()
@@ -268,11 +262,23 @@ impl GcnWeights {
     /// go: if the helper is slow to start or loses its core, this thread does
     /// the rest. With `tiles` (and [`amx::available`]) the products run on the
     /// AMX tile unit (see `amx.rs`), otherwise on the vector units.
-    pub fn eval_forward(&self, x: &[f32], batch: usize, threads: usize, tiles: bool) -> Vec<f32> {
+    ///
+    /// `unit` is the unit of bf16 products (`Unit::F32`: f32 products): on the
+    /// tile path `Unit::Amx` keeps only the hi parts of the split operands; on
+    /// the vector path the products run on `unit` (see `bf16.rs`).
+    pub fn eval_forward(
+        &self,
+        x: &[f32],
+        batch: usize,
+        threads: usize,
+        tiles: bool,
+        unit: Unit,
+    ) -> Vec<f32> {
         let (n, fx) = (self.nodes, self.features());
         assert_eq!(x.len(), n * batch * fx, "GCN input size");
         let slabs = if threads.clamp(1, 2) == 1 { 1 } else { SLABS };
-        let tiles = tiles && amx::available();
+        // bf16 products forced onto AVX512-BF16 take the vector path.
+        let tiles = tiles && amx::available() && unit != Unit::Avx512Bf16;
         let rows = n * batch;
         let layers = tiles.then(|| {
             self.tiles.get_or_init(|| {
@@ -322,6 +328,7 @@ impl GcnWeights {
             next: AtomicUsize::new(0),
             done: AtomicUsize::new(0),
             tiles: tile_plan,
+            unit,
         };
         self.run_plan(&plan);
         drop(plan);
@@ -474,7 +481,8 @@ impl GcnWeights {
                     t.left[(k - 1) % 2].view()
                 };
                 let row_blocks = 0..amx::pad(rows) / amx::BLOCK;
-                amx::matmul(s, s_cols, h_split, tl.w.view(), row_blocks, j0..j1);
+                let hi_only = p.unit == Unit::Amx;
+                amx::matmul(s, s_cols, h_split, tl.w.view(), row_blocks, j0..j1, hi_only);
                 let (s_right, y) = t.parts[slab];
                 for bi in 0..batch {
                     let (sb, sb_rs) = a_rows(bi);
@@ -487,6 +495,7 @@ impl GcnWeights {
                         s_right.view(),
                         node_blocks,
                         0..j1 - j0,
+                        hi_only,
                     );
                     // Batch norm + tanh straight out of Y (no copy first).
                     for ni in 0..n {
@@ -516,7 +525,7 @@ impl GcnWeights {
                 match input {
                     None => {
                         let xv = RawMat::raw(p.x, rows, fin, fin);
-                        gemm_raw(s, s_cols, false, xv, w_cols(0, fin));
+                        crate::bf16::gemm_raw(p.unit, s, s_cols, false, xv, w_cols(0, fin));
                     }
                     Some(buf) => {
                         for g in 0..p.slabs {
@@ -531,7 +540,7 @@ impl GcnWeights {
                                 r1 - r0,
                                 (g1 - g0) * amx::BLOCK,
                             );
-                            gemm_raw(s, s_cols, r0 > 0, hv, w_cols(r0, r1));
+                            crate::bf16::gemm_raw(p.unit, s, s_cols, r0 > 0, hv, w_cols(r0, r1));
                         }
                     }
                 }
@@ -539,7 +548,8 @@ impl GcnWeights {
                 for bi in 0..batch {
                     let (sb, sb_rs) = a_rows(bi);
                     let sv = RawMat::raw(sb, n, c1 - c0, sb_rs);
-                    gemm_raw(dst.add(bi * dst_rs), batch * dst_rs, false, av, sv);
+                    let d = dst.add(bi * dst_rs);
+                    crate::bf16::gemm_raw(p.unit, d, batch * dst_rs, false, av, sv);
                 }
             }
         }
@@ -657,6 +667,8 @@ struct EvalPlan<'a> {
     done: AtomicUsize,
     /// Products on the tile unit, with their buffers.
     tiles: Option<TilePlan<'a>>,
+    /// The unit of bf16 products (`Unit::F32`: f32 products).
+    unit: Unit,
 }
 
 /// The tile path's weights and raw buffers (see `TileScratch`).
@@ -706,6 +718,9 @@ pub struct GcnTrain {
     pub stats_out: Arc<Mutex<Vec<BatchStats>>>,
     /// Parameter gradients, filled by the backward pass.
     pub grads_out: Arc<Mutex<Option<GcnGrads>>>,
+    /// The unit of the matrix products (`Unit::F32`: f32 operands; otherwise
+    /// bf16 operands, f32 accumulation, see `bf16.rs`).
+    pub unit: Unit,
     saved: Mutex<Option<Saved>>,
 }
 
@@ -725,8 +740,14 @@ impl GcnTrain {
             batch_offset,
             stats_out: Arc::new(Mutex::new(Vec::new())),
             grads_out: Arc::new(Mutex::new(None)),
+            unit: Unit::F32,
             saved: Mutex::new(None),
         }
+    }
+
+    /// A product on this op's unit (see `bf16::gemm_into`).
+    fn mm(&self, dst: &mut [f32], dst_rs: usize, accumulate: bool, a: RawMat, b: RawMat) {
+        crate::bf16::gemm_into(self.unit, dst, dst_rs, accumulate, a, b)
     }
 
     fn dropout(&self, layer: usize) -> Dropout {
@@ -745,7 +766,7 @@ impl GcnTrain {
         let (n, fo) = (w.nodes, l.fout);
         let len = n * batch * fo;
         let mut s = self.pool.take(len);
-        gemm_into(
+        self.mm(
             &mut s,
             fo,
             false,
@@ -753,7 +774,7 @@ impl GcnTrain {
             RawMat::of(&l.w, 0, l.fin, fo, fo),
         );
         let mut y = self.pool.take(len);
-        gemm_into(
+        self.mm(
             &mut y,
             batch * fo,
             false,
@@ -888,7 +909,7 @@ impl GcnTrain {
         let bf = batch * fo;
         // dS = Aᵀ·dY over [N, B·F].
         let mut gs = self.pool.take(n * bf);
-        gemm_into(
+        self.mm(
             &mut gs,
             bf,
             false,
@@ -897,7 +918,7 @@ impl GcnTrain {
         );
         // dA = dY·Sᵀ.
         let mut ga = vec![0f32; n * n];
-        gemm_into(
+        self.mm(
             &mut ga,
             n,
             false,
@@ -906,7 +927,7 @@ impl GcnTrain {
         );
         // dW = Hᵀ·dS over [N·B, ·].
         let mut gw = vec![0f32; fin * fo];
-        gemm_into(
+        self.mm(
             &mut gw,
             fo,
             false,
@@ -915,7 +936,7 @@ impl GcnTrain {
         );
         // dH = dS·Wᵀ.
         let mut gh = self.pool.take(n * batch * fin);
-        gemm_into(
+        self.mm(
             &mut gh,
             fin,
             false,
@@ -977,7 +998,7 @@ impl candle_core::CustomOp1 for GcnTrain {
         let lo = w.out_layer();
         let last = &sv.ys[w.stages];
         let mut s_out = self.pool.take(n * batch * fx);
-        gemm_into(
+        self.mm(
             &mut s_out,
             fx,
             false,
@@ -985,7 +1006,7 @@ impl candle_core::CustomOp1 for GcnTrain {
             RawMat::of(&lo.w, 0, lo.fin, fx, fx),
         );
         let mut out = vec![0f32; n * batch * fx];
-        gemm_into(
+        self.mm(
             &mut out,
             batch * fx,
             false,

@@ -4,6 +4,7 @@
 //! evaluation and plots.
 
 pub mod amx;
+pub mod bf16;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
@@ -16,6 +17,7 @@ pub mod plot;
 pub mod rng;
 pub mod train;
 
+pub use bf16::Precision;
 pub use candle_core::Device;
 pub use config::{Fusion, ModelConfig};
 pub use glam;

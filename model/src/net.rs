@@ -71,6 +71,8 @@ pub struct Net {
     eval_threads: AtomicUsize,
     /// Evaluation-mode GCN products on the AMX tile unit where there is one.
     eval_tiles: std::sync::atomic::AtomicBool,
+    /// Precision of the fast path's matrix products, and the unit they run on.
+    products: Mutex<(crate::Precision, crate::bf16::Unit)>,
     dct: Tensor,
     idct: Tensor,
     device: Device,
@@ -189,6 +191,7 @@ impl Net {
                 std::thread::available_parallelism().map_or(1, |n| n.get().min(2)),
             ),
             eval_tiles: std::sync::atomic::AtomicBool::new(true),
+            products: Mutex::new((crate::Precision::F32, crate::bf16::Unit::F32)),
             device: dev,
         })
     }
@@ -369,7 +372,13 @@ impl Net {
             };
             let col = col.reshape((b * lo, k * c))?;
             let wt = self.var(&format!("att.{part}.{w}"));
-            h = col.matmul(wt)?.relu()?.reshape((b, lo, wt.dim(1)?))?;
+            let unit = self.product_unit();
+            let prod = if fast && unit != crate::bf16::Unit::F32 {
+                col.apply_op2(wt, crate::bf16::Matmul { unit })?
+            } else {
+                col.matmul(wt)?
+            };
+            h = prod.relu()?.reshape((b, lo, wt.dim(1)?))?;
         }
         Ok(h)
     }
@@ -513,6 +522,32 @@ impl Net {
         self.eval_tiles.store(tiles, Ordering::Relaxed);
     }
 
+    /// Precision of the fast path's matrix products, in training and
+    /// evaluation (default f32). bf16 runs on [`crate::bf16::Unit::selected`];
+    /// the plain path always computes in f32.
+    pub fn set_precision(&self, precision: crate::Precision) {
+        *self.products.lock().unwrap() = (precision, crate::bf16::unit_for(precision));
+    }
+
+    /// bf16 products on `unit` (or the best unit below it that this CPU has):
+    /// for tests and comparisons of the units.
+    pub fn force_unit(&self, unit: crate::bf16::Unit) {
+        let unit = [unit, crate::bf16::Unit::Avx512Bf16, crate::bf16::Unit::F32]
+            .into_iter()
+            .find(|u| *u <= unit && u.usable())
+            .unwrap_or(crate::bf16::Unit::F32);
+        *self.products.lock().unwrap() = (crate::Precision::Bf16, unit);
+    }
+
+    pub fn precision(&self) -> crate::Precision {
+        self.products.lock().unwrap().0
+    }
+
+    /// The unit the fast path's products run on (`Unit::F32` for f32).
+    pub fn product_unit(&self) -> crate::bf16::Unit {
+        self.products.lock().unwrap().1
+    }
+
     /// Whether evaluation-mode GCN products run on the tile unit.
     pub fn eval_tiles(&self) -> bool {
         self.eval_tiles.load(Ordering::Relaxed) && crate::amx::available()
@@ -595,13 +630,14 @@ impl Net {
         let weights = self.gcn_weights()?;
         let out = match mode {
             Mode::Train { seed, batch_offset } => {
-                let op = GcnTrain::new(
+                let mut op = GcnTrain::new(
                     weights,
                     self.pool.clone(),
                     self.cfg.dropout as f32,
                     seed,
                     batch_offset,
                 );
+                op.unit = self.product_unit();
                 let (st, gr) = (op.stats_out.clone(), op.grads_out.clone());
                 let out = x.apply_op1(op)?;
                 stats.extend(st.lock().unwrap().drain(..));
@@ -610,7 +646,13 @@ impl Net {
             }
             Mode::Eval => {
                 let xv = x.flatten_all()?.to_vec1::<f32>()?;
-                let ov = weights.eval_forward(&xv, b, self.eval_threads(), self.eval_tiles());
+                let ov = weights.eval_forward(
+                    &xv,
+                    b,
+                    self.eval_threads(),
+                    self.eval_tiles(),
+                    self.product_unit(),
+                );
                 Tensor::from_vec(ov, (n, b, f), &self.device)?
             }
         };

@@ -122,6 +122,25 @@ multiversion! {
 }
 
 multiversion! {
+    /// A row rounded to bf16 (see `bf16::round`).
+    pub(crate) fn bf16_row(x: &[f32], out: &mut [u16]) {
+        for (&v, o) in x.iter().zip(out) {
+            *o = (crate::bf16::round(v) >> 16) as u16;
+        }
+    }
+}
+
+multiversion! {
+    /// Two rows rounded to bf16 and interleaved into the pair layout: `even`'s
+    /// value in the low half, `odd`'s in the high half.
+    pub(crate) fn bf16_pair_row(even: &[f32], odd: &[f32], out: &mut [u32]) {
+        for ((&e, &o), d) in even.iter().zip(odd).zip(out) {
+            *d = (crate::bf16::round(e) >> 16) | crate::bf16::round(o);
+        }
+    }
+}
+
+multiversion! {
     /// Evaluation row in place, portable form of [`affine_tanh_inplace`].
     fn affine_tanh_rows(y: &mut [f32], a: &[f32], c: &[f32]) {
         for ((x, &s), &t) in y.iter_mut().zip(a).zip(c) {

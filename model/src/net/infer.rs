@@ -6,7 +6,7 @@
 
 use super::Net;
 use crate::config::{Fusion, CONV_K1, CONV_K2};
-use crate::gcn::{gemm_into, RawMat};
+use crate::gcn::RawMat;
 use candle_core::Tensor;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -172,7 +172,13 @@ impl Net {
                 }
             }
         }
-        let out = gcn.eval_forward(&gin, batch, self.eval_threads(), self.eval_tiles());
+        let out = gcn.eval_forward(
+            &gin,
+            batch,
+            self.eval_threads(),
+            self.eval_tiles(),
+            self.product_unit(),
+        );
         // First 66 nodes, first dct_n coefficients, through the inverse DCT.
         let idct = &att.idct;
         let mut frames = vec![0f32; batch * t_len * c];
@@ -199,8 +205,10 @@ impl Net {
     fn conv_rows(&self, x: &[f32], out_rows: usize, w: &[Vec<f32>; 2]) -> Vec<f32> {
         let (c, ch) = (self.cfg.features, self.cfg.conv_channels);
         let r1 = out_rows + CONV_K2 - 1;
+        let unit = self.product_unit();
         let mut h1 = vec![0f32; r1 * ch];
-        gemm_into(
+        crate::bf16::gemm_into(
+            unit,
             &mut h1,
             ch,
             false,
@@ -210,7 +218,8 @@ impl Net {
         h1.iter_mut().for_each(|v| *v = v.max(0.0));
         let r2 = out_rows;
         let mut h2 = vec![0f32; r2 * ch];
-        gemm_into(
+        crate::bf16::gemm_into(
+            unit,
             &mut h2,
             ch,
             false,

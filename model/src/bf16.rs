@@ -1,0 +1,766 @@
+//! Mixed precision: matrix products of bf16 operands with f32 accumulation,
+//! on the AMX tile unit where there is one, on AVX512-BF16's `vdpbf16ps`
+//! where there is not, and in f32 (gemm) where neither exists.
+//!
+//! Why: training time here is mostly the graph network's matrix products, and
+//! both bf16 units multiply far faster than f32 FMAs. What stays f32 is what
+//! PyTorch's CPU autocast keeps f32: master weights, Adam's moments, batch
+//! norm and its statistics, the attention's normalisation, the loss, and every
+//! accumulation (products are rounded to bf16 only as operands).
+//!
+//! A product C (+)= A·B packs A `[m, k]` into bf16 rows and B `[k, n]` into the
+//! pair layout of `amx.rs` (a `u32` at `(k / 2, col)` holding rows 2·(k/2) and
+//! 2·(k/2)+1), both zero-padded to multiples of 32, then computes 32 × 32
+//! output blocks: interior blocks straight into C, edge blocks through a small
+//! scratch block. Operands may be strided views (transposes cost nothing but a
+//! slower packing loop).
+
+use crate::amx::{self, BLOCK};
+use crate::gcn::RawMat;
+use serde::{Deserialize, Serialize};
+use std::cell::RefCell;
+use std::sync::OnceLock;
+
+/// Precision of the matrix products.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f32 operands (checkpoints written before the choice existed read as f32).
+    #[default]
+    F32,
+    /// bf16 operands, f32 accumulation.
+    Bf16,
+}
+
+impl std::str::FromStr for Precision {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Self> {
+        match s {
+            "f32" => Ok(Precision::F32),
+            "bf16" => Ok(Precision::Bf16),
+            _ => anyhow::bail!("unknown precision `{s}` (expected f32 or bf16)"),
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        })
+    }
+}
+
+/// The unit that runs bf16 products.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Unit {
+    /// No bf16 unit: products in f32 on the vector units.
+    F32,
+    /// AVX512-BF16 (`vdpbf16ps`: 16 lanes of 2-term bf16 dot products).
+    Avx512Bf16,
+    /// The AMX tile unit (`tdpbf16ps`).
+    Amx,
+}
+
+/// The environment variable that forces a lower unit (for tests and
+/// comparisons): `amx`, `avx512bf16` or `f32`.
+pub const UNIT_VAR: &str = "NEFT_BF16_UNIT";
+
+impl Unit {
+    pub fn name(self) -> &'static str {
+        match self {
+            Unit::F32 => "f32",
+            Unit::Avx512Bf16 => "avx512bf16",
+            Unit::Amx => "amx",
+        }
+    }
+
+    /// Parse a [`UNIT_VAR`] value.
+    pub fn parse(s: &str) -> anyhow::Result<Unit> {
+        match s {
+            "amx" => Ok(Unit::Amx),
+            "avx512bf16" => Ok(Unit::Avx512Bf16),
+            "f32" => Ok(Unit::F32),
+            _ => anyhow::bail!("{UNIT_VAR}=`{s}`: expected amx, avx512bf16 or f32"),
+        }
+    }
+
+    /// Whether this CPU (and, for AMX, the kernel and `NEFT_AMX`) allows the unit.
+    pub fn usable(self) -> bool {
+        match self {
+            Unit::F32 => true,
+            Unit::Avx512Bf16 => avx512bf16(),
+            // The tile path also converts with AVX512-BF16-era instructions.
+            Unit::Amx => amx::available() && avx512bf16(),
+        }
+    }
+
+    /// The fastest unit here, or the one [`UNIT_VAR`] asks for when that is
+    /// lower (a higher one than the CPU has falls back to the best it has; `neft`
+    /// rejects that up front).
+    pub fn selected() -> Unit {
+        static UNIT: OnceLock<Unit> = OnceLock::new();
+        *UNIT.get_or_init(|| {
+            let best = [Unit::Amx, Unit::Avx512Bf16, Unit::F32]
+                .into_iter()
+                .find(|u| u.usable())
+                .unwrap_or(Unit::F32);
+            match std::env::var(UNIT_VAR)
+                .ok()
+                .and_then(|v| Unit::parse(&v).ok())
+            {
+                Some(u) => u.min(best),
+                None => best,
+            }
+        })
+    }
+}
+
+/// The unit products of `precision` run on here.
+pub fn unit_for(precision: Precision) -> Unit {
+    match precision {
+        Precision::F32 => Unit::F32,
+        Precision::Bf16 => Unit::selected(),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn avx512bf16() -> bool {
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| {
+        is_x86_feature_detected!("avx512f")
+            && is_x86_feature_detected!("avx512bw")
+            && is_x86_feature_detected!("avx512bf16")
+    })
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn avx512bf16() -> bool {
+    false
+}
+
+/// x rounded to bf16 (nearest, ties to even), as the high half of a u32.
+#[inline(always)]
+pub(crate) fn round(x: f32) -> u32 {
+    let b = x.to_bits();
+    b.wrapping_add(0x7fff + ((b >> 16) & 1)) & 0xffff_0000
+}
+
+/// One cache line of packed values.
+#[repr(C, align(64))]
+#[derive(Clone, Copy)]
+struct Line([u32; 16]);
+
+/// Packed operands, recycled per thread (fresh ones would be page faults on
+/// every product).
+#[derive(Default)]
+struct Packs {
+    left: Vec<Line>,
+    right: Vec<Line>,
+}
+
+thread_local! {
+    static PACKS: RefCell<Packs> = RefCell::default();
+}
+
+fn room(v: &mut Vec<Line>, bytes: usize) {
+    let lines = bytes.div_ceil(64);
+    if v.len() < lines {
+        *v = vec![Line([0; 16]); lines];
+    }
+}
+
+/// Pack `a` [m, k] as bf16 rows of `kp` values (zero beyond k) into `dst`
+/// (rows ≥ m; rows m.. of the padding are zeroed too).
+///
+/// # Safety
+/// `a` readable over its span; `dst` holds `rows_p · kp` u16.
+unsafe fn pack_left(a: RawMat, dst: *mut u16, rows_p: usize, kp: usize) {
+    let (m, k) = (a.rows, a.cols);
+    if a.cs == 1 {
+        for i in 0..m {
+            let src = std::slice::from_raw_parts(a.ptr.add(i * a.rs), k);
+            let d = std::slice::from_raw_parts_mut(dst.add(i * kp), kp);
+            crate::ops::bf16_row(src, &mut d[..k]);
+            d[k..].fill(0);
+        }
+    } else {
+        // A transposed view: walk the source along its contiguous direction.
+        for i in 0..m {
+            std::slice::from_raw_parts_mut(dst.add(i * kp + k), kp - k).fill(0);
+        }
+        // Two source rows (t, t + 1) at a time, written as one u32 pair per
+        // destination row (kp is even).
+        let d32 = dst.cast::<u32>();
+        for q in 0..k / 2 {
+            let (c0, c1) = (a.ptr.add(2 * q * a.cs), a.ptr.add((2 * q + 1) * a.cs));
+            for i in 0..m {
+                let (e, o) = (*c0.add(i * a.rs), *c1.add(i * a.rs));
+                *d32.add(i * kp / 2 + q) = (round(e) >> 16) | round(o);
+            }
+        }
+        if k % 2 == 1 {
+            let col = a.ptr.add((k - 1) * a.cs);
+            for i in 0..m {
+                *dst.add(i * kp + k - 1) = (round(*col.add(i * a.rs)) >> 16) as u16;
+            }
+        }
+    }
+    std::slice::from_raw_parts_mut(dst.add(m * kp), (rows_p - m) * kp).fill(0);
+}
+
+/// Pack `b` [k, n] in pair layout, `np` columns per pair row (zero beyond n),
+/// `kp / 2` pair rows (zero beyond k).
+///
+/// # Safety
+/// `b` readable over its span; `dst` holds `kp / 2 · np` u32.
+unsafe fn pack_right(b: RawMat, dst: *mut u32, kp: usize, np: usize) {
+    let (k, n) = (b.rows, b.cols);
+    let pairs = k.div_ceil(2);
+    if b.cs == 1 {
+        let zeros = vec![0f32; n];
+        for p in 0..pairs {
+            let even = std::slice::from_raw_parts(b.ptr.add(2 * p * b.rs), n);
+            let odd = if 2 * p + 1 < k {
+                std::slice::from_raw_parts(b.ptr.add((2 * p + 1) * b.rs), n)
+            } else {
+                &zeros[..]
+            };
+            let d = std::slice::from_raw_parts_mut(dst.add(p * np), np);
+            crate::ops::bf16_pair_row(even, odd, &mut d[..n]);
+            d[n..].fill(0);
+        }
+    } else {
+        for p in 0..pairs {
+            std::slice::from_raw_parts_mut(dst.add(p * np + n), np - n).fill(0);
+        }
+        // Pair rows outer: the n source lines being read stay in L1 from one
+        // pair row to the next, and the writes are contiguous.
+        for p in 0..pairs {
+            let d = dst.add(p * np);
+            let odd = 2 * p + 1 < k;
+            for c in 0..n {
+                let col = b.ptr.add(c * b.cs);
+                let e = round(*col.add(2 * p * b.rs)) >> 16;
+                let o = if odd {
+                    round(*col.add((2 * p + 1) * b.rs))
+                } else {
+                    0
+                };
+                *d.add(c) = e | o;
+            }
+        }
+    }
+    std::slice::from_raw_parts_mut(dst.add(pairs * np), (kp / 2 - pairs) * np).fill(0);
+}
+
+/// dst (m × n, row stride `dst_rs`) = [dst +] a·b with bf16 operands on `unit`
+/// (`Unit::F32`: f32 operands, gemm), single-threaded.
+///
+/// # Safety
+/// As `gcn::gemm_raw`.
+pub(crate) unsafe fn gemm_raw(
+    unit: Unit,
+    dst: *mut f32,
+    dst_rs: usize,
+    accumulate: bool,
+    a: RawMat,
+    b: RawMat,
+) {
+    assert_eq!(a.cols, b.rows, "matmul inner dimensions");
+    assert!(dst_rs >= b.cols);
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    if m == 0 || n == 0 {
+        return;
+    }
+    if unit == Unit::F32 || k == 0 || !unit.usable() {
+        return crate::gcn::gemm_raw(dst, dst_rs, accumulate, a, b);
+    }
+    let (mp, kp, np) = (amx::pad(m), amx::pad(k), amx::pad(n));
+    PACKS.with(|packs| {
+        let mut packs = packs.borrow_mut();
+        let Packs { left, right } = &mut *packs;
+        room(left, mp * kp * 2);
+        room(right, kp / 2 * np * 4);
+        let (la, rb) = (
+            left.as_mut_ptr().cast::<u16>(),
+            right.as_mut_ptr().cast::<u32>(),
+        );
+        pack_left(a, la, mp, kp);
+        pack_right(b, rb, kp, np);
+        let packed = Packed {
+            a: la,
+            b: rb,
+            kp,
+            np,
+        };
+        let mut edge = [0f32; BLOCK * BLOCK];
+        #[cfg(target_arch = "x86_64")]
+        if unit == Unit::Amx {
+            tile_config();
+        }
+        for bj in 0..np / BLOCK {
+            let c0 = bj * BLOCK;
+            let cw = (n - c0).min(BLOCK);
+            for bi in 0..mp / BLOCK {
+                let r0 = bi * BLOCK;
+                let rh = (m - r0).min(BLOCK);
+                if rh == BLOCK && cw == BLOCK {
+                    block(
+                        unit,
+                        &packed,
+                        bi,
+                        bj,
+                        dst.add(r0 * dst_rs + c0),
+                        dst_rs,
+                        accumulate,
+                    );
+                } else {
+                    // An edge block: through scratch, only its valid part
+                    // copied (the kernel writes all of the scratch block; what
+                    // lies outside the valid part never reaches dst).
+                    if accumulate {
+                        for r in 0..rh {
+                            let s = dst.add((r0 + r) * dst_rs + c0);
+                            edge[r * BLOCK..r * BLOCK + cw]
+                                .copy_from_slice(std::slice::from_raw_parts(s, cw));
+                        }
+                    }
+                    block(unit, &packed, bi, bj, edge.as_mut_ptr(), BLOCK, accumulate);
+                    for r in 0..rh {
+                        let d = dst.add((r0 + r) * dst_rs + c0);
+                        std::slice::from_raw_parts_mut(d, cw)
+                            .copy_from_slice(&edge[r * BLOCK..r * BLOCK + cw]);
+                    }
+                }
+            }
+        }
+        #[cfg(target_arch = "x86_64")]
+        if unit == Unit::Amx {
+            std::arch::asm!("tilerelease", options(nomem, nostack));
+        }
+    });
+}
+
+/// Safe form of [`gemm_raw`] for a whole destination slice.
+pub(crate) fn gemm_into(
+    unit: Unit,
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    a: RawMat,
+    b: RawMat,
+) {
+    if a.rows > 0 && b.cols > 0 {
+        assert!(
+            (a.rows - 1) * dst_rs + b.cols <= dst.len(),
+            "matmul output out of bounds"
+        );
+    }
+    // SAFETY: as gcn::gemm_into (views bounds-checked from live slices; dst exclusive).
+    unsafe { gemm_raw(unit, dst.as_mut_ptr(), dst_rs, accumulate, a, b) }
+}
+
+/// Packed operands of one product: A rows of `kp` bf16, B pair rows of `np` u32.
+struct Packed {
+    a: *const u16,
+    b: *const u32,
+    kp: usize,
+    np: usize,
+}
+
+/// One 32 × 32 output block (bi, bj): c (+)= A rows · B columns over all of k.
+///
+/// # Safety
+/// `c` writable over 32 rows of stride `c_rs`; for AMX, [`tile_config`] loaded.
+#[inline]
+unsafe fn block(
+    unit: Unit,
+    p: &Packed,
+    bi: usize,
+    bj: usize,
+    c: *mut f32,
+    c_rs: usize,
+    load: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    match unit {
+        Unit::Amx => tile_block(p, bi, bj, c, c_rs, load),
+        _ => {
+            for r in (0..BLOCK).step_by(MR) {
+                vector_block(p, bi * BLOCK + r, bj, c.add(r * c_rs), c_rs, load);
+            }
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (unit, p, bi, bj, c, c_rs, load);
+        unreachable!("bf16 units exist only on x86_64")
+    }
+}
+
+/// Rows per vector micro-kernel (8 rows × 32 columns: 16 accumulators).
+const MR: usize = 8;
+
+/// Rows r0..r0 + 8, columns of block bj: c (+)= A·B with `vdpbf16ps`.
+///
+/// # Safety
+/// As [`block`]; the CPU has AVX512-BF16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn vector_block(p: &Packed, r0: usize, bj: usize, c: *mut f32, c_rs: usize, load: bool) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+    if load {
+        for (r, a) in acc.iter_mut().enumerate() {
+            a[0] = _mm512_loadu_ps(c.add(r * c_rs));
+            a[1] = _mm512_loadu_ps(c.add(r * c_rs + 16));
+        }
+    }
+    let a = p.a.add(r0 * p.kp);
+    let b = p.b.add(bj * BLOCK);
+    for q in 0..p.kp / 2 {
+        let bq = b.add(q * p.np);
+        let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(bq.cast()));
+        let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(bq.add(16).cast()));
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let pair = a.add(r * p.kp + 2 * q).cast::<i32>().read_unaligned();
+            let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair));
+            acc[0] = _mm512_dpbf16_ps(acc[0], av, b0);
+            acc[1] = _mm512_dpbf16_ps(acc[1], av, b1);
+        }
+    }
+    for (r, a) in acc.iter().enumerate() {
+        _mm512_storeu_ps(c.add(r * c_rs), a[0]);
+        _mm512_storeu_ps(c.add(r * c_rs + 16), a[1]);
+    }
+}
+
+/// Tile configuration: palette 1, all eight tiles 16 rows × 64 bytes.
+#[repr(C, align(64))]
+struct TileConfig {
+    palette: u8,
+    start_row: u8,
+    reserved: [u8; 14],
+    colsb: [u16; 16],
+    rows: [u8; 16],
+}
+
+const CONFIG: TileConfig = TileConfig {
+    palette: 1,
+    start_row: 0,
+    reserved: [0; 14],
+    colsb: [64, 64, 64, 64, 64, 64, 64, 64, 0, 0, 0, 0, 0, 0, 0, 0],
+    rows: [16, 16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0],
+};
+
+/// Load the tile configuration on this thread.
+///
+/// # Safety
+/// [`amx::available`] must be true.
+#[cfg(target_arch = "x86_64")]
+unsafe fn tile_config() {
+    std::arch::asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+}
+
+/// Block (bi, bj) on the tile unit: 2 × 2 accumulator tiles (tmm0..3), A's two
+/// row tiles in tmm4/5, B's two column tiles in tmm6/7.
+///
+/// # Safety
+/// As [`block`].
+#[cfg(target_arch = "x86_64")]
+unsafe fn tile_block(p: &Packed, bi: usize, bj: usize, c: *mut f32, c_rs: usize, load: bool) {
+    use std::arch::asm;
+    let sc = c_rs * 4;
+    let c1 = c.add(16 * c_rs);
+    if load {
+        asm!(
+            "tileloadd tmm0, [{c0} + {sc}*1]",
+            "tileloadd tmm1, [{c0} + {sc}*1 + 64]",
+            "tileloadd tmm2, [{c1} + {sc}*1]",
+            "tileloadd tmm3, [{c1} + {sc}*1 + 64]",
+            c0 = in(reg) c,
+            c1 = in(reg) c1,
+            sc = in(reg) sc,
+            options(nostack, readonly)
+        );
+    } else {
+        asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nomem, nostack)
+        );
+    }
+    let sa = p.kp * 2; // bytes per A row
+    let sb = p.np * 4; // bytes per B pair row
+    let a0 = p.a.add(bi * BLOCK * p.kp);
+    let a1 = a0.add(16 * p.kp);
+    for kt in 0..p.kp / BLOCK {
+        let b = p.b.add(kt * (BLOCK / 2) * p.np + bj * BLOCK);
+        asm!(
+            "tileloadd tmm4, [{a0} + {sa}*1]",
+            "tileloadd tmm6, [{b} + {sb}*1]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tileloadd tmm7, [{b} + {sb}*1 + 64]",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tileloadd tmm5, [{a1} + {sa}*1]",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            a0 = in(reg) a0.add(kt * BLOCK),
+            a1 = in(reg) a1.add(kt * BLOCK),
+            b = in(reg) b,
+            sa = in(reg) sa,
+            sb = in(reg) sb,
+            options(nostack, readonly)
+        );
+    }
+    asm!(
+        "tilestored [{c0} + {sc}*1], tmm0",
+        "tilestored [{c0} + {sc}*1 + 64], tmm1",
+        "tilestored [{c1} + {sc}*1], tmm2",
+        "tilestored [{c1} + {sc}*1 + 64], tmm3",
+        c0 = in(reg) c,
+        c1 = in(reg) c1,
+        sc = in(reg) sc,
+        options(nostack)
+    );
+}
+
+/// x [m, k] · w [k, n] with bf16 operands on `unit` as a candle op with its
+/// backward (dx = g·wᵀ, dw = xᵀ·g, both on the same unit): the key/query
+/// convolutions' products in training.
+pub struct Matmul {
+    pub unit: Unit,
+}
+
+fn contiguous<'a>(
+    s: &'a candle_core::CpuStorage,
+    l: &candle_core::Layout,
+) -> candle_core::Result<&'a [f32]> {
+    let v = match s {
+        candle_core::CpuStorage::F32(v) => v,
+        _ => candle_core::bail!("bf16 matmul: expected f32"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("bf16 matmul: expected a contiguous input"),
+    }
+}
+
+impl candle_core::CustomOp2 for Matmul {
+    fn name(&self) -> &'static str {
+        "bf16-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let (m, k) = l1.shape().dims2()?;
+        let (k2, n) = l2.shape().dims2()?;
+        if k != k2 {
+            candle_core::bail!("bf16 matmul: [{m}, {k}] · [{k2}, {n}]");
+        }
+        let (x, w) = (contiguous(s1, l1)?, contiguous(s2, l2)?);
+        let mut out = vec![0f32; m * n];
+        gemm_into(
+            self.unit,
+            &mut out,
+            n,
+            false,
+            RawMat::of(x, 0, m, k, k),
+            RawMat::of(w, 0, k, n, n),
+        );
+        Ok((candle_core::CpuStorage::F32(out), (m, n).into()))
+    }
+
+    fn bwd(
+        &self,
+        x: &candle_core::Tensor,
+        w: &candle_core::Tensor,
+        _res: &candle_core::Tensor,
+        grad: &candle_core::Tensor,
+    ) -> candle_core::Result<(Option<candle_core::Tensor>, Option<candle_core::Tensor>)> {
+        let (m, k) = x.dims2()?;
+        let n = w.dim(1)?;
+        let xv = x.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let wv = w.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let mut gx = vec![0f32; m * k];
+        gemm_into(
+            self.unit,
+            &mut gx,
+            k,
+            false,
+            RawMat::of(&g, 0, m, n, n),
+            RawMat::of(&wv, 0, k, n, n).t(),
+        );
+        let mut gw = vec![0f32; k * n];
+        gemm_into(
+            self.unit,
+            &mut gw,
+            n,
+            false,
+            RawMat::of(&xv, 0, m, k, k).t(),
+            RawMat::of(&g, 0, m, n, n),
+        );
+        Ok((
+            Some(candle_core::Tensor::from_vec(gx, (m, k), x.device())?),
+            Some(candle_core::Tensor::from_vec(gw, (k, n), w.device())?),
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lcg(seed: &mut u64) -> f32 {
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((*seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+
+    const UNITS: [Unit; 3] = [Unit::Amx, Unit::Avx512Bf16, Unit::F32];
+
+    /// Odd shapes (every padding case, k = 1, transposed views, accumulation)
+    /// against an f64 product, on every unit this CPU has. bf16 operands keep 8
+    /// significant bits: a product's error is up to ~2⁻⁸ of Σ|a·b|, f32's ~2⁻²³.
+    #[test]
+    fn products_match_f64_on_every_unit() {
+        let shapes = [
+            (1, 1, 1),
+            (37, 70, 45),
+            (5, 1, 3),
+            (66, 66, 33),
+            (33, 17, 64),
+            (64, 64, 64),
+            (3, 200, 1),
+            (100, 31, 97),
+        ];
+        let mut ran = 0;
+        for unit in UNITS {
+            if !unit.usable() {
+                eprintln!("{}: not on this CPU, not exercised", unit.name());
+                continue;
+            }
+            ran += 1;
+            for &(m, k, n) in &shapes {
+                for (ta, tb, acc) in [
+                    (false, false, false),
+                    (true, true, true),
+                    (true, false, false),
+                    (false, true, true),
+                ] {
+                    let mut s = (m * 1000 + k * 10 + n) as u64 + ta as u64;
+                    let a: Vec<f32> = (0..m * k).map(|_| lcg(&mut s)).collect();
+                    let b: Vec<f32> = (0..k * n).map(|_| lcg(&mut s)).collect();
+                    // ta: a stored as [k, m] and viewed transposed (likewise b).
+                    let at = |i: usize, t: usize| if ta { a[t * m + i] } else { a[i * k + t] };
+                    let bt = |t: usize, j: usize| if tb { b[j * k + t] } else { b[t * n + j] };
+                    let av = if ta {
+                        RawMat::of(&a, 0, k, m, m).t()
+                    } else {
+                        RawMat::of(&a, 0, m, k, k)
+                    };
+                    let bv = if tb {
+                        RawMat::of(&b, 0, n, k, k).t()
+                    } else {
+                        RawMat::of(&b, 0, k, n, n)
+                    };
+                    // A destination wider than n: the extra column must stay untouched.
+                    let rs = n + 1;
+                    let init: Vec<f32> = (0..m * rs).map(|_| lcg(&mut s)).collect();
+                    let mut c = init.clone();
+                    gemm_into(unit, &mut c, rs, acc, av, bv);
+                    let mut worst = 0f64;
+                    for i in 0..m {
+                        for j in 0..n {
+                            let (mut exact, mut size) = (0f64, 0f64);
+                            for t in 0..k {
+                                let p = at(i, t) as f64 * bt(t, j) as f64;
+                                exact += p;
+                                size += p.abs();
+                            }
+                            if acc {
+                                exact += init[i * rs + j] as f64;
+                                size += (init[i * rs + j] as f64).abs();
+                            }
+                            worst = worst.max((c[i * rs + j] as f64 - exact).abs() / size);
+                        }
+                        assert_eq!(c[i * rs + n], init[i * rs + n], "column beyond n written");
+                    }
+                    let bound = if unit == Unit::F32 { 1e-6 } else { 8e-3 };
+                    assert!(
+                        worst < bound,
+                        "{} {m}×{k}×{n} ta {ta} tb {tb} acc {acc}: error {worst:.2e} of Σ|ab|",
+                        unit.name()
+                    );
+                }
+            }
+        }
+        assert!(ran >= 1);
+    }
+
+    /// bf16 products are exact on bf16-representable operands whose products
+    /// sum exactly in f32: the units agree bit for bit there, and with the f32 path.
+    #[test]
+    fn units_agree_exactly_on_representable_values() {
+        let (m, k, n) = (45, 38, 70);
+        let mut s = 11;
+        // Small integers times powers of two: exact in bf16 and in f32 sums.
+        let mut v = |len: usize| -> Vec<f32> {
+            (0..len)
+                .map(|_| ((lcg(&mut s) * 8.0).round()) * 0.25)
+                .collect()
+        };
+        let (a, b) = (v(m * k), v(k * n));
+        let run = |unit: Unit| {
+            let mut c = vec![0f32; m * n];
+            gemm_into(
+                unit,
+                &mut c,
+                n,
+                false,
+                RawMat::of(&a, 0, m, k, k),
+                RawMat::of(&b, 0, k, n, n),
+            );
+            c
+        };
+        let reference = run(Unit::F32);
+        for unit in [Unit::Amx, Unit::Avx512Bf16] {
+            if unit.usable() {
+                assert_eq!(run(unit), reference, "{}", unit.name());
+            }
+        }
+    }
+
+    #[test]
+    fn rounding_is_nearest_even() {
+        assert_eq!(round(1.0), 1f32.to_bits());
+        // 1 + 2⁻⁸ is halfway between 1 and 1 + 2⁻⁷: ties to even (1).
+        assert_eq!(f32::from_bits(round(1.0 + 2f32.powi(-8))), 1.0);
+        assert_eq!(
+            f32::from_bits(round(1.0 + 3.0 * 2f32.powi(-8))),
+            1.0 + 2f32.powi(-6)
+        );
+        assert_eq!(f32::from_bits(round(-2.5)), -2.5);
+    }
+
+    #[test]
+    fn unit_names_parse() {
+        for u in UNITS {
+            assert_eq!(Unit::parse(u.name()).unwrap(), u);
+        }
+        assert!(Unit::parse("avx2").is_err());
+        assert_eq!("bf16".parse::<Precision>().unwrap(), Precision::Bf16);
+        assert!("fp16".parse::<Precision>().is_err());
+    }
+}

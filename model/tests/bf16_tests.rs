@@ -1,0 +1,132 @@
+//! Mixed-precision training against f32 training on the real data.
+
+use model::bf16::Unit;
+use model::data::Sample;
+use model::net::Net;
+use model::train::{batch_gradients, clip_global_norm, Adam};
+use model::{Fusion, ModelConfig, Precision};
+
+/// The losses of `steps` training steps of `net` (batches of 16 drawn from the
+/// start frames in a fixed order), as `neft train` takes them: two
+/// data-parallel workers, global-norm clipping, Adam, running statistics.
+fn loss_curve(
+    net: &Net,
+    seqs: &[model::data::Sequence],
+    samples: &[Sample],
+    steps: usize,
+) -> Vec<f64> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let mut adam = Adam::new(net);
+    (0..steps)
+        .map(|k| {
+            let batch: Vec<Sample> = (0..16)
+                .map(|i| samples[(k * 16 + i) * 7919 % samples.len()])
+                .collect();
+            let (loss, mut g, stats) =
+                batch_gradients(net, seqs, &batch, 1000 + k as u64, 2, Some(&pool)).unwrap();
+            clip_global_norm(&mut g, 1.0);
+            adam.update(net, &g, 5e-4).unwrap();
+            net.update_running(&stats);
+            loss as f64
+        })
+        .collect()
+}
+
+/// bf16 training (bf16 operands, f32 accumulation) follows f32 training from the
+/// same seed: over 200 steps on Human3.6M subject S1 the loss curves (means of
+/// 20-step windows) stay within 2 % relative, on every bf16 unit this CPU has.
+/// A reduced network (hidden 64, 4 residual blocks, 64 convolution channels)
+/// keeps the test short; its products have the paper network's shapes in all
+/// but width.
+#[test]
+fn bf16_training_follows_f32_loss_curve() {
+    let Some(dir) = retime::testdata::h36m_dir() else {
+        return;
+    };
+    let periods = model::data::PeriodSource::None;
+    let seqs = model::data::load(&dir, &[1], &periods).unwrap();
+    let cfg = ModelConfig {
+        windows: 1,
+        fusion: Fusion::Stack,
+        hidden: 64,
+        stages: 4,
+        conv_channels: 64,
+        ..ModelConfig::default()
+    };
+    let samples = model::data::training_samples(&seqs, &cfg, 5).unwrap();
+    let steps = 200;
+    let reference = Net::new(&cfg, 3).unwrap();
+    reference.set_precision(Precision::F32);
+    let f32_curve = loss_curve(&reference, &seqs, &samples, steps);
+    let windows = |c: &[f64]| -> Vec<f64> {
+        c.chunks(20)
+            .map(|w| w.iter().sum::<f64>() / w.len() as f64)
+            .collect()
+    };
+    let f32_windows = windows(&f32_curve);
+    eprintln!("f32 loss per 20 steps: {f32_windows:.2?}");
+    // Training moved: the comparison is of learning curves, not idle networks.
+    assert!(
+        f32_windows[9] < 0.9 * f32_windows[0],
+        "f32 loss did not fall: {f32_windows:?}"
+    );
+    let mut compared = 0;
+    for unit in [Unit::Amx, Unit::Avx512Bf16] {
+        if !unit.usable() {
+            eprintln!("{}: not on this CPU, not compared", unit.name());
+            continue;
+        }
+        let net = Net::new(&cfg, 3).unwrap();
+        net.force_unit(unit);
+        assert_eq!(net.product_unit(), unit);
+        let curve = loss_curve(&net, &seqs, &samples, steps);
+        let w = windows(&curve);
+        let worst = w
+            .iter()
+            .zip(&f32_windows)
+            .map(|(b, f)| (b - f).abs() / f)
+            .fold(0f64, f64::max);
+        eprintln!(
+            "{}: loss per 20 steps {w:.2?}; largest relative difference {:.2} %",
+            unit.name(),
+            100.0 * worst
+        );
+        assert!(
+            worst < 0.02,
+            "{}: {w:?} vs f32 {f32_windows:?}",
+            unit.name()
+        );
+        // bf16 really changed the arithmetic (the comparison is not of two f32 runs).
+        assert_ne!(curve, f32_curve, "{}", unit.name());
+        compared += 1;
+    }
+    if compared == 0 {
+        eprintln!("no bf16 unit on this CPU: bf16 training runs in f32 here");
+    }
+}
+
+/// A network set to bf16 records the unit chosen at run time; f32 uses none.
+#[test]
+fn precision_selects_a_unit() {
+    let cfg = ModelConfig {
+        hidden: 16,
+        stages: 1,
+        conv_channels: 8,
+        ..ModelConfig::default()
+    };
+    let net = Net::new(&cfg, 1).unwrap();
+    assert_eq!(net.precision(), Precision::F32);
+    assert_eq!(net.product_unit(), Unit::F32);
+    net.set_precision(Precision::Bf16);
+    assert_eq!(net.product_unit(), Unit::selected());
+    assert!(net.product_unit().usable());
+    // Forcing a unit the CPU lacks falls back to the best one below it.
+    for unit in [Unit::Amx, Unit::Avx512Bf16, Unit::F32] {
+        net.force_unit(unit);
+        let got = net.product_unit();
+        assert!(got <= unit && got.usable(), "{unit:?} -> {got:?}");
+    }
+}
