@@ -7,6 +7,12 @@ Training: batch of random-walk windows, forward + backward + global-norm
 clipping (1.0) + Adam (lr 1e-5); median of the timed steps after warm-up.
 Prediction: batch 1 in eval mode under inference_mode; median and p90.
 
+Configurations (`--configs`): `eager` (f32), `eager-bf16` (eager under
+`torch.autocast("cpu", dtype=torch.bfloat16)`: bf16 matrix products, on
+oneDNN's AMX kernels where the CPU has them), `compile` (`torch.compile`,
+inductor, f32) and `compile-bf16` (both). Compilation happens in the warm-up
+steps and predictions, which are not timed.
+
 Prints one JSON object on stdout; progress and errors go to stderr.
 """
 
@@ -32,6 +38,9 @@ TAU = 1.0
 SHIFT = 40  # window i starts i·40 frames earlier (period 40, offset 0)
 
 
+CONFIGS = ("eager", "eager-bf16", "compile", "compile-bf16")
+
+
 def log(msg):
     print(msg, file=sys.stderr, flush=True)
 
@@ -44,7 +53,16 @@ def parse_args(argv):
     p.add_argument("--predictions", type=int, default=50)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--configs", default="eager")
     a = p.parse_args(argv)
+    configs = [c.strip() for c in a.configs.split(",") if c.strip()]
+    bad = [c for c in configs if c not in CONFIGS]
+    if not configs or bad:
+        p.error(
+            f"--configs: unknown configuration(s) {', '.join(bad) or '(none given)'} "
+            f"(expected a comma-separated subset of {','.join(CONFIGS)})"
+        )
+    a.configs = configs
     models = [m.strip() for m in a.models.split(",") if m.strip()]
     unknown = [m for m in models if m not in EXPECTED_PARAMETERS]
     if not models or unknown:
@@ -217,7 +235,7 @@ def random_walk(torch, frames, seed):
     return steps.cumsum(dim=0)
 
 
-def bench_model(torch, Net, name, a):
+def bench_model(torch, Net, name, config, a):
     windows = 3 if name.startswith("3w") else 1
     fusion = "attend" if name.endswith("attend") else "stack"
     torch.manual_seed(1)
@@ -233,6 +251,13 @@ def bench_model(torch, Net, name, a):
     if max(s for _, s in starts) + HISTORY + FUTURE > 400:
         raise SystemExit(f"error: --batch {a.batch} is too large for the 400-frame sequences")
     opt = torch.optim.Adam(net.parameters(), lr=1e-5, weight_decay=0.0)
+    bf16 = config.endswith("-bf16")
+    run = torch.compile(net) if config.startswith("compile") else net
+    # Enough warm-up to compile both the training and the evaluation graphs.
+    warmup = max(a.warmup, 3) if config.startswith("compile") else a.warmup
+
+    def autocast():
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
 
     def gather():
         wins = [
@@ -246,15 +271,18 @@ def bench_model(torch, Net, name, a):
 
     net.train()
     times = []
-    for step in range(a.warmup + a.steps):
+    for step in range(warmup + a.steps):
         t0 = time.perf_counter()
         wins, target = gather()
-        loss = mpjpe(net(wins), target)
+        with autocast():
+            pred = run(wins)
+        # The loss in f32, as autocast leaves it.
+        loss = mpjpe(pred.float(), target)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
         opt.step()
-        if step >= a.warmup:
+        if step >= warmup:
             times.append(time.perf_counter() - t0)
     times.sort()
     train_sps = a.batch / percentile(times, 0.5)
@@ -262,7 +290,7 @@ def bench_model(torch, Net, name, a):
     net.eval()
     hist = random_walk(torch, HISTORY + back, 7).numpy()
     lat = []
-    with torch.inference_mode():
+    with torch.inference_mode(), autocast():
         for i in range(a.predictions + 5):
             t0 = time.perf_counter()
             h = torch.from_numpy(hist)
@@ -270,20 +298,21 @@ def bench_model(torch, Net, name, a):
                 h[len(hist) - HISTORY - k * SHIFT : len(hist) - k * SHIFT].unsqueeze(0)
                 for k in range(windows)
             ]
-            future = net(wins)[0, KERNEL:].numpy()
+            future = run(wins)[0, KERNEL:].float().numpy()
             if i >= 5:
                 lat.append((time.perf_counter() - t0) * 1e3)
             assert future.shape == (FUTURE, FEATURES)
     lat.sort()
     row = {
         "name": name,
+        "config": config,
         "parameters": params,
         "train_samples_per_s": train_sps,
         "predict_median_ms": percentile(lat, 0.5),
         "predict_p90_ms": percentile(lat, 0.9),
     }
     log(
-        f"{name}: {params} parameters, {train_sps:.1f} samples/s, "
+        f"{name} {config}: {params} parameters, {train_sps:.1f} samples/s, "
         f"predict median {row['predict_median_ms']:.2f} ms, p90 {row['predict_p90_ms']:.2f} ms"
     )
     return row
@@ -298,7 +327,7 @@ def main(argv):
     torch.set_num_threads(a.threads)
     torch.set_default_dtype(torch.float32)
     Net = build(torch)
-    rows = [bench_model(torch, Net, name, a) for name in a.models]
+    rows = [bench_model(torch, Net, name, c, a) for name in a.models for c in a.configs]
     print(json.dumps({"torch_version": torch.__version__, "threads": a.threads, "models": rows}))
 
 

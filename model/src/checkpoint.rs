@@ -32,6 +32,10 @@ pub struct TrainState {
     pub val_mpjpe: Vec<f64>,
     pub seconds: Vec<f64>,
     pub samples_per_s: Vec<f64>,
+    /// Per epoch, the unit its matrix products ran on (`amx`, `avx512bf16`
+    /// or `f32`, see `bf16.rs`); empty in checkpoints from before it was kept.
+    #[serde(default)]
+    pub units: Vec<String>,
 }
 
 fn write_net(dir: &Path, net: &Net) -> anyhow::Result<()> {
@@ -124,6 +128,20 @@ pub fn load_model(dir: &Path) -> anyhow::Result<Net> {
             cfg.fusion
         )
     })
+}
+
+/// The training state of a checkpoint folder, where it has one (a bare model
+/// folder has none).
+pub fn read_state(dir: &Path) -> anyhow::Result<Option<TrainState>> {
+    let spath = dir.join(STATE_FILE);
+    if !spath.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&spath)
+        .with_context(|| format!("checkpoint {}: cannot read {STATE_FILE}", dir.display()))?;
+    let state: TrainState = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}:{}: field state: {e}", spath.display(), e.line()))?;
+    Ok(Some(state))
 }
 
 /// Load everything needed to resume training.

@@ -30,6 +30,10 @@ pub struct TrainConfig {
     pub workers: usize,
     /// Every `val_skip`-th start frame of the validation sequences.
     pub val_skip: usize,
+    /// Precision of the matrix products (see `bf16.rs`); checkpoints from
+    /// before the choice existed were trained in f32.
+    #[serde(default)]
+    pub precision: crate::Precision,
 }
 
 impl TrainConfig {
@@ -45,6 +49,7 @@ impl TrainConfig {
             seed: 1,
             workers: 2,
             val_skip: 5,
+            precision: crate::Precision::F32,
         };
         match name {
             "paper" => Ok(base),
@@ -251,6 +256,7 @@ pub fn train(
         let net = Net::new(&inputs.model, inputs.train.seed)?;
         let adam = Adam::new(&net);
         let state = TrainState {
+            units: vec![],
             epoch: 0,
             rng: Rng::new(mix(inputs.train.seed, 0x7a11)),
             train: inputs.train.clone(),
@@ -264,6 +270,13 @@ pub fn train(
     };
     let net = net.to_device(&inputs.device)?;
     let tc = &inputs.train;
+    net.set_precision(tc.precision);
+    // The fused CPU kernels (where the precision applies) run on the CPU only.
+    let unit = if inputs.device.is_cpu() {
+        net.product_unit().name()
+    } else {
+        "f32"
+    };
     // Data parallelism is over CPU cores; a GPU takes the whole batch at once.
     let workers = if inputs.device.is_cpu() {
         tc.workers
@@ -340,6 +353,7 @@ pub fn train(
         state.val_mpjpe.push(v);
         state.seconds.push(secs);
         state.samples_per_s.push(n as f64 / secs);
+        state.units.push(unit.to_string());
         state.epoch += 1;
         if progress {
             eprintln!(

@@ -130,3 +130,68 @@ fn precision_selects_a_unit() {
         assert!(got <= unit && got.usable(), "{unit:?} -> {got:?}");
     }
 }
+
+/// Evaluation in bf16 stays close to f32 on every unit (the tile path keeps
+/// only the hi parts of its split operands; the vector path runs the bf16
+/// kernels), and really differs from it.
+#[test]
+fn bf16_predictions_stay_close_to_f32() {
+    let cfg = ModelConfig {
+        windows: 1,
+        fusion: Fusion::Stack,
+        hidden: 64,
+        stages: 3,
+        conv_channels: 32,
+        ..ModelConfig::default()
+    };
+    let net = Net::new(&cfg, 5).unwrap();
+    let mut s = 17u64;
+    let mut walk = vec![0f32; 3 * cfg.history * 66];
+    for t in 1..3 * cfg.history {
+        for j in 0..66 {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let step = ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 20.0;
+            walk[t * 66 + j] = walk[(t - 1) * 66 + j] + step;
+        }
+    }
+    let x = candle_core::Tensor::from_vec(walk, (3, cfg.history, 66), &candle_core::Device::Cpu)
+        .unwrap();
+    let predict = |net: &Net| -> Vec<f32> {
+        net.forward(std::slice::from_ref(&x), model::Mode::Eval, true)
+            .unwrap()
+            .frames
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    net.set_precision(Precision::F32);
+    let reference = predict(&net);
+    let scale = reference.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    for (unit, tiles) in [
+        (Unit::Amx, true),
+        (Unit::Amx, false),
+        (Unit::Avx512Bf16, true),
+    ] {
+        if !unit.usable() {
+            eprintln!("{}: not on this CPU, not compared", unit.name());
+            continue;
+        }
+        net.force_unit(unit);
+        net.set_eval_tiles(tiles);
+        let got = predict(&net);
+        let worst = got
+            .iter()
+            .zip(&reference)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        eprintln!(
+            "{} (tiles {tiles}): largest difference {worst:.3} of outputs up to {scale:.0}",
+            unit.name()
+        );
+        assert!(worst < 1e-2 * scale, "{}: {worst} of {scale}", unit.name());
+        assert_ne!(got, reference, "{} computed in f32", unit.name());
+    }
+}

@@ -405,6 +405,7 @@ fn tiny_train(epochs: usize, skip: usize) -> TrainConfig {
         seed: 7,
         workers: 2,
         val_skip: 40,
+        precision: model::Precision::F32,
     }
 }
 

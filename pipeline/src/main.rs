@@ -78,6 +78,26 @@ enum BenchCommand {
 
 /// Settings read from the environment, checked before any work.
 fn check_environment() -> anyhow::Result<()> {
+    check_amx()?;
+    let var = model::bf16::UNIT_VAR;
+    match std::env::var(var) {
+        Err(std::env::VarError::NotPresent) => Ok(()),
+        Err(std::env::VarError::NotUnicode(v)) => {
+            anyhow::bail!("{var}={v:?}: must be amx, avx512bf16 or f32")
+        }
+        Ok(v) => {
+            let unit = model::bf16::Unit::parse(&v)?;
+            anyhow::ensure!(
+                unit.usable(),
+                "{var}={v}: this CPU (or NEFT_AMX=0) does not allow that unit; the best here is {}",
+                model::bf16::Unit::selected().name()
+            );
+            Ok(())
+        }
+    }
+}
+
+fn check_amx() -> anyhow::Result<()> {
     match std::env::var("NEFT_AMX") {
         Ok(v) if v == "0" || v == "1" => Ok(()),
         Err(std::env::VarError::NotPresent) => Ok(()),

@@ -23,6 +23,11 @@ pub struct PredictArgs {
     /// Threads of one CPU prediction (1 or 2).
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// Precision of the matrix products: f32, or bf16 (f32 accumulation).
+    /// Default: the precision the checkpoint was trained in (f32 without a
+    /// training state).
+    #[arg(long)]
+    pub precision: Option<model::Precision>,
 }
 
 #[derive(clap::Args, Clone, Debug)]
@@ -51,6 +56,14 @@ pub struct BenchModelArgs {
     /// Models to measure (comma-separated subset of 1w,3w-stack,3w-attend).
     #[arg(long, default_value = "1w,3w-stack,3w-attend")]
     pub models: String,
+    /// Precisions of our matrix products to measure, each model in each
+    /// (comma-separated subset of f32,bf16).
+    #[arg(long, default_value = "f32,bf16")]
+    pub precision: String,
+    /// PyTorch configurations to time (comma-separated subset of
+    /// eager,eager-bf16,compile,compile-bf16).
+    #[arg(long, default_value = crate::torch_ref::CONFIGS)]
+    pub torch_configs: String,
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -95,6 +108,8 @@ pub fn predict(a: &PredictArgs) -> anyhow::Result<()> {
     crate::train::single_threaded_kernels();
     let pred = Predictor::load(&a.checkpoint)?.on_device(&model::select_device(&a.device)?)?;
     pred.net().set_eval_threads(a.threads);
+    pred.net()
+        .set_precision(checkpoint_precision(&a.checkpoint, a.precision)?);
     let period = match a.period {
         Some(p) => p,
         None if pred.config().windows == 1 => 0.0,
@@ -147,6 +162,20 @@ pub fn predict(a: &PredictArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The precision asked for, else the one the checkpoint was trained in (f32
+/// for a folder without a training state).
+pub fn checkpoint_precision(
+    dir: &std::path::Path,
+    asked: Option<model::Precision>,
+) -> anyhow::Result<model::Precision> {
+    Ok(match asked {
+        Some(p) => p,
+        None => model::checkpoint::read_state(dir)?
+            .map(|s| s.train.precision)
+            .unwrap_or_default(),
+    })
+}
+
 /// Random-walk sequences standing in for data (speed does not depend on values).
 fn bench_sequences(frames: usize) -> Vec<Sequence> {
     let mut rng = model::rng::Rng::new(3);
@@ -171,17 +200,30 @@ fn bench_sequences(frames: usize) -> Vec<Sequence> {
 
 struct BenchRow {
     name: String,
+    precision: model::Precision,
+    unit: &'static str,
     params: usize,
     train_sps: f64,
     median_ms: f64,
     p90_ms: f64,
 }
 
-fn bench_one(cfg: &ModelConfig, a: &BenchModelArgs, seqs: &[Sequence]) -> anyhow::Result<BenchRow> {
+fn bench_one(
+    cfg: &ModelConfig,
+    precision: model::Precision,
+    a: &BenchModelArgs,
+    seqs: &[Sequence],
+) -> anyhow::Result<BenchRow> {
     let device = model::select_device(&a.device)?;
     let workers = if device.is_cpu() { a.workers } else { 1 };
     let net = model::Net::new(cfg, 1)?.to_device(&device)?;
     net.set_eval_threads(a.predict_threads);
+    net.set_precision(precision);
+    let unit = if device.is_cpu() {
+        net.product_unit().name()
+    } else {
+        "f32"
+    };
     let mut adam = model::train::Adam::new(&net);
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(workers.max(1))
@@ -229,6 +271,8 @@ fn bench_one(cfg: &ModelConfig, a: &BenchModelArgs, seqs: &[Sequence]) -> anyhow
     lat.sort_by(|x, y| x.partial_cmp(y).unwrap());
     Ok(BenchRow {
         name: cfg.name(),
+        precision,
+        unit,
         params: pred.net().parameter_count(),
         train_sps,
         median_ms: percentile(&lat, 0.5),
@@ -256,6 +300,13 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
     // on a PyTorch interpreter that was asked for but lacks torch.
     model::select_device(&a.device)?;
     crate::torch_ref::check_requested_python()?;
+    let precisions: Vec<model::Precision> = a
+        .precision
+        .split(',')
+        .map(|p| p.trim().parse::<model::Precision>())
+        .collect::<anyhow::Result<_>>()
+        .context("--precision")?;
+
     println!(
         "neft bench model: device {}, batch {}, {} workers, {} threads per prediction, RAYON_NUM_THREADS={}, median of {} steps after {} warm-up",
         a.device,
@@ -268,16 +319,27 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
     );
     if a.device == "cpu" {
         println!(
-            "prediction products: {}",
+            "f32 prediction products: {}",
             if model::amx::available() {
                 "AMX tile unit (f32 split into bf16 parts, f32 accumulation; NEFT_AMX=0 for the vector units)"
             } else {
                 "vector units (no AMX tile unit here, or NEFT_AMX=0)"
             }
         );
+        let unit = model::bf16::Unit::selected();
+        println!(
+            "bf16 products (f32 accumulation): {} ({}; {}=avx512bf16 or f32 forces a lower unit)",
+            unit.name(),
+            match unit {
+                model::bf16::Unit::Amx => "AMX tile unit",
+                model::bf16::Unit::Avx512Bf16 => "AVX512-BF16 vdpbf16ps, no AMX here or NEFT_AMX=0",
+                model::bf16::Unit::F32 => "no bf16 unit here: f32 products",
+            },
+            model::bf16::UNIT_VAR
+        );
     }
-    println!("| model | parameters | train samples/s | batch-1 predict median ms | p90 ms |");
-    println!("|---|---|---|---|---|");
+    println!("| model | precision | product unit | parameters | train samples/s | batch-1 predict median ms | p90 ms |");
+    println!("|---|---|---|---|---|---|---|");
     let mut rows = Vec::new();
     let wanted: Vec<&str> = a.models.split(',').map(str::trim).collect();
     for w in &wanted {
@@ -290,15 +352,18 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
         .iter()
         .filter(|c| wanted.contains(&c.name().as_str()))
     {
-        let r = bench_one(cfg, a, &seqs)?;
-        println!(
-            "| {} | {} | {:.1} | {:.2} | {:.2} |",
-            r.name, r.params, r.train_sps, r.median_ms, r.p90_ms
-        );
-        rows.push(r);
+        for &precision in &precisions {
+            let r = bench_one(cfg, precision, a, &seqs)?;
+            println!(
+                "| {} | {} | {} | {} | {:.1} | {:.2} | {:.2} |",
+                r.name, r.precision, r.unit, r.params, r.train_sps, r.median_ms, r.p90_ms
+            );
+            rows.push(r);
+        }
     }
     // After the Rust models, so that the two never share the cores.
-    let names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
+    let mut names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
+    names.dedup();
     match crate::torch_ref::run_reference(
         &names,
         a.steps,
@@ -306,35 +371,64 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
         a.predictions,
         a.batch,
         a.workers.max(1),
+        &a.torch_configs,
     )? {
         Some(t) => {
             println!(
-                "PyTorch {} reference (bench/torch_bench.py, {} threads, same workloads); ratios > 1: ours faster",
+                "PyTorch {} reference (bench/torch_bench.py, {} threads, same workloads; eager-bf16 = torch.autocast(\"cpu\", dtype=torch.bfloat16), compile = torch.compile)",
                 t.torch_version, t.threads
             );
-            println!("| model | parameters | PyTorch train samples/s | PyTorch predict median ms | p90 ms | train ours/PyTorch | median PyTorch/ours | p90 PyTorch/ours |");
-            println!("|---|---|---|---|---|---|---|---|");
-            for r in &rows {
-                let Some(p) = t.models.iter().find(|p| p.name == r.name) else {
-                    anyhow::bail!("PyTorch reference has no figures for {}", r.name);
-                };
-                anyhow::ensure!(
-                    p.parameters == r.params,
-                    "{}: PyTorch model has {} parameters, ours {}",
-                    r.name,
-                    p.parameters,
-                    r.params
-                );
+            println!("| model | PyTorch configuration | parameters | train samples/s | predict median ms | p90 ms |");
+            println!("|---|---|---|---|---|---|");
+            for p in &t.models {
                 println!(
-                    "| {} | {} | {:.1} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
-                    r.name,
+                    "| {} | {} | {} | {:.1} | {:.2} | {:.2} |",
+                    p.name,
+                    p.config,
                     p.parameters,
                     p.train_samples_per_s,
                     p.predict_median_ms,
-                    p.predict_p90_ms,
-                    r.train_sps / p.train_samples_per_s,
-                    p.predict_median_ms / r.median_ms,
-                    p.predict_p90_ms / r.p90_ms
+                    p.predict_p90_ms
+                );
+            }
+            println!("Ours against the fastest PyTorch configuration of each model (training: highest samples/s; prediction: lowest median); ratios > 1: ours faster");
+            println!("| model | precision | fastest PyTorch training | train ours/PyTorch | fastest PyTorch prediction | median PyTorch/ours | p90 PyTorch/ours |");
+            println!("|---|---|---|---|---|---|---|");
+            for r in &rows {
+                let peers: Vec<_> = t.models.iter().filter(|p| p.name == r.name).collect();
+                anyhow::ensure!(
+                    !peers.is_empty(),
+                    "PyTorch reference has no figures for {}",
+                    r.name
+                );
+                for p in &peers {
+                    anyhow::ensure!(
+                        p.parameters == r.params,
+                        "{}: PyTorch model has {} parameters, ours {}",
+                        r.name,
+                        p.parameters,
+                        r.params
+                    );
+                }
+                let train = peers
+                    .iter()
+                    .max_by(|x, y| x.train_samples_per_s.total_cmp(&y.train_samples_per_s))
+                    .unwrap();
+                let pred = peers
+                    .iter()
+                    .min_by(|x, y| x.predict_median_ms.total_cmp(&y.predict_median_ms))
+                    .unwrap();
+                println!(
+                    "| {} | {} | {} {:.1}/s | {:.2} | {} {:.2} ms | {:.2} | {:.2} |",
+                    r.name,
+                    r.precision,
+                    train.config,
+                    train.train_samples_per_s,
+                    r.train_sps / train.train_samples_per_s,
+                    pred.config,
+                    pred.predict_median_ms,
+                    pred.predict_median_ms / r.median_ms,
+                    pred.predict_p90_ms / r.p90_ms
                 );
             }
         }

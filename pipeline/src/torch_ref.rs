@@ -10,11 +10,21 @@ use std::process::{Command, Stdio};
 #[derive(Clone, Debug, Deserialize)]
 pub struct TorchRow {
     pub name: String,
+    /// eager, eager-bf16 (bf16 autocast), compile (torch.compile) or compile-bf16.
+    #[serde(default = "eager")]
+    pub config: String,
     pub parameters: usize,
     pub train_samples_per_s: f64,
     pub predict_median_ms: f64,
     pub predict_p90_ms: f64,
 }
+
+fn eager() -> String {
+    "eager".into()
+}
+
+/// The PyTorch configurations `neft bench model` times by default.
+pub const CONFIGS: &str = "eager,eager-bf16,compile,compile-bf16";
 
 #[derive(Clone, Debug, Deserialize)]
 pub struct TorchReport {
@@ -81,7 +91,8 @@ pub fn check_requested_python() -> anyhow::Result<()> {
     find_python().map(|_| ())
 }
 
-/// Runs the PyTorch reference on `models` (names as in `neft bench model`).
+/// Runs the PyTorch reference on `models` (names as in `neft bench model`) in
+/// each of `configs` (comma-separated, see [`CONFIGS`]).
 /// Ok(None): no Python with torch, or the script is not where this build or
 /// the current directory has it.
 pub fn run_reference(
@@ -91,6 +102,7 @@ pub fn run_reference(
     predictions: usize,
     batch: usize,
     threads: usize,
+    configs: &str,
 ) -> anyhow::Result<Option<TorchReport>> {
     let Some(python) = find_python()? else {
         return Ok(None);
@@ -115,6 +127,7 @@ pub fn run_reference(
         .args(["--predictions", &predictions.to_string()])
         .args(["--batch", &batch.to_string()])
         .args(["--threads", &threads.to_string()])
+        .args(["--configs", configs])
         .stdin(Stdio::null())
         .output()
         .with_context(|| format!("running {}", python.display()))?;

@@ -63,6 +63,11 @@ pub struct TrainArgs {
     /// Compute device: cpu, or cuda[:N] in builds with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Precision of the matrix products: f32, or bf16 (bf16 operands, f32
+    /// accumulation; weights, optimizer, batch norm and loss stay f32).
+    /// Default f32; with --resume, the checkpoint's.
+    #[arg(long)]
+    pub precision: Option<model::Precision>,
     /// Continue the run stored in --out exactly.
     #[arg(long)]
     pub resume: bool,
@@ -99,6 +104,7 @@ impl TrainArgs {
             lr: self.lr.unwrap_or(p.lr),
             seed: self.seed.unwrap_or(p.seed),
             workers: self.workers.unwrap_or(p.workers),
+            precision: self.precision.unwrap_or(p.precision),
             ..p
         })
     }
@@ -116,7 +122,13 @@ pub fn single_threaded_kernels() {
 pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
     single_threaded_kernels();
     let cfg = a.model_config()?;
-    let tc = a.train_config()?;
+    let mut tc = a.train_config()?;
+    if a.resume && a.precision.is_none() {
+        // A resumed run keeps the precision it was started with.
+        if let Some(state) = model::checkpoint::read_state(&a.out)? {
+            tc.precision = state.train.precision;
+        }
+    }
     anyhow::ensure!(
         tc.epochs >= 1 && tc.batch >= 1,
         "--epochs and --batch must be >= 1"
@@ -145,14 +157,16 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
     };
     let net_params = model::Net::new(&cfg, 0)?.parameter_count();
     eprintln!(
-        "training {} ({} parameters) on {}: {} epochs, skip {}, batch {}, {} workers",
+        "training {} ({} parameters) on {}: {} epochs, skip {}, batch {}, {} workers, {} products ({})",
         cfg.name(),
         net_params,
         a.data.display(),
         tc.epochs,
         tc.skip,
         tc.batch,
-        tc.workers
+        tc.workers,
+        tc.precision,
+        model::bf16::unit_for(tc.precision).name()
     );
     let state = model::train::train(&inputs, &a.out, a.resume, !a.quiet)?;
     eprintln!(

@@ -330,6 +330,58 @@ fn a_bad_amx_setting_is_named() {
     }
 }
 
+/// `NEFT_BF16_UNIT` must name a unit, and one this CPU has: refused before any work.
+#[test]
+fn a_bad_bf16_unit_setting_is_named() {
+    let out = neft()
+        .args(["config", "show"])
+        .env("NEFT_BF16_UNIT", "avx2")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("NEFT_BF16_UNIT=`avx2`") && err.contains("expected amx, avx512bf16 or f32"),
+        "{err}"
+    );
+    assert!(out.stdout.is_empty(), "printed before failing");
+    // f32 is always there; with NEFT_AMX=0 the tile unit is not.
+    let out = neft()
+        .args(["config", "show"])
+        .env("NEFT_BF16_UNIT", "f32")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "NEFT_BF16_UNIT=f32 refused");
+    let out = neft()
+        .args(["config", "show"])
+        .env("NEFT_BF16_UNIT", "amx")
+        .env("NEFT_AMX", "0")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("does not allow that unit"), "{err}");
+}
+
+/// `--precision` takes f32 or bf16 only.
+#[test]
+fn a_bad_precision_is_named() {
+    let out = neft()
+        .args(["bench", "model", "--precision", "fp16", "--models", "1w"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("unknown precision `fp16`"), "{err}");
+    let out = neft()
+        .args(["predict", "--checkpoint", "nowhere", "--precision", "half"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("unknown precision `half`"), "{err}");
+}
+
 /// Output into a pipe its reader has closed ends the process quietly (as with
 /// `neft config show | head -1`), not with a panic.
 #[test]
