@@ -247,6 +247,14 @@ pub fn train(
             out.display()
         );
         anyhow::ensure!(
+            state.train.precision == inputs.train.precision,
+            "{}: the run was trained in {} and resumes only in {} (asked for {})",
+            out.display(),
+            state.train.precision,
+            state.train.precision,
+            inputs.train.precision
+        );
+        anyhow::ensure!(
             state.train == inputs.train,
             "{}: the checkpoint's training config differs from the one requested",
             out.display()

@@ -31,11 +31,11 @@ pub struct EvalArgs {
     /// With --compare: also plot MPJPE per future frame to this PNG.
     #[arg(long)]
     pub plot: Option<PathBuf>,
-    /// Precision of the matrix products: f32, or bf16 (f32 accumulation).
-    /// Default: the precision the checkpoint was trained in (f32 without a
-    /// training state).
-    #[arg(long)]
-    pub precision: Option<model::Precision>,
+    /// Precision of the matrix products: f32 (the default: the reported error
+    /// is the weights', whatever they were trained in), or bf16 (f32
+    /// accumulation, as `neft predict` serves a bf16-trained checkpoint).
+    #[arg(long, default_value = "f32")]
+    pub precision: model::Precision,
 }
 
 pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
@@ -78,7 +78,7 @@ pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
         p => anyhow::bail!("unknown --protocol `{p}` (expected srnn256 or dense)"),
     };
     let net = model::checkpoint::load_model(ckpt)?;
-    net.set_precision(crate::model_cmds::checkpoint_precision(ckpt, a.precision)?);
+    net.set_precision(a.precision);
     let periods = model::data::PeriodSource::for_folder(data_dir, a.anchors.as_deref())?;
     let seqs = model::data::load(data_dir, &retime::skeleton::TEST_SUBJECTS, &periods)?;
     let mut ev = eval::evaluate(&net, &seqs, protocol)?;

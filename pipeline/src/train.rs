@@ -63,9 +63,9 @@ pub struct TrainArgs {
     /// Compute device: cpu, or cuda[:N] in builds with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Precision of the matrix products: f32, or bf16 (bf16 operands, f32
-    /// accumulation; weights, optimizer, batch norm and loss stay f32).
-    /// Default f32; with --resume, the checkpoint's.
+    /// Precision of the matrix products: bf16 (bf16 operands, f32
+    /// accumulation; weights, optimizer, batch norm and loss stay f32; the
+    /// default) or f32. With --resume, the checkpoint's.
     #[arg(long)]
     pub precision: Option<model::Precision>,
     /// Continue the run stored in --out exactly.
@@ -104,11 +104,16 @@ impl TrainArgs {
             lr: self.lr.unwrap_or(p.lr),
             seed: self.seed.unwrap_or(p.seed),
             workers: self.workers.unwrap_or(p.workers),
-            precision: self.precision.unwrap_or(p.precision),
+            precision: self.precision.unwrap_or(DEFAULT_PRECISION),
             ..p
         })
     }
 }
+
+/// Precision of `neft train` unless told otherwise: bf16 training follows f32's
+/// loss curve within 0.2–0.3 % over 200 steps on Human3.6M
+/// (`model/tests/bf16_tests.rs`) and is faster wherever there is a bf16 unit.
+pub const DEFAULT_PRECISION: model::Precision = model::Precision::Bf16;
 
 /// candle's matmul and elementwise pools fight on two cores; one thread per worker
 /// is the fast setting, so it is the default unless the caller chose otherwise.

@@ -111,6 +111,69 @@ fn killed_training_resumes_and_completes() {
     assert!(left.is_empty(), "temporary folders left: {left:?}");
 }
 
+/// A bf16 run records its precision and product unit in the checkpoint,
+/// resumes in bf16 without being told, and refuses to resume in f32.
+#[test]
+fn bf16_run_resumes_in_bf16_and_refuses_f32() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ckpt = tmp.path().join("ckpt");
+    let data = synth();
+    let run = |epochs: &str, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            ckpt.to_str().unwrap(),
+            "--epochs",
+            "2",
+            "--stop-after",
+            epochs,
+            "--skip",
+            "150",
+            "--hidden",
+            "16",
+            "--stages",
+            "1",
+            "--conv-channels",
+            "16",
+            "--quiet",
+        ];
+        args.extend_from_slice(extra);
+        neft().args(&args).output().unwrap()
+    };
+    let o = run("1", &["--precision", "bf16"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let state = || -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(ckpt.join("state.json")).unwrap()).unwrap()
+    };
+    let s = state();
+    assert_eq!(s["train"]["precision"], "bf16");
+    let unit = s["units"][0].as_str().unwrap().to_string();
+    assert!(
+        ["amx", "avx512bf16", "f32"].contains(&unit.as_str()),
+        "{unit}"
+    );
+    let o = run("2", &["--resume", "--precision", "f32"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("trained in bf16 and resumes only in bf16"),
+        "{err}"
+    );
+    assert_eq!(
+        state()["epoch"],
+        1,
+        "the refused resume changed the checkpoint"
+    );
+    let o = run("2", &["--resume"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = state();
+    assert_eq!(s["epoch"], 2);
+    assert_eq!(s["train"]["precision"], "bf16");
+    assert_eq!(s["units"].as_array().unwrap().len(), 2);
+}
+
 #[test]
 fn killed_render_rerun_renders_the_rest() {
     let tmp = tempfile::tempdir().unwrap();
