@@ -68,6 +68,11 @@ pub struct TrainArgs {
     /// Compute device: cpu, or cuda[:N] in builds with the `cuda` feature.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Precision of the matrix products: bf16 (bf16 operands, f32
+    /// accumulation; weights, optimizer, batch norm and loss stay f32; the
+    /// default) or f32. With --resume, the checkpoint's.
+    #[arg(long)]
+    pub precision: Option<model::Precision>,
     /// Continue the run stored in --out exactly.
     #[arg(long)]
     pub resume: bool,
@@ -104,10 +109,18 @@ impl TrainArgs {
             lr: self.lr.unwrap_or(p.lr),
             seed: self.seed.unwrap_or(p.seed),
             workers: self.workers.unwrap_or(p.workers),
+            precision: self.precision.unwrap_or(DEFAULT_PRECISION),
             ..p
         })
     }
 }
+
+/// Precision of `neft train` unless told otherwise. f32 until the second half of
+/// the accuracy check is measured: bf16 follows f32's loss curve within 0.2–0.3 %
+/// over 200 steps on Human3.6M (`model/tests/bf16_tests.rs`), but a full-budget
+/// bf16 run ending within 1 % of the f32 run's MPJPE at every frame has not been
+/// trained yet; `--precision bf16` is the faster choice on a CPU with a bf16 unit.
+pub const DEFAULT_PRECISION: model::Precision = model::Precision::F32;
 
 /// candle's matmul and elementwise pools fight on two cores; one thread per worker
 /// is the fast setting, so it is the default unless the caller chose otherwise.
@@ -121,7 +134,13 @@ pub fn single_threaded_kernels() {
 pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
     single_threaded_kernels();
     let cfg = a.model_config()?;
-    let tc = a.train_config()?;
+    let mut tc = a.train_config()?;
+    if a.resume && a.precision.is_none() {
+        // A resumed run keeps the precision it was started with.
+        if let Some(state) = model::checkpoint::read_state(&a.out)? {
+            tc.precision = state.train.precision;
+        }
+    }
     anyhow::ensure!(
         tc.epochs >= 1 && tc.batch >= 1 && tc.skip >= 1 && tc.val_skip >= 1 && tc.workers >= 1,
         "--epochs, --batch, --skip, --val-skip and --workers must be >= 1"
@@ -159,14 +178,16 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
     };
     let net_params = model::Net::new(&cfg, 0)?.parameter_count();
     eprintln!(
-        "training {} ({} parameters) on {}: {} epochs, skip {}, batch {}, {} workers",
+        "training {} ({} parameters) on {}: {} epochs, skip {}, batch {}, {} workers, {} products ({})",
         cfg.name(),
         net_params,
         a.data.display(),
         tc.epochs,
         tc.skip,
         tc.batch,
-        tc.workers
+        tc.workers,
+        tc.precision,
+        model::bf16::unit_for(tc.precision).name()
     );
     let state = model::train::train(&inputs, &a.out, a.resume, !a.quiet)?;
     eprintln!(
