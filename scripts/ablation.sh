@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The ablation of docs/results.md (Table 1 with seeds) at one budget: the paper
+# preset's schedule over every 4th start frame, f32, on Human3.6M retimed with the
+# authors' anchors. Resumable: rerun it and every unfinished run continues from its
+# last epoch (`neft train --resume`); finished runs are collected into
+# docs/results/<run>/ and the tables and figures regenerated.
+#   NEFT   the neft binary (default target/release/neft)
+#   RUNS   work folder for data, checkpoints and evaluations (default ../runs-ablation)
+#   H36M   the Human3.6M folder (default ../shared/data/h36m)
+#   ONLY   run only these names (space-separated), e.g. ONLY="1w-e50s4-seed2"
+set -uo pipefail
+cd "$(dirname "$0")/.."
+NEFT=${NEFT:-target/release/neft}
+RUNS=${RUNS:-../runs-ablation}
+H36M=${H36M:-../shared/data/h36m}
+ANCHORS=${ANCHORS:-$H36M/../annotations/human3.6_retimed_interpolation_NeFT_net.csv}
+export RAYON_NUM_THREADS=1
+mkdir -p "$RUNS/cmds"
+if [ ! -f "$RUNS/retimed/manifest.json" ]; then
+  "$NEFT" retime --data "$H36M" --anchors "$ANCHORS" --out "$RUNS/retimed" || exit 1
+fi
+
+run() { # name skip precision flags...
+  local name=$1 skip=$2 precision=$3; shift 3
+  if [ -n "${ONLY:-}" ] && [[ " $ONLY " != *" $name "* ]]; then return; fi
+  if [ -f "docs/results/$name/mpjpe.json" ]; then echo "$name: collected"; return; fi
+  local ck="$RUNS/train/$name" ev="$RUNS/eval/$name" cmds="$RUNS/cmds/$name.txt"
+  local train=(train --data "$RUNS/retimed" --preset paper --epochs 50 --skip "$skip" --val-skip 25
+    --workers 2 --precision "$precision" --quiet "$@" --out "$ck")
+  {
+    echo "neft retime --data $H36M --anchors $ANCHORS --out $RUNS/retimed"
+    echo "RAYON_NUM_THREADS=1 neft ${train[*]}"
+    echo "neft eval --checkpoint $ck --data $RUNS/retimed --out $ev"
+  } > "$cmds"
+  local resume=()
+  [ -f "$ck/state.json" ] && resume=(--resume)
+  echo "$(date -u +%FT%TZ) $name: training ${resume[*]}"
+  "$NEFT" "${train[@]}" "${resume[@]}" || { echo "$name: training failed"; return 1; }
+  "$NEFT" eval --checkpoint "$ck" --data "$RUNS/retimed" --out "$ev" || return 1
+  "$NEFT" results collect --checkpoint "$ck" --eval "$ev" --commands "$cmds" --out "docs/results/$name" || return 1
+  "$NEFT" results report
+  echo "$(date -u +%FT%TZ) $name: finished"
+}
+
+run 1w-e50s4-seed2 4 f32 --windows 1 --seed 2
+run 3w-attend-e50s4-seed2 4 f32 --windows 3 --fusion attend --seed 2
+run 2w-attend-e50s4 4 f32 --windows 2 --fusion attend
+run 4w-attend-e50s4 4 f32 --windows 4 --fusion attend
+run 1w-e50s4-seed3 4 f32 --windows 1 --seed 3
+run 3w-attend-e50s4-seed3 4 f32 --windows 3 --fusion attend --seed 3
+run 2w-stack-e50s4 4 f32 --windows 2 --fusion stack
+run 3w-stack-e50s4 4 f32 --windows 3 --fusion stack
+run 3w-stack-zeroed-e50s4 4 f32 --windows 3 --fusion stack --zero-older
+run 1w-e50s4-seed1 4 f32 --windows 1 --seed 1
+run 3w-attend-e50s4-seed1 4 f32 --windows 3 --fusion attend --seed 1
+run 1w-e50s4-bf16-seed2 4 bf16 --windows 1 --seed 2
+run 1w-paper 1 f32 --windows 1
