@@ -2,6 +2,7 @@
 //! per future frame for compared models.
 
 use crate::checkpoint::TrainState;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 use std::path::Path;
@@ -38,6 +39,47 @@ fn range_of(values: impl Iterator<Item = f64>) -> (f64, f64) {
 
 fn plot_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow::anyhow!("plot: {e:?}")
+}
+
+/// One line per series over `xs`, each labelled for the legend.
+fn draw_lines<'a, DB: DrawingBackend + 'a>(
+    chart: &mut ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    xs: &[f64],
+    series: &[(String, Vec<f64>)],
+) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    for (k, (label, ys)) in series.iter().enumerate() {
+        let c = COLORS[k % COLORS.len()];
+        chart
+            .draw_series(LineSeries::new(
+                xs.iter().copied().zip(ys.iter().copied()),
+                c.stroke_width(2),
+            ))
+            .map_err(plot_err)?
+            .label(label.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+    }
+    Ok(())
+}
+
+/// The legend box, at `position`.
+fn draw_legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    position: SeriesLabelPosition,
+) -> anyhow::Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    chart
+        .configure_series_labels()
+        .label_font(LABEL_FONT)
+        .position(position)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(plot_err)
 }
 
 /// Training loss and validation MPJPE (mm) per epoch.
@@ -126,25 +168,8 @@ pub fn mpjpe_per_frame(
         .axis_desc_style(LABEL_FONT)
         .draw()
         .map_err(plot_err)?;
-    for (k, (label, ys)) in series.iter().enumerate() {
-        let c = COLORS[k % COLORS.len()];
-        chart
-            .draw_series(LineSeries::new(
-                frames_ms.iter().copied().zip(ys.iter().copied()),
-                c.stroke_width(2),
-            ))
-            .map_err(plot_err)?
-            .label(label.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
-    }
-    chart
-        .configure_series_labels()
-        .label_font(LABEL_FONT)
-        .position(SeriesLabelPosition::UpperLeft)
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(plot_err)?;
+    draw_lines(&mut chart, frames_ms, series)?;
+    draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
     root.present().map_err(plot_err)?;
     Ok(())
 }
@@ -190,27 +215,10 @@ pub fn training_comparison(
             .axis_desc_style(LABEL_FONT)
             .draw()
             .map_err(plot_err)?;
-        for (k, s) in series.iter().enumerate() {
-            let c = COLORS[k % COLORS.len()];
-            let ys = pick(s);
-            chart
-                .draw_series(LineSeries::new(
-                    ys.iter().enumerate().map(|(i, &y)| ((i + 1) as f64, y)),
-                    c.stroke_width(2),
-                ))
-                .map_err(plot_err)?
-                .label(s.0.clone())
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
-                });
-        }
-        chart
-            .configure_series_labels()
-            .label_font(LABEL_FONT)
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(plot_err)?;
+        let ys: Vec<(String, Vec<f64>)> = series.iter().map(|s| (s.0.clone(), pick(s))).collect();
+        let xs: Vec<f64> = (1..=n).map(|e| e as f64).collect();
+        draw_lines(&mut chart, &xs, &ys)?;
+        draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
     }
     root.present().map_err(plot_err)?;
     Ok(())
@@ -258,25 +266,8 @@ pub fn mpjpe_by_phase(
             )))
             .map_err(plot_err)?;
     }
-    for (k, (label, ys)) in series.iter().enumerate() {
-        let c = COLORS[k % COLORS.len()];
-        chart
-            .draw_series(LineSeries::new(
-                bin_centres.iter().copied().zip(ys.iter().copied()),
-                c.stroke_width(2),
-            ))
-            .map_err(plot_err)?
-            .label(label.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
-    }
-    chart
-        .configure_series_labels()
-        .label_font(LABEL_FONT)
-        .position(SeriesLabelPosition::LowerRight)
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(plot_err)?;
+    draw_lines(&mut chart, bin_centres, series)?;
+    draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
     root.present().map_err(plot_err)?;
     Ok(())
 }

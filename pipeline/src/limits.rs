@@ -2,13 +2,13 @@
 //! are parsed as flags): checked by the flag parser, before anything runs, and
 //! stated in each flag's help and error.
 
-/// A whole number in `min..=max`.
-pub fn count(
-    min: usize,
-    max: usize,
-) -> impl Fn(&str) -> Result<usize, String> + Clone + Send + Sync + 'static {
+/// A whole number in `min..=max`, of any integer type.
+fn whole<T>(min: T, max: T) -> impl Fn(&str) -> Result<T, String> + Clone + Send + Sync + 'static
+where
+    T: std::str::FromStr + PartialOrd + std::fmt::Display + Copy + Send + Sync + 'static,
+{
     move |s: &str| {
-        let v: usize = s
+        let v: T = s
             .trim()
             .parse()
             .map_err(|_| format!("expected a whole number from {min} to {max}, found {s:?}"))?;
@@ -17,6 +17,14 @@ pub fn count(
         }
         Ok(v)
     }
+}
+
+/// A whole number in `min..=max`.
+pub fn count(
+    min: usize,
+    max: usize,
+) -> impl Fn(&str) -> Result<usize, String> + Clone + Send + Sync + 'static {
+    whole(min, max)
 }
 
 /// A finite number in `(0, max]`.
@@ -40,16 +48,7 @@ pub fn signed(
     min: i64,
     max: i64,
 ) -> impl Fn(&str) -> Result<i64, String> + Clone + Send + Sync + 'static {
-    move |s: &str| {
-        let v: i64 = s
-            .trim()
-            .parse()
-            .map_err(|_| format!("expected a whole number from {min} to {max}, found {s:?}"))?;
-        if v < min || v > max {
-            return Err(format!("{v} is out of range: from {min} to {max}"));
-        }
-        Ok(v)
-    }
+    whole(min, max)
 }
 
 #[cfg(test)]
