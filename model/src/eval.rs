@@ -203,7 +203,9 @@ pub struct Evaluation {
 pub struct PhaseInfo {
     /// Period (25 Hz frames) of each test sequence, by action and subaction.
     pub periods: BTreeMap<String, f64>,
-    /// Phase in [0, 1) of each test point's first predicted frame.
+    /// Phase in [0, 1) of each test point's first predicted frame (written to
+    /// samples.csv beside each point's errors, not repeated in phase.json).
+    #[serde(skip, default)]
     pub phase: Vec<f64>,
     /// Right-foot placement: phase 0 by construction of the retimed data.
     pub right_foot_phase: f64,
