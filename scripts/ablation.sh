@@ -43,6 +43,7 @@ run() { # name skip precision flags...
 }
 
 run 1w-e50s4-seed2 4 f32 --windows 1 --seed 2
+run 1w-e50s4-bf16-seed2 4 bf16 --windows 1 --seed 2
 run 3w-attend-e50s4-seed2 4 f32 --windows 3 --fusion attend --seed 2
 run 2w-attend-e50s4 4 f32 --windows 2 --fusion attend
 run 4w-attend-e50s4 4 f32 --windows 4 --fusion attend
@@ -53,5 +54,4 @@ run 3w-stack-e50s4 4 f32 --windows 3 --fusion stack
 run 3w-stack-zeroed-e50s4 4 f32 --windows 3 --fusion stack --zero-older
 run 1w-e50s4-seed1 4 f32 --windows 1 --seed 1
 run 3w-attend-e50s4-seed1 4 f32 --windows 3 --fusion attend --seed 1
-run 1w-e50s4-bf16-seed2 4 bf16 --windows 1 --seed 2
 run 1w-paper 1 f32 --windows 1
