@@ -9,8 +9,8 @@
 use crate::scene::Scene;
 use anyhow::{bail, Context};
 use glam::DVec3;
-use retime::fk::Pose;
-use retime::skeleton::{JOINT_NAMES, NUM_JOINTS, PARENTS};
+use motion::fk::Pose;
+use motion::skeleton::{JOINT_NAMES, NUM_JOINTS, PARENTS};
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Read};
@@ -194,7 +194,7 @@ pub fn render(job: &Job, mut on_event: impl FnMut(&Event)) -> anyhow::Result<()>
                     let m: serde_json::Map<String, serde_json::Value> = used
                         .iter()
                         .map(|&n| {
-                            let j = retime::skeleton::joint_index(n).expect("validated body");
+                            let j = motion::skeleton::joint_index(n).expect("validated body");
                             (n.to_string(), serde_json::json!(vec3(pose[j])))
                         })
                         .collect();
@@ -246,8 +246,8 @@ pub fn render(job: &Job, mut on_event: impl FnMut(&Event)) -> anyhow::Result<()>
     let pid = std::process::id();
     let job_path = job.out_dir.join(format!(".blender-job-{pid}.json"));
     let script_path = job.out_dir.join(format!(".render_depth-{pid}.py"));
-    retime::atomic::write_file(&job_path, serde_json::to_string_pretty(&spec)?.as_bytes())?;
-    retime::atomic::write_file(&script_path, SCRIPT.as_bytes())?;
+    motion::atomic::write_file(&job_path, serde_json::to_string_pretty(&spec)?.as_bytes())?;
+    motion::atomic::write_file(&script_path, SCRIPT.as_bytes())?;
     let result = run_script(&python, &script_path, &job_path, &mut on_event);
     let _ = std::fs::remove_file(&job_path);
     let _ = std::fs::remove_file(&script_path);

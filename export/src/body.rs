@@ -8,7 +8,7 @@
 //! world-space solids, which the built-in renderer intersects analytically.
 
 use glam::{DMat3, DVec3};
-use retime::skeleton::{joint_index, JOINT_NAMES, NUM_JOINTS};
+use motion::skeleton::{joint_index, JOINT_NAMES, NUM_JOINTS};
 use serde::{Deserialize, Serialize};
 
 /// A point given by two joints: `a + t·(b − a)`.

@@ -16,7 +16,7 @@
 
 use crate::skeletal::SkeletalMotion;
 use glam::{DMat3, DQuat, DVec3};
-use retime::skeleton::{children, JOINT_NAMES, NUM_JOINTS, OFFSETS_MM};
+use motion::skeleton::{children, JOINT_NAMES, NUM_JOINTS, OFFSETS_MM};
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -256,7 +256,7 @@ fn rest_frames(rest: Rest) -> [DQuat; NUM_JOINTS] {
 }
 
 fn parent_of(j: usize) -> Option<usize> {
-    retime::skeleton::PARENTS[j]
+    motion::skeleton::PARENTS[j]
 }
 
 /// The BVH text of `motion` (see the module documentation for the conventions).
@@ -363,12 +363,12 @@ pub fn write_bvh_with(
     motion: &SkeletalMotion,
     opts: &WriteOptions,
 ) -> std::io::Result<()> {
-    retime::atomic::write_file(path, to_bvh_string_with(motion, opts).as_bytes())
+    motion::atomic::write_file(path, to_bvh_string_with(motion, opts).as_bytes())
 }
 
 /// Write `motion` to `path` atomically (temporary file + rename).
 pub fn write_bvh(path: &Path, motion: &SkeletalMotion) -> std::io::Result<()> {
-    retime::atomic::write_file(path, to_bvh_string(motion).as_bytes())
+    motion::atomic::write_file(path, to_bvh_string(motion).as_bytes())
 }
 
 #[cfg(test)]
@@ -431,14 +431,14 @@ mod tests {
     fn parsed_file_converts_back_to_the_same_animation() {
         let mut frames = Vec::new();
         for t in 0..6 {
-            let mut f = [0.0; retime::skeleton::COLUMNS];
+            let mut f = [0.0; motion::skeleton::COLUMNS];
             for (c, v) in f.iter_mut().enumerate() {
                 *v = ((c * 3 + t * 5) as f64 * 0.41).sin() * if c < 3 { 15.0 } else { 1.1 };
             }
             frames.push(f);
         }
         frames[0][..6].fill(0.0);
-        let m = crate::skeletal::from_motion(&retime::Motion { frames }, 1, true);
+        let m = crate::skeletal::from_motion(&motion::Motion { frames }, 1, true);
         let b = Bvh::parse(&to_bvh_string(&m), Path::new("t.bvh")).unwrap();
         let back = b.to_skeletal().unwrap();
         let fk = b.h36m_positions().unwrap();

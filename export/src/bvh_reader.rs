@@ -14,8 +14,8 @@
 use crate::bvh::{axis_rotation, Channel};
 use crate::skeletal::{SkeletalFrame, SkeletalMotion};
 use glam::{DMat3, DQuat, DVec3};
-use retime::fk::Pose;
-use retime::skeleton::{children, JOINT_NAMES, NUM_JOINTS};
+use motion::fk::Pose;
+use motion::skeleton::{children, JOINT_NAMES, NUM_JOINTS};
 use std::path::{Path, PathBuf};
 
 /// Most frames a file may declare (a day at 120 fps is about 10 million).
@@ -412,7 +412,7 @@ impl Bvh {
         let mut used = vec![false; self.joints.len()];
         for j in 0..NUM_JOINTS {
             let name = JOINT_NAMES[j];
-            let parent = retime::skeleton::PARENTS[j].map(|p| map[p]);
+            let parent = motion::skeleton::PARENTS[j].map(|p| map[p]);
             let found = self
                 .joints
                 .iter()
@@ -439,7 +439,7 @@ impl Bvh {
                     .parent
                     .map(|p| self.joints[p].name.as_str())
                     .unwrap_or("none");
-                let want = retime::skeleton::PARENTS[j]
+                let want = motion::skeleton::PARENTS[j]
                     .map(|p| JOINT_NAMES[p])
                     .unwrap_or("none");
                 return Err(err(

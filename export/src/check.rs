@@ -1,8 +1,8 @@
 //! Joint-position errors between two sequences of poses (mm): per joint and per
 //! frame, mean and max. Used by `neft check-bvh` and by the export's own checks.
 
-use retime::fk::Pose;
-use retime::skeleton::{JOINT_NAMES, NUM_JOINTS};
+use motion::fk::Pose;
+use motion::skeleton::{JOINT_NAMES, NUM_JOINTS};
 use std::fmt::Write as _;
 
 /// Errors of `ours` against `reference`, frame by frame.

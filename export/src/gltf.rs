@@ -12,8 +12,8 @@
 
 use crate::skeletal::{has_children, rest_positions, SkeletalMotion};
 use glam::{DQuat, DVec3};
-use retime::fk::Pose;
-use retime::skeleton::{JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
+use motion::fk::Pose;
+use motion::skeleton::{JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
 use serde_json::{json, Value};
 use std::path::Path;
 
@@ -372,7 +372,7 @@ fn glb_bytes(json: &[u8], mut bin: Vec<u8>) -> Vec<u8> {
 
 /// Write `motion` as .glb to `path` atomically.
 pub fn write_glb(path: &Path, motion: &SkeletalMotion) -> std::io::Result<()> {
-    retime::atomic::write_file(path, &to_glb(motion))
+    motion::atomic::write_file(path, &to_glb(motion))
 }
 
 // ---------------------------------------------------------------------------
@@ -456,7 +456,7 @@ pub fn read_glb_positions(path: &Path) -> anyhow::Result<(f64, Vec<Pose>)> {
     let nodes = doc["nodes"].as_array().context("no nodes")?;
     let mut node_of = [usize::MAX; NUM_JOINTS];
     for (i, n) in nodes.iter().enumerate() {
-        if let Some(j) = n["name"].as_str().and_then(retime::skeleton::joint_index) {
+        if let Some(j) = n["name"].as_str().and_then(motion::skeleton::joint_index) {
             node_of[j] = i;
         }
     }

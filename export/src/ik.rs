@@ -36,8 +36,8 @@
 
 use crate::skeletal::{SkeletalFrame, SkeletalMotion};
 use glam::{DMat3, DQuat, DVec3};
-use retime::fk::Pose;
-use retime::skeleton::{JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
+use motion::fk::Pose;
+use motion::skeleton::{JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
 
 /// Joint positions that cannot be turned into rotations.
 #[derive(Debug, thiserror::Error)]
@@ -205,8 +205,8 @@ pub fn solve(
 mod tests {
     use super::*;
     use crate::skeletal::from_motion;
-    use retime::skeleton::COLUMNS;
-    use retime::Motion;
+    use motion::skeleton::COLUMNS;
+    use motion::Motion;
 
     fn random_motion(n: usize, scale: f64) -> Motion {
         let mut frames = Vec::new();

@@ -35,7 +35,7 @@ impl DepthImage {
 
     /// Write atomically as a 16-bit grayscale PNG.
     pub fn write_png(&self, path: &Path) -> anyhow::Result<()> {
-        retime::atomic::write_file(path, &self.to_png()?)
+        motion::atomic::write_file(path, &self.to_png()?)
             .with_context(|| format!("writing {}", path.display()))
     }
 

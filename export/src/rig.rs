@@ -17,7 +17,7 @@ use crate::body::{BodySpec, JointPoint, PartSpec};
 use crate::bvh::{Bvh, Channel};
 use anyhow::{bail, Result};
 use glam::DVec3;
-use retime::skeleton::{joint_index, JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
+use motion::skeleton::{joint_index, JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
 use std::collections::BTreeMap;
 
 /// Length units of a BVH file.

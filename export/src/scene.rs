@@ -16,8 +16,8 @@
 
 use crate::body::{BodySpec, Primitive};
 use glam::DVec3;
-use retime::fk::Pose;
-use retime::skeleton::joint_index;
+use motion::fk::Pose;
+use motion::skeleton::joint_index;
 use serde::{Deserialize, Serialize};
 
 /// Orthographic camera. `position` is the centre of the image on the camera plane.

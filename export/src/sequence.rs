@@ -3,8 +3,8 @@
 
 use crate::check::{compare, Comparison};
 use crate::skeletal::{from_motion, SkeletalMotion};
-use retime::fk::Pose;
-use retime::Motion;
+use motion::fk::Pose;
+use motion::Motion;
 use std::path::{Path, PathBuf};
 
 /// Output formats.
@@ -151,7 +151,7 @@ pub fn rolling_prediction(
 mod tests {
     use super::*;
     use glam::DVec3;
-    use retime::skeleton::NUM_JOINTS;
+    use motion::skeleton::NUM_JOINTS;
 
     fn pose(v: f64) -> Pose {
         [DVec3::splat(v); NUM_JOINTS]

@@ -11,10 +11,10 @@
 //! The root's `G[0]` is the transposed row-vector root rotation.
 
 use glam::{DMat3, DQuat, DVec3};
-use retime::fk::{root_trajectory, Pose};
-use retime::rotation::{expmap_to_quat, matrix_to_quat};
-use retime::skeleton::{children, FRAME_RATE_HZ, NUM_JOINTS, OFFSETS_MM, PARENTS};
-use retime::Motion;
+use motion::fk::{root_trajectory, Pose};
+use motion::rotation::{expmap_to_quat, matrix_to_quat};
+use motion::skeleton::{children, FRAME_RATE_HZ, NUM_JOINTS, OFFSETS_MM, PARENTS};
+use motion::Motion;
 
 /// One frame of skeletal animation.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -90,7 +90,7 @@ pub fn leaves() -> Vec<usize> {
 /// Ground truth straight from the exponential maps: every `every`-th frame of the
 /// 50 Hz `motion`, starting at frame 0 (the protocol's 25 Hz is `every = 2`).
 /// With `keep_root` the root follows the integrated trajectory
-/// ([`retime::fk::root_trajectory`]); without it the root is zeroed (translation 0,
+/// ([`motion::fk::root_trajectory`]); without it the root is zeroed (translation 0,
 /// rotation identity), as in the benchmark protocol.
 pub fn from_motion(motion: &Motion, every: usize, keep_root: bool) -> SkeletalMotion {
     let every = every.max(1);
@@ -130,8 +130,8 @@ pub fn rest_positions() -> Pose {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use retime::fk::{frame_positions, positions, FkOptions};
-    use retime::skeleton::COLUMNS;
+    use motion::fk::{frame_positions, positions, FkOptions};
+    use motion::skeleton::COLUMNS;
 
     fn test_motion() -> Motion {
         let mut frames = Vec::new();

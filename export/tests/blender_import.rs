@@ -10,8 +10,8 @@
 
 use export::sequence::{export_ground_truth, export_prediction, Format};
 use glam::DVec3;
-use retime::fk::Pose;
-use retime::skeleton::joint_index;
+use motion::fk::Pose;
+use motion::skeleton::joint_index;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -38,13 +38,13 @@ fn blender_python() -> Option<PathBuf> {
     None
 }
 
-fn motion() -> retime::Motion {
-    if let Some(dir) = retime::testdata::h36m_dir() {
-        let mut m = retime::format::read_motion(&dir.join("S5/walking_1.txt")).unwrap();
+fn motion() -> motion::Motion {
+    if let Some(dir) = testkit::h36m_dir() {
+        let mut m = motion::format::read_motion(&dir.join("S5/walking_1.txt")).unwrap();
         m.frames.truncate(240);
         return m;
     }
-    retime::Motion {
+    motion::Motion {
         frames: (0..240)
             .map(|t| {
                 let mut f = [0.0; 99];
@@ -88,7 +88,7 @@ fn blender_import_matches_our_fk() {
     .unwrap();
     check_in_blender(&python, &files, &s.positions(), dir.path(), "ground truth");
     // A prediction: rotations solved from joint positions (root zeroed).
-    let poses = retime::fk::positions(&m, retime::fk::FkOptions::default());
+    let poses = motion::fk::positions(&m, motion::fk::FkOptions::default());
     let (solved, files) = export_prediction(
         &poses,
         0.04,

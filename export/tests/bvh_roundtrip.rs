@@ -6,13 +6,13 @@ use export::check::compare;
 use export::sequence::{export_ground_truth, export_prediction, Format};
 use export::skeletal::from_motion;
 use glam::DVec3;
-use retime::fk::{positions, FkOptions, Pose};
-use retime::skeleton::{NUM_JOINTS, OFFSETS_MM, PARENTS};
+use motion::fk::{positions, FkOptions, Pose};
+use motion::skeleton::{NUM_JOINTS, OFFSETS_MM, PARENTS};
 use std::path::Path;
 
-fn s5_walking() -> Option<retime::Motion> {
-    let dir = retime::testdata::h36m_dir()?;
-    Some(retime::format::read_motion(&dir.join("S5/walking_1.txt")).unwrap())
+fn s5_walking() -> Option<motion::Motion> {
+    let dir = testkit::h36m_dir()?;
+    Some(motion::format::read_motion(&dir.join("S5/walking_1.txt")).unwrap())
 }
 
 #[test]
@@ -111,7 +111,7 @@ fn bvh_prediction_error_is_bounded_by_bone_length_mismatch() {
 }
 
 fn small_bvh() -> String {
-    let m = retime::Motion {
+    let m = motion::Motion {
         frames: (0..4)
             .map(|t| {
                 let mut f = [0.0; 99];

@@ -5,7 +5,7 @@ use export::check::compare;
 use export::gltf::{read_glb_positions, to_glb};
 use export::sequence::{export_ground_truth, export_prediction, Format};
 use export::skeletal::{from_motion, SkeletalMotion};
-use retime::fk::{positions, FkOptions};
+use motion::fk::{positions, FkOptions};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -20,8 +20,8 @@ fn ci() -> bool {
 }
 
 /// A motion that needs no data: every joint swinging.
-fn synthetic(frames: usize) -> retime::Motion {
-    retime::Motion {
+fn synthetic(frames: usize) -> motion::Motion {
+    motion::Motion {
         frames: (0..frames)
             .map(|t| {
                 let mut f = [0.0; 99];
@@ -36,10 +36,10 @@ fn synthetic(frames: usize) -> retime::Motion {
     }
 }
 
-fn sample_motion() -> retime::Motion {
-    match retime::testdata::h36m_dir() {
+fn sample_motion() -> motion::Motion {
+    match testkit::h36m_dir() {
         Some(dir) => {
-            let mut m = retime::format::read_motion(&dir.join("S5/walking_1.txt")).unwrap();
+            let mut m = motion::format::read_motion(&dir.join("S5/walking_1.txt")).unwrap();
             m.frames.truncate(500);
             m
         }

@@ -29,7 +29,7 @@ fn have_blender() -> bool {
 }
 
 /// Render `frames` (25 Hz indices) of a 50 Hz `motion` with both engines and compare.
-fn cross_check(motion: &retime::Motion, frames: &[usize], size: u32) {
+fn cross_check(motion: &motion::Motion, frames: &[usize], size: u32) {
     let dir = tempfile::tempdir().unwrap();
     let bvh_path = dir.path().join("clip.bvh");
     write_bvh(&bvh_path, &from_motion(motion, 2, false)).unwrap();
@@ -93,11 +93,11 @@ fn builtin_matches_blender() {
 
 #[test]
 fn builtin_matches_blender_on_real_walking() {
-    let Some(data) = retime::testdata::h36m_dir() else {
+    let Some(data) = testkit::h36m_dir() else {
         return;
     };
     if have_blender() {
-        let motion = retime::format::read_motion(&data.join("S5").join("walking_1.txt")).unwrap();
+        let motion = motion::format::read_motion(&data.join("S5").join("walking_1.txt")).unwrap();
         cross_check(&motion, &[300, 333], 256);
     }
 }

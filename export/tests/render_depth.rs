@@ -7,7 +7,7 @@ use export::body::BodySpec;
 use export::render::{render_pose, DepthImage};
 use export::scene::Scene;
 use export::skeletal::from_motion;
-use retime::fk::Pose;
+use motion::fk::Pose;
 
 fn poses() -> Vec<Pose> {
     from_motion(&render_support::swing_motion(100), 2, false).positions()
@@ -116,7 +116,7 @@ fn one_camera_and_depth_range_fit_every_frame() {
 fn walker_faces_image_right_with_head_up() {
     let poses = poses();
     let scene = Scene::frame(&BodySpec::h36m_default(), &[&poses], 64).unwrap();
-    let j = |n: &str| retime::skeleton::joint_index(n).unwrap();
+    let j = |n: &str| motion::skeleton::joint_index(n).unwrap();
     let p = &poses[0];
     let (_, head_y) = scene.project(p[j("HeadSite")]);
     let (_, foot_y) = scene.project(p[j("LeftFoot")]);

@@ -43,7 +43,7 @@ fn loss_curve(
 /// but width.
 #[test]
 fn bf16_training_follows_f32_loss_curve() {
-    let Some(dir) = retime::testdata::h36m_dir() else {
+    let Some(dir) = testkit::h36m_dir() else {
         return;
     };
     let periods = model::data::PeriodSource::None;

@@ -164,10 +164,10 @@ fn bad_inputs_give_clear_errors() {
 /// On the real data: 25 Hz frames, 66 values, the anchor CSV's periods, 256 test points per action.
 #[test]
 fn real_data_samples() {
-    let Some(dir) = retime::testdata::h36m_dir() else {
+    let Some(dir) = testkit::h36m_dir() else {
         return;
     };
-    let Some(csv) = retime::testdata::anchors_csv() else {
+    let Some(csv) = testkit::anchors_csv() else {
         return;
     };
     let periods = model::data::PeriodSource::for_folder(&dir, Some(&csv)).unwrap();

@@ -314,7 +314,7 @@ mod tests {
 
     #[test]
     fn exported_ground_truth_passes_and_a_changed_one_fails() {
-        let Some(dir) = retime::testdata::h36m_dir() else {
+        let Some(dir) = testkit::h36m_dir() else {
             return;
         };
         let txt = dir.join("S5/walking_2.txt");

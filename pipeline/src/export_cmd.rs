@@ -386,7 +386,7 @@ mod tests {
 
     #[test]
     fn ground_truth_export_writes_files_and_manifest() {
-        let Some(data) = retime::testdata::h36m_dir() else {
+        let Some(data) = testkit::h36m_dir() else {
             return;
         };
         let tmp = tempfile::tempdir().unwrap();
@@ -422,7 +422,7 @@ mod tests {
 
     #[test]
     fn rolling_prediction_files_are_aligned_with_ground_truth() {
-        let Some(data) = retime::testdata::h36m_dir() else {
+        let Some(data) = testkit::h36m_dir() else {
             return;
         };
         let m = retime::format::read_motion(&data.join("S5/walking_1.txt")).unwrap();
@@ -458,7 +458,7 @@ mod tests {
 
     #[test]
     fn export_with_a_model_checkpoint() {
-        let Some(data) = retime::testdata::h36m_dir() else {
+        let Some(data) = testkit::h36m_dir() else {
             return;
         };
         let tmp = tempfile::tempdir().unwrap();

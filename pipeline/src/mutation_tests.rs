@@ -5,7 +5,7 @@
 //! accepted frame holds only finite positions.
 
 use crate::config::Config;
-use retime::testdata::mutations;
+use testkit::mutations;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
 const CASES: usize = 2000;

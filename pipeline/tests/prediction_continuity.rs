@@ -29,7 +29,7 @@ fn angle_deg(a: DMat3, b: DMat3) -> f64 {
 
 #[test]
 fn prediction_rotations_do_not_flip_where_positions_barely_move() {
-    let Some(h36m) = retime::testdata::h36m_dir() else {
+    let Some(h36m) = testkit::h36m_dir() else {
         return;
     };
     let tmp = tempfile::tempdir().unwrap();

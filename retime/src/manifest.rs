@@ -1,23 +1,10 @@
-//! Stage manifests: what a stage read (with content hashes), its parameters, its
-//! version and timings, and for retiming, per sequence what was done.
+//! The retime stage's manifest: per sequence what was done (anchors, repairs,
+//! periods). What every manifest shares is in [`motion::manifest`].
 
-use crate::dataset::SequenceId;
+use motion::dataset::SequenceId;
+pub use motion::manifest::{sha256_file, sha256_hex, stage_of, MANIFEST_FILE};
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use std::path::Path;
-
-/// File name of every stage's manifest inside its output folder.
-pub const MANIFEST_FILE: &str = "manifest.json";
-
-/// SHA-256 of a byte string, hex.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    hex::encode(Sha256::digest(bytes))
-}
-
-/// SHA-256 of a file, hex.
-pub fn sha256_file(path: &Path) -> std::io::Result<String> {
-    Ok(sha256_hex(&std::fs::read(path)?))
-}
 
 /// One correction of the anchor list.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -78,10 +65,10 @@ pub struct RetimeManifest {
 
 impl RetimeManifest {
     /// Read `DIR/manifest.json` of a retimed folder.
-    pub fn read(dir: &Path) -> Result<Self, crate::DataError> {
+    pub fn read(dir: &Path) -> Result<Self, motion::DataError> {
         let path = dir.join(MANIFEST_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|e| crate::DataError::io(&path, e))?;
-        serde_json::from_str(&text).map_err(|e| crate::DataError::Field {
+        let text = std::fs::read_to_string(&path).map_err(|e| motion::DataError::io(&path, e))?;
+        serde_json::from_str(&text).map_err(|e| motion::DataError::Field {
             path: path.clone(),
             line: e.line(),
             field: "manifest".into(),
@@ -91,12 +78,4 @@ impl RetimeManifest {
     pub fn sequence(&self, id: &SequenceId) -> Option<&RetimedSequence> {
         self.sequences.iter().find(|s| &s.id == id)
     }
-}
-
-/// The `stage` named by `DIR/manifest.json`, if the folder has a readable one
-/// (a retimed folder says `retime`, a synthetic dataset `synth`).
-pub fn stage_of(dir: &Path) -> Option<String> {
-    let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).ok()?;
-    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
-    v.get("stage")?.as_str().map(str::to_string)
 }

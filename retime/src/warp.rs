@@ -12,14 +12,14 @@
 //! placement.
 
 use crate::anchors::{self, DetectOptions, RepairOptions};
-use crate::atomic::StagingDir;
-use crate::dataset::{discover, SequenceId};
-use crate::error::DataError;
-use crate::fk::{root_delta, root_trajectory, RootPose};
-use crate::format::{Frame, Motion};
+use motion::atomic::StagingDir;
+use motion::dataset::{discover, SequenceId};
+use motion::error::DataError;
+use motion::fk::{root_delta, root_trajectory, RootPose};
+use motion::format::{Frame, Motion};
 use crate::manifest::{sha256_hex, RetimeManifest, RetimedSequence, MANIFEST_FILE};
-use crate::rotation::{expmap_to_quat, matrix_to_quat, quat_to_expmap, quat_to_matrix, slerp};
-use crate::skeleton::{COLUMNS, NUM_JOINTS};
+use motion::rotation::{expmap_to_quat, matrix_to_quat, quat_to_expmap, quat_to_matrix, slerp};
+use motion::skeleton::{COLUMNS, NUM_JOINTS};
 use glam::{DQuat, DVec3};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
@@ -317,7 +317,7 @@ pub fn retime_dataset(
         .par_iter()
         .map(|(id, path)| {
             let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
-            let motion = crate::format::parse_motion(&bytes, path)?;
+            let motion = motion::format::parse_motion(&bytes, path)?;
             let annotated = table
                 .as_ref()
                 .map(|t| (t.get(id).expect("checked above"), t.path.as_path()));
@@ -325,7 +325,7 @@ pub fn retime_dataset(
             let target = id.path_in(staging.path());
             std::fs::create_dir_all(target.parent().unwrap())
                 .map_err(|e| DataError::write(&target, e))?;
-            crate::format::write_motion(&target, &warped)?;
+            motion::format::write_motion(&target, &warped)?;
             progress(id);
             Ok(info)
         })
@@ -349,7 +349,7 @@ pub fn retime_dataset(
     };
     let json = serde_json::to_string_pretty(&manifest).expect("manifest serialises");
     let mpath = staging.path().join(MANIFEST_FILE);
-    crate::atomic::write_file(&mpath, json.as_bytes()).map_err(|e| DataError::write(&mpath, e))?;
+    motion::atomic::write_file(&mpath, json.as_bytes()).map_err(|e| DataError::write(&mpath, e))?;
     staging.commit().map_err(|e| DataError::write(out, e))?;
     Ok(manifest)
 }
@@ -357,8 +357,8 @@ pub fn retime_dataset(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fk::frame_positions;
-    use crate::rotation::angle_between;
+    use motion::fk::frame_positions;
+    use motion::rotation::angle_between;
 
     /// A motion whose joint 2 rotates at constant speed about x and whose root walks
     /// forward with changes expressed in the previous root frame.
@@ -445,14 +445,14 @@ mod tests {
     /// the poses at anchor frames equal the source's.
     #[test]
     fn real_s5_walking_1() {
-        let (Some(dir), Some(csv)) = (crate::testdata::h36m_dir(), crate::testdata::anchors_csv())
+        let (Some(dir), Some(csv)) = (testkit::h36m_dir(), testkit::anchors_csv())
         else {
             return;
         };
         let id: SequenceId = "S5/walking_1".parse().unwrap();
         let path = id.path_in(&dir);
         let bytes = std::fs::read(&path).unwrap();
-        let m = crate::format::parse_motion(&bytes, &path).unwrap();
+        let m = motion::format::parse_motion(&bytes, &path).unwrap();
         let table = anchors::read_csv(&csv).unwrap();
         let entry = table.get(&id).unwrap();
         let opts = RetimeOptions {

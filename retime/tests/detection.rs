@@ -5,8 +5,8 @@ use retime::anchors::{detect, matched, read_csv, strip_end_marker, DetectOptions
 #[test]
 fn detection_matches_most_annotated_anchors() {
     let (Some(dir), Some(csv)) = (
-        retime::testdata::h36m_dir(),
-        retime::testdata::anchors_csv(),
+        testkit::h36m_dir(),
+        testkit::anchors_csv(),
     ) else {
         return;
     };

@@ -1,8 +1,8 @@
 //! Shared helpers of the render tests: a small deterministic walking-like motion.
 #![allow(dead_code)]
 
-use retime::skeleton::{joint_index, COLUMNS};
-use retime::Motion;
+use motion::skeleton::{joint_index, COLUMNS};
+use motion::Motion;
 
 /// `frames` frames (50 Hz) of legs and arms swinging in opposition, with knee and
 /// elbow bends, so that limbs move in depth and cross each other in a side view.

@@ -1,8 +1,8 @@
 //! The authors' anchor CSV: parsing, validation against the sequences, and the
 //! end marker.
 
-use crate::dataset::SequenceId;
-use crate::error::DataError;
+use motion::dataset::SequenceId;
+use motion::error::DataError;
 use crate::manifest::Correction;
 use std::path::{Path, PathBuf};
 

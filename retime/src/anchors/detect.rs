@@ -1,9 +1,9 @@
 //! Automatic detection of right-foot placements from forward kinematics.
 
 use super::repair::{median, median_cycle};
-use crate::fk::{positions, FkOptions};
-use crate::format::Motion;
-use crate::skeleton::{FRAME_RATE_HZ, RIGHT_FOOT};
+use motion::fk::{positions, FkOptions};
+use motion::format::Motion;
+use motion::skeleton::{FRAME_RATE_HZ, RIGHT_FOOT};
 
 /// Options of the right-foot placement detector.
 ///

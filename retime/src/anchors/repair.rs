@@ -241,7 +241,7 @@ mod tests {
 
     #[test]
     fn shared_csv_errors_are_all_found() {
-        let Some(csv) = crate::testdata::anchors_csv() else {
+        let Some(csv) = testkit::anchors_csv() else {
             return;
         };
         let table = read_csv(&csv).unwrap();

@@ -4,7 +4,7 @@
 use super::gait::{Style, HEEL_OFF, HEEL_ROCKER_END, TOE_OFF};
 use super::path::{left_of, WalkPath};
 use super::pose::{hermite, min_jerk, pitch, yaw};
-use crate::skeleton::OFFSETS_MM;
+use motion::skeleton::OFFSETS_MM;
 use glam::{DMat3, DVec3};
 
 #[derive(Clone, Copy, PartialEq)]

@@ -31,7 +31,7 @@
 //! integrated trajectory) is kept level, so in forward kinematics with the root
 //! kept the ground stays at one height. Frames are built as column-vector
 //! rotations `G` (body → world); the release stores, per joint, the exponential
-//! map of the row-vector local rotation, i.e. of `(G_parentᵀ G)ᵀ` (see [`crate::fk`]).
+//! map of the row-vector local rotation, i.e. of `(G_parentᵀ G)ᵀ` (see [`motion::fk`]).
 //!
 //! By concern: `options` (what to generate), `gait` (cycle timing and each
 //! subject's style), `seed` (random streams), `clock` (tempo variation), `path`

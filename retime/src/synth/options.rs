@@ -1,7 +1,7 @@
 //! What to generate, and what a generated sequence holds.
 
-use crate::dataset::SequenceId;
-use crate::format::Motion;
+use motion::dataset::SequenceId;
+use motion::format::Motion;
 
 /// The anchor file written beside the sequences.
 pub const ANCHORS_FILE: &str = "anchors.csv";
@@ -26,8 +26,8 @@ impl Default for SynthOptions {
     fn default() -> Self {
         SynthOptions {
             seed: 0,
-            subjects: crate::skeleton::ALL_SUBJECTS.to_vec(),
-            actions: crate::skeleton::ACTIONS
+            subjects: motion::skeleton::ALL_SUBJECTS.to_vec(),
+            actions: motion::skeleton::ACTIONS
                 .iter()
                 .map(|a| a.to_string())
                 .collect(),

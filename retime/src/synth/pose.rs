@@ -1,8 +1,8 @@
 //! Pose-building helpers: body-frame rotations, stored exponential maps, smooth
 //! noise and easing curves.
 
-use crate::format::Frame;
-use crate::rotation::matrix_to_expmap;
+use motion::format::Frame;
+use motion::rotation::matrix_to_expmap;
 use glam::{DMat3, DVec3};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -56,7 +56,7 @@ pub(super) fn roll(a: f64) -> DMat3 {
     DMat3::from_rotation_z(a)
 }
 pub(super) fn small_rotation(v: DVec3) -> DMat3 {
-    crate::rotation::expmap_to_matrix(v)
+    motion::rotation::expmap_to_matrix(v)
 }
 
 /// A frame whose +y is `y` and whose +z is as close to `forward` as possible.

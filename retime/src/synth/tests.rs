@@ -5,10 +5,10 @@ use super::clock::{Clock, BEFORE};
 use super::gait::subject_style;
 use super::pose::get;
 use super::*;
-use crate::dataset::SequenceId;
-use crate::fk::{positions, FkOptions, Pose, RootPose};
-use crate::format::{format_motion, parse_motion, Motion};
-use crate::skeleton::{COLUMNS, LEFT_FOOT, OFFSETS_MM, RIGHT_FOOT};
+use motion::dataset::SequenceId;
+use motion::fk::{positions, FkOptions, Pose, RootPose};
+use motion::format::{format_motion, parse_motion, Motion};
+use motion::skeleton::{COLUMNS, LEFT_FOOT, OFFSETS_MM, RIGHT_FOOT};
 use glam::DVec3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -336,7 +336,7 @@ fn walks_forward_along_its_facing() {
     for (s, a, sub) in [(6, "walking", 1), (9, "walkingtogether", 2)] {
         let q = one(s, a, sub, 0);
         let n = q.motion.len();
-        let traj = crate::fk::root_trajectory(&q.motion);
+        let traj = motion::fk::root_trajectory(&q.motion);
         let path: f64 = traj
             .windows(2)
             .map(|w| (w[1].translation - w[0].translation).length())
@@ -382,7 +382,7 @@ fn walks_forward_along_its_facing() {
 #[test]
 fn walkingtogether_turns_and_walking_goes_straighter() {
     let heading_change = |q: &SynthSequence| {
-        let traj = crate::fk::root_trajectory(&q.motion);
+        let traj = motion::fk::root_trajectory(&q.motion);
         let fwd = |r: &RootPose| {
             let z = r.rotation.transpose() * DVec3::Z;
             z.x.atan2(z.z)
@@ -489,7 +489,7 @@ fn dataset_is_written_whole_and_reproducibly() {
     opts.actions = vec!["walking".into()];
     let seqs = write_dataset(&out, &opts).unwrap();
     assert_eq!(seqs.len(), 2);
-    let found = crate::dataset::discover(&out).unwrap();
+    let found = motion::dataset::discover(&out).unwrap();
     assert_eq!(found.len(), 2);
     for (q, (id, path)) in seqs.iter().zip(&found) {
         assert_eq!(&q.id, id);
@@ -562,7 +562,7 @@ fn forward_kinematics_keeps_bones_and_clock_is_monotone() {
     let pos = global(&q.motion);
     for p in pos.iter().step_by(211) {
         for j in 1..32 {
-            let parent = crate::skeleton::PARENTS[j].unwrap();
+            let parent = motion::skeleton::PARENTS[j].unwrap();
             let len = DVec3::from(OFFSETS_MM[j]).length();
             assert!(((p[j] - p[parent]).length() - len).abs() < 1e-6);
         }
@@ -617,7 +617,7 @@ fn contacts_and_clearance_hold_across_seeds() {
             let ground: Vec<f64> = q
                 .anchors
                 .windows(2)
-                .map(|w| pos[w[0] + (w[1] - w[0]) / 4][crate::skeleton::RIGHT_TOE].y)
+                .map(|w| pos[w[0] + (w[1] - w[0]) / 4][motion::skeleton::RIGHT_TOE].y)
                 .collect();
             let g = ground.iter().sum::<f64>() / ground.len() as f64;
             for p in &pos {
@@ -636,10 +636,10 @@ fn contacts_and_clearance_hold_across_seeds() {
 
 #[test]
 fn zero_columns_match_the_release() {
-    let Some(dir) = crate::testdata::h36m_dir() else {
+    let Some(dir) = testkit::h36m_dir() else {
         return;
     };
-    let real = crate::format::read_motion(&dir.join("S5/walking_1.txt")).unwrap();
+    let real = motion::format::read_motion(&dir.join("S5/walking_1.txt")).unwrap();
     let synth = one(5, "walking", 1, 0);
     let zero = |m: &Motion, c: usize| m.frames[1..].iter().all(|f| f[c].abs() < 5e-8);
     for c in 0..COLUMNS {

@@ -3,7 +3,7 @@
 
 use super::options::{SynthOptions, SynthSequence, ANCHORS_FILE};
 use super::sequence::generate;
-use crate::error::DataError;
+use motion::error::DataError;
 use rayon::prelude::*;
 use std::path::Path;
 
@@ -29,19 +29,19 @@ pub fn write_dataset(dir: &Path, opts: &SynthOptions) -> Result<Vec<SynthSequenc
     opts.validate()
         .map_err(|e| DataError::invalid(dir, format!("synthetic-data options: {e}")))?;
     let seqs = generate(opts);
-    let staging = crate::atomic::StagingDir::for_stage(dir, "synth", &[])
+    let staging = motion::atomic::StagingDir::for_stage(dir, "synth", &[])
         .map_err(|e| DataError::write(dir, e))?;
     let hashes: Vec<String> = seqs
         .par_iter()
         .map(|q| {
-            let text = crate::format::format_motion(&q.motion);
-            crate::atomic::write_file(&q.id.path_in(staging.path()), text.as_bytes())
+            let text = motion::format::format_motion(&q.motion);
+            motion::atomic::write_file(&q.id.path_in(staging.path()), text.as_bytes())
                 .map_err(|e| DataError::write(q.id.path_in(dir), e))?;
             Ok(crate::manifest::sha256_hex(text.as_bytes()))
         })
         .collect::<Result<_, DataError>>()?;
     let csv = anchors_csv(&seqs);
-    crate::atomic::write_file(&staging.path().join(ANCHORS_FILE), csv.as_bytes())
+    motion::atomic::write_file(&staging.path().join(ANCHORS_FILE), csv.as_bytes())
         .map_err(|e| DataError::write(dir.join(ANCHORS_FILE), e))?;
     // The stage manifest: parameters and what was written (no timings, so that the
     // same seed gives a byte-identical folder).
@@ -64,7 +64,7 @@ pub fn write_dataset(dir: &Path, opts: &SynthOptions) -> Result<Vec<SynthSequenc
         })).collect::<Vec<_>>(),
     });
     let mpath = staging.path().join(crate::manifest::MANIFEST_FILE);
-    crate::atomic::write_file(
+    motion::atomic::write_file(
         &mpath,
         serde_json::to_string_pretty(&manifest).unwrap().as_bytes(),
     )

@@ -387,7 +387,7 @@ mod tests {
 
     #[test]
     fn real_file_round_trips_byte_for_byte() {
-        let Some(dir) = crate::testdata::h36m_dir() else {
+        let Some(dir) = testkit::h36m_dir() else {
             return;
         };
         let path = dir.join("S5").join("walking_1.txt");

@@ -164,7 +164,7 @@ mod tests {
     /// The constants must match the data's fact sheet when it is available.
     #[test]
     fn constants_match_fact_sheet() {
-        let Some(path) = crate::testdata::skeleton_json() else {
+        let Some(path) = testkit::skeleton_json() else {
             return;
         };
         let text = std::fs::read_to_string(&path).unwrap();

@@ -267,7 +267,7 @@ mod tests {
 
     #[test]
     fn real_data_agrees_with_reference_to_a_hundredth_mm() {
-        let Some(dir) = crate::testdata::h36m_dir() else {
+        let Some(dir) = testkit::h36m_dir() else {
             return;
         };
         let m = crate::format::read_motion(&dir.join("S5/walking_1.txt")).unwrap();

@@ -1,0 +1,18 @@
+//! The foundation every stage builds on: the Human3.6M exponential-map format,
+//! the 32-joint skeleton and its forward kinematics, rotation conversions, stage
+//! folders written atomically, what all manifests share, checked names and small
+//! stable hashes.
+
+pub mod atomic;
+pub mod dataset;
+pub mod error;
+pub mod fk;
+pub mod format;
+pub mod hash;
+pub mod manifest;
+pub mod names;
+pub mod rotation;
+pub mod skeleton;
+
+pub use error::DataError;
+pub use format::{Frame, Motion};
