@@ -16,6 +16,7 @@
 
 use crate::skeletal::SkeletalMotion;
 use glam::{DMat3, DQuat, DVec3};
+use motion::rotation::matrix_to_zxy_near;
 use motion::skeleton::{children, JOINT_NAMES, NUM_JOINTS, OFFSETS_MM};
 use std::fmt::Write as _;
 use std::path::Path;
@@ -79,56 +80,6 @@ pub(crate) fn axis_rotation(c: Channel, a: f64) -> DMat3 {
         Channel::Yrotation => DMat3::from_rotation_y(a),
         Channel::Zrotation => DMat3::from_rotation_z(a),
         _ => DMat3::IDENTITY,
-    }
-}
-
-/// `m = Rz(z) · Rx(x) · Ry(y)`: the angles `[z, x, y]` (radians), with `x` in
-/// `[−π/2, π/2]`. At gimbal lock (`x = ±π/2`) `y` is set to 0.
-pub fn zxy_from_matrix(m: DMat3) -> [f64; 3] {
-    // Entries as m[row][col]; glam stores columns.
-    let e = |r: usize, c: usize| m.col(c)[r];
-    // Rz·Rx·Ry = [[cz·cy − sz·sx·sy, −sz·cx, cz·sy + sz·sx·cy],
-    //             [sz·cy + cz·sx·sy,  cz·cx, sz·sy − cz·sx·cy],
-    //             [−cx·sy,            sx,    cx·cy]]
-    let cx = (e(0, 1) * e(0, 1) + e(1, 1) * e(1, 1)).sqrt();
-    let x = e(2, 1).atan2(cx);
-    if cx > 1e-12 {
-        let z = (-e(0, 1)).atan2(e(1, 1));
-        let y = (-e(2, 0)).atan2(e(2, 2));
-        [z, x, y]
-    } else {
-        // cx = 0: only z ± y is defined; with y = 0, m[0][0] = cz and m[1][0] = sz.
-        [e(1, 0).atan2(e(0, 0)), x, 0.0]
-    }
-}
-
-fn wrap_near(a: f64, reference: f64) -> f64 {
-    let tau = std::f64::consts::TAU;
-    a + ((reference - a) / tau).round() * tau
-}
-
-/// Euler angles `[z, x, y]` of `m` closest to `prev` (the equivalent solution
-/// `(z + π, π − x, y + π)` and whole turns are considered), so that curves are
-/// continuous from frame to frame.
-pub fn zxy_near(m: DMat3, prev: [f64; 3]) -> [f64; 3] {
-    let pi = std::f64::consts::PI;
-    let a = zxy_from_matrix(m);
-    let b = [a[0] + pi, pi - a[1], a[2] + pi];
-    let fit = |s: [f64; 3]| {
-        let w = [
-            wrap_near(s[0], prev[0]),
-            wrap_near(s[1], prev[1]),
-            wrap_near(s[2], prev[2]),
-        ];
-        let d = (0..3).map(|k| (w[k] - prev[k]).powi(2)).sum::<f64>();
-        (w, d)
-    };
-    let (wa, da) = fit(a);
-    let (wb, db) = fit(b);
-    if db < da {
-        wb
-    } else {
-        wa
     }
 }
 
@@ -289,7 +240,7 @@ pub fn to_bvh_string_with(motion: &SkeletalMotion, opts: &WriteOptions) -> Strin
         for &j in &joints {
             let bp = parent_of(j).map_or(DQuat::IDENTITY, |p| b[p]);
             let r = bp.inverse() * f.rotations[j] * b[j];
-            let e = zxy_near(DMat3::from_quat(r), prev[j]);
+            let e = matrix_to_zxy_near(DMat3::from_quat(r), prev[j]);
             prev[j] = e;
             for a in e {
                 let _ = write!(s, " {:.6}", a.to_degrees());
@@ -374,57 +325,15 @@ pub fn write_bvh(path: &Path, motion: &SkeletalMotion) -> std::io::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use glam::DVec3;
 
     #[test]
-    fn zxy_decomposition_round_trips() {
-        let mut prev = [0.0; 3];
-        for i in 0..400 {
-            let a = [
-                (i as f64 * 0.731).sin() * 3.1,
-                (i as f64 * 0.377).sin() * 1.55,
-                (i as f64 * 0.193).cos() * 3.1,
-            ];
-            let m = euler_matrix(&ROTATION_ORDER, a);
-            let e = zxy_from_matrix(m);
-            let back = euler_matrix(&ROTATION_ORDER, e);
-            assert!(
-                (back - m).to_cols_array().iter().all(|d| d.abs() < 1e-12),
-                "{a:?}"
-            );
-            let n = zxy_near(m, prev);
-            let back = euler_matrix(&ROTATION_ORDER, n);
-            assert!((back - m).to_cols_array().iter().all(|d| d.abs() < 1e-12));
-            prev = n;
-        }
-        // Gimbal lock.
-        let m = euler_matrix(&ROTATION_ORDER, [0.4, std::f64::consts::FRAC_PI_2, -0.3]);
-        let back = euler_matrix(&ROTATION_ORDER, zxy_from_matrix(m));
-        assert!((back - m).to_cols_array().iter().all(|d| d.abs() < 1e-9));
-    }
-
-    #[test]
-    fn continuity_prefers_the_nearby_solution() {
-        let m = euler_matrix(&ROTATION_ORDER, [3.0, 0.2, -3.0]);
-        let n = zxy_near(m, [3.1, 0.1, -3.1]);
-        assert!((n[0] - 3.0).abs() < 1e-9 && (n[2] + 3.0).abs() < 1e-9);
-        // Across ±π the angle keeps going instead of jumping by 2π.
-        let m = euler_matrix(&ROTATION_ORDER, [-3.1, 0.0, 0.0]);
-        let n = zxy_near(m, [3.1, 0.0, 0.0]);
-        assert!((n[0] - (std::f64::consts::TAU - 3.1)).abs() < 1e-9);
-    }
-
-    #[test]
-    fn bvh_rotation_matrix_is_column_vector_rz_rx_ry() {
-        // Rotating x̂ by Rz(90°) alone must give ŷ (right-handed, column vectors).
-        let m = euler_matrix(&ROTATION_ORDER, [std::f64::consts::FRAC_PI_2, 0.0, 0.0]);
-        assert!((m * DVec3::X - DVec3::Y).length() < 1e-12);
-        // The order: Rz·Rx·Ry applied to a vector is Ry first.
+    fn channel_order_matrix_is_the_zxy_convention() {
         let a = [0.3, -0.5, 0.8];
-        let v = DVec3::new(0.2, 0.7, -0.4);
-        let direct = DMat3::from_rotation_z(a[0])
-            * (DMat3::from_rotation_x(a[1]) * (DMat3::from_rotation_y(a[2]) * v));
-        assert!((euler_matrix(&ROTATION_ORDER, a) * v - direct).length() < 1e-12);
+        let m = euler_matrix(&ROTATION_ORDER, a);
+        assert!((m - motion::rotation::zxy_to_matrix(a))
+            .to_cols_array()
+            .iter()
+            .all(|d| d.abs() < 1e-15));
     }
 
     #[test]

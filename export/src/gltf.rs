@@ -13,7 +13,7 @@
 use crate::skeletal::{has_children, rest_positions, SkeletalMotion};
 use glam::{DQuat, DVec3};
 use motion::fk::Pose;
-use motion::skeleton::{JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
+use motion::skeleton::{children, JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
 use serde_json::{json, Value};
 use std::path::Path;
 
@@ -315,7 +315,7 @@ pub fn to_glb(motion: &SkeletalMotion) -> Vec<u8> {
             "translation": t.as_vec3().to_array(),
             "rotation": quat_f32(first.rotations[j]),
         });
-        let kids: Vec<usize> = (0..NUM_JOINTS).filter(|&c| PARENTS[c] == Some(j)).collect();
+        let kids = children(j);
         if !kids.is_empty() {
             n["children"] = json!(kids);
         }

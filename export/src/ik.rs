@@ -37,7 +37,7 @@
 use crate::skeletal::{SkeletalFrame, SkeletalMotion};
 use glam::{DMat3, DQuat, DVec3};
 use motion::fk::Pose;
-use motion::skeleton::{JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
+use motion::skeleton::{children, JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
 
 /// Joint positions that cannot be turned into rotations.
 #[derive(Debug, thiserror::Error)]
@@ -166,7 +166,7 @@ pub fn solve_frame(pose: &Pose, source_name: &str, frame: usize) -> Result<Skele
             20 | 28 => two_axis(offset_dir(j + 1), aim(j + 1), y, parent * y, parent),
             _ => parent,
         };
-        for c in (j + 1..NUM_JOINTS).filter(|&c| PARENTS[c] == Some(j)) {
+        for c in children(j) {
             q[c] = q[j] + g[j] * DVec3::from(OFFSETS_MM[c]);
         }
     }

@@ -17,7 +17,7 @@ use crate::body::{BodySpec, JointPoint, PartSpec};
 use crate::bvh::{Bvh, Channel};
 use anyhow::{bail, Result};
 use glam::DVec3;
-use motion::skeleton::{joint_index, JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
+use motion::skeleton::{joint_index, JOINT_NAMES};
 use std::collections::BTreeMap;
 
 /// Length units of a BVH file.
@@ -540,11 +540,7 @@ fn snap_to_axis(v: DVec3) -> DVec3 {
 /// The Human3.6M skeleton's rest height (mm, along Y) and hip-to-neck distance,
 /// to which the body's radii belong.
 fn h36m_measures() -> (f64, f64) {
-    let mut p = [DVec3::ZERO; NUM_JOINTS];
-    for j in 0..NUM_JOINTS {
-        let o = DVec3::from_array(OFFSETS_MM[j]);
-        p[j] = PARENTS[j].map_or(DVec3::ZERO, |q| p[q]) + o;
-    }
+    let p = motion::fk::rest_positions();
     let (lo, hi) = p
         .iter()
         .fold((f64::MAX, f64::MIN), |(l, h), v| (l.min(v.y), h.max(v.y)));

@@ -11,9 +11,9 @@
 //! The root's `G[0]` is the transposed row-vector root rotation.
 
 use glam::{DMat3, DQuat, DVec3};
-use motion::fk::{root_trajectory, Pose};
+use motion::fk::{chain, root_trajectory, Pose};
 use motion::rotation::{expmap_to_quat, matrix_to_quat};
-use motion::skeleton::{children, FRAME_RATE_HZ, NUM_JOINTS, OFFSETS_MM, PARENTS};
+use motion::skeleton::{children, FRAME_RATE_HZ, NUM_JOINTS, OFFSETS_MM};
 use motion::Motion;
 
 /// One frame of skeletal animation.
@@ -35,16 +35,11 @@ impl SkeletalFrame {
 
     /// World rotations (column vectors) and positions (mm) of every joint.
     pub fn world(&self) -> ([DMat3; NUM_JOINTS], Pose) {
-        let mut rot = [DMat3::IDENTITY; NUM_JOINTS];
-        let mut pos = [DVec3::ZERO; NUM_JOINTS];
-        rot[0] = DMat3::from_quat(self.rotations[0]);
-        pos[0] = self.root_translation + DVec3::from(OFFSETS_MM[0]);
-        for j in 1..NUM_JOINTS {
-            let p = PARENTS[j].expect("only the root has no parent");
-            rot[j] = rot[p] * DMat3::from_quat(self.rotations[j]);
-            pos[j] = rot[p] * DVec3::from(OFFSETS_MM[j]) + pos[p];
-        }
-        (rot, pos)
+        chain(
+            DMat3::from_quat(self.rotations[0]),
+            self.root_translation + DVec3::from(OFFSETS_MM[0]),
+            |j| DMat3::from_quat(self.rotations[j]),
+        )
     }
 
     /// World positions of every joint (mm).
@@ -74,11 +69,7 @@ impl SkeletalMotion {
     }
 }
 
-/// Joints whose rotation moves something: every joint with a child. Leaves (the
-/// `…Site` joints) carry no rotation in BVH (End Site) or glTF animations.
-pub fn has_children(joint: usize) -> bool {
-    PARENTS.contains(&Some(joint))
-}
+pub use motion::skeleton::has_children;
 
 /// The leaf joints of the skeleton (BVH End Sites).
 pub fn leaves() -> Vec<usize> {
@@ -122,10 +113,7 @@ pub fn from_motion(motion: &Motion, every: usize, keep_root: bool) -> SkeletalMo
     }
 }
 
-/// World positions of the rest pose (mm): the offsets summed down the hierarchy.
-pub fn rest_positions() -> Pose {
-    SkeletalFrame::REST.positions()
-}
+pub use motion::fk::rest_positions;
 
 #[cfg(test)]
 mod tests {

@@ -112,16 +112,12 @@ fn deep_nesting_is_refused() {
     assert!(e.contains("nested more than"), "{e}");
 }
 
-/// splitmix64: a small seeded generator, so every run mutates the same way.
-struct Rng(u64);
+/// A small seeded generator, so every run mutates the same way.
+struct Rng(motion::hash::SplitMix64);
 
 impl Rng {
     fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
     fn below(&mut self, n: usize) -> usize {
         (self.next() % n.max(1) as u64) as usize
@@ -219,7 +215,7 @@ fn seeded_mutations_never_panic() {
     ];
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("m.bvh");
-    let mut rng = Rng(0x5EED_B7F1);
+    let mut rng = Rng(motion::hash::SplitMix64::new(0x5EED_B7F1));
     let (mut accepted, mut rejected, mut unlocated) = (0, 0, 0);
     let total = 2400;
     for k in 0..total {

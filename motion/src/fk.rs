@@ -1,8 +1,14 @@
-//! Forward kinematics of the release, exactly as its fact sheet states it.
+//! Forward kinematics of the release, exactly as its fact sheet states it, and the
+//! one chain walk that every producer of joint positions uses ([`chain`]).
 //!
 //! Row vectors: `R_global[j] = R_local[j] · R_global[parent]`,
 //! `p[j] = offset[j] · R_global[parent] + p[parent]`. In `glam`'s column-vector
-//! terms `v · R = Rᵀ v`, which is how the code below reads.
+//! terms `v · R = Rᵀ v`: the walk runs on the transposed (column-vector) matrices,
+//! which gives the row-vector products bit for bit (a transpose only reorders the
+//! same products and sums).
+//!
+//! The BVH and glTF readers walk their files' own hierarchies instead: they are
+//! independent checks of what we write, so they do not share this code.
 //!
 //! The root's columns 0..6 are per-frame *changes*: the global root trajectory
 //! integrates them, `R[t] = Rδ[t] · R[t−1]`, `T[t] = T[t−1] + R[t−1]ᵀ d[t]`, from
@@ -61,21 +67,46 @@ pub fn root_delta(prev: &RootPose, cur: &RootPose) -> (DVec3, DVec3) {
     (d, matrix_to_expmap(r_delta))
 }
 
+/// The hierarchy walk: world rotations (column vectors, child frame → world) and
+/// positions (mm) of every joint, from the root's world rotation and position and
+/// each other joint's local rotation (child frame → parent frame).
+/// `p[j] = R_world[parent] · offset[j] + p[parent]`.
+pub fn chain(
+    root_rotation: DMat3,
+    root_position: DVec3,
+    local: impl Fn(usize) -> DMat3,
+) -> ([DMat3; NUM_JOINTS], Pose) {
+    let mut rot = [DMat3::IDENTITY; NUM_JOINTS];
+    let mut pos = [DVec3::ZERO; NUM_JOINTS];
+    rot[0] = root_rotation;
+    pos[0] = root_position;
+    for j in 1..NUM_JOINTS {
+        let p = PARENTS[j].expect("only the root has no parent");
+        rot[j] = rot[p] * local(j);
+        pos[j] = rot[p] * DVec3::from(OFFSETS_MM[j]) + pos[p];
+    }
+    (rot, pos)
+}
+
+/// World positions of the rest pose (mm): every rotation the identity, the
+/// offsets summed down the hierarchy.
+pub fn rest_positions() -> Pose {
+    chain(DMat3::IDENTITY, DVec3::from(OFFSETS_MM[0]), |_| {
+        DMat3::IDENTITY
+    })
+    .1
+}
+
 /// Joint positions of one frame. `root = None` zeroes the root (protocol);
 /// otherwise the given global root pose is used.
 pub fn frame_positions(frame: &Frame, root: Option<&RootPose>) -> Pose {
-    let mut rot = [DMat3::IDENTITY; NUM_JOINTS];
-    let mut pos = [DVec3::ZERO; NUM_JOINTS];
     let root = root.copied().unwrap_or(RootPose::IDENTITY);
-    rot[0] = root.rotation;
-    pos[0] = root.translation + DVec3::from(OFFSETS_MM[0]);
-    for j in 1..NUM_JOINTS {
-        let p = PARENTS[j].expect("only the root has no parent");
-        let local = expmap_to_matrix(col3(frame, 3 + 3 * j));
-        rot[j] = local * rot[p];
-        pos[j] = rot[p].transpose() * DVec3::from(OFFSETS_MM[j]) + pos[p];
-    }
-    pos
+    chain(
+        root.rotation.transpose(),
+        root.translation + DVec3::from(OFFSETS_MM[0]),
+        |j| expmap_to_matrix(col3(frame, 3 + 3 * j)).transpose(),
+    )
+    .1
 }
 
 /// Options of [`positions`].

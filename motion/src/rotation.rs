@@ -1,4 +1,5 @@
-//! Rotation conversions: exponential map ↔ unit quaternion ↔ rotation matrix, and slerp.
+//! Rotation conversions: exponential map ↔ unit quaternion ↔ rotation matrix ↔
+//! ZXY Euler angles, and slerp.
 //!
 //! Convention (all conversions): an exponential map `r` is the rotation by angle
 //! `|r|` about the axis `r / |r|`, right-handed; its matrix is Rodrigues'
@@ -6,7 +7,14 @@
 //! which is `glam`'s `DMat3::from_axis_angle` (matrices act on column vectors).
 //! The data's forward kinematics multiplies *row* vectors by these matrices
 //! (`p · R`), see [`crate::fk`]. Quaternions are `glam::DQuat` (x, y, z, w) with the
-//! same rotation as the matrix (`DMat3::from_quat(q) == R`).
+//! same rotation as the matrix (`DMat3::from_quat(q) == R`). Euler angles are
+//! BVH's `Zrotation Xrotation Yrotation`: `R = Rz(z) · Rx(x) · Ry(y)`, radians,
+//! stored `[z, x, y]` (glam's `EulerRot::ZXY`).
+//!
+//! The conversions are written out rather than taken from glam's
+//! `from_scaled_axis` / `to_scaled_axis` / `to_euler` so that their branches
+//! (small angles, the sign of `w`, gimbal lock) are the documented ones; the tests
+//! check each against glam's and against the others.
 
 use glam::{DMat3, DQuat, DVec3};
 
@@ -115,6 +123,63 @@ pub fn angle_between(a: DQuat, b: DQuat) -> f64 {
     // atan2 of the relative rotation stays accurate near zero, unlike acos(a·b).
     let r = a.conjugate() * b;
     2.0 * DVec3::new(r.x, r.y, r.z).length().atan2(r.w.abs())
+}
+
+/// ZXY Euler angles `[z, x, y]` (radians) → `Rz(z) · Rx(x) · Ry(y)`.
+pub fn zxy_to_matrix(angles: [f64; 3]) -> DMat3 {
+    DMat3::from_rotation_z(angles[0])
+        * DMat3::from_rotation_x(angles[1])
+        * DMat3::from_rotation_y(angles[2])
+}
+
+/// `m = Rz(z) · Rx(x) · Ry(y)`: the angles `[z, x, y]` (radians), with `x` in
+/// `[−π/2, π/2]`. At gimbal lock (`x = ±π/2`) `y` is set to 0.
+pub fn matrix_to_zxy(m: DMat3) -> [f64; 3] {
+    // Entries as m[row][col]; glam stores columns.
+    let e = |r: usize, c: usize| m.col(c)[r];
+    // Rz·Rx·Ry = [[cz·cy − sz·sx·sy, −sz·cx, cz·sy + sz·sx·cy],
+    //             [sz·cy + cz·sx·sy,  cz·cx, sz·sy − cz·sx·cy],
+    //             [−cx·sy,            sx,    cx·cy]]
+    let cx = (e(0, 1) * e(0, 1) + e(1, 1) * e(1, 1)).sqrt();
+    let x = e(2, 1).atan2(cx);
+    if cx > 1e-12 {
+        let z = (-e(0, 1)).atan2(e(1, 1));
+        let y = (-e(2, 0)).atan2(e(2, 2));
+        [z, x, y]
+    } else {
+        // cx = 0: only z ± y is defined; with y = 0, m[0][0] = cz and m[1][0] = sz.
+        [e(1, 0).atan2(e(0, 0)), x, 0.0]
+    }
+}
+
+fn wrap_near(a: f64, reference: f64) -> f64 {
+    let tau = std::f64::consts::TAU;
+    a + ((reference - a) / tau).round() * tau
+}
+
+/// ZXY Euler angles of `m` closest to `prev` (the equivalent solution
+/// `(z + π, π − x, y + π)` and whole turns are considered), so that curves are
+/// continuous from frame to frame.
+pub fn matrix_to_zxy_near(m: DMat3, prev: [f64; 3]) -> [f64; 3] {
+    let pi = std::f64::consts::PI;
+    let a = matrix_to_zxy(m);
+    let b = [a[0] + pi, pi - a[1], a[2] + pi];
+    let fit = |s: [f64; 3]| {
+        let w = [
+            wrap_near(s[0], prev[0]),
+            wrap_near(s[1], prev[1]),
+            wrap_near(s[2], prev[2]),
+        ];
+        let d = (0..3).map(|k| (w[k] - prev[k]).powi(2)).sum::<f64>();
+        (w, d)
+    };
+    let (wa, da) = fit(a);
+    let (wb, db) = fit(b);
+    if db < da {
+        wb
+    } else {
+        wa
+    }
 }
 
 #[cfg(test)]
@@ -230,5 +295,72 @@ mod tests {
             let theirs = a.slerp(b, 0.37);
             assert!(angle_between(ours, theirs) < 1e-6);
         }
+    }
+    #[test]
+    fn expmap_matches_glam_scaled_axis() {
+        for r in random_expmaps(200) {
+            let q = expmap_to_quat(r);
+            assert!(angle_between(q, DQuat::from_scaled_axis(r)) < 1e-12);
+            assert!(
+                (quat_to_expmap(q) - DQuat::from_scaled_axis(r).to_scaled_axis()).length() < 1e-9
+            );
+        }
+    }
+
+    #[test]
+    fn zxy_euler_matches_glam_and_round_trips() {
+        use glam::EulerRot;
+        let mut prev = [0.0; 3];
+        for i in 0..400 {
+            let a = [
+                (i as f64 * 0.731).sin() * 3.1,
+                (i as f64 * 0.377).sin() * 1.55,
+                (i as f64 * 0.193).cos() * 3.1,
+            ];
+            let m = zxy_to_matrix(a);
+            let g = DMat3::from_euler(EulerRot::ZXY, a[0], a[1], a[2]);
+            assert!(mat_close(m, g, 1e-12), "{a:?}");
+            let e = matrix_to_zxy(m);
+            let (gz, gx, gy) = m.to_euler(EulerRot::ZXY);
+            assert!(mat_close(zxy_to_matrix(e), m, 1e-12), "{a:?}");
+            assert!(mat_close(zxy_to_matrix([gz, gx, gy]), m, 1e-9), "{a:?}");
+            // The same rotation as the quaternion and exponential-map routes.
+            assert!(
+                angle_between(
+                    matrix_to_quat(m),
+                    DQuat::from_euler(EulerRot::ZXY, a[0], a[1], a[2])
+                ) < 1e-9
+            );
+            assert!(mat_close(expmap_to_matrix(matrix_to_expmap(m)), m, 1e-9));
+            let n = matrix_to_zxy_near(m, prev);
+            assert!(mat_close(zxy_to_matrix(n), m, 1e-12));
+            prev = n;
+        }
+        // Gimbal lock.
+        let m = zxy_to_matrix([0.4, std::f64::consts::FRAC_PI_2, -0.3]);
+        assert!(mat_close(zxy_to_matrix(matrix_to_zxy(m)), m, 1e-9));
+    }
+
+    #[test]
+    fn zxy_near_prefers_the_nearby_solution() {
+        let m = zxy_to_matrix([3.0, 0.2, -3.0]);
+        let n = matrix_to_zxy_near(m, [3.1, 0.1, -3.1]);
+        assert!((n[0] - 3.0).abs() < 1e-9 && (n[2] + 3.0).abs() < 1e-9);
+        // Across ±π the angle keeps going instead of jumping by 2π.
+        let m = zxy_to_matrix([-3.1, 0.0, 0.0]);
+        let n = matrix_to_zxy_near(m, [3.1, 0.0, 0.0]);
+        assert!((n[0] - (std::f64::consts::TAU - 3.1)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn zxy_matrix_acts_on_column_vectors_y_first() {
+        // Rz(90°) alone turns x̂ into ŷ (right-handed, column vectors).
+        let m = zxy_to_matrix([std::f64::consts::FRAC_PI_2, 0.0, 0.0]);
+        assert!((m * DVec3::X - DVec3::Y).length() < 1e-12);
+        let a = [0.3, -0.5, 0.8];
+        let v = DVec3::new(0.2, 0.7, -0.4);
+        let direct = DMat3::from_rotation_z(a[0])
+            * (DMat3::from_rotation_x(a[1]) * (DMat3::from_rotation_y(a[2]) * v));
+        assert!((zxy_to_matrix(a) * v - direct).length() < 1e-12);
     }
 }

@@ -152,6 +152,12 @@ pub fn children(joint: usize) -> Vec<usize> {
         .collect()
 }
 
+/// Joints whose rotation moves something: every joint with a child. Leaves (the
+/// `…Site` joints) carry no rotation in BVH (End Site) or glTF animations.
+pub fn has_children(joint: usize) -> bool {
+    PARENTS.contains(&Some(joint))
+}
+
 /// Joint id by name.
 pub fn joint_index(name: &str) -> Option<usize> {
     JOINT_NAMES.iter().position(|n| *n == name)

@@ -5,8 +5,8 @@
 //! accepted frame holds only finite positions.
 
 use crate::config::Config;
-use testkit::mutations;
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use testkit::mutations;
 
 const CASES: usize = 2000;
 

@@ -12,15 +12,15 @@
 //! placement.
 
 use crate::anchors::{self, DetectOptions, RepairOptions};
+use crate::manifest::{sha256_hex, RetimeManifest, RetimedSequence, MANIFEST_FILE};
+use glam::{DQuat, DVec3};
 use motion::atomic::StagingDir;
 use motion::dataset::{discover, SequenceId};
 use motion::error::DataError;
 use motion::fk::{root_delta, root_trajectory, RootPose};
 use motion::format::{Frame, Motion};
-use crate::manifest::{sha256_hex, RetimeManifest, RetimedSequence, MANIFEST_FILE};
 use motion::rotation::{expmap_to_quat, matrix_to_quat, quat_to_expmap, quat_to_matrix, slerp};
 use motion::skeleton::{COLUMNS, NUM_JOINTS};
-use glam::{DQuat, DVec3};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 
@@ -445,8 +445,7 @@ mod tests {
     /// the poses at anchor frames equal the source's.
     #[test]
     fn real_s5_walking_1() {
-        let (Some(dir), Some(csv)) = (testkit::h36m_dir(), testkit::anchors_csv())
-        else {
+        let (Some(dir), Some(csv)) = (testkit::h36m_dir(), testkit::anchors_csv()) else {
             return;
         };
         let id: SequenceId = "S5/walking_1".parse().unwrap();

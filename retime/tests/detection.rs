@@ -4,10 +4,7 @@ use retime::anchors::{detect, matched, read_csv, strip_end_marker, DetectOptions
 
 #[test]
 fn detection_matches_most_annotated_anchors() {
-    let (Some(dir), Some(csv)) = (
-        testkit::h36m_dir(),
-        testkit::anchors_csv(),
-    ) else {
+    let (Some(dir), Some(csv)) = (testkit::h36m_dir(), testkit::anchors_csv()) else {
         return;
     };
     let table = read_csv(&csv).unwrap();

@@ -8,10 +8,10 @@ use retime::anchors::{parse_csv, MAX_FRAME, MAX_PERIOD};
 use retime::dataset::SequenceId;
 use retime::format::{format_motion, parse_motion, Motion, MAX_ABS_VALUE};
 use retime::skeleton::COLUMNS;
-use testkit::mutations;
 use retime::warp::{retime_sequence, AnchorSource, RetimeOptions};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
+use testkit::mutations;
 
 const CASES: usize = 2000;
 

@@ -285,7 +285,7 @@ impl Client {
             "{name:?}: an upload name is one file name"
         );
         let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
-        let boundary = format!("neft-boundary-{:016x}", fnv1a(&bytes));
+        let boundary = format!("neft-boundary-{:016x}", motion::hash::fnv1a(&bytes));
         let mut body = Vec::with_capacity(bytes.len() + 512);
         body.extend_from_slice(
             format!(
@@ -581,16 +581,6 @@ fn excerpt(s: &str) -> String {
         Some((i, _)) => format!("{}…", &t[..i]),
         None => t.to_string(),
     }
-}
-
-/// FNV-1a: only to make a multipart boundary unlikely to occur in the data.
-fn fnv1a(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf29ce484222325;
-    for b in bytes {
-        h ^= *b as u64;
-        h = h.wrapping_mul(0x100000001b3);
-    }
-    h
 }
 
 #[cfg(test)]

@@ -1,9 +1,9 @@
 //! The authors' anchor CSV: parsing, validation against the sequences, and the
 //! end marker.
 
+use crate::manifest::Correction;
 use motion::dataset::SequenceId;
 use motion::error::DataError;
-use crate::manifest::Correction;
 use std::path::{Path, PathBuf};
 
 /// One row of the authors' CSV.

@@ -4,8 +4,8 @@
 use super::gait::{Style, HEEL_OFF, HEEL_ROCKER_END, TOE_OFF};
 use super::path::{left_of, WalkPath};
 use super::pose::{hermite, min_jerk, pitch, yaw};
-use motion::skeleton::OFFSETS_MM;
 use glam::{DMat3, DVec3};
+use motion::skeleton::OFFSETS_MM;
 
 #[derive(Clone, Copy, PartialEq)]
 pub(super) enum Side {

@@ -1,9 +1,9 @@
 //! Pose-building helpers: body-frame rotations, stored exponential maps, smooth
 //! noise and easing curves.
 
+use glam::{DMat3, DVec3};
 use motion::format::Frame;
 use motion::rotation::matrix_to_expmap;
-use glam::{DMat3, DVec3};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use std::f64::consts::TAU;
