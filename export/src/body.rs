@@ -152,7 +152,7 @@ impl BodySpec {
     }
 
     /// The solids of one pose of a rig whose joints are `names` (validated).
-    pub fn primitives_named(&self, names: &[String], pose: &[DVec3]) -> Vec<Primitive> {
+    pub(crate) fn primitives_named(&self, names: &[String], pose: &[DVec3]) -> Vec<Primitive> {
         let index: std::collections::HashMap<&str, usize> = names
             .iter()
             .enumerate()
@@ -197,7 +197,7 @@ impl BodySpec {
 /// A right-handed orthonormal frame (side, up, third) with `up` along `up_dir` and
 /// `side` the part of `side_dir` orthogonal to it. Degenerate inputs fall back to
 /// a fixed axis, so a bad pose still renders instead of producing NaNs.
-pub fn orthonormal_frame(up_dir: DVec3, side_dir: DVec3) -> (DVec3, DVec3, DVec3) {
+pub(crate) fn orthonormal_frame(up_dir: DVec3, side_dir: DVec3) -> (DVec3, DVec3, DVec3) {
     let up = up_dir.try_normalize().unwrap_or(DVec3::Y);
     let mut side = side_dir - up * side_dir.dot(up);
     if side.length_squared() < 1e-12 {
@@ -251,7 +251,7 @@ impl Primitive {
     }
 
     /// Bounds of the solid projected on `axis` (a unit vector): (min, max) of `x·axis`.
-    pub fn extent_along(&self, axis: DVec3) -> (f64, f64) {
+    pub(crate) fn extent_along(&self, axis: DVec3) -> (f64, f64) {
         match *self {
             Primitive::Capsule { a, b, radius } => {
                 let (da, db) = (a.dot(axis), b.dot(axis));
@@ -291,7 +291,7 @@ fn ray_sphere(o: DVec3, d: DVec3, c: DVec3, r: f64) -> Option<f64> {
 
 /// A capsule is the union of two end spheres and a finite cylinder, so its first
 /// hit is the nearest of their first hits.
-pub fn ray_capsule(o: DVec3, d: DVec3, a: DVec3, b: DVec3, r: f64) -> Option<f64> {
+pub(crate) fn ray_capsule(o: DVec3, d: DVec3, a: DVec3, b: DVec3, r: f64) -> Option<f64> {
     let mut best = ray_sphere(o, d, a, r);
     let mut take = |t: Option<f64>| {
         if let Some(t) = t {
@@ -330,7 +330,7 @@ pub fn ray_capsule(o: DVec3, d: DVec3, a: DVec3, b: DVec3, r: f64) -> Option<f64
 }
 
 /// In the ellipsoid's own frame it is the unit sphere; `t` is the same in both.
-pub fn ray_ellipsoid(o: DVec3, d: DVec3, center: DVec3, axes: DMat3) -> Option<f64> {
+pub(crate) fn ray_ellipsoid(o: DVec3, d: DVec3, center: DVec3, axes: DMat3) -> Option<f64> {
     let inv = axes.inverse();
     let o2 = inv * (o - center);
     let d2 = inv * d;

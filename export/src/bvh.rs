@@ -65,8 +65,9 @@ pub use crate::bvh_reader::{Bvh, BvhError, BvhJoint};
 // ---------------------------------------------------------------------------
 // Writing
 
+#[cfg(test)]
 /// The matrix of Euler angles (radians) applied in channel order, column vectors.
-pub fn euler_matrix(order: &[Channel; 3], angles: [f64; 3]) -> DMat3 {
+pub(crate) fn euler_matrix(order: &[Channel; 3], angles: [f64; 3]) -> DMat3 {
     let mut m = DMat3::IDENTITY;
     for (c, a) in order.iter().zip(angles) {
         m *= axis_rotation(*c, a);
@@ -84,7 +85,7 @@ pub(crate) fn axis_rotation(c: Channel, a: f64) -> DMat3 {
 }
 
 /// The joints we write with channels (every joint with a child), in file order.
-pub fn channel_joints() -> Vec<usize> {
+pub(crate) fn channel_joints() -> Vec<usize> {
     (0..NUM_JOINTS)
         .filter(|&j| !children(j).is_empty())
         .collect()
@@ -217,7 +218,7 @@ pub fn to_bvh_string(motion: &SkeletalMotion) -> String {
 
 /// The BVH text of `motion` with `opts`: lengths (offsets and the root's
 /// positions) in `opts.units`; the rotations do not depend on the unit.
-pub fn to_bvh_string_with(motion: &SkeletalMotion, opts: &WriteOptions) -> String {
+pub(crate) fn to_bvh_string_with(motion: &SkeletalMotion, opts: &WriteOptions) -> String {
     let scale = opts.units.per_mm();
     // Six decimals of a metre are a micrometre: keep the file's precision in mm.
     let digits = match opts.units {

@@ -12,8 +12,7 @@
 //! Errors name the file, the line, the column and the offending token.
 
 use crate::bvh::{axis_rotation, Channel};
-use crate::skeletal::{SkeletalFrame, SkeletalMotion};
-use glam::{DMat3, DQuat, DVec3};
+use glam::{DMat3, DVec3};
 use motion::fk::Pose;
 use motion::skeleton::{children, JOINT_NAMES, NUM_JOINTS};
 use std::path::{Path, PathBuf};
@@ -476,9 +475,12 @@ impl Bvh {
             .collect())
     }
 
+    #[cfg(test)]
     /// Convert back to skeletal animation on the H3.6M skeleton (local rotations of
     /// the joints with channels; the file's offsets are not kept).
-    pub fn to_skeletal(&self) -> Result<SkeletalMotion, BvhError> {
+    pub(crate) fn to_skeletal(&self) -> Result<crate::skeletal::SkeletalMotion, BvhError> {
+        use crate::skeletal::{SkeletalFrame, SkeletalMotion};
+        use glam::DQuat;
         let map = self.h36m_joints()?;
         let frames = (0..self.frames.len())
             .map(|f| {

@@ -122,7 +122,7 @@ fn push_capsule(mesh: &mut BodyMesh, a: DVec3, b: DVec3, r: f64, joint: u8) {
 }
 
 /// The capsule body in the rest pose (metres).
-pub fn body_mesh() -> BodyMesh {
+pub(crate) fn body_mesh() -> BodyMesh {
     let rest = rest_positions();
     let mut mesh = BodyMesh::default();
     for (j, c, r) in CAPSULES {

@@ -106,7 +106,7 @@ pub enum Side {
 }
 
 /// The side marker of a name and the name without it (lower case, no separators).
-pub fn split_side(raw: &str) -> (Side, String) {
+pub(crate) fn split_side(raw: &str) -> (Side, String) {
     // Drop namespace prefixes (`mixamorig:`, `Armature|`) and Rigify layer prefixes.
     let base = raw.rsplit([':', '|']).next().unwrap_or(raw);
     let base = ["DEF-", "ORG-", "MCH-", "Bip01 ", "Bip001 "]
@@ -571,7 +571,12 @@ fn bone_radius(role: Role) -> Option<f64> {
 
 /// The body of a rig from its hierarchy (see the module documentation); `pose` is
 /// one frame's joint positions (mm) for the proportions.
-pub fn build_body(joints: &[RigJoint], pose: &[DVec3], height_mm: f64, up: DVec3) -> BodySpec {
+pub(crate) fn build_body(
+    joints: &[RigJoint],
+    pose: &[DVec3],
+    height_mm: f64,
+    up: DVec3,
+) -> BodySpec {
     let (_, h_torso) = h36m_measures();
     // The Human3.6M body is an adult of average build, about 1.7 m tall.
     let s = height_mm / 1700.0;

@@ -89,7 +89,7 @@ impl View {
         })
     }
 
-    pub fn azimuth_deg(self) -> f64 {
+    pub(crate) fn azimuth_deg(self) -> f64 {
         match self {
             View::Front => 0.0,
             View::ThreeQuarter => 45.0,

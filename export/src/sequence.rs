@@ -38,7 +38,7 @@ impl std::str::FromStr for Format {
 
 /// Write `motion` as `<stem>.<ext>` for every format, each file atomically.
 /// Returns the paths written.
-pub fn write_files(
+pub(crate) fn write_files(
     motion: &SkeletalMotion,
     stem: &Path,
     formats: &[Format],
@@ -84,7 +84,7 @@ pub struct SolvedPrediction {
 
 /// Rotations for predicted joint positions (mm), `frame_time` seconds apart
 /// (0.04 at the model's 25 Hz). Nothing is written when a position is not finite.
-pub fn solve_prediction(
+pub(crate) fn solve_prediction(
     poses: &[Pose],
     frame_time: f64,
     source_name: &str,

@@ -99,7 +99,7 @@ pub fn check_url(url: &str) -> anyhow::Result<String> {
 }
 
 /// Percent-encode a query value (RFC 3986 unreserved characters stay).
-pub fn encode_query(s: &str) -> String {
+pub(crate) fn encode_query(s: &str) -> String {
     let mut out = String::new();
     for b in s.bytes() {
         if b.is_ascii_alphanumeric() || b"-._~".contains(&b) {
@@ -405,7 +405,7 @@ impl Client {
 /// The choices of a combo input in an `/object_info` reply:
 /// `{class: {"input": {"required": {input: [[choices…], {…}]}}}}`, or the newer
 /// `[“COMBO”, {"options": [choices…]}]`.
-pub fn combo_options(info: &Value, class: &str, input: &str) -> anyhow::Result<Vec<String>> {
+pub(crate) fn combo_options(info: &Value, class: &str, input: &str) -> anyhow::Result<Vec<String>> {
     let spec = info
         .get(class)
         .with_context(|| format!("the server has no node type {class}"))?
@@ -430,7 +430,7 @@ pub fn combo_options(info: &Value, class: &str, input: &str) -> anyhow::Result<V
 
 /// One `/history` entry: `{"status": {"status_str", "completed", "messages": [[type, {…}], …]},
 /// "outputs": {node: {"images": [{filename, subfolder, type}]}}}`.
-pub fn parse_history_entry(entry: &Value) -> anyhow::Result<Option<Outcome>> {
+pub(crate) fn parse_history_entry(entry: &Value) -> anyhow::Result<Option<Outcome>> {
     let status = entry.get("status");
     let status_str = status
         .and_then(|s| s.get("status_str"))
@@ -530,7 +530,7 @@ pub fn parse_history_entry(entry: &Value) -> anyhow::Result<Option<Outcome>> {
 }
 
 /// ComfyUI's `{"error": {"type", "message", "details"}, "node_errors": {…}}`, readable.
-pub fn describe_error(v: Option<&Value>, raw: &str) -> String {
+pub(crate) fn describe_error(v: Option<&Value>, raw: &str) -> String {
     let Some(v) = v else {
         return excerpt(raw);
     };
