@@ -13,12 +13,20 @@
 //!
 //! A file whose hierarchy is the Human3.6M one keeps the Human3.6M body as it is.
 
-use crate::body::{BodySpec, JointPoint, PartSpec};
+use crate::body::BodySpec;
 use crate::bvh::{Bvh, Channel};
 use anyhow::{bail, Result};
 use glam::DVec3;
-use motion::skeleton::{joint_index, JOINT_NAMES};
+use motion::skeleton::JOINT_NAMES;
 use std::collections::BTreeMap;
+
+mod body;
+mod naming;
+
+use body::build_body;
+use naming::role_of_name;
+pub(crate) use naming::split_side;
+pub use naming::{Role, Side};
 
 /// Length units of a BVH file.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -75,152 +83,6 @@ impl Units {
     }
 }
 
-/// Which body part a joint starts.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Role {
-    Pelvis,
-    Spine,
-    Neck,
-    Head,
-    Clavicle,
-    UpperArm,
-    Forearm,
-    Hand,
-    Finger,
-    /// The short bone from the pelvis centre to a hip (CMU `LHipJoint`).
-    HipBone,
-    Thigh,
-    Shin,
-    Foot,
-    Toe,
-    Other,
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Side {
-    Left,
-    Right,
-    Centre,
-}
-
-/// The side marker of a name and the name without it (lower case, no separators).
-pub(crate) fn split_side(raw: &str) -> (Side, String) {
-    // Drop namespace prefixes (`mixamorig:`, `Armature|`) and Rigify layer prefixes.
-    let base = raw.rsplit([':', '|']).next().unwrap_or(raw);
-    let base = ["DEF-", "ORG-", "MCH-", "Bip01 ", "Bip001 "]
-        .iter()
-        .fold(base, |s, p| s.strip_prefix(p).unwrap_or(s));
-    let lower = base.to_ascii_lowercase();
-    let tokens: Vec<&str> = lower
-        .split([' ', '_', '.', '-'])
-        .filter(|t| !t.is_empty())
-        .collect();
-    let join = |skip: &dyn Fn(usize, &str) -> bool| -> String {
-        tokens
-            .iter()
-            .enumerate()
-            .filter(|(i, t)| !skip(*i, t))
-            .map(|(_, t)| *t)
-            .collect()
-    };
-    let side_of = |t: &str| match t {
-        "l" | "left" => Some(Side::Left),
-        "r" | "right" => Some(Side::Right),
-        _ => None,
-    };
-    // A whole token: `thigh.L`, `L_Thigh`, `Bip01 L Thigh`.
-    if let Some((i, s)) = tokens
-        .iter()
-        .enumerate()
-        .find_map(|(i, t)| side_of(t).map(|s| (i, s)))
-    {
-        if tokens.len() > 1 {
-            return (s, join(&|k, _| k == i));
-        }
-    }
-    let flat: String = tokens.concat();
-    for (word, side) in [("left", Side::Left), ("right", Side::Right)] {
-        if let Some(rest) = flat.strip_prefix(word) {
-            return (side, rest.to_string());
-        }
-        if let Some(rest) = flat.strip_suffix(word) {
-            return (side, rest.to_string());
-        }
-    }
-    // CMU style: `lShldr`, `LHipJoint`, `rThigh` (a side letter, then an upper-case letter).
-    let b = base.as_bytes();
-    if b.len() >= 2 && b[1].is_ascii_uppercase() {
-        match b[0] {
-            b'l' | b'L' => return (Side::Left, flat[1..].to_string()),
-            b'r' | b'R' => return (Side::Right, flat[1..].to_string()),
-            _ => {}
-        }
-    }
-    (Side::Centre, flat)
-}
-
-/// The role a name says, before structural corrections.
-fn role_of_name(s: &str, side: Side) -> Role {
-    let has = |w: &[&str]| w.iter().any(|k| s.contains(k));
-    if has(&[
-        "thumb", "index", "middle", "ring", "pinky", "little", "finger", "carpal",
-    ]) {
-        return Role::Finger;
-    }
-    if has(&["toe"]) {
-        return Role::Toe;
-    }
-    if has(&["hipjoint", "buttock"]) {
-        return Role::HipBone;
-    }
-    if has(&["hand", "wrist", "palm"]) {
-        return Role::Hand;
-    }
-    if has(&["forearm", "lowerarm", "lowarm", "elbow"]) {
-        return Role::Forearm;
-    }
-    if has(&["collar", "clavicle"]) {
-        return Role::Clavicle;
-    }
-    if has(&["shoulder"]) {
-        // Corrected to the upper arm when the rig also has a collar bone.
-        return Role::Clavicle;
-    }
-    if has(&["upperarm", "uparm", "shldr", "arm"]) {
-        return Role::UpperArm;
-    }
-    if has(&["upleg", "upperleg", "thigh"]) {
-        return Role::Thigh;
-    }
-    if side != Side::Centre && has(&["hip"]) {
-        return Role::Thigh;
-    }
-    if has(&["shin", "calf", "knee", "lowerleg", "lowleg", "leg"]) {
-        return Role::Shin;
-    }
-    if has(&["foot", "ankle"]) {
-        return Role::Foot;
-    }
-    if has(&["neck"]) {
-        return Role::Neck;
-    }
-    if has(&["headtop", "headend", "headsite", "headnub"]) {
-        return Role::Other;
-    }
-    if has(&["head"]) {
-        return Role::Head;
-    }
-    if has(&["hips", "hip", "pelvis"]) {
-        return Role::Pelvis;
-    }
-    if has(&["spine", "chest", "abdomen", "back", "torso", "waist"]) {
-        return Role::Spine;
-    }
-    Role::Other
-}
-
 /// One joint (or End Site) of a rig.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct RigJoint {
@@ -258,7 +120,7 @@ pub struct Rig {
 }
 
 /// The first joint with a role (and side).
-fn find(joints: &[RigJoint], role: Role, side: Side) -> Option<usize> {
+pub(super) fn find(joints: &[RigJoint], role: Role, side: Side) -> Option<usize> {
     joints
         .iter()
         .position(|j| j.role == role && j.side == side && !j.end_site)
@@ -535,159 +397,6 @@ fn snap_to_axis(v: DVec3) -> DVec3 {
     } else {
         DVec3::Z * v.z.signum()
     }
-}
-
-/// The Human3.6M skeleton's rest height (mm, along Y) and hip-to-neck distance,
-/// to which the body's radii belong.
-fn h36m_measures() -> (f64, f64) {
-    let p = motion::fk::rest_positions();
-    let (lo, hi) = p
-        .iter()
-        .fold((f64::MAX, f64::MIN), |(l, h), v| (l.min(v.y), h.max(v.y)));
-    let j = |n: &str| p[joint_index(n).expect("skeleton joint")];
-    (hi - lo, (j("Neck") - j("Hips")).length())
-}
-
-/// Human3.6M body radius (mm) of a bone starting at a joint of `role`.
-fn bone_radius(role: Role) -> Option<f64> {
-    Some(match role {
-        Role::Pelvis => 80.0,
-        Role::Spine => 70.0,
-        Role::Neck => 50.0,
-        Role::Head => 90.0,
-        Role::Clavicle => 50.0,
-        Role::UpperArm => 45.0,
-        Role::Forearm => 37.0,
-        Role::Hand => 33.0,
-        Role::Finger => 9.0,
-        Role::HipBone => 80.0,
-        Role::Thigh => 72.0,
-        Role::Shin => 52.0,
-        Role::Foot => 42.0,
-        Role::Toe => 22.0,
-        Role::Other => return None,
-    })
-}
-
-/// The body of a rig from its hierarchy (see the module documentation); `pose` is
-/// one frame's joint positions (mm) for the proportions.
-pub(crate) fn build_body(
-    joints: &[RigJoint],
-    pose: &[DVec3],
-    height_mm: f64,
-    up: DVec3,
-) -> BodySpec {
-    let (_, h_torso) = h36m_measures();
-    // The Human3.6M body is an adult of average build, about 1.7 m tall.
-    let s = height_mm / 1700.0;
-    let name = |i: usize| joints[i].name.clone();
-    let mut parts = Vec::new();
-    let pelvis = find(joints, Role::Pelvis, Side::Centre);
-    let neck = find(joints, Role::Neck, Side::Centre);
-    let head = find(joints, Role::Head, Side::Centre);
-    let arm = |side| find(joints, Role::UpperArm, side);
-    let thigh = |side| find(joints, Role::Thigh, side);
-    let children = |j: usize| -> Vec<usize> {
-        (0..joints.len())
-            .filter(|&c| joints[c].parent == Some(j))
-            .collect()
-    };
-    // An End Site is usable only as the single child of its parent: Blender's
-    // importer puts a bone's tail at the mean of its children.
-    let usable =
-        |c: usize| !joints[c].end_site || joints[c].parent.is_some_and(|p| children(p).len() == 1);
-    let mut torso = false;
-    if let (Some(p), Some(top), Some(l), Some(r)) =
-        (pelvis, neck.or(head), arm(Side::Left), arm(Side::Right))
-    {
-        let len = (pose[top] - pose[p]).length();
-        let width = (pose[l] - pose[r]).length();
-        if len > 0.05 * height_mm && width > 0.05 * height_mm {
-            parts.push(PartSpec::Ellipsoid {
-                name: "torso".into(),
-                center: JointPoint {
-                    a: name(p),
-                    b: name(top),
-                    t: 0.45,
-                },
-                up_from: name(p),
-                up_to: name(top),
-                side_from: name(r),
-                side_to: name(l),
-                // Half the shoulder joints' spacing, within the usual builds.
-                radii: [
-                    (0.48 * width).clamp(120.0 * s, 200.0 * s),
-                    290.0 * len / h_torso,
-                    115.0 * s,
-                ],
-            });
-            parts.push(PartSpec::Capsule {
-                name: "shoulders".into(),
-                from: name(r),
-                to: name(l),
-                radius: 58.0 * s,
-            });
-            torso = true;
-        }
-    }
-    let mut head_done = false;
-    if let Some(h) = head {
-        let tops: Vec<usize> = children(h).into_iter().filter(|&c| usable(c)).collect();
-        if let (Some(&top), Some(l), Some(r)) = (tops.first(), arm(Side::Left), arm(Side::Right)) {
-            if (pose[top] - pose[h]).length() > 0.03 * height_mm {
-                parts.push(PartSpec::Ellipsoid {
-                    name: "head".into(),
-                    center: JointPoint {
-                        a: name(h),
-                        b: name(top),
-                        t: 0.35,
-                    },
-                    up_from: name(h),
-                    up_to: name(top),
-                    side_from: name(r),
-                    side_to: name(l),
-                    radii: [78.0 * s, 112.0 * s, 98.0 * s],
-                });
-                head_done = true;
-            }
-        }
-    }
-    if let (Some(l), Some(r)) = (thigh(Side::Left), thigh(Side::Right)) {
-        parts.push(PartSpec::Capsule {
-            name: "pelvis".into(),
-            from: name(r),
-            to: name(l),
-            radius: 95.0 * s,
-        });
-    }
-    for (c, j) in joints.iter().enumerate() {
-        let Some(p) = j.parent else { continue };
-        if !usable(c) {
-            continue;
-        }
-        let len = (pose[c] - pose[p]).length();
-        if len < 0.005 * height_mm {
-            continue; // zero-length bones (CMU's Hips → LHipJoint) add nothing
-        }
-        let role = joints[p].role;
-        if (role == Role::Head && head_done)
-            || (role == Role::Spine && torso && j.role == Role::Spine)
-        {
-            continue;
-        }
-        let radius = match bone_radius(role) {
-            Some(r) => r * s,
-            None => (0.15 * len).min(60.0 * s),
-        };
-        parts.push(PartSpec::Capsule {
-            name: format!("{} → {}", joints[p].name, j.name),
-            from: name(p),
-            to: name(c),
-            radius,
-        });
-    }
-    let _ = up;
-    BodySpec { parts }
 }
 
 #[cfg(test)]
