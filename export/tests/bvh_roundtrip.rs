@@ -10,6 +10,29 @@ use motion::fk::{positions, FkOptions, Pose};
 use motion::skeleton::{NUM_JOINTS, OFFSETS_MM, PARENTS};
 use std::path::Path;
 
+/// The largest distance (file units) between the `bvh_anim` crate's reading of
+/// `path` and ours, over every joint and End Site of every frame.
+fn bvh_anim_disagreement(path: &Path) -> f64 {
+    let theirs = testkit::bvh::bvh_anim_positions(path).unwrap();
+    let bvh = Bvh::read(path).unwrap();
+    assert!((theirs.frame_time - bvh.frame_time).abs() < 1e-6);
+    let ours: Vec<Vec<(String, DVec3)>> = (0..bvh.frames.len())
+        .map(|f| {
+            bvh.joints
+                .iter()
+                .map(|j| j.name.clone())
+                .zip(bvh.positions(f))
+                .collect()
+        })
+        .collect();
+    let d = testkit::bvh::max_difference(&theirs, &ours).unwrap();
+    eprintln!(
+        "bvh_anim vs ours, {}: at most {d:.2e} (file units)",
+        path.display()
+    );
+    d
+}
+
 fn s5_walking() -> Option<motion::Motion> {
     let dir = testkit::h36m_dir()?;
     Some(motion::format::read_motion(&dir.join("S5/walking_1.txt")).unwrap())
@@ -36,6 +59,8 @@ fn bvh_ground_truth_round_trip_on_real_data() {
         );
         assert!(c.mean <= 0.01, "mean {} mm", c.mean);
         assert!(c.max <= 0.05, "max {} mm", c.max);
+        let d = bvh_anim_disagreement(&files[0]);
+        assert!(d < 0.05, "bvh_anim and our reader differ by {d} mm");
     }
 }
 
@@ -60,6 +85,8 @@ fn bvh_prediction_from_fk_positions_on_real_data() {
             c.mean, c.max, solved.fit.mean
         );
         assert!(c.mean < 1.0 && c.max < 1.0, "mean {} max {}", c.mean, c.max);
+        let d = bvh_anim_disagreement(&files[0]);
+        assert!(d < 0.05, "bvh_anim and our reader differ by {d} mm");
     }
 }
 
@@ -87,6 +114,8 @@ fn bvh_prediction_error_is_bounded_by_bone_length_mismatch() {
     let (solved, files) =
         export_prediction(&poses, 0.04, &dir.path().join("p"), &[Format::Bvh]).unwrap();
     let back = Bvh::read(&files[0]).unwrap().h36m_positions().unwrap();
+    let d = bvh_anim_disagreement(&files[0]);
+    assert!(d < 0.05, "bvh_anim and our reader differ by {d} mm");
     for (a, b) in back.iter().zip(&poses) {
         // The hips are solved from the hip line, not by aiming from the root: the
         // chains below start from where the hips put joints 1, 6 and 11.

@@ -1,4 +1,7 @@
-//! Where tests find the real Human3.6M files.
+//! What the tests share: where they find the real Human3.6M files, seeded input
+//! mutations, and a second BVH reader ([`bvh`]).
+//!
+//! Where the data is:
 //!
 //! One setting: the environment variable `NEFT_H36M` names the folder holding
 //! `S1/ … S11/` (CI points it at `../shared/data/h36m`). The skeleton sheet and the
@@ -8,6 +11,8 @@
 //! `CI=true`, where missing data is a failure.
 
 use std::path::PathBuf;
+
+pub mod bvh;
 
 /// The environment variable naming the Human3.6M folder.
 pub const DATA_ENV: &str = "NEFT_H36M";
