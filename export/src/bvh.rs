@@ -361,4 +361,27 @@ mod tests {
             }
         }
     }
+
+    #[test]
+    fn zeroing_the_root_gives_the_protocols_poses() {
+        let mut frames = Vec::new();
+        for t in 0..5 {
+            let mut f = [0.0; motion::skeleton::COLUMNS];
+            for (c, v) in f.iter_mut().enumerate() {
+                *v = ((c * 7 + t * 3) as f64 * 0.37).cos() * if c < 3 { 20.0 } else { 0.9 };
+            }
+            frames.push(f);
+        }
+        let data = motion::Motion { frames };
+        let with_root = crate::skeletal::from_motion(&data, 1, true);
+        let mut b = Bvh::parse(&to_bvh_string(&with_root), Path::new("t.bvh")).unwrap();
+        b.zero_root();
+        let zeroed = b.h36m_positions().unwrap();
+        let protocol = crate::skeletal::from_motion(&data, 1, false).positions();
+        for (a, p) in zeroed.iter().zip(&protocol) {
+            for j in 0..NUM_JOINTS {
+                assert!((a[j] - p[j]).length() < 1e-4, "joint {j}");
+            }
+        }
+    }
 }

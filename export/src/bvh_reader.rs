@@ -345,6 +345,15 @@ impl Bvh {
         &self.joints[0]
     }
 
+    /// Set the root's channels (position and rotation) to zero in every frame:
+    /// each pose in its own root frame, as the benchmark protocol has it.
+    pub fn zero_root(&mut self) {
+        let (a, n) = (self.root().first_channel, self.root().channels.len());
+        for f in &mut self.frames {
+            f[a..a + n].fill(0.0);
+        }
+    }
+
     /// Positions of every joint and End Site from the offsets alone (the rest pose).
     pub fn rest_positions(&self) -> Vec<DVec3> {
         let mut out: Vec<DVec3> = Vec::with_capacity(self.joints.len());
