@@ -8,19 +8,13 @@
 //! reruns it, and since its manifest then changes, every stage after it.
 
 use crate::config::Config;
+use crate::stage::{clap_message, Stage};
 use anyhow::{bail, Context, Result};
-use clap::Args;
 use retime::manifest::{sha256_hex, MANIFEST_FILE};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-
-/// Stages in pipeline order (synth runs only for the synthetic data).
-/// `diffuse` runs only when a ComfyUI server is configured (`[comfy] server = …`).
-pub const STAGES: &[&str] = &[
-    "synth", "retime", "train", "eval", "export", "render", "sheets", "diffuse",
-];
 
 #[derive(clap::Args, Clone, Debug)]
 pub struct AllArgs {
@@ -45,66 +39,6 @@ pub struct AllArgs {
     /// Stop after this stage.
     #[arg(long)]
     pub until: Option<String>,
-}
-
-/// Every flag of a stage: (name, default, takes a value).
-pub fn stage_flags(stage: &str) -> Vec<(String, Option<String>, bool)> {
-    let cmd = stage_command(stage);
-    cmd.get_arguments()
-        .filter_map(|a| {
-            let name = a.get_long()?.to_string();
-            let default = a
-                .get_default_values()
-                .iter()
-                .map(|v| v.to_string_lossy().into_owned())
-                .collect::<Vec<_>>();
-            let takes = a.get_action().takes_values();
-            Some((
-                name,
-                (!default.is_empty()).then(|| default.join(",")),
-                takes,
-            ))
-        })
-        .collect()
-}
-
-fn command_of<T: Args>(name: &'static str) -> clap::Command {
-    T::augment_args(clap::Command::new(name).no_binary_name(true))
-}
-
-pub fn stage_command(stage: &str) -> clap::Command {
-    match stage {
-        "synth" => command_of::<crate::data_cmds::SynthArgs>("synth"),
-        "retime" => command_of::<crate::data_cmds::RetimeArgs>("retime"),
-        "train" => command_of::<crate::train::TrainArgs>("train"),
-        "eval" => command_of::<crate::eval::EvalArgs>("eval"),
-        "export" => command_of::<crate::export_cmd::ExportArgs>("export"),
-        "render" => command_of::<crate::render::RenderArgs>("render"),
-        "sheets" => command_of::<crate::sheets::SheetsArgs>("sheets"),
-        "diffuse" => command_of::<crate::comfy::SubmitArgs>("diffuse"),
-        _ => unreachable!("unknown stage {stage}"),
-    }
-}
-
-fn parse<T: Args>(stage: &'static str, argv: &[String]) -> Result<T> {
-    let m = command_of::<T>(stage)
-        .try_get_matches_from(argv)
-        .map_err(|e| anyhow::anyhow!("stage {stage}: bad parameters {argv:?}: {e}"))?;
-    Ok(T::from_arg_matches(&m)?)
-}
-
-fn run_stage(stage: &'static str, argv: &[String]) -> Result<()> {
-    match stage {
-        "synth" => crate::data_cmds::synth(&parse(stage, argv)?),
-        "retime" => crate::data_cmds::retime(&parse(stage, argv)?),
-        "train" => crate::train::run(&parse(stage, argv)?),
-        "eval" => crate::eval::run(&parse(stage, argv)?),
-        "export" => crate::export_cmd::run(&parse(stage, argv)?),
-        "render" => crate::render::run(&parse(stage, argv)?),
-        "sheets" => crate::sheets::run(&parse(stage, argv)?),
-        "diffuse" => crate::comfy::submit_cmd(&parse(stage, argv)?),
-        _ => unreachable!(),
-    }
 }
 
 /// What the orchestrator records after a stage succeeded.
@@ -160,7 +94,7 @@ fn collect_files(dir: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
 }
 
 pub(crate) struct Plan {
-    pub(crate) stage: &'static str,
+    pub(crate) stage: Stage,
     pub(crate) argv: Vec<String>,
     inputs: Vec<PathBuf>,
     out: PathBuf,
@@ -170,156 +104,109 @@ fn s(p: &Path) -> String {
     p.display().to_string()
 }
 
-pub(crate) fn plan(cfg: &Config, root: &Path) -> Result<Vec<Plan>> {
-    let dir = |stage: &str| root.join(stage);
-    let mut plans = Vec::new();
-    let (data, anchors): (PathBuf, Option<PathBuf>) = if cfg.run.data == "synth" {
-        let mut argv = vec![
-            "--out".into(),
-            s(&dir("synth")),
-            "--seed".into(),
-            cfg.run.seed.to_string(),
-        ];
-        argv.extend(cfg.stage_args("synth"));
-        plans.push(Plan {
-            stage: "synth",
-            argv,
-            inputs: vec![],
-            out: dir("synth"),
-        });
-        (dir("synth"), Some(dir("synth").join("anchors.csv")))
+/// The motion data and anchor CSV the retiming reads: the synthetic stage's
+/// output, or the configured Human3.6M folder (and its anchors, if any).
+fn sources(cfg: &Config, synth: &Path) -> Result<(PathBuf, Option<PathBuf>)> {
+    if cfg.run.data == "synth" {
+        return Ok((synth.to_path_buf(), Some(synth.join("anchors.csv"))));
+    }
+    let data = PathBuf::from(&cfg.run.data);
+    if !data.is_dir() {
+        bail!(
+            "[run] data: {} is not a folder (expected \"synth\" or a Human3.6M folder)",
+            data.display()
+        );
+    }
+    let anchors = if !cfg.run.anchors.is_empty() {
+        let a = PathBuf::from(&cfg.run.anchors);
+        if !a.is_file() {
+            bail!("[run] anchors: {} does not exist", a.display());
+        }
+        Some(a)
     } else {
-        let data = PathBuf::from(&cfg.run.data);
-        if !data.is_dir() {
-            bail!(
-                "[run] data: {} is not a folder (expected \"synth\" or a Human3.6M folder)",
-                data.display()
-            );
-        }
-        let anchors = if !cfg.run.anchors.is_empty() {
-            let a = PathBuf::from(&cfg.run.anchors);
-            if !a.is_file() {
-                bail!("[run] anchors: {} does not exist", a.display());
-            }
-            Some(a)
-        } else {
-            let beside = data.join("../annotations/human3.6_retimed_interpolation_NeFT_net.csv");
-            beside.is_file().then_some(beside)
-        };
-        (data, anchors)
+        let beside = data.join("../annotations/human3.6_retimed_interpolation_NeFT_net.csv");
+        beside.is_file().then_some(beside)
     };
-    let mut argv = vec!["--data".into(), s(&data), "--out".into(), s(&dir("retime"))];
-    let mut inputs = vec![data.clone()];
-    match &anchors {
-        Some(a) => {
-            argv.extend(["--anchors".into(), s(a)]);
-            inputs.push(a.clone());
+    Ok((data, anchors))
+}
+
+/// Every stage to run, with its argument list: the paths between stages, then
+/// the stage's configuration.
+pub(crate) fn plan(cfg: &Config, root: &Path) -> Result<Vec<Plan>> {
+    let dir = |stage: Stage| root.join(stage.name());
+    let (data, anchors) = sources(cfg, &dir(Stage::Synth))?;
+    let seed = || ["--seed".to_string(), cfg.run.seed.to_string()];
+    let mut plans = Vec::new();
+    for stage in Stage::ALL {
+        let mut inputs: Vec<PathBuf> = stage.upstream().iter().map(|&u| dir(u)).collect();
+        let out = ["--out".to_string(), s(&dir(stage))];
+        let mut argv: Vec<String> = Vec::new();
+        match stage {
+            Stage::Synth => {
+                if cfg.run.data != "synth" {
+                    continue;
+                }
+                argv.extend(out);
+                argv.extend(seed());
+            }
+            Stage::Retime => {
+                argv.extend(["--data".into(), s(&data)]);
+                argv.extend(out);
+                inputs = vec![data.clone()];
+                match &anchors {
+                    Some(a) => {
+                        argv.extend(["--anchors".into(), s(a)]);
+                        inputs.push(a.clone());
+                    }
+                    None => argv.push("--detect".into()),
+                }
+            }
+            Stage::Train => {
+                argv.extend(["--data".into(), s(&dir(Stage::Retime))]);
+                argv.extend(out);
+                if !cfg.stage_args(stage).iter().any(|a| a == "--seed") {
+                    argv.extend(seed());
+                }
+            }
+            Stage::Eval => {
+                argv.extend(["--checkpoint".into(), s(&dir(Stage::Train))]);
+                argv.extend(["--data".into(), s(&dir(Stage::Retime))]);
+                argv.extend(out);
+            }
+            Stage::Export => {
+                argv.extend(["--data".into(), s(&dir(Stage::Retime))]);
+                argv.extend(["--checkpoint".into(), s(&dir(Stage::Train))]);
+                argv.extend(out);
+            }
+            Stage::Render => {
+                argv.extend(["--input".into(), s(&dir(Stage::Export))]);
+                argv.extend(out);
+                // BVH files an artist names in [render] bvh are inputs too: a changed file reruns the stage.
+                if let Some(list) = cfg.flag(stage, "bvh") {
+                    inputs.extend(list.split(',').filter(|f| !f.is_empty()).map(PathBuf::from));
+                }
+            }
+            Stage::Sheets => {
+                argv.extend(["--render".into(), s(&dir(Stage::Render))]);
+                argv.extend(out);
+            }
+            Stage::Diffuse => {
+                let Some(server) = cfg.comfy_server() else {
+                    continue;
+                };
+                // Checked now, not after the stages before it have run.
+                export::comfy::client::check_url(server)
+                    .with_context(|| format!("{}: [comfy] server", cfg.source))?;
+                argv.extend(["--dir".into(), s(&dir(Stage::Sheets))]);
+                argv.extend(out);
+            }
         }
-        None => argv.push("--detect".into()),
-    }
-    argv.extend(cfg.stage_args("retime"));
-    plans.push(Plan {
-        stage: "retime",
-        argv,
-        inputs,
-        out: dir("retime"),
-    });
-    let retimed = dir("retime");
-    let train_cfg = cfg.stage_args("train");
-    let mut argv = vec![
-        "--data".into(),
-        s(&retimed),
-        "--out".into(),
-        s(&dir("train")),
-    ];
-    if !train_cfg.iter().any(|a| a == "--seed") {
-        argv.extend(["--seed".into(), cfg.run.seed.to_string()]);
-    }
-    argv.extend(train_cfg);
-    plans.push(Plan {
-        stage: "train",
-        argv,
-        inputs: vec![retimed.clone()],
-        out: dir("train"),
-    });
-    let ckpt = dir("train");
-    let mut argv = vec![
-        "--checkpoint".into(),
-        s(&ckpt),
-        "--data".into(),
-        s(&retimed),
-        "--out".into(),
-        s(&dir("eval")),
-    ];
-    argv.extend(cfg.stage_args("eval"));
-    plans.push(Plan {
-        stage: "eval",
-        argv,
-        inputs: vec![retimed.clone(), ckpt.clone()],
-        out: dir("eval"),
-    });
-    let mut argv = vec![
-        "--data".into(),
-        s(&retimed),
-        "--checkpoint".into(),
-        s(&ckpt),
-        "--out".into(),
-        s(&dir("export")),
-    ];
-    argv.extend(cfg.stage_args("export"));
-    plans.push(Plan {
-        stage: "export",
-        argv,
-        inputs: vec![retimed.clone(), ckpt.clone()],
-        out: dir("export"),
-    });
-    let mut argv = vec![
-        "--input".into(),
-        s(&dir("export")),
-        "--out".into(),
-        s(&dir("render")),
-    ];
-    argv.extend(cfg.stage_args("render"));
-    // BVH files an artist names in [render] bvh are inputs too: a changed file reruns the stage.
-    let mut render_inputs = vec![dir("export")];
-    if let Some(list) = cfg.stages.get("render").and_then(|f| f.get("bvh")) {
-        render_inputs.extend(list.split(',').filter(|f| !f.is_empty()).map(PathBuf::from));
-    }
-    plans.push(Plan {
-        stage: "render",
-        argv,
-        inputs: render_inputs,
-        out: dir("render"),
-    });
-    let mut argv = vec![
-        "--render".into(),
-        s(&dir("render")),
-        "--out".into(),
-        s(&dir("sheets")),
-    ];
-    argv.extend(cfg.stage_args("sheets"));
-    plans.push(Plan {
-        stage: "sheets",
-        argv,
-        inputs: vec![dir("render")],
-        out: dir("sheets"),
-    });
-    if let Some(server) = cfg.comfy_server() {
-        // Checked now, not after the stages before it have run.
-        export::comfy::client::check_url(server)
-            .with_context(|| format!("{}: [comfy] server", cfg.source))?;
-        let mut argv = vec![
-            "--dir".into(),
-            s(&dir("sheets")),
-            "--out".into(),
-            s(&dir("diffuse")),
-        ];
-        argv.extend(cfg.stage_args("diffuse"));
+        argv.extend(cfg.stage_args(stage));
         plans.push(Plan {
-            stage: "diffuse",
+            stage,
             argv,
-            inputs: vec![dir("sheets")],
-            out: dir("diffuse"),
+            inputs,
+            out: dir(stage),
         });
     }
     Ok(plans)
@@ -327,7 +214,7 @@ pub(crate) fn plan(cfg: &Config, root: &Path) -> Result<Vec<Plan>> {
 
 fn key_of(p: &Plan) -> Result<String> {
     let mut h = Sha256::new();
-    h.update(p.stage.as_bytes());
+    h.update(p.stage.name().as_bytes());
     h.update([0]);
     h.update(env!("CARGO_PKG_VERSION").as_bytes());
     for a in &p.argv {
@@ -339,19 +226,6 @@ fn key_of(p: &Plan) -> Result<String> {
         h.update(input_hash(i)?.as_bytes());
     }
     Ok(hex::encode(h.finalize()))
-}
-
-/// A flag parser's error on one line, without its usage hints.
-pub fn clap_message(e: &clap::Error) -> String {
-    e.to_string()
-        .lines()
-        .map(str::trim)
-        .take_while(|l| !l.starts_with("Usage:") && !l.starts_with("For more information"))
-        .filter(|l| !l.is_empty())
-        .collect::<Vec<_>>()
-        .join(" ")
-        .trim_start_matches("error: ")
-        .to_string()
 }
 
 pub fn run(a: &AllArgs) -> Result<()> {
@@ -373,23 +247,23 @@ pub fn run(a: &AllArgs) -> Result<()> {
         retime::names::safe_component(n, "--name").map_err(|e| anyhow::anyhow!("{e}"))?;
         cfg.run.name = n.clone();
     }
-    if let Some(u) = &a.until {
-        if !STAGES.contains(&u.as_str()) {
-            bail!(
+    let until = match &a.until {
+        Some(u) => Some(Stage::from_name(u).with_context(|| {
+            format!(
                 "--until {u}: unknown stage (expected one of {})",
-                STAGES.join(", ")
-            );
-        }
-    }
+                Stage::ALL.map(Stage::name).join(", ")
+            )
+        })?),
+        None => None,
+    };
     let root = cfg.run.runs.join(&cfg.run.name);
     // Every stage's parameters are checked before the run folder is touched.
-    let plans = plan(&cfg, &root)?;
-    for p in &plans {
-        stage_command(p.stage)
-            .try_get_matches_from(&p.argv)
-            .map_err(|e| {
-                anyhow::anyhow!("[{}] {} (from {})", p.stage, clap_message(&e), cfg.source)
-            })?;
+    let mut plans = Vec::new();
+    for p in plan(&cfg, &root)? {
+        let args = p.stage.parse(&p.argv).map_err(|e| {
+            anyhow::anyhow!("[{}] {} (from {})", p.stage, clap_message(&e), cfg.source)
+        })?;
+        plans.push((p, args));
     }
     // The run folder: new, empty, or an earlier run's; never an input's.
     let mut inputs: Vec<PathBuf> = Vec::new();
@@ -405,9 +279,9 @@ pub fn run(a: &AllArgs) -> Result<()> {
     std::fs::create_dir_all(&state)
         .with_context(|| format!("cannot create {}", state.display()))?;
     let _lock = crate::lock::RunLock::acquire(&root.join(".state").join("lock"))?;
-    let mut summary: Vec<(String, &'static str, f64)> = Vec::new();
+    let mut summary: Vec<(Stage, &'static str, f64)> = Vec::new();
     let mut upstream_ran = false;
-    for p in &plans {
+    for (p, args) in &plans {
         let key = key_of(p)?;
         let record_path = state.join(format!("{}.json", p.stage));
         let previous: Option<StageRecord> = std::fs::read(&record_path)
@@ -423,7 +297,7 @@ pub fn run(a: &AllArgs) -> Result<()> {
             });
         if fresh {
             eprintln!("[{}] unchanged, skipped", p.stage);
-            summary.push((p.stage.to_string(), "skipped", 0.0));
+            summary.push((p.stage, "skipped", 0.0));
         } else {
             eprintln!(
                 "[{}] running: neft {} {}",
@@ -432,7 +306,8 @@ pub fn run(a: &AllArgs) -> Result<()> {
                 p.argv.join(" ")
             );
             let t = Instant::now();
-            run_stage(p.stage, &p.argv).with_context(|| format!("stage {} failed", p.stage))?;
+            args.run()
+                .with_context(|| format!("stage {} failed", p.stage))?;
             let secs = t.elapsed().as_secs_f64();
             let mh = manifest_hash(&p.out).with_context(|| {
                 format!(
@@ -442,7 +317,7 @@ pub fn run(a: &AllArgs) -> Result<()> {
                 )
             })?;
             let rec = StageRecord {
-                stage: p.stage.into(),
+                stage: p.stage.name().into(),
                 key,
                 argv: p.argv.clone(),
                 output_manifest_sha256: mh,
@@ -452,16 +327,16 @@ pub fn run(a: &AllArgs) -> Result<()> {
                 &record_path,
                 serde_json::to_string_pretty(&rec)?.as_bytes(),
             )?;
-            summary.push((p.stage.to_string(), "ran", secs));
+            summary.push((p.stage, "ran", secs));
             upstream_ran = true;
         }
-        if a.until.as_deref() == Some(p.stage) {
+        if until == Some(p.stage) {
             break;
         }
     }
-    if cfg.comfy_server().is_none() && a.until.as_deref().is_none_or(|u| u == "diffuse") {
+    if cfg.comfy_server().is_none() && until.is_none_or(|u| u == Stage::Diffuse) {
         eprintln!("[diffuse] off: no ComfyUI server configured ([comfy] server = \"http://…\")");
-        summary.push(("diffuse".into(), "off", 0.0));
+        summary.push((Stage::Diffuse, "off", 0.0));
     }
     println!(
         "\nrun {} ({:.1} s)",
@@ -475,8 +350,9 @@ pub fn run(a: &AllArgs) -> Result<()> {
             String::new()
         };
         println!(
-            "  {stage:<8} {what:<8} {secs:>9}  {}",
-            root.join(stage).display()
+            "  {:<8} {what:<8} {secs:>9}  {}",
+            stage.name(),
+            root.join(stage.name()).display()
         );
     }
     let show = |label: &str, p: PathBuf| {

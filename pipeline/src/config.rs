@@ -5,6 +5,7 @@
 //! configuration of a stage is every flag of the stage with its built-in default,
 //! overridden by the file.
 
+use crate::stage::{clap_message, Stage};
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -28,30 +29,12 @@ pub const MANAGED: &[&str] = &[
     "dir",
 ];
 
-/// The configuration section of a stage: the diffusion stage's is `[comfy]`.
-pub fn section_of(stage: &str) -> &str {
-    if stage == "diffuse" {
-        "comfy"
-    } else {
-        stage
-    }
-}
-
-/// The stage a configuration section configures.
-fn stage_of_section(section: &str) -> &str {
-    if section == "comfy" {
-        "diffuse"
-    } else {
-        section
-    }
-}
-
 /// Parsed configuration.
 #[derive(Clone, Debug)]
 pub struct Config {
     pub run: RunConfig,
     /// Per stage: flag → value (as text).
-    pub stages: BTreeMap<String, BTreeMap<String, String>>,
+    pub stages: BTreeMap<Stage, BTreeMap<String, String>>,
     pub source: String,
 }
 
@@ -122,17 +105,12 @@ impl Config {
                 continue;
             }
             let section_name = section;
-            let section = stage_of_section(section);
-            if !crate::all::STAGES.contains(&section) || section_name.as_str() == "diffuse" {
+            let Some(stage) = Stage::from_section(section) else {
                 bail!(
                     "{origin}: [{section_name}]: unknown stage (expected run or one of {})",
-                    crate::all::STAGES
-                        .iter()
-                        .map(|s| section_of(s))
-                        .collect::<Vec<_>>()
-                        .join(", ")
+                    Stage::ALL.map(Stage::section).join(", ")
                 );
-            }
+            };
             let mut flags = BTreeMap::new();
             for (k, v) in t {
                 if MANAGED.contains(&k.as_str()) {
@@ -143,7 +121,7 @@ impl Config {
                 })?;
                 flags.insert(k.clone(), s);
             }
-            stages.insert(section.to_string(), flags);
+            stages.insert(stage, flags);
         }
         let cfg = Config {
             run,
@@ -173,14 +151,13 @@ impl Config {
     /// Every configured flag must exist on its stage and its value must parse as
     /// that flag's type and range (switches take `true` or `false`).
     fn check_flags(&self) -> Result<()> {
-        for (stage, flags) in &self.stages {
-            let cmd = crate::all::stage_command(stage);
-            let command = if stage == "diffuse" {
-                "comfy submit"
-            } else {
-                stage
-            };
-            let section = section_of(stage);
+        // In the order of the stages' names, so the first error reported stays the same.
+        let mut stages: Vec<(&Stage, &BTreeMap<String, String>)> = self.stages.iter().collect();
+        stages.sort_by_key(|(s, _)| s.name());
+        for (stage, flags) in stages {
+            let cmd = stage.command();
+            let command = stage.command_name();
+            let section = stage.section();
             for (k, v) in flags {
                 let Some(arg) = cmd
                     .get_arguments()
@@ -208,7 +185,7 @@ impl Config {
                         bail!(
                             "{}: [{section}] {k} = {v:?}: {}",
                             self.source,
-                            crate::all::clap_message(&e)
+                            clap_message(&e)
                         );
                     }
                 }
@@ -239,30 +216,38 @@ impl Config {
                 _ => unreachable!("checked by parse"),
             }
         } else {
-            self.stages
-                .entry(stage_of_section(section).to_string())
-                .or_default()
-                .insert(k.to_string(), value.to_string());
+            // `parse` accepted the section, so it names a stage.
+            if let Some(stage) = Stage::from_section(section) {
+                self.stages
+                    .entry(stage)
+                    .or_default()
+                    .insert(k.to_string(), value.to_string());
+            }
         }
         Ok(())
     }
 
+    /// The value configured for one flag of a stage.
+    pub fn flag(&self, stage: Stage, key: &str) -> Option<&str> {
+        self.stages
+            .get(&stage)
+            .and_then(|f| f.get(key))
+            .map(String::as_str)
+    }
+
     /// The ComfyUI server of the diffusion stage, if one is configured.
     pub fn comfy_server(&self) -> Option<&str> {
-        self.stages
-            .get("diffuse")
-            .and_then(|f| f.get("server"))
-            .map(String::as_str)
+        self.flag(Stage::Diffuse, "server")
             .filter(|s| !s.is_empty())
     }
 
     /// Flags of a stage as command-line arguments.
-    pub fn stage_args(&self, stage: &str) -> Vec<String> {
+    pub fn stage_args(&self, stage: Stage) -> Vec<String> {
         let mut out = Vec::new();
-        if let Some(flags) = self.stages.get(stage) {
-            let known = crate::all::stage_flags(stage);
+        if let Some(flags) = self.stages.get(&stage) {
+            let known = stage.flags();
             for (k, v) in flags {
-                let is_switch = known.iter().any(|(n, _, takes)| n == k && !takes);
+                let is_switch = known.iter().any(|f| f.name == *k && !f.takes_value);
                 if is_switch {
                     if v == "true" {
                         out.push(format!("--{k}"));
@@ -303,19 +288,20 @@ pub fn run(c: &ConfigCommand) -> Result<()> {
     println!("seed = {}", cfg.run.seed);
     println!("data = {:?}", cfg.run.data);
     println!("anchors = {:?}", cfg.run.anchors);
-    for stage in crate::all::STAGES {
-        println!("\n[{}]", section_of(stage));
-        let set_here = cfg.stages.get(*stage);
-        for (name, default, takes_value) in crate::all::stage_flags(stage) {
+    for stage in Stage::ALL {
+        println!("\n[{}]", stage.section());
+        let set_here = cfg.stages.get(&stage);
+        for flag in stage.flags() {
+            let name = flag.name;
             if MANAGED.contains(&name.as_str()) || name == "help" {
                 continue;
             }
             match set_here.and_then(|m| m.get(&name)) {
                 Some(v) => println!("{name} = {v:?}"),
                 None if name == "seed" => println!("# {name}: from [run] seed"),
-                None => match default {
+                None => match flag.default {
                     Some(d) => println!("{name} = {d:?}  # default"),
-                    None if !takes_value => println!("{name} = false  # default"),
+                    None if !flag.takes_value => println!("{name} = false  # default"),
                     None => println!("# {name}: unset (the stage decides)  # default"),
                 },
             }

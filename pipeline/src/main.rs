@@ -19,6 +19,7 @@ mod mutation_tests;
 mod render;
 mod results;
 mod sheets;
+mod stage;
 mod torch_ref;
 mod train;
 

@@ -32,8 +32,7 @@ fn mutated_configurations_never_panic_and_accepted_ones_parse_as_flags() {
                     // A required flag left out (a deleted `sequence` line) is
                     // reported by `neft all` before any stage runs; anything else
                     // must have been caught by the configuration reader.
-                    if let Err(e) = crate::all::stage_command(p.stage).try_get_matches_from(&p.argv)
-                    {
+                    if let Err(e) = p.stage.command().try_get_matches_from(&p.argv) {
                         if e.kind() != clap::error::ErrorKind::MissingRequiredArgument {
                             panic!(
                                 "accepted configuration, but [{}] {:?}: {e}",
