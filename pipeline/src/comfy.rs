@@ -339,7 +339,7 @@ fn rel_of(dir: &Path, base: &Path, name: &str) -> String {
 /// Every sheet of a sheets folder, in manifest order.
 pub fn read_sheets(dir: &Path) -> Result<(PathBuf, Vec<SheetJob>)> {
     let (manifest_path, manifest) =
-        crate::sheets::read_manifest(dir, "no sheets manifest (run `neft sheets` first)")?;
+        crate::manifest::read::<Value>(dir, "no sheets manifest (run `neft sheets` first)")?;
     let sheets = field(&manifest, "sheets", &manifest_path)?
         .as_array()
         .with_context(|| format!("{}: \"sheets\" is not a list", manifest_path.display()))?;

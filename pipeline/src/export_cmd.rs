@@ -17,13 +17,15 @@
 //! the sequence). Frames 0..H have no prediction: they are the ground truth copied,
 //! which the manifest records (`prediction.copied_frames`).
 
+use crate::manifest::{
+    ExportFile, ExportManifest, ExportParameters, ExportPrediction, InputFile, InputKind, Kind,
+};
 use anyhow::{bail, Context, Result};
 use export::sequence::{export_ground_truth, export_prediction, rolling_prediction, Format};
 use indicatif::{ProgressBar, ProgressStyle};
 use retime::dataset::SequenceId;
 use retime::fk::{positions, root_trajectory, FkOptions, Pose};
 use retime::manifest::{sha256_file, RetimeManifest, MANIFEST_FILE};
-use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -159,16 +161,28 @@ fn model_period(a: &ExportArgs, model: &dyn PosePredictor) -> Result<(f64, Strin
     }
 }
 
-fn file_entry(root: &Path, path: &Path, frames: usize) -> Result<serde_json::Value> {
+fn file_entry(root: &Path, path: &Path, frames: usize) -> Result<ExportFile> {
     let rel = path.strip_prefix(root).unwrap_or(path);
-    Ok(json!({"path": rel, "sha256": sha256_file(path)?, "frames": frames}))
+    Ok(ExportFile {
+        path: rel.to_path_buf(),
+        sha256: sha256_file(path)?,
+        frames,
+    })
+}
+
+fn input_file(path: &Path, kind: Option<InputKind>) -> Result<InputFile> {
+    Ok(InputFile {
+        path: path.to_path_buf(),
+        sha256: sha256_file(path)?,
+        kind,
+    })
 }
 
 /// Hashes of the files of a checkpoint folder (or of the file itself).
-fn checkpoint_inputs(dir: &Path) -> Result<Vec<serde_json::Value>> {
+fn checkpoint_inputs(dir: &Path) -> Result<Vec<InputFile>> {
     let mut out = Vec::new();
     if dir.is_file() {
-        out.push(json!({"path": dir, "sha256": sha256_file(dir)?}));
+        out.push(input_file(dir, None)?);
         return Ok(out);
     }
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
@@ -179,7 +193,7 @@ fn checkpoint_inputs(dir: &Path) -> Result<Vec<serde_json::Value>> {
         .collect();
     files.sort();
     for f in files {
-        out.push(json!({"path": f, "sha256": sha256_file(&f)?}));
+        out.push(input_file(&f, None)?);
     }
     Ok(out)
 }
@@ -224,19 +238,24 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         units: a.units,
         rest: a.rest,
     };
-    let (gt, gt_files) =
-        export_ground_truth(&motion, every, a.keep_root, &seq_dir.join("gt"), &formats)?;
+    let (gt, gt_files) = export_ground_truth(
+        &motion,
+        every,
+        a.keep_root,
+        &seq_dir.join(Kind::GroundTruth),
+        &formats,
+    )?;
     rewrite_bvh(&gt_files, &gt, &bvh_opts)?;
     let mut files = Vec::new();
     for f in &gt_files {
         files.push(file_entry(&root, f, gt.len())?);
     }
-    let mut inputs = vec![json!({"path": src, "sha256": sha256_file(&src)?, "kind": "sequence"})];
+    let mut inputs = vec![input_file(&src, Some(InputKind::Sequence))?];
     if a.data.join(MANIFEST_FILE).is_file() {
         let p = a.data.join(MANIFEST_FILE);
-        inputs.push(json!({"path": p, "sha256": sha256_file(&p)?, "kind": "retiming manifest"}));
+        inputs.push(input_file(&p, Some(InputKind::RetimingManifest))?);
     }
-    let mut prediction = serde_json::Value::Null;
+    let mut prediction = None;
     if let (Some((model, (period, period_source))), Some(ckpt)) = (&predictor, &a.checkpoint) {
         inputs.extend(checkpoint_inputs(ckpt)?);
         let observed = positions(
@@ -276,7 +295,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
             }
         }
         let (solved, pred_files) =
-            export_prediction(&poses, 0.04, &seq_dir.join("pred"), &formats)?;
+            export_prediction(&poses, 0.04, &seq_dir.join(Kind::Prediction), &formats)?;
         rewrite_bvh(&pred_files, &solved.motion, &bvh_opts)?;
         for f in &pred_files {
             files.push(file_entry(&root, f, poses.len())?);
@@ -289,43 +308,40 @@ pub fn run(a: &ExportArgs) -> Result<()> {
             solved.fit.mean,
             solved.fit.max
         );
-        prediction = json!({
-            "checkpoint": ckpt,
-            "period_25hz": if model.needs_period() || *period > 0.0 { json!(period) } else { serde_json::Value::Null },
-            "period_source": period_source,
-            "history_frames": history,
-            "future_frames": future,
-            "copied_frames": copied,
-            "copied_note": "frames before the first full history are the ground truth copied",
-            "horizon": rolled.horizon,
-            "fit_mean_mm": solved.fit.mean,
-            "fit_max_mm": solved.fit.max,
-            "fit_note": "skeleton FK of the solved rotations vs the predicted positions (bone lengths fixed)",
+        prediction = Some(ExportPrediction {
+            checkpoint: Some(ckpt.clone()),
+            period_25hz: (model.needs_period() || *period > 0.0).then_some(*period),
+            period_source: period_source.clone(),
+            history_frames: history,
+            future_frames: future,
+            copied_frames: Some(copied),
+            copied_note: "frames before the first full history are the ground truth copied".into(),
+            horizon: rolled.horizon,
+            fit_mean_mm: solved.fit.mean,
+            fit_max_mm: solved.fit.max,
+            fit_note: "skeleton FK of the solved rotations vs the predicted positions (bone lengths fixed)".into(),
         });
     }
-    let manifest = json!({
-        "stage": "export",
-        "version": env!("CARGO_PKG_VERSION"),
-        "inputs": inputs,
-        "parameters": {
-            "sequence": a.sequence.to_string(),
-            "rate_hz": a.rate,
-            "frame_time_s": gt.frame_time,
-            "formats": formats.iter().map(|f| f.extension()).collect::<Vec<_>>(),
-            "keep_root": a.keep_root,
-            "bvh_units": a.units.name(),
-            "bvh_rest": a.rest.to_string(),
-            "units": format!("{}, Y up (BVH); m, Y up (glTF)", a.units),
-            "bvh_rotation_order": "ZXY (Zrotation Xrotation Yrotation, R = Rz·Rx·Ry)",
+    let manifest = ExportManifest {
+        stage: "export".into(),
+        version: env!("CARGO_PKG_VERSION").into(),
+        inputs,
+        parameters: ExportParameters {
+            sequence: a.sequence.to_string(),
+            rate_hz: a.rate,
+            frame_time_s: gt.frame_time,
+            formats: formats.iter().map(|f| f.extension().to_string()).collect(),
+            keep_root: a.keep_root,
+            bvh_units: a.units.name().to_string(),
+            bvh_rest: a.rest.to_string(),
+            units: format!("{}, Y up (BVH); m, Y up (glTF)", a.units),
+            bvh_rotation_order: "ZXY (Zrotation Xrotation Yrotation, R = Rz·Rx·Ry)".into(),
         },
-        "files": files,
-        "prediction": prediction,
-        "seconds": t0.elapsed().as_secs_f64(),
-    });
-    retime::atomic::write_file(
-        &root.join(MANIFEST_FILE),
-        serde_json::to_string_pretty(&manifest)?.as_bytes(),
-    )?;
+        files,
+        prediction,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    crate::manifest::write(&root.join(MANIFEST_FILE), &manifest)?;
     let out = staging.commit()?;
     eprintln!(
         "exported {} ({} frames at {} Hz) to {}",

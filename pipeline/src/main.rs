@@ -13,6 +13,7 @@ mod eval;
 mod export_cmd;
 mod limits;
 mod lock;
+mod manifest;
 mod model_cmds;
 #[cfg(test)]
 mod mutation_tests;

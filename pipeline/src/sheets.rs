@@ -8,6 +8,10 @@
 //! `sheet_NNNN.workflow.json` (API format, filled with the first seed). The whole
 //! folder is built aside and renamed into place.
 
+use crate::manifest::{
+    self, GaitCycle, InputFile, Kind, OverlayStrip, RenderManifest, SheetEntry, SheetSelection,
+    SheetsManifest, SheetsTimings,
+};
 use anyhow::{bail, Context, Result};
 use export::comfy::{Template, NEGATIVE_PROMPT, POSITIVE_PROMPT};
 use export::render::DepthImage;
@@ -149,7 +153,14 @@ struct Job {
     sequence: String,
     index: usize,
     frames: Vec<usize>,
-    rows: Vec<(String, PathBuf)>,
+    rows: Vec<(Kind, PathBuf)>,
+}
+
+impl Job {
+    /// The render folder of one row.
+    fn row(&self, kind: Kind) -> Option<&(Kind, PathBuf)> {
+        self.rows.iter().find(|r| r.0 == kind)
+    }
 }
 
 /// A render folder's skeleton file: bones and the joints' pixel positions per frame.
@@ -277,16 +288,6 @@ fn frames_in(dir: &Path) -> Result<Vec<usize>> {
     Ok(out)
 }
 
-/// A stage folder's `manifest.json` as JSON; `missing` says what to do without one.
-pub fn read_manifest(dir: &Path, missing: &str) -> Result<(PathBuf, Value)> {
-    let path = dir.join(MANIFEST_FILE);
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("{}: {missing}", path.display()))?;
-    let value = serde_json::from_str(&text)
-        .map_err(|e| anyhow::anyhow!("{}:{}: not valid JSON: {e}", path.display(), e.line()))?;
-    Ok((path, value))
-}
-
 pub fn run(a: &SheetsArgs) -> Result<()> {
     let t0 = Instant::now();
     anyhow::ensure!(a.k >= 1, "--k must be at least 1");
@@ -315,70 +316,38 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         "--cfg {cfg}: expected 0 to 100"
     );
     let template = load_template(a)?;
-    let (manifest_path, manifest) =
-        read_manifest(&a.render, "no render manifest (run `neft render` first)")?;
-    let sequences = manifest
-        .get("sequences")
-        .and_then(Value::as_array)
-        .with_context(|| format!("{}: field \"sequences\" missing", manifest_path.display()))?;
+    let (manifest_path, manifest): (PathBuf, RenderManifest) =
+        manifest::read(&a.render, "no render manifest (run `neft render` first)")?;
+    let sequences = &manifest.sequences;
     anyhow::ensure!(
         !sequences.is_empty(),
         "{}: no sequences were rendered",
         manifest_path.display()
     );
-    let model = manifest.get("model").cloned().unwrap_or(Value::Null);
+    let model = manifest.model.clone();
 
     let mut jobs = Vec::new();
     let mut selections = Vec::new();
     for (si, seq) in sequences.iter().enumerate() {
-        let name = seq
-            .get("name")
-            .and_then(Value::as_str)
-            .with_context(|| format!("{}: sequences[{si}].name missing", manifest_path.display()))?
-            .to_string();
+        let name = seq.name.clone();
         // The name becomes a folder here and in the output: it must stay inside both.
         retime::names::safe_relative(&name, "sequence name").map_err(|e| {
             anyhow::anyhow!("{}: sequences[{si}].name: {e}", manifest_path.display())
         })?;
-        let kinds = seq
-            .get("kinds")
-            .and_then(Value::as_object)
-            .with_context(|| {
-                format!("{}: sequences[{si}].kinds missing", manifest_path.display())
-            })?;
         let mut rows = Vec::new();
         let mut common: Option<Vec<usize>> = None;
-        for kind in ["gt", "pred"] {
-            let Some(info) = kinds.get(kind) else {
+        for kind in Kind::ALL {
+            let Some(info) = seq.kinds.get(&kind) else {
                 continue;
             };
             // The frames rendered: a list, or (older manifests) a range.
-            let listed_all: Vec<usize> = match info.get("frame_list").and_then(Value::as_array) {
-                Some(l) => l
-                    .iter()
-                    .map(|f| f.as_u64().map(|f| f as usize))
-                    .collect::<Option<Vec<_>>>()
-                    .with_context(|| {
-                        format!(
-                            "{}: sequences[{si}].kinds.{kind}.frame_list: expected frame numbers",
-                            manifest_path.display()
-                        )
-                    })?,
-                None => {
-                    let range = info
-                        .get("frames")
-                        .and_then(Value::as_array)
-                        .and_then(|r| {
-                            Some((r.first()?.as_u64()? as usize, r.get(1)?.as_u64()? as usize))
-                        })
-                        .with_context(|| {
-                            format!(
-                                "{}: sequences[{si}].kinds.{kind}.frames missing",
-                                manifest_path.display()
-                            )
-                        })?;
-                    (range.0..range.1).collect()
-                }
+            let listed_all: Vec<usize> = match (&info.frame_list, info.frames) {
+                (Some(l), _) => l.clone(),
+                (None, Some([first, end])) => (first..end).collect(),
+                (None, None) => bail!(
+                    "{}: sequences[{si}].kinds.{kind}.frames missing",
+                    manifest_path.display()
+                ),
             };
             let dir = a.render.join(&name).join(kind);
             let present = frames_in(&dir)?;
@@ -393,10 +362,7 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
                 );
             }
             // Leading prediction frames that are copied ground truth make no comparison.
-            let first = info
-                .get("copied_frames")
-                .and_then(Value::as_u64)
-                .unwrap_or(0) as usize;
+            let first = info.copied_frames.unwrap_or(0);
             let listed: Vec<usize> = listed_all.into_iter().filter(|&f| f >= first).collect();
             common = Some(match common {
                 None => listed,
@@ -405,7 +371,7 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
                     .filter(|f| listed.binary_search(f).is_ok())
                     .collect(),
             });
-            rows.push((kind.to_string(), dir));
+            rows.push((kind, dir));
         }
         anyhow::ensure!(
             !rows.is_empty(),
@@ -413,17 +379,11 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
             manifest_path.display()
         );
         let frames = common.unwrap_or_default();
-        let total = kinds
-            .get("gt")
-            .and_then(|g| g.get("total_frames"))
-            .and_then(Value::as_u64)
-            .unwrap_or(0) as usize;
-        let cycle = seq.get("cycle").and_then(|c| {
-            Some((
-                c.get("start")?.as_u64()? as usize,
-                c.get("period")?.as_f64()?,
-            ))
-        });
+        let total = seq
+            .kinds
+            .get(&Kind::GroundTruth)
+            .map_or(0, |g| g.total_frames);
+        let cycle = seq.cycle.as_ref().map(|c| (c.start, c.period));
         let mut wins = Vec::new();
         if a.selection.frames == "cycle" {
             match cycle {
@@ -445,10 +405,15 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         if !by_cycle {
             wins = windows(&frames, a.k);
         }
-        selections.push(
-            json!({"sequence": name, "frames": if by_cycle { "cycle" } else { "consecutive" },
-            "cycle": cycle.map(|(s, p)| json!({"start": s, "period": p}))}),
-        );
+        selections.push(SheetSelection {
+            sequence: name.clone(),
+            frames: if by_cycle { "cycle" } else { "consecutive" },
+            cycle: cycle.map(|(start, period)| GaitCycle {
+                start,
+                period,
+                source: None,
+            }),
+        });
         anyhow::ensure!(
             !wins.is_empty(),
             "sequence {name}: {} rendered frame(s) in common, fewer than one window of --k {}",
@@ -474,9 +439,9 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
             .progress_chars("=> "),
     );
     let render_manifest_sha = sha256_file(&manifest_path)?;
-    let entries: Vec<Value> = jobs
+    let entries: Vec<SheetEntry> = jobs
         .par_iter()
-        .map(|job| -> Result<Value> {
+        .map(|job| -> Result<SheetEntry> {
             let mut images: Vec<Vec<DepthImage>> = Vec::new();
             for (_, dir) in &job.rows {
                 let imgs = job
@@ -493,17 +458,20 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
                 .rows
                 .iter()
                 .zip(&images)
-                .map(|((k, _), imgs)| (k.as_str(), job.frames.as_slice(), imgs.as_slice()))
+                .map(|((k, _), imgs)| (k.name(), job.frames.as_slice(), imgs.as_slice()))
                 .collect();
-            let sheet = compose(&rows).with_context(|| format!("sequence {} sheet {}", job.sequence, job.index))?;
+            let sheet = compose(&rows)
+                .with_context(|| format!("sequence {} sheet {}", job.sequence, job.index))?;
             let dir = root.join(&job.sequence);
             std::fs::create_dir_all(&dir)?;
             let stem = format!("sheet_{:04}", job.index);
             // Fig. 6(a): the prediction over the ground truth, same camera.
-            let overlay_name = match (job.rows.iter().find(|r| r.0 == "gt"), job.rows.iter().find(|r| r.0 == "pred")) {
+            let overlay_name = match (job.row(Kind::GroundTruth), job.row(Kind::Prediction)) {
                 (Some(g), Some(p)) => {
                     let png = overlay(&read_skeleton(&g.1)?, &read_skeleton(&p.1)?, &job.frames)
-                        .with_context(|| format!("sequence {} sheet {}: overlay", job.sequence, job.index))?;
+                        .with_context(|| {
+                            format!("sequence {} sheet {}: overlay", job.sequence, job.index)
+                        })?;
                     retime::atomic::write_file(&dir.join(format!("{stem}.overlay.png")), &png)?;
                     Some(format!("{stem}.overlay.png"))
                 }
@@ -526,19 +494,25 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
                 ("cfg", json!(cfg)),
                 ("sampler", json!(d.sampler)),
                 ("scheduler", json!(d.scheduler)),
-                ("prefix", json!(format!("{}_{stem}", job.sequence.replace('/', "_")))),
+                (
+                    "prefix",
+                    json!(format!("{}_{stem}", job.sequence.replace('/', "_"))),
+                ),
             ]
             .into_iter()
             .map(|(k, v)| (k.to_string(), v))
             .collect();
             let filled = template.fill(&values)?;
             let wf_text = serde_json::to_string_pretty(&filled.workflow)?;
-            retime::atomic::write_file(&dir.join(format!("{stem}.workflow.json")), wf_text.as_bytes())?;
+            retime::atomic::write_file(
+                &dir.join(format!("{stem}.workflow.json")),
+                wf_text.as_bytes(),
+            )?;
             let info = json!({
                 "sequence": job.sequence,
                 "index": job.index,
                 "frames": job.frames,
-                "rows": job.rows.iter().map(|(k, _)| k.clone()).collect::<Vec<_>>(),
+                "rows": job.rows.iter().map(|(k, _)| *k).collect::<Vec<_>>(),
                 "model": model,
                 "width": sheet.image.width(),
                 "height": sheet.image.height(),
@@ -557,7 +531,11 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
                 serde_json::to_string_pretty(&info)?.as_bytes(),
             )?;
             pb.inc(1);
-            Ok(json!({"sequence": job.sequence, "index": job.index, "json": format!("{}/{stem}.json", job.sequence)}))
+            Ok(SheetEntry {
+                sequence: job.sequence.clone(),
+                index: job.index,
+                json: format!("{}/{stem}.json", job.sequence),
+            })
         })
         .collect::<Result<Vec<_>>>()?;
     pb.finish_and_clear();
@@ -568,10 +546,7 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         if !seen.insert(job.sequence.clone()) {
             continue;
         }
-        let (Some(g), Some(p)) = (
-            job.rows.iter().find(|r| r.0 == "gt"),
-            job.rows.iter().find(|r| r.0 == "pred"),
-        ) else {
+        let (Some(g), Some(p)) = (job.row(Kind::GroundTruth), job.row(Kind::Prediction)) else {
             continue;
         };
         let (gs, ps) = (read_skeleton(&g.1)?, read_skeleton(&p.1)?);
@@ -597,28 +572,39 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
             .with_context(|| format!("sequence {}: overlay strip", job.sequence))?;
         let rel = format!("{}/overlay_strip.png", job.sequence);
         retime::atomic::write_file(&root.join(&rel), &png)?;
-        strips.push(json!({"sequence": job.sequence, "strip": rel, "frames": picked}));
+        strips.push(OverlayStrip {
+            sequence: job.sequence.clone(),
+            strip: rel,
+            frames: picked,
+        });
     }
-    let manifest = json!({
-        "stage": "sheets",
-        "version": env!("CARGO_PKG_VERSION"),
-        "inputs": [{"path": manifest_path, "sha256": render_manifest_sha}],
-        "template": {"path": template.path, "sha256": sha256_hex(template.text.as_bytes())},
-        "params": {"k": a.k, "frames": a.selection.frames, "seeds": a.seeds, "preset": format!("{:?}", a.preset).to_lowercase(),
+    let manifest = SheetsManifest {
+        stage: "sheets".into(),
+        version: env!("CARGO_PKG_VERSION").into(),
+        inputs: vec![InputFile {
+            path: manifest_path,
+            sha256: render_manifest_sha,
+            kind: None,
+        }],
+        template: InputFile {
+            path: template.path.clone(),
+            sha256: sha256_hex(template.text.as_bytes()),
+            kind: None,
+        },
+        params: json!({"k": a.k, "frames": a.selection.frames, "seeds": a.seeds, "preset": format!("{:?}", a.preset).to_lowercase(),
                    "cell": cell, "checkpoint": checkpoint, "controlnet": controlnet,
                    "strength": strength, "steps": steps, "cfg": cfg,
                    "sampler": d.sampler, "scheduler": d.scheduler,
-                   "positive": a.positive, "negative": a.negative},
-        "model": model,
-        "sheets": entries,
-        "selection": selections,
-        "overlays": strips,
-        "timings": {"total_s": t0.elapsed().as_secs_f64()},
-    });
-    retime::atomic::write_file(
-        &root.join(MANIFEST_FILE),
-        serde_json::to_string_pretty(&manifest)?.as_bytes(),
-    )?;
+                   "positive": a.positive, "negative": a.negative}),
+        model,
+        sheets: entries,
+        selection: selections,
+        overlays: strips,
+        timings: SheetsTimings {
+            total_s: t0.elapsed().as_secs_f64(),
+        },
+    };
+    manifest::write(&root.join(MANIFEST_FILE), &manifest)?;
     staging.commit()?;
     eprintln!(
         "wrote {} sheet(s) with workflows to {}",

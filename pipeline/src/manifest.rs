@@ -1,0 +1,310 @@
+//! The manifests of the export, render and sheets stages: one definition each,
+//! written by the stage and read by the stages after it.
+//!
+//! Every manifest is written with its keys in sorted order (through
+//! [`serde_json::Value`], whose objects sort their keys), whatever the order of
+//! the fields here. Readers take what a field-less or older manifest lacks as
+//! absent (`#[serde(default)]`).
+
+use anyhow::{Context, Result};
+use retime::manifest::MANIFEST_FILE;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Ground truth or prediction: a row of a sheet, a sub-folder of an export or render.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub enum Kind {
+    #[serde(rename = "gt")]
+    GroundTruth,
+    #[serde(rename = "pred")]
+    Prediction,
+}
+
+impl Kind {
+    /// Both, ground truth first (the order of rows and folders).
+    pub const ALL: [Kind; 2] = [Kind::GroundTruth, Kind::Prediction];
+
+    /// The name in files and folders.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kind::GroundTruth => "gt",
+            Kind::Prediction => "pred",
+        }
+    }
+}
+
+impl std::fmt::Display for Kind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl AsRef<Path> for Kind {
+    fn as_ref(&self) -> &Path {
+        Path::new(self.name())
+    }
+}
+
+/// Write a manifest as pretty JSON with sorted keys, atomically.
+pub fn write<T: Serialize>(path: &Path, manifest: &T) -> Result<()> {
+    let text = to_pretty(manifest)?;
+    retime::atomic::write_file(path, text.as_bytes())?;
+    Ok(())
+}
+
+/// Pretty JSON with sorted keys.
+pub fn to_pretty<T: Serialize>(value: &T) -> Result<String> {
+    Ok(serde_json::to_string_pretty(&serde_json::to_value(value)?)?)
+}
+
+/// A stage folder's manifest, if it has one that reads as `T`.
+pub fn read_in<T: for<'de> Deserialize<'de>>(dir: &Path) -> Option<T> {
+    let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+/// A stage folder's manifest; `missing` says what to do without one.
+pub fn read<T: for<'de> Deserialize<'de>>(dir: &Path, missing: &str) -> Result<(PathBuf, T)> {
+    let path = dir.join(MANIFEST_FILE);
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("{}: {missing}", path.display()))?;
+    let value = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}:{}: not valid JSON: {e}", path.display(), e.line()))?;
+    Ok((path, value))
+}
+
+/// An input file and its hash.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct InputFile {
+    pub path: PathBuf,
+    pub sha256: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub kind: Option<InputKind>,
+}
+
+/// What an export input is (checkpoint files say nothing).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum InputKind {
+    #[serde(rename = "sequence")]
+    Sequence,
+    #[serde(rename = "retiming manifest")]
+    RetimingManifest,
+}
+
+/// `neft export`'s manifest.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ExportManifest {
+    pub stage: String,
+    pub version: String,
+    pub inputs: Vec<InputFile>,
+    pub parameters: ExportParameters,
+    pub files: Vec<ExportFile>,
+    /// Absent (null) for ground truth alone.
+    pub prediction: Option<ExportPrediction>,
+    pub seconds: f64,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ExportParameters {
+    pub sequence: String,
+    pub rate_hz: u32,
+    pub frame_time_s: f64,
+    pub formats: Vec<String>,
+    pub keep_root: bool,
+    pub bvh_units: String,
+    pub bvh_rest: String,
+    pub units: String,
+    pub bvh_rotation_order: String,
+}
+
+/// A file written by the export (path relative to its folder).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ExportFile {
+    pub path: PathBuf,
+    pub sha256: String,
+    pub frames: usize,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ExportPrediction {
+    /// The checkpoint the predictions came from: the model.
+    pub checkpoint: Option<PathBuf>,
+    /// The cycle period the model was called with; null when it needs none.
+    pub period_25hz: Option<f64>,
+    pub period_source: String,
+    pub history_frames: usize,
+    pub future_frames: usize,
+    /// Leading prediction frames that are copied ground truth.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub copied_frames: Option<usize>,
+    pub copied_note: String,
+    pub horizon: Vec<usize>,
+    pub fit_mean_mm: f64,
+    pub fit_max_mm: f64,
+    pub fit_note: String,
+}
+
+impl ExportManifest {
+    /// The model the predictions came from (its checkpoint).
+    pub fn model(&self) -> Option<&Path> {
+        self.prediction.as_ref()?.checkpoint.as_deref()
+    }
+
+    /// The retiming manifest the export read, if any.
+    pub fn retiming_manifest(&self) -> Option<&Path> {
+        self.inputs
+            .iter()
+            .find(|i| i.kind == Some(InputKind::RetimingManifest))
+            .map(|i| i.path.as_path())
+    }
+}
+
+/// `neft render`'s manifest.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RenderManifest {
+    pub stage: String,
+    pub version: String,
+    pub engine: String,
+    pub params: RenderParams,
+    /// The model of the export rendered, if it names one.
+    pub model: Option<PathBuf>,
+    pub inputs: Vec<RenderInput>,
+    pub sequences: Vec<RenderedSequence>,
+    pub timings: RenderTimings,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RenderParams {
+    pub size: u32,
+    pub frames: Option<String>,
+    pub keep_root: bool,
+    pub projection: String,
+    pub depth: String,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RenderTimings {
+    pub total_s: f64,
+    pub render_s: f64,
+    pub frames_rendered: usize,
+    pub frames_per_s: f64,
+}
+
+/// A file a sequence was rendered from.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RenderInput {
+    pub path: PathBuf,
+    pub sha256: String,
+    pub sequence: String,
+    pub kind: Kind,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RenderedSequence {
+    pub name: String,
+    pub kinds: BTreeMap<Kind, RenderedFrames>,
+    pub cycle: Option<GaitCycle>,
+    /// A rig other than Human3.6M (from --bvh).
+    pub rig: Option<RigInfo>,
+    pub view: String,
+    pub near: f64,
+    pub far: f64,
+    pub camera: Option<export::scene::Camera>,
+}
+
+/// The frames rendered of one kind of a sequence.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RenderedFrames {
+    /// Older manifests give only `frames`.
+    pub frame_list: Option<Vec<usize>>,
+    pub total_frames: usize,
+    pub rendered_now: usize,
+    pub dir: String,
+    /// `[first, last + 1]`, when the frames are consecutive.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub frames: Option<[usize; 2]>,
+    /// Leading prediction frames that are copied ground truth.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub copied_frames: Option<usize>,
+}
+
+/// A gait cycle: its first frame, period (frames) and where it came from.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct GaitCycle {
+    pub start: usize,
+    pub period: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub source: Option<String>,
+}
+
+/// What `neft render` made of a --bvh file's rig.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RigInfo {
+    pub units: String,
+    pub units_detected: bool,
+    pub height_mm: f64,
+    pub up: glam::DVec3,
+    pub forward: glam::DVec3,
+    pub travels: bool,
+    pub fps: f64,
+    pub joints: serde_json::Value,
+    pub h36m_body: bool,
+}
+
+/// `neft sheets`' manifest.
+#[derive(Clone, Debug, Serialize)]
+pub struct SheetsManifest {
+    pub stage: String,
+    pub version: String,
+    pub inputs: Vec<InputFile>,
+    pub template: InputFile,
+    pub params: serde_json::Value,
+    pub model: Option<PathBuf>,
+    pub sheets: Vec<SheetEntry>,
+    pub selection: Vec<SheetSelection>,
+    pub overlays: Vec<OverlayStrip>,
+    pub timings: SheetsTimings,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SheetsTimings {
+    pub total_s: f64,
+}
+
+/// One sheet in the sheets manifest: where its JSON is.
+#[derive(Clone, Debug, Serialize)]
+pub struct SheetEntry {
+    pub sequence: String,
+    pub index: usize,
+    pub json: String,
+}
+
+/// How a sequence's sheets chose their frames.
+#[derive(Clone, Debug, Serialize)]
+pub struct SheetSelection {
+    pub sequence: String,
+    /// `cycle` or `consecutive`.
+    pub frames: &'static str,
+    pub cycle: Option<GaitCycle>,
+}
+
+/// A sequence's overlay strip.
+#[derive(Clone, Debug, Serialize)]
+pub struct OverlayStrip {
+    pub sequence: String,
+    pub strip: String,
+    pub frames: Vec<usize>,
+}

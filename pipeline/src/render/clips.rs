@@ -1,0 +1,392 @@
+//! What `neft render` renders: the clips of an export folder, a data folder and
+//! --bvh files of any rig, each with its gait cycle.
+
+use super::RenderArgs;
+use crate::manifest::{self, ExportManifest, Kind};
+use anyhow::{bail, Context, Result};
+use export::bvh::Bvh;
+use export::rig::{Rig, Units};
+use export::scene::side_view_axes;
+use glam::DVec3;
+use retime::dataset::SequenceId;
+use retime::fk::Pose;
+use retime::manifest::MANIFEST_FILE;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// One animation to render: its poses (mm) and, for Blender, a BVH.
+pub struct Source {
+    pub kind: Kind,
+    pub poses: Vec<Vec<DVec3>>,
+    pub bvh: Option<PathBuf>,
+    /// The file it came from (hashed into the manifest).
+    pub file: PathBuf,
+    pub zero_root: bool,
+}
+
+/// A sequence: ground truth and, if exported, the prediction.
+pub struct Clip {
+    pub name: String,
+    pub sources: Vec<Source>,
+    /// A rig other than Human3.6M (from --bvh).
+    pub rig: Option<Rig>,
+    /// The gait cycle: first frame, period (frames), where it came from.
+    pub cycle: Option<(usize, f64, String)>,
+}
+
+/// Which of ground truth / prediction a BVH file of an export folder is, and the
+/// sequence name left when that marker is removed from its relative path
+/// (`S5/walking_1/gt.bvh`, `S5/walking_1_pred.bvh`, `pred/S5/walking_1.bvh` …).
+pub fn classify(rel: &Path) -> (String, Kind) {
+    let mut parts: Vec<String> = rel
+        .with_extension("")
+        .components()
+        .map(|c| c.as_os_str().to_string_lossy().into_owned())
+        .collect();
+    let markers: [(Kind, &[&str]); 2] = [
+        (Kind::Prediction, &["pred", "prediction", "predicted"]),
+        (
+            Kind::GroundTruth,
+            &["gt", "ground_truth", "groundtruth", "truth"],
+        ),
+    ];
+    for (kind, names) in markers {
+        if let Some(i) = parts
+            .iter()
+            .position(|p| names.contains(&p.to_ascii_lowercase().as_str()))
+        {
+            parts.remove(i);
+            return (parts.join("/"), kind);
+        }
+        if let Some(last) = parts.last_mut() {
+            for n in names {
+                for sep in ['_', '.', '-'] {
+                    let suffix = format!("{sep}{n}");
+                    if last.to_ascii_lowercase().ends_with(&suffix) {
+                        last.truncate(last.len() - suffix.len());
+                        return (parts.join("/"), kind);
+                    }
+                }
+            }
+        }
+    }
+    (parts.join("/"), Kind::GroundTruth)
+}
+
+fn find_bvh(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    let mut entries: Vec<_> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .flatten()
+        .collect();
+    entries.sort_by_key(|e| e.file_name());
+    for e in entries {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.starts_with('.') {
+            continue;
+        }
+        let p = e.path();
+        if p.is_dir() {
+            find_bvh(&p, out)?;
+        } else if p.extension().is_some_and(|x| x.eq_ignore_ascii_case("bvh")) {
+            out.push(p);
+        }
+    }
+    Ok(())
+}
+
+/// Poses of a BVH file, with the root zeroed unless `keep_root`.
+fn bvh_poses(path: &Path, keep_root: bool) -> Result<Vec<Pose>> {
+    let mut bvh = Bvh::read(path)?;
+    if !keep_root {
+        // The root's channels (position and rotation) are what the protocol zeroes.
+        if let Some(root) = bvh.joints.iter().find(|j| j.parent.is_none()) {
+            let (a, n) = (root.first_channel, root.channels.len());
+            for f in &mut bvh.frames {
+                for v in &mut f[a..a + n] {
+                    *v = 0.0;
+                }
+            }
+        }
+    }
+    Ok(bvh.h36m_positions()?)
+}
+
+fn to_vecs(poses: Vec<Pose>) -> Vec<Vec<DVec3>> {
+    poses.into_iter().map(|p| p.to_vec()).collect()
+}
+
+/// Up axis of Human3.6M poses (as the side view takes it).
+fn h36m_up(poses: &[Vec<DVec3>]) -> DVec3 {
+    let p: Vec<&Pose> = poses
+        .iter()
+        .filter_map(|p| p.as_slice().try_into().ok())
+        .collect();
+    side_view_axes(&p).1
+}
+
+/// The gait cycle of Human3.6M poses: `period` (25 Hz frames) when known, else
+/// from the right foot's contacts; the start is the first right-foot contact.
+fn h36m_cycle(poses: &[Vec<DVec3>], period: Option<(f64, String)>) -> Option<(usize, f64, String)> {
+    let up = h36m_up(poses);
+    let toe = retime::skeleton::RIGHT_TOE;
+    let h: Vec<f64> = poses.iter().map(|p| p[toe].dot(up)).collect();
+    let found = export::rig::contact_cycle(&h);
+    match period {
+        Some((p, src)) if p.is_finite() && p >= 1.0 => Some((found.map_or(0, |(s, _)| s), p, src)),
+        _ => found.map(|(s, p)| (s, p, "right-foot contacts".to_string())),
+    }
+}
+
+/// The cycle period (25 Hz frames) an export folder's manifest gives, if any.
+fn export_period(dir: &Path, name: &str) -> Option<(f64, String)> {
+    let v: ExportManifest = manifest::read_in(dir)?;
+    if let Some(p) = v.prediction.as_ref().and_then(|p| p.period_25hz) {
+        return Some((p, "export manifest (retiming period)".into()));
+    }
+    // The retiming manifest the export read.
+    let path = v.retiming_manifest()?;
+    let id: SequenceId = name.parse().ok()?;
+    let rm = retime::manifest::RetimeManifest::read(path.parent()?).ok()?;
+    Some((rm.sequence(&id)?.period_25hz(), "retiming manifest".into()))
+}
+
+/// A sequence name for a --bvh file: its stem, with anything but letters, digits,
+/// `-`, `_` and `.` replaced by `_`.
+fn bvh_sequence_name(path: &Path) -> String {
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let clean: String = stem
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "-_.".contains(c) {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let clean = clean.trim_start_matches('.').to_string();
+    if clean.is_empty() || clean == MANIFEST_FILE {
+        format!("{clean}motion")
+    } else {
+        clean
+    }
+}
+
+/// The clips of --bvh files of any rig.
+fn load_bvh_clips(a: &RenderArgs) -> Result<Vec<Clip>> {
+    let units = Units::parse(&a.artist.units)?;
+    let mut clips: Vec<Clip> = Vec::new();
+    let mut names: BTreeMap<String, PathBuf> = BTreeMap::new();
+    for f in &a.artist.bvh {
+        let name = bvh_sequence_name(f);
+        if let Some(other) = names.get(&name) {
+            bail!(
+                "--bvh {} and {}: both would be sequence {name:?}; rename one",
+                other.display(),
+                f.display()
+            );
+        }
+        names.insert(name.clone(), f.clone());
+        let bvh = Bvh::read(f)?;
+        let rig = Rig::from_bvh(&bvh, units, a.keep_root)?;
+        eprintln!(
+            "{}: {} joints, {:.0} fps, {} frames, units {} ({}), figure {:.2} m tall, {}",
+            f.display(),
+            rig.joints.len(),
+            1.0 / rig.frame_time,
+            rig.poses.len(),
+            rig.units.name(),
+            if rig.units_detected {
+                "from its height"
+            } else {
+                "--units"
+            },
+            rig.height_mm / 1000.0,
+            if rig.h36m {
+                "Human3.6M body"
+            } else {
+                "body from its hierarchy"
+            }
+        );
+        let cycle = rig
+            .cycle()
+            .map(|(s, p)| (s, p, "foot contacts".to_string()));
+        clips.push(Clip {
+            name,
+            sources: vec![Source {
+                kind: Kind::GroundTruth,
+                poses: rig.poses.clone(),
+                bvh: Some(f.clone()),
+                file: f.clone(),
+                zero_root: false,
+            }],
+            rig: Some(rig),
+            cycle,
+        });
+    }
+    Ok(clips)
+}
+
+/// The clips of an export folder, a data folder and --bvh files.
+pub fn load_clips(a: &RenderArgs, work: &Path) -> Result<Vec<Clip>> {
+    let mut clips = if a.input.is_some() || a.data.is_some() {
+        load_h36m_clips(a, work)?
+    } else {
+        Vec::new()
+    };
+    for c in load_bvh_clips(a)? {
+        if clips.iter().any(|o| o.name == c.name) {
+            bail!(
+                "--bvh {}: sequence name {:?} is already taken by the export or data input",
+                c.sources[0].file.display(),
+                c.name
+            );
+        }
+        clips.push(c);
+    }
+    anyhow::ensure!(
+        !clips.is_empty(),
+        "nothing to render: give --input EXPORT_DIR, --data DIR or --bvh FILE…"
+    );
+    Ok(clips)
+}
+
+fn load_h36m_clips(a: &RenderArgs, work: &Path) -> Result<Vec<Clip>> {
+    if let Some(input) = &a.input {
+        anyhow::ensure!(input.is_dir(), "--input {}: not a folder", input.display());
+        let mut files = Vec::new();
+        find_bvh(input, &mut files)?;
+        anyhow::ensure!(
+            !files.is_empty(),
+            "{}: no .bvh files (is it a `neft export` folder?)",
+            input.display()
+        );
+        let mut by_name: BTreeMap<String, Vec<Source>> = BTreeMap::new();
+        for f in files {
+            let rel = f.strip_prefix(input).unwrap_or(&f);
+            let (name, kind) = classify(rel);
+            if !a.sequence.is_empty() && !a.sequence.contains(&name) {
+                continue;
+            }
+            let poses = to_vecs(bvh_poses(&f, a.keep_root)?);
+            let list = by_name.entry(name.clone()).or_default();
+            if list.iter().any(|s| s.kind == kind) {
+                bail!(
+                    "{}: a second {kind} file for sequence {name:?}",
+                    f.display()
+                );
+            }
+            list.push(Source {
+                kind,
+                poses,
+                bvh: Some(f.clone()),
+                file: f,
+                zero_root: !a.keep_root,
+            });
+        }
+        for s in &a.sequence {
+            anyhow::ensure!(
+                by_name.contains_key(s),
+                "{}: no BVH files for sequence {s:?}",
+                input.display()
+            );
+        }
+        let mut clips = Vec::new();
+        for (name, mut sources) in by_name {
+            anyhow::ensure!(
+                sources.iter().any(|s| s.kind == Kind::GroundTruth),
+                "{}: sequence {name:?} has a prediction but no ground truth",
+                input.display()
+            );
+            sources.sort_by_key(|s| s.kind);
+            let cycle = h36m_cycle(&sources[0].poses, export_period(input, &name));
+            clips.push(Clip {
+                name,
+                sources,
+                rig: None,
+                cycle,
+            });
+        }
+        return Ok(clips);
+    }
+    let data = a
+        .data
+        .as_ref()
+        .context("give --input EXPORT_DIR or --data DIR")?;
+    anyhow::ensure!(
+        !a.sequence.is_empty(),
+        "--data needs --sequence (e.g. S5/walking_1)"
+    );
+    let retimed = if data.join(MANIFEST_FILE).is_file() {
+        retime::manifest::RetimeManifest::read(data).ok()
+    } else {
+        None
+    };
+    let mut clips = Vec::new();
+    for s in &a.sequence {
+        let id: SequenceId = s
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--sequence {s:?}: {e}"))?;
+        let path = id.path_in(data);
+        let motion = retime::format::read_motion(&path)?;
+        anyhow::ensure!(
+            !motion.is_empty(),
+            "{}: the sequence has no frames",
+            path.display()
+        );
+        let sk = export::skeletal::from_motion(&motion, 2, a.keep_root);
+        let bvh = work.join(format!("{}.gt.bvh", id.to_string().replace('/', "_")));
+        export::bvh::write_bvh(&bvh, &sk).with_context(|| format!("writing {}", bvh.display()))?;
+        let poses = to_vecs(sk.positions());
+        let period = retimed
+            .as_ref()
+            .and_then(|m| m.sequence(&id))
+            .map(|q| (q.period_25hz(), "retiming manifest".to_string()));
+        let cycle = h36m_cycle(&poses, period);
+        clips.push(Clip {
+            name: id.to_string(),
+            sources: vec![Source {
+                kind: Kind::GroundTruth,
+                poses,
+                bvh: Some(bvh),
+                file: path,
+                zero_root: false,
+            }],
+            rig: None,
+            cycle,
+        });
+    }
+    Ok(clips)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn classifies_export_files() {
+        assert_eq!(
+            classify(Path::new("S5/walking_1/gt.bvh")),
+            ("S5/walking_1".into(), Kind::GroundTruth)
+        );
+        assert_eq!(
+            classify(Path::new("S5/walking_1/pred.bvh")),
+            ("S5/walking_1".into(), Kind::Prediction)
+        );
+        assert_eq!(
+            classify(Path::new("S5_walking_1_pred.bvh")),
+            ("S5_walking_1".into(), Kind::Prediction)
+        );
+        assert_eq!(
+            classify(Path::new("pred/S5/walking_1.bvh")),
+            ("S5/walking_1".into(), Kind::Prediction)
+        );
+        assert_eq!(
+            classify(Path::new("S5/walking_1.bvh")),
+            ("S5/walking_1".into(), Kind::GroundTruth)
+        );
+    }
+}

@@ -1,0 +1,144 @@
+//! Which frames `neft render` renders: `--frames` and the checks of every clip's frames.
+
+use super::Clip;
+use anyhow::{Context, Result};
+
+/// Which frames to render.
+#[derive(Clone, Debug, PartialEq)]
+pub enum FrameSelection {
+    All,
+    Range(std::ops::Range<usize>),
+    Every(usize),
+    /// K frames spread evenly over each whole gait cycle.
+    Cycle(usize),
+}
+
+/// Most frames per cycle `--frames cycle=K` may ask for.
+pub const MAX_CYCLE_FRAMES: usize = 64;
+
+impl FrameSelection {
+    pub fn parse(spec: Option<&str>) -> Result<FrameSelection> {
+        let Some(s) = spec.map(str::trim) else {
+            return Ok(FrameSelection::All);
+        };
+        if s == "cycle" {
+            return Ok(FrameSelection::Cycle(4));
+        }
+        if let Some(k) = s.strip_prefix("cycle=") {
+            let k: usize = k
+                .trim()
+                .parse()
+                .ok()
+                .filter(|k| (1..=MAX_CYCLE_FRAMES).contains(k))
+                .with_context(|| {
+                    format!("--frames {s:?}: cycle=K needs a whole K from 1 to {MAX_CYCLE_FRAMES}")
+                })?;
+            return Ok(FrameSelection::Cycle(k));
+        }
+        if let Some(n) = s.strip_prefix("every=") {
+            let n: usize = n
+                .trim()
+                .parse()
+                .ok()
+                .filter(|n| *n >= 1)
+                .with_context(|| format!("--frames {s:?}: every=N needs a whole N ≥ 1"))?;
+            return Ok(FrameSelection::Every(n));
+        }
+        Ok(FrameSelection::Range(parse_frames(s)?))
+    }
+
+    /// The frames of a clip of `n` frames with gait `cycle` (start, period).
+    pub fn frames(&self, n: usize, cycle: Option<(usize, f64)>, what: &str) -> Result<Vec<usize>> {
+        Ok(match self {
+            FrameSelection::All => (0..n).collect(),
+            FrameSelection::Every(k) => (0..n).step_by(*k).collect(),
+            FrameSelection::Range(r) => {
+                anyhow::ensure!(
+                    r.end <= n,
+                    "--frames {}..{}: {what} has only {n} frames",
+                    r.start,
+                    r.end
+                );
+                r.clone().collect()
+            }
+            FrameSelection::Cycle(k) => {
+                let (start, period) = cycle.with_context(|| {
+                    format!("--frames cycle: no gait cycle found in {what} (no retiming period and no regular foot contacts); use --frames every=N or a range")
+                })?;
+                let f = cycle_frames(start, period, *k, n);
+                anyhow::ensure!(
+                    !f.is_empty(),
+                    "--frames cycle: {what} ({n} frames) holds no whole gait cycle of {period} frames from frame {start}"
+                );
+                f
+            }
+        })
+    }
+}
+
+impl FrameSelection {
+    /// The frames of every source of every clip, each source checked (it has
+    /// frames, and the selection fits it) before anything is written.
+    pub fn choose(&self, clips: &[Clip]) -> Result<Vec<Vec<Vec<usize>>>> {
+        let mut chosen = Vec::new();
+        for clip in clips {
+            let mut per = Vec::new();
+            for s in &clip.sources {
+                let n = s.poses.len();
+                anyhow::ensure!(n > 0, "{}: the sequence has no frames", s.file.display());
+                let what = format!("sequence {} ({})", clip.name, s.kind);
+                per.push(self.frames(n, clip.cycle.as_ref().map(|c| (c.0, c.1)), &what)?);
+            }
+            chosen.push(per);
+        }
+        Ok(chosen)
+    }
+}
+
+/// K frames spread evenly over each whole cycle of `period` frames from `start`.
+pub fn cycle_frames(start: usize, period: f64, k: usize, n: usize) -> Vec<usize> {
+    export::sheets::cycle_windows(start, period, k, n)
+        .into_iter()
+        .flatten()
+        .collect()
+}
+
+/// Parse `a..b`, `a..=b` or `a` into a half-open range.
+pub fn parse_frames(spec: &str) -> Result<std::ops::Range<usize>> {
+    let bad = || format!("--frames {spec:?}: expected a..b, a..=b or a single frame index");
+    let s = spec.trim();
+    let r = if let Some((a, b)) = s.split_once("..=") {
+        let (a, b): (usize, usize) = (
+            a.trim().parse().with_context(bad)?,
+            b.trim().parse().with_context(bad)?,
+        );
+        a..b + 1
+    } else if let Some((a, b)) = s.split_once("..") {
+        let a: usize = if a.trim().is_empty() {
+            0
+        } else {
+            a.trim().parse().with_context(bad)?
+        };
+        let b: usize = b.trim().parse().with_context(bad)?;
+        a..b
+    } else {
+        let a: usize = s.parse().with_context(bad)?;
+        a..a + 1
+    };
+    anyhow::ensure!(r.start < r.end, "--frames {spec:?} is empty");
+    Ok(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_frame_ranges() {
+        assert_eq!(parse_frames("2..5").unwrap(), 2..5);
+        assert_eq!(parse_frames("2..=5").unwrap(), 2..6);
+        assert_eq!(parse_frames("7").unwrap(), 7..8);
+        assert!(parse_frames("5..5").is_err());
+        assert!(parse_frames("a..b").is_err());
+    }
+}
