@@ -308,3 +308,46 @@ pub struct OverlayStrip {
     pub strip: String,
     pub frames: Vec<usize>,
 }
+
+/// `neft comfy submit`'s manifest.
+#[derive(Clone, Debug, Serialize)]
+pub struct DiffuseManifest {
+    pub stage: String,
+    pub version: String,
+    pub server: String,
+    pub inputs: Vec<InputFile>,
+    pub prompts: Vec<PromptRecord>,
+}
+
+/// What became of one prompt.
+#[derive(Clone, Debug, Serialize)]
+pub struct PromptRecord {
+    pub sequence: String,
+    pub index: u64,
+    /// The sheet's file stem.
+    #[serde(rename = "sheet")]
+    pub stem: String,
+    pub seed: u64,
+    pub prompt_id: Option<String>,
+    /// `queued`, `success`, `refused` or `failed`.
+    pub status: &'static str,
+    pub message: Option<String>,
+    pub images: Vec<PromptImage>,
+    pub checkpoints: Vec<String>,
+    pub controlnets: Vec<String>,
+}
+
+impl PromptRecord {
+    /// Whether the prompt went through (or is still on its way).
+    pub fn ok(&self) -> bool {
+        matches!(self.status, "success" | "queued")
+    }
+}
+
+/// An image a prompt made: the file written and where the server kept it.
+#[derive(Clone, Debug, Serialize)]
+pub struct PromptImage {
+    pub file: String,
+    pub sha256: String,
+    pub server: export::comfy::client::ImageRef,
+}

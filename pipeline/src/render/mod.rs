@@ -20,7 +20,7 @@ mod clips;
 mod frames;
 
 pub use bench::bench;
-use clips::{load_clips, Clip};
+use clips::{load_clips, Clip, Source};
 use frames::FrameSelection;
 
 use crate::manifest::{
@@ -153,8 +153,8 @@ fn frame_file(dir: &Path, f: usize) -> PathBuf {
 /// Runs in this process (keeps concurrent runs' scratch folders apart).
 static RUNS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 
-pub fn run(a: &RenderArgs) -> Result<()> {
-    let t0 = Instant::now();
+/// The engine `--engine` asks for: `auto` is Blender where its Python module is installed.
+fn engine_of(a: &RenderArgs) -> Result<Engine> {
     let engine = match a.engine {
         Engine::Auto => {
             if blender::available() {
@@ -168,11 +168,295 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     if engine == Engine::Blender {
         blender::find_python()?;
     }
-    let engine_name = if engine == Engine::Blender {
-        "blender"
-    } else {
-        "builtin"
-    };
+    Ok(engine)
+}
+
+impl Engine {
+    /// The name in manifests (never `auto`).
+    fn name(self) -> &'static str {
+        if self == Engine::Blender {
+            "blender"
+        } else {
+            "builtin"
+        }
+    }
+}
+
+/// The camera of a clip: framing every pose of every source.
+fn clip_scene(clip: &Clip, view: &View, size: u32) -> Result<Scene> {
+    let all: Vec<&[Vec<DVec3>]> = clip.sources.iter().map(|s| s.poses.as_slice()).collect();
+    match &clip.rig {
+        Some(rig) => {
+            // By name: a Human3.6M file lists its joints in its own order.
+            let joints = Some(rig.names());
+            Scene::frame_axes(
+                &rig.body(),
+                joints,
+                &all,
+                size,
+                view.axes(rig.up, rig.forward),
+            )
+        }
+        None => {
+            let poses: Vec<&Pose> = all
+                .iter()
+                .flat_map(|c| c.iter())
+                .filter_map(|p| p.as_slice().try_into().ok())
+                .collect();
+            // The side view's image right is the walker's facing.
+            let (right, up, _) = side_view_axes(&poses);
+            Scene::frame_axes(
+                &BodySpec::h36m_default(),
+                None,
+                &all,
+                size,
+                view.axes(up, right),
+            )
+        }
+    }
+    .with_context(|| format!("sequence {}", clip.name))
+}
+
+/// Bones of a clip's skeleton as (parent, child) joint indices.
+fn bones_of(clip: &Clip) -> Vec<(usize, usize)> {
+    match &clip.rig {
+        Some(rig) => rig
+            .joints
+            .iter()
+            .enumerate()
+            .filter_map(|(c, j)| j.parent.map(|p| (p, c)))
+            .collect(),
+        None => (0..retime::skeleton::NUM_JOINTS)
+            .filter_map(|c| retime::skeleton::PARENTS[c].map(|p| (p, c)))
+            .collect(),
+    }
+}
+
+/// Render `todo` (of `frames`) of one source into `dir`.
+#[allow(clippy::too_many_arguments)]
+fn render_frames(
+    a: &RenderArgs,
+    engine: Engine,
+    scene: &Scene,
+    clip: &Clip,
+    s: &Source,
+    frames: &[usize],
+    todo: &[usize],
+    dir: &Path,
+    pb: &ProgressBar,
+) -> Result<()> {
+    match engine {
+        Engine::Blender => {
+            let n = s.poses.len();
+            let bvh = s.bvh.as_ref().context("Blender needs a BVH file")?;
+            let check_frames = [0, n / 2, n - 1];
+            let (check, rig) = match &clip.rig {
+                Some(rig) => (
+                    BTreeMap::new(),
+                    Some(blender::RigJob::from_rig(rig, &check_frames)),
+                ),
+                None => (
+                    check_frames
+                        .into_iter()
+                        .filter_map(|f| Some((f, s.poses[f].as_slice().try_into().ok()?)))
+                        .collect(),
+                    None,
+                ),
+            };
+            let job = blender::Job {
+                scene,
+                bvh,
+                frames,
+                out_dir: dir,
+                zero_root: s.zero_root,
+                check,
+                check_tolerance: 1.0,
+                threads: a.threads,
+                rig,
+            };
+            blender::render(&job, |e| {
+                if let blender::Event::Frame { done, .. } = e {
+                    pb.set_position(*done as u64);
+                }
+            })?;
+        }
+        _ => {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(a.threads)
+                .build()?;
+            pool.install(|| {
+                todo.par_iter().try_for_each(|&f| -> Result<()> {
+                    render_pose(scene, &s.poses[f]).write_png(&frame_file(dir, f))?;
+                    pb.inc(1);
+                    Ok(())
+                })
+            })?;
+        }
+    }
+    Ok(())
+}
+
+/// The skeleton seen by the same camera, for the prediction/ground-truth overlay.
+fn write_skeleton(
+    dir: &Path,
+    scene: &Scene,
+    s: &Source,
+    frames: &[usize],
+    bones: &[(usize, usize)],
+    size: u32,
+) -> Result<()> {
+    let joints2d: serde_json::Map<String, serde_json::Value> = frames
+        .iter()
+        .map(|&f| {
+            let pts: Vec<[f64; 2]> = s.poses[f]
+                .iter()
+                .map(|p| {
+                    let (i, j) = scene.project(*p);
+                    [(i * 10.0).round() / 10.0, (j * 10.0).round() / 10.0]
+                })
+                .collect();
+            (f.to_string(), json!(pts))
+        })
+        .collect();
+    retime::atomic::write_file(
+        &dir.join("skeleton.json"),
+        serde_json::to_string(
+            &json!({"bones": bones, "width": size, "height": size, "joints2d": joints2d}),
+        )?
+        .as_bytes(),
+    )?;
+    Ok(())
+}
+
+/// What a --bvh file's rig was taken to be, for the manifest.
+fn rig_info(r: &export::rig::Rig) -> RigInfo {
+    RigInfo {
+        units: r.units.name().to_string(),
+        units_detected: r.units_detected,
+        height_mm: r.height_mm,
+        up: r.up,
+        forward: r.forward,
+        travels: r.travels,
+        fps: 1.0 / r.frame_time,
+        joints: json!(r.joints),
+        h36m_body: r.h36m,
+    }
+}
+
+/// Frames rendered and seconds spent rendering, over every source.
+#[derive(Default)]
+struct Tally {
+    frames: usize,
+    secs: f64,
+}
+
+/// Render one clip into `OUT/<name>/`: its scene file, each source's missing
+/// frames and skeleton file; returns its manifest entry.
+#[allow(clippy::too_many_arguments)]
+fn render_clip(
+    a: &RenderArgs,
+    engine: Engine,
+    view: &View,
+    clip: &Clip,
+    clip_frames: &[Vec<usize>],
+    export: Option<&ExportManifest>,
+    inputs: &mut Vec<RenderInput>,
+    tally: &mut Tally,
+) -> Result<RenderedSequence> {
+    let scene = clip_scene(clip, view, a.size)?;
+    let seq_dir = a.out.join(&clip.name);
+    std::fs::create_dir_all(&seq_dir)?;
+    let mut hashes = BTreeMap::new();
+    for s in &clip.sources {
+        let h = sha256_file(&s.file).with_context(|| format!("hashing {}", s.file.display()))?;
+        inputs.push(RenderInput {
+            path: s.file.clone(),
+            sha256: h.clone(),
+            sequence: clip.name.clone(),
+            kind: s.kind,
+        });
+        hashes.insert(s.kind, h);
+    }
+    // Frames on disk are valid only for the very same scene, inputs and engine.
+    let scene_doc = json!({
+        "engine": engine.name(),
+        "scene": scene,
+        "inputs": hashes,
+        "keep_root": a.keep_root,
+        "units": clip.rig.as_ref().map(|r| r.units.name()),
+        "script_sha256": if engine == Engine::Blender { Some(sha256_hex(blender::SCRIPT.as_bytes())) } else { None },
+    });
+    let scene_text = serde_json::to_string_pretty(&scene_doc)?;
+    let scene_path = seq_dir.join("scene.json");
+    let same = std::fs::read_to_string(&scene_path)
+        .map(|t| t == scene_text)
+        .unwrap_or(false);
+    if !same {
+        for s in &clip.sources {
+            let d = seq_dir.join(s.kind);
+            if d.exists() {
+                std::fs::remove_dir_all(&d)
+                    .with_context(|| format!("removing stale {}", d.display()))?;
+            }
+        }
+        retime::atomic::write_file(&scene_path, scene_text.as_bytes())?;
+    }
+    let bones = bones_of(clip);
+    let mut kinds = BTreeMap::new();
+    for (s, frames) in clip.sources.iter().zip(clip_frames) {
+        let dir = seq_dir.join(s.kind);
+        std::fs::create_dir_all(&dir)?;
+        let todo: Vec<usize> = frames
+            .iter()
+            .copied()
+            .filter(|&f| !frame_file(&dir, f).exists())
+            .collect();
+        let pb = bar(frames.len() as u64, &format!("{} {}", clip.name, s.kind));
+        pb.set_position((frames.len() - todo.len()) as u64);
+        let t = Instant::now();
+        render_frames(a, engine, &scene, clip, s, frames, &todo, &dir, &pb)?;
+        tally.secs += t.elapsed().as_secs_f64();
+        tally.frames += todo.len();
+        pb.finish_and_clear();
+        write_skeleton(&dir, &scene, s, frames, &bones, a.size)?;
+        let contiguous = frames.windows(2).all(|w| w[1] == w[0] + 1);
+        let mut entry = RenderedFrames {
+            frame_list: Some(frames.clone()),
+            total_frames: s.poses.len(),
+            rendered_now: todo.len(),
+            dir: format!("{}/{}", clip.name, s.kind),
+            frames: contiguous.then(|| [frames[0], frames[frames.len() - 1] + 1]),
+            copied_frames: None,
+        };
+        if s.kind == Kind::Prediction {
+            // Frames before the first full history are ground truth copied into
+            // the prediction; sheets leave them out.
+            entry.copied_frames = export.and_then(|e| e.prediction.as_ref()?.copied_frames);
+        }
+        kinds.insert(s.kind, entry);
+    }
+    Ok(RenderedSequence {
+        name: clip.name.clone(),
+        kinds,
+        cycle: clip
+            .cycle
+            .as_ref()
+            .map(|(start, period, source)| GaitCycle {
+                start: *start,
+                period: *period,
+                source: Some(source.clone()),
+            }),
+        rig: clip.rig.as_ref().map(rig_info),
+        view: a.artist.view.clone(),
+        near: scene.near,
+        far: scene.far,
+        camera: Some(scene.camera.clone()),
+    })
+}
+
+pub fn run(a: &RenderArgs) -> Result<()> {
+    let t0 = Instant::now();
+    let engine = engine_of(a)?;
     anyhow::ensure!(
         (8..=export::scene::MAX_SIZE).contains(&a.size),
         "--size {}: must be between 8 and {} pixels",
@@ -188,7 +472,6 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         RUNS.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
     )))?;
     let clips = load_clips(a, work.path())?;
-    let h36m_body = BodySpec::h36m_default();
     // Check every input (and choose every frame) before anything is written.
     let chosen = selection.choose(&clips)?;
     let inputs: Vec<&Path> = a
@@ -203,217 +486,24 @@ pub fn run(a: &RenderArgs) -> Result<()> {
 
     let mut inputs = Vec::new();
     let mut seq_entries = Vec::new();
-    let mut rendered_total = 0usize;
-    let mut render_secs = 0.0;
+    let mut tally = Tally::default();
     for (clip, clip_frames) in clips.iter().zip(&chosen) {
-        let all: Vec<&[Vec<DVec3>]> = clip.sources.iter().map(|s| s.poses.as_slice()).collect();
-        let scene = match &clip.rig {
-            Some(rig) => {
-                // By name: a Human3.6M file lists its joints in its own order.
-                let joints = Some(rig.names());
-                Scene::frame_axes(
-                    &rig.body(),
-                    joints,
-                    &all,
-                    a.size,
-                    view.axes(rig.up, rig.forward),
-                )
-            }
-            None => {
-                let poses: Vec<&Pose> = all
-                    .iter()
-                    .flat_map(|c| c.iter())
-                    .filter_map(|p| p.as_slice().try_into().ok())
-                    .collect();
-                // The side view's image right is the walker's facing.
-                let (right, up, _) = side_view_axes(&poses);
-                Scene::frame_axes(&h36m_body, None, &all, a.size, view.axes(up, right))
-            }
-        }
-        .with_context(|| format!("sequence {}", clip.name))?;
-        let seq_dir = a.out.join(&clip.name);
-        std::fs::create_dir_all(&seq_dir)?;
-        let mut hashes = BTreeMap::new();
-        for s in &clip.sources {
-            let h =
-                sha256_file(&s.file).with_context(|| format!("hashing {}", s.file.display()))?;
-            inputs.push(RenderInput {
-                path: s.file.clone(),
-                sha256: h.clone(),
-                sequence: clip.name.clone(),
-                kind: s.kind,
-            });
-            hashes.insert(s.kind, h);
-        }
-        // Frames on disk are valid only for the very same scene, inputs and engine.
-        let scene_doc = json!({
-            "engine": engine_name,
-            "scene": scene,
-            "inputs": hashes,
-            "keep_root": a.keep_root,
-            "units": clip.rig.as_ref().map(|r| r.units.name()),
-            "script_sha256": if engine == Engine::Blender { Some(sha256_hex(blender::SCRIPT.as_bytes())) } else { None },
-        });
-        let scene_text = serde_json::to_string_pretty(&scene_doc)?;
-        let scene_path = seq_dir.join("scene.json");
-        let same = std::fs::read_to_string(&scene_path)
-            .map(|t| t == scene_text)
-            .unwrap_or(false);
-        if !same {
-            for s in &clip.sources {
-                let d = seq_dir.join(s.kind);
-                if d.exists() {
-                    std::fs::remove_dir_all(&d)
-                        .with_context(|| format!("removing stale {}", d.display()))?;
-                }
-            }
-            retime::atomic::write_file(&scene_path, scene_text.as_bytes())?;
-        }
-        let bones: Vec<(usize, usize)> = match &clip.rig {
-            Some(rig) => rig
-                .joints
-                .iter()
-                .enumerate()
-                .filter_map(|(c, j)| j.parent.map(|p| (p, c)))
-                .collect(),
-            None => (0..retime::skeleton::NUM_JOINTS)
-                .filter_map(|c| retime::skeleton::PARENTS[c].map(|p| (p, c)))
-                .collect(),
-        };
-        let mut kinds = BTreeMap::new();
-        for (s, frames) in clip.sources.iter().zip(clip_frames) {
-            let n = s.poses.len();
-            let frames = frames.clone();
-            let dir = seq_dir.join(s.kind);
-            std::fs::create_dir_all(&dir)?;
-            let todo: Vec<usize> = frames
-                .iter()
-                .copied()
-                .filter(|&f| !frame_file(&dir, f).exists())
-                .collect();
-            let pb = bar(frames.len() as u64, &format!("{} {}", clip.name, s.kind));
-            pb.set_position((frames.len() - todo.len()) as u64);
-            let t = Instant::now();
-            match engine {
-                Engine::Blender => {
-                    let bvh = s.bvh.as_ref().context("Blender needs a BVH file")?;
-                    let check_frames = [0, n / 2, n - 1];
-                    let (check, rig) = match &clip.rig {
-                        Some(rig) => (
-                            BTreeMap::new(),
-                            Some(blender::RigJob::from_rig(rig, &check_frames)),
-                        ),
-                        None => (
-                            check_frames
-                                .into_iter()
-                                .filter_map(|f| Some((f, s.poses[f].as_slice().try_into().ok()?)))
-                                .collect(),
-                            None,
-                        ),
-                    };
-                    let job = blender::Job {
-                        scene: &scene,
-                        bvh,
-                        frames: &frames,
-                        out_dir: &dir,
-                        zero_root: s.zero_root,
-                        check,
-                        check_tolerance: 1.0,
-                        threads: a.threads,
-                        rig,
-                    };
-                    blender::render(&job, |e| {
-                        if let blender::Event::Frame { done, .. } = e {
-                            pb.set_position(*done as u64);
-                        }
-                    })?;
-                }
-                _ => {
-                    let pool = rayon::ThreadPoolBuilder::new()
-                        .num_threads(a.threads)
-                        .build()?;
-                    pool.install(|| {
-                        todo.par_iter().try_for_each(|&f| -> Result<()> {
-                            render_pose(&scene, &s.poses[f]).write_png(&frame_file(&dir, f))?;
-                            pb.inc(1);
-                            Ok(())
-                        })
-                    })?;
-                }
-            }
-            render_secs += t.elapsed().as_secs_f64();
-            rendered_total += todo.len();
-            pb.finish_and_clear();
-            // The skeleton seen by the same camera, for the prediction/ground-truth overlay.
-            let joints2d: serde_json::Map<String, serde_json::Value> = frames
-                .iter()
-                .map(|&f| {
-                    let pts: Vec<[f64; 2]> = s.poses[f]
-                        .iter()
-                        .map(|p| {
-                            let (i, j) = scene.project(*p);
-                            [(i * 10.0).round() / 10.0, (j * 10.0).round() / 10.0]
-                        })
-                        .collect();
-                    (f.to_string(), json!(pts))
-                })
-                .collect();
-            retime::atomic::write_file(
-                &dir.join("skeleton.json"),
-                serde_json::to_string(&json!({"bones": bones, "width": a.size, "height": a.size, "joints2d": joints2d}))?
-                    .as_bytes(),
-            )?;
-            let contiguous = frames.windows(2).all(|w| w[1] == w[0] + 1);
-            let mut entry = RenderedFrames {
-                frame_list: Some(frames.clone()),
-                total_frames: n,
-                rendered_now: todo.len(),
-                dir: format!("{}/{}", clip.name, s.kind),
-                frames: contiguous.then(|| [frames[0], frames[frames.len() - 1] + 1]),
-                copied_frames: None,
-            };
-            if s.kind == Kind::Prediction {
-                // Frames before the first full history are ground truth copied into
-                // the prediction; sheets leave them out.
-                entry.copied_frames = export
-                    .as_ref()
-                    .and_then(|e| e.prediction.as_ref()?.copied_frames);
-            }
-            kinds.insert(s.kind, entry);
-        }
-        seq_entries.push(RenderedSequence {
-            name: clip.name.clone(),
-            kinds,
-            cycle: clip
-                .cycle
-                .as_ref()
-                .map(|(start, period, source)| GaitCycle {
-                    start: *start,
-                    period: *period,
-                    source: Some(source.clone()),
-                }),
-            rig: clip.rig.as_ref().map(|r| RigInfo {
-                units: r.units.name().to_string(),
-                units_detected: r.units_detected,
-                height_mm: r.height_mm,
-                up: r.up,
-                forward: r.forward,
-                travels: r.travels,
-                fps: 1.0 / r.frame_time,
-                joints: json!(r.joints),
-                h36m_body: r.h36m,
-            }),
-            view: a.artist.view.clone(),
-            near: scene.near,
-            far: scene.far,
-            camera: Some(scene.camera.clone()),
-        });
+        seq_entries.push(render_clip(
+            a,
+            engine,
+            &view,
+            clip,
+            clip_frames,
+            export.as_ref(),
+            &mut inputs,
+            &mut tally,
+        )?);
     }
     drop(work);
     let manifest = RenderManifest {
         stage: "render".into(),
         version: env!("CARGO_PKG_VERSION").into(),
-        engine: engine_name.into(),
+        engine: engine.name().into(),
         params: RenderParams {
             size: a.size,
             frames: a.frames.clone(),
@@ -429,10 +519,10 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         sequences: seq_entries,
         timings: RenderTimings {
             total_s: t0.elapsed().as_secs_f64(),
-            render_s: render_secs,
-            frames_rendered: rendered_total,
-            frames_per_s: if render_secs > 0.0 {
-                rendered_total as f64 / render_secs
+            render_s: tally.secs,
+            frames_rendered: tally.frames,
+            frames_per_s: if tally.secs > 0.0 {
+                tally.frames as f64 / tally.secs
             } else {
                 0.0
             },
@@ -440,8 +530,10 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     };
     manifest::write(&a.out.join(MANIFEST_FILE), &manifest)?;
     eprintln!(
-        "rendered {rendered_total} frames of {} sequence(s) with the {engine_name} renderer in {:.1} s into {}",
+        "rendered {} frames of {} sequence(s) with the {} renderer in {:.1} s into {}",
+        tally.frames,
         clips.len(),
+        engine.name(),
         t0.elapsed().as_secs_f64(),
         a.out.display()
     );
