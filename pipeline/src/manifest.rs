@@ -271,12 +271,56 @@ pub struct SheetsManifest {
     pub version: String,
     pub inputs: Vec<InputFile>,
     pub template: InputFile,
-    pub params: serde_json::Value,
+    pub params: SheetsParams,
     pub model: Option<PathBuf>,
     pub sheets: Vec<SheetEntry>,
     pub selection: Vec<SheetSelection>,
     pub overlays: Vec<OverlayStrip>,
     pub timings: SheetsTimings,
+}
+
+/// The parameters of `neft sheets`, each preset default filled in.
+#[derive(Clone, Debug, Serialize)]
+pub struct SheetsParams {
+    pub k: usize,
+    pub frames: String,
+    pub seeds: Vec<u64>,
+    pub preset: String,
+    pub cell: u32,
+    pub checkpoint: String,
+    pub controlnet: String,
+    pub strength: f64,
+    pub steps: u32,
+    pub cfg: f64,
+    pub sampler: String,
+    pub scheduler: String,
+    pub positive: String,
+    pub negative: String,
+}
+
+/// One sheet's JSON (`sheet_NNNN.json`), which `neft comfy submit` reads field by
+/// field, checking every name it gives ([`crate::comfy`]).
+#[derive(Clone, Debug, Serialize)]
+pub struct SheetInfo {
+    pub sequence: String,
+    pub index: usize,
+    pub frames: Vec<usize>,
+    pub rows: Vec<Kind>,
+    pub model: Option<PathBuf>,
+    pub width: u32,
+    pub height: u32,
+    pub cells: Vec<export::sheets::Cell>,
+    /// The sheet image, beside this file.
+    pub sheet: String,
+    pub overlay: Option<String>,
+    pub sheet_sha256: String,
+    /// The name the workflow loads the image by on the server.
+    pub upload_name: String,
+    pub workflow: String,
+    pub seeds: Vec<u64>,
+    /// Workflow inputs (node, input) that take the seed and the image.
+    pub seed_inputs: Vec<(String, String)>,
+    pub image_inputs: Vec<(String, String)>,
 }
 
 #[derive(Clone, Debug, Serialize)]

@@ -9,8 +9,8 @@
 //! folder is built aside and renamed into place.
 
 use crate::manifest::{
-    self, GaitCycle, InputFile, Kind, OverlayStrip, RenderManifest, SheetEntry, SheetSelection,
-    SheetsManifest, SheetsTimings,
+    self, GaitCycle, InputFile, Kind, OverlayStrip, RenderManifest, SheetEntry, SheetInfo,
+    SheetSelection, SheetsManifest, SheetsParams, SheetsTimings,
 };
 use anyhow::{bail, Context, Result};
 use export::comfy::{Template, NEGATIVE_PROMPT, POSITIVE_PROMPT};
@@ -508,28 +508,25 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
                 &dir.join(format!("{stem}.workflow.json")),
                 wf_text.as_bytes(),
             )?;
-            let info = json!({
-                "sequence": job.sequence,
-                "index": job.index,
-                "frames": job.frames,
-                "rows": job.rows.iter().map(|(k, _)| *k).collect::<Vec<_>>(),
-                "model": model,
-                "width": sheet.image.width(),
-                "height": sheet.image.height(),
-                "cells": sheet.cells,
-                "sheet": format!("{stem}.png"),
-                "overlay": overlay_name,
-                "sheet_sha256": sha256_hex(&png),
-                "upload_name": upload_name,
-                "workflow": format!("{stem}.workflow.json"),
-                "seeds": a.seeds,
-                "seed_inputs": filled.inputs_of("seed"),
-                "image_inputs": filled.inputs_of("sheet"),
-            });
-            retime::atomic::write_file(
-                &dir.join(format!("{stem}.json")),
-                serde_json::to_string_pretty(&info)?.as_bytes(),
-            )?;
+            let info = SheetInfo {
+                sequence: job.sequence.clone(),
+                index: job.index,
+                frames: job.frames.clone(),
+                rows: job.rows.iter().map(|(k, _)| *k).collect(),
+                model: model.clone(),
+                width: sheet.image.width(),
+                height: sheet.image.height(),
+                cells: sheet.cells.clone(),
+                sheet: format!("{stem}.png"),
+                overlay: overlay_name,
+                sheet_sha256: sha256_hex(&png),
+                upload_name,
+                workflow: format!("{stem}.workflow.json"),
+                seeds: a.seeds.clone(),
+                seed_inputs: filled.inputs_of("seed"),
+                image_inputs: filled.inputs_of("sheet"),
+            };
+            manifest::write(&dir.join(format!("{stem}.json")), &info)?;
             pb.inc(1);
             Ok(SheetEntry {
                 sequence: job.sequence.clone(),
@@ -591,11 +588,22 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
             sha256: sha256_hex(template.text.as_bytes()),
             kind: None,
         },
-        params: json!({"k": a.k, "frames": a.selection.frames, "seeds": a.seeds, "preset": format!("{:?}", a.preset).to_lowercase(),
-                   "cell": cell, "checkpoint": checkpoint, "controlnet": controlnet,
-                   "strength": strength, "steps": steps, "cfg": cfg,
-                   "sampler": d.sampler, "scheduler": d.scheduler,
-                   "positive": a.positive, "negative": a.negative}),
+        params: SheetsParams {
+            k: a.k,
+            frames: a.selection.frames.clone(),
+            seeds: a.seeds.clone(),
+            preset: format!("{:?}", a.preset).to_lowercase(),
+            cell,
+            checkpoint,
+            controlnet,
+            strength,
+            steps,
+            cfg,
+            sampler: d.sampler.into(),
+            scheduler: d.scheduler.into(),
+            positive: a.positive.clone(),
+            negative: a.negative.clone(),
+        },
         model,
         sheets: entries,
         selection: selections,
