@@ -53,6 +53,11 @@ pub fn write<T: Serialize>(path: &Path, manifest: &T) -> Result<()> {
     Ok(())
 }
 
+/// Compact JSON with sorted keys.
+pub fn to_compact<T: Serialize>(value: &T) -> Result<String> {
+    Ok(serde_json::to_string(&serde_json::to_value(value)?)?)
+}
+
 /// Pretty JSON with sorted keys.
 pub fn to_pretty<T: Serialize>(value: &T) -> Result<String> {
     Ok(serde_json::to_string_pretty(&serde_json::to_value(value)?)?)
@@ -262,6 +267,33 @@ pub struct RigInfo {
     pub fps: f64,
     pub joints: serde_json::Value,
     pub h36m_body: bool,
+}
+
+/// A rendered kind's skeleton file, for the overlays.
+pub const SKELETON_FILE: &str = "skeleton.json";
+
+/// The skeleton as the render's camera sees it: bones and the joints' pixel
+/// positions per rendered frame.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SkeletonFile {
+    /// (parent, child) joint indices.
+    pub bones: Vec<(usize, usize)>,
+    pub width: u32,
+    pub height: u32,
+    /// Frame → the joints' (column, row) in pixels.
+    pub joints2d: BTreeMap<usize, Vec<[f64; 2]>>,
+}
+
+/// `neft render`'s check that frames on disk belong to the very same scene,
+/// inputs and engine (`OUT/<sequence>/scene.json`).
+#[derive(Clone, Debug, Serialize)]
+pub struct SceneFile<'a> {
+    pub engine: &'static str,
+    pub scene: &'a export::scene::Scene,
+    pub inputs: BTreeMap<Kind, String>,
+    pub keep_root: bool,
+    pub units: Option<&'static str>,
+    pub script_sha256: Option<String>,
 }
 
 /// `neft sheets`' manifest.

@@ -10,7 +10,7 @@
 
 use crate::manifest::{
     self, GaitCycle, InputFile, Kind, OverlayStrip, RenderManifest, SheetEntry, SheetInfo,
-    SheetSelection, SheetsManifest, SheetsParams, SheetsTimings,
+    SheetSelection, SheetsManifest, SheetsParams, SheetsTimings, SkeletonFile, SKELETON_FILE,
 };
 use anyhow::{bail, Context, Result};
 use export::comfy::{Template, NEGATIVE_PROMPT, POSITIVE_PROMPT};
@@ -163,74 +163,33 @@ impl Job {
     }
 }
 
-/// A render folder's skeleton file: bones and the joints' pixel positions per frame.
-struct Skeleton2d {
-    bones: Vec<(usize, usize)>,
-    width: u32,
-    height: u32,
-    frames: BTreeMap<usize, Vec<[f64; 2]>>,
-}
-
 /// Largest overlay cell side (pixels) read from a skeleton file.
-const MAX_OVERLAY_SIDE: u64 = 8192;
+const MAX_OVERLAY_SIDE: u32 = 8192;
 
-fn read_skeleton(dir: &Path) -> Result<Skeleton2d> {
-    let path = dir.join("skeleton.json");
+fn read_skeleton(dir: &Path) -> Result<SkeletonFile> {
+    let path = dir.join(SKELETON_FILE);
     let text =
         std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let v: Value = serde_json::from_str(&text)
-        .map_err(|e| anyhow::anyhow!("{}:{}: not valid JSON: {e}", path.display(), e.line()))?;
-    let bad =
-        |what: &str| anyhow::anyhow!("{}: field {what:?} missing or malformed", path.display());
-    let side = |k: &str| -> Result<u32> {
-        let n = v.get(k).and_then(Value::as_u64).ok_or_else(|| bad(k))?;
+    let v: SkeletonFile = serde_json::from_str(&text).map_err(|e| {
+        anyhow::anyhow!("{}:{}: not a skeleton file: {e}", path.display(), e.line())
+    })?;
+    for (k, n) in [("width", v.width), ("height", v.height)] {
         anyhow::ensure!(
             (1..=MAX_OVERLAY_SIDE).contains(&n),
             "{}: {k} {n} out of range 1..={MAX_OVERLAY_SIDE}",
             path.display()
         );
-        Ok(n as u32)
-    };
-    let (width, height) = (side("width")?, side("height")?);
-    let bones = v
-        .get("bones")
-        .and_then(Value::as_array)
-        .ok_or_else(|| bad("bones"))?
-        .iter()
-        .map(|b| Some((b.get(0)?.as_u64()? as usize, b.get(1)?.as_u64()? as usize)))
-        .collect::<Option<Vec<_>>>()
-        .ok_or_else(|| bad("bones"))?;
-    let mut frames = BTreeMap::new();
-    for (k, pts) in v
-        .get("joints2d")
-        .and_then(Value::as_object)
-        .ok_or_else(|| bad("joints2d"))?
-    {
-        let f: usize = k.parse().map_err(|_| bad("joints2d"))?;
-        let pts = pts
-            .as_array()
-            .ok_or_else(|| bad("joints2d"))?
-            .iter()
-            .map(|p| Some([p.get(0)?.as_f64()?, p.get(1)?.as_f64()?]))
-            .collect::<Option<Vec<_>>>()
-            .ok_or_else(|| bad("joints2d"))?;
-        frames.insert(f, pts);
     }
-    Ok(Skeleton2d {
-        bones,
-        width,
-        height,
-        frames,
-    })
+    Ok(v)
 }
 
 /// The overlay of one set of frames: per frame, the prediction (red) over the
 /// ground truth (green), cells side by side.
-fn overlay(gt: &Skeleton2d, pred: &Skeleton2d, frames: &[usize]) -> Result<Vec<u8>> {
+fn overlay(gt: &SkeletonFile, pred: &SkeletonFile, frames: &[usize]) -> Result<Vec<u8>> {
     use export::sheets::{draw_skeletons, strip, Skeleton, GROUND_TRUTH_GREEN, PREDICTION_RED};
     let mut cells = Vec::new();
     for f in frames {
-        let (Some(g), Some(p)) = (gt.frames.get(f), pred.frames.get(f)) else {
+        let (Some(g), Some(p)) = (gt.joints2d.get(f), pred.joints2d.get(f)) else {
             bail!("frame {f}: no skeleton in the render's skeleton.json (rerun `neft render`)");
         };
         cells.push(draw_skeletons(
@@ -548,10 +507,10 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         };
         let (gs, ps) = (read_skeleton(&g.1)?, read_skeleton(&p.1)?);
         let common: Vec<usize> = gs
-            .frames
+            .joints2d
             .keys()
             .copied()
-            .filter(|f| ps.frames.contains_key(f))
+            .filter(|f| ps.joints2d.contains_key(f))
             .collect();
         let copied = jobs
             .iter()

@@ -25,7 +25,8 @@ use frames::FrameSelection;
 
 use crate::manifest::{
     self, ExportManifest, GaitCycle, Kind, RenderInput, RenderManifest, RenderParams,
-    RenderTimings, RenderedFrames, RenderedSequence, RigInfo,
+    RenderTimings, RenderedFrames, RenderedSequence, RigInfo, SceneFile, SkeletonFile,
+    SKELETON_FILE,
 };
 use anyhow::{Context, Result};
 use export::blender;
@@ -305,7 +306,7 @@ fn write_skeleton(
     bones: &[(usize, usize)],
     size: u32,
 ) -> Result<()> {
-    let joints2d: serde_json::Map<String, serde_json::Value> = frames
+    let joints2d = frames
         .iter()
         .map(|&f| {
             let pts: Vec<[f64; 2]> = s.poses[f]
@@ -315,15 +316,18 @@ fn write_skeleton(
                     [(i * 10.0).round() / 10.0, (j * 10.0).round() / 10.0]
                 })
                 .collect();
-            (f.to_string(), json!(pts))
+            (f, pts)
         })
         .collect();
+    let file = SkeletonFile {
+        bones: bones.to_vec(),
+        width: size,
+        height: size,
+        joints2d,
+    };
     retime::atomic::write_file(
-        &dir.join("skeleton.json"),
-        serde_json::to_string(
-            &json!({"bones": bones, "width": size, "height": size, "joints2d": joints2d}),
-        )?
-        .as_bytes(),
+        &dir.join(SKELETON_FILE),
+        manifest::to_compact(&file)?.as_bytes(),
     )?;
     Ok(())
 }
@@ -378,15 +382,15 @@ fn render_clip(
         hashes.insert(s.kind, h);
     }
     // Frames on disk are valid only for the very same scene, inputs and engine.
-    let scene_doc = json!({
-        "engine": engine.name(),
-        "scene": scene,
-        "inputs": hashes,
-        "keep_root": a.keep_root,
-        "units": clip.rig.as_ref().map(|r| r.units.name()),
-        "script_sha256": if engine == Engine::Blender { Some(sha256_hex(blender::SCRIPT.as_bytes())) } else { None },
-    });
-    let scene_text = serde_json::to_string_pretty(&scene_doc)?;
+    let scene_doc = SceneFile {
+        engine: engine.name(),
+        scene: &scene,
+        inputs: hashes,
+        keep_root: a.keep_root,
+        units: clip.rig.as_ref().map(|r| r.units.name()),
+        script_sha256: (engine == Engine::Blender).then(|| sha256_hex(blender::SCRIPT.as_bytes())),
+    };
+    let scene_text = manifest::to_pretty(&scene_doc)?;
     let scene_path = seq_dir.join("scene.json");
     let same = std::fs::read_to_string(&scene_path)
         .map(|t| t == scene_text)
