@@ -152,7 +152,7 @@ pub(crate) fn plan(cfg: &Config, root: &Path) -> Result<Vec<Plan>> {
             Stage::Retime => {
                 argv.extend(["--data".into(), s(&data)]);
                 argv.extend(out);
-                inputs = vec![data.clone()];
+                inputs.push(data.clone());
                 match &anchors {
                     Some(a) => {
                         argv.extend(["--anchors".into(), s(a)]);

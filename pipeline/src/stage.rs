@@ -89,12 +89,13 @@ impl Stage {
         Stage::ALL.into_iter().find(|s| s.section() == section)
     }
 
-    /// The stages whose output folders this stage reads (its inputs besides raw
-    /// data, anchors and artists' files).
+    /// The stages whose output folders this stage reads. The retiming's inputs are
+    /// the motion data (the synthetic stage's output or a Human3.6M folder) and its
+    /// anchors, which the run's configuration names; the render's include any
+    /// artist's BVH files.
     pub fn upstream(self) -> &'static [Stage] {
         match self {
-            Stage::Synth => &[],
-            Stage::Retime => &[Stage::Synth],
+            Stage::Synth | Stage::Retime => &[],
             Stage::Train => &[Stage::Retime],
             Stage::Eval | Stage::Export => &[Stage::Retime, Stage::Train],
             Stage::Render => &[Stage::Export],
