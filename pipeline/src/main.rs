@@ -13,12 +13,14 @@ mod eval;
 mod export_cmd;
 mod limits;
 mod lock;
+mod manifest;
 mod model_cmds;
 #[cfg(test)]
 mod mutation_tests;
 mod render;
 mod results;
 mod sheets;
+mod stage;
 mod torch_ref;
 mod train;
 
