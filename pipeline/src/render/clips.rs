@@ -98,15 +98,7 @@ fn find_bvh(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
 fn bvh_poses(path: &Path, keep_root: bool) -> Result<Vec<Pose>> {
     let mut bvh = Bvh::read(path)?;
     if !keep_root {
-        // The root's channels (position and rotation) are what the protocol zeroes.
-        if let Some(root) = bvh.joints.iter().find(|j| j.parent.is_none()) {
-            let (a, n) = (root.first_channel, root.channels.len());
-            for f in &mut bvh.frames {
-                for v in &mut f[a..a + n] {
-                    *v = 0.0;
-                }
-            }
-        }
+        bvh.zero_root();
     }
     Ok(bvh.h36m_positions()?)
 }
