@@ -2,7 +2,7 @@
 //! files (framing, the gait cycle, the sheets' frames), the prediction/ground-truth
 //! overlay, and bad input through the command line.
 
-#[path = "../../export/tests/rigs/mod.rs"]
+#[path = "../export/tests/rigs/mod.rs"]
 mod rigs;
 
 use serde_json::Value;

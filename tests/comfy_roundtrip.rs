@@ -1,7 +1,7 @@
 //! `neft comfy submit` and `neft comfy models` end to end against a local ComfyUI
 //! stand-in (ComfyUI's endpoints and reply shapes), on sheets made by `neft sheets`.
 
-#[path = "../../export/tests/support/comfy_standin.rs"]
+#[path = "../export/tests/support/comfy_standin.rs"]
 mod standin;
 
 use serde_json::Value;
