@@ -1,44 +1,19 @@
-//! Checkpoint folders: `config.json` (the model config), `model.safetensors`
-//! (weights + batch-norm running statistics), and for training runs
-//! `optimizer.safetensors` (Adam moments) and `state.json` (epoch, generator
-//! state, per-epoch history). Every save builds the whole folder beside the
-//! target and renames it into place.
+//! Model folders: `config.json` (the model config) and `model.safetensors`
+//! (weights + batch-norm running statistics). Training runs add their state to
+//! the same folder (see `train::state`). Every save builds the whole folder
+//! beside the target and renames it into place.
 
 use crate::config::ModelConfig;
 use crate::net::Net;
-use crate::rng::Rng;
-use crate::train::{Adam, TrainConfig};
 use anyhow::Context;
 use candle_core::{Device, Tensor};
-use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 pub const CONFIG_FILE: &str = "config.json";
 pub const WEIGHTS_FILE: &str = "model.safetensors";
-pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
-pub const STATE_FILE: &str = "state.json";
-pub const PLOT_FILE: &str = "training.png";
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct TrainState {
-    /// Epochs completed.
-    pub epoch: usize,
-    /// Generator state after the last completed epoch.
-    pub rng: Rng,
-    pub train: TrainConfig,
-    pub data: String,
-    pub train_loss: Vec<f64>,
-    pub val_mpjpe: Vec<f64>,
-    pub seconds: Vec<f64>,
-    pub samples_per_s: Vec<f64>,
-    /// Per epoch, the unit its matrix products ran on (`amx`, `avx512bf16`
-    /// or `f32`, see `bf16.rs`); empty in checkpoints from before it was kept.
-    #[serde(default)]
-    pub units: Vec<String>,
-}
-
-fn write_net(dir: &Path, net: &Net) -> anyhow::Result<()> {
+pub(crate) fn write_net(dir: &Path, net: &Net) -> anyhow::Result<()> {
     let cfg = serde_json::to_string_pretty(&net.cfg)?;
     retime::atomic::write_file(&dir.join(CONFIG_FILE), cfg.as_bytes())?;
     let tensors: HashMap<String, Tensor> = net.tensors()?.into_iter().collect();
@@ -53,44 +28,6 @@ pub fn save_model(dir: &Path, net: &Net) -> anyhow::Result<()> {
     let staging = retime::atomic::StagingDir::for_stage(dir, "train", &[])
         .with_context(|| format!("creating {}", dir.display()))?;
     write_net(staging.path(), net)?;
-    staging
-        .commit()
-        .with_context(|| format!("committing {}", dir.display()))?;
-    Ok(())
-}
-
-/// Save a training checkpoint as the folder `dir`, atomically.
-pub fn save_training(dir: &Path, net: &Net, adam: &Adam, state: &TrainState) -> anyhow::Result<()> {
-    let staging = retime::atomic::StagingDir::for_stage(dir, "train", &[])
-        .with_context(|| format!("creating {}", dir.display()))?;
-    let p = staging.path();
-    write_net(p, net)?;
-    let mut opt = HashMap::new();
-    for (k, name) in net.vars.keys().enumerate() {
-        let n = adam.m[k].len();
-        opt.insert(
-            format!("m.{name}"),
-            Tensor::from_vec(adam.m[k].clone(), n, &Device::Cpu)?,
-        );
-        opt.insert(
-            format!("v.{name}"),
-            Tensor::from_vec(adam.v[k].clone(), n, &Device::Cpu)?,
-        );
-    }
-    opt.insert(
-        "step".into(),
-        Tensor::from_vec(vec![adam.step as i64], 1, &Device::Cpu)?,
-    );
-    let opath = p.join(OPTIMIZER_FILE);
-    candle_core::safetensors::save(&opt, &opath)
-        .with_context(|| format!("{}: cannot write", opath.display()))?;
-    retime::atomic::write_file(
-        &p.join(STATE_FILE),
-        serde_json::to_string_pretty(state)?.as_bytes(),
-    )?;
-    if !state.train_loss.is_empty() {
-        crate::plot::training_curves(&p.join(PLOT_FILE), &net.cfg.name(), state)?;
-    }
     staging
         .commit()
         .with_context(|| format!("committing {}", dir.display()))?;
@@ -118,7 +55,7 @@ pub fn parse_config(text: &str, path: &Path) -> anyhow::Result<ModelConfig> {
     Ok(cfg)
 }
 
-fn read_tensors(path: &Path) -> anyhow::Result<BTreeMap<String, Tensor>> {
+pub(crate) fn read_tensors(path: &Path) -> anyhow::Result<BTreeMap<String, Tensor>> {
     anyhow::ensure!(path.is_file(), "{} is missing", path.display());
     let t = candle_core::safetensors::load(path, &Device::Cpu)
         .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors file: {e}", path.display()))?;
@@ -140,55 +77,4 @@ pub fn load_model(dir: &Path) -> anyhow::Result<Net> {
             cfg.fusion
         )
     })
-}
-
-/// The training state of a checkpoint folder, where it has one (a bare model
-/// folder has none).
-pub fn read_state(dir: &Path) -> anyhow::Result<Option<TrainState>> {
-    let spath = dir.join(STATE_FILE);
-    if !spath.is_file() {
-        return Ok(None);
-    }
-    let text = std::fs::read_to_string(&spath)
-        .with_context(|| format!("checkpoint {}: cannot read {STATE_FILE}", dir.display()))?;
-    let state: TrainState = serde_json::from_str(&text)
-        .map_err(|e| anyhow::anyhow!("{}:{}: field state: {e}", spath.display(), e.line()))?;
-    Ok(Some(state))
-}
-
-/// Load everything needed to resume training.
-pub fn load_training(dir: &Path) -> anyhow::Result<(Net, Adam, TrainState)> {
-    let net = load_model(dir)?;
-    let spath = dir.join(STATE_FILE);
-    let text = std::fs::read_to_string(&spath).with_context(|| {
-        format!(
-            "checkpoint {}: cannot read {STATE_FILE} (nothing to resume)",
-            dir.display()
-        )
-    })?;
-    let state: TrainState = serde_json::from_str(&text)
-        .map_err(|e| anyhow::anyhow!("{}:{}: field state: {e}", spath.display(), e.line()))?;
-    let opath = dir.join(OPTIMIZER_FILE);
-    let t = read_tensors(&opath)?;
-    let mut adam = Adam::new(&net);
-    for (k, (name, var)) in net.vars.iter().enumerate() {
-        for (which, dst) in [("m", &mut adam.m[k]), ("v", &mut adam.v[k])] {
-            let key = format!("{which}.{name}");
-            let v = t
-                .get(&key)
-                .with_context(|| format!("{}: lacks `{key}`", opath.display()))?
-                .to_vec1::<f32>()?;
-            anyhow::ensure!(
-                v.len() == var.elem_count(),
-                "{}: `{key}` has the wrong size",
-                opath.display()
-            );
-            *dst = v;
-        }
-    }
-    adam.step = t
-        .get("step")
-        .with_context(|| format!("{}: lacks `step`", opath.display()))?
-        .to_vec1::<i64>()?[0] as u64;
-    Ok((net, adam, state))
 }

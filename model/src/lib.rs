@@ -2,24 +2,34 @@
 //! sliding sub-sequences + a residual GCN in the DCT domain) and its N-window
 //! fusions (`stack`, `attend`), with the protocol's dataset, training,
 //! evaluation and plots.
+//!
+//! Public: the network ([`Net`], [`Mode`]) and its configurations ([`config`]),
+//! [`Predictor`], [`train`], [`eval`], model folders ([`checkpoint`]), the
+//! dataset ([`data`]), the plots ([`plot`]) and [`runtime`], where callers
+//! choose threads and learn which units the products run on. `Net`'s fast/plain
+//! switch (`forward(.., fast)`), [`Net::gradients`], [`Net::force_unit`] and
+//! [`Net::set_eval_tiles`] are there so that tests and benchmarks can compare
+//! the two paths and the product units.
+//!
+//! Internal: `kernels` (matrix products, fused rows, the GCN engine) and `mt`
+//! (the protocol's numpy-equal draws). Dependencies point one way:
+//! `config`, `rng` ← `kernels` ← `net` ← `checkpoint` ← `train`; `data`, `mt`,
+//! `plot` ← `eval` ← `train`.
 
-pub mod amx;
-pub mod bf16;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod eval;
-pub mod gcn;
-pub mod mt;
+mod kernels;
+mod mt;
 pub mod net;
-pub mod ops;
 pub mod plot;
 pub mod rng;
+pub mod runtime;
 pub mod train;
 
-pub use bf16::Precision;
 pub use candle_core::Device;
-pub use config::{Fusion, ModelConfig};
+pub use config::{Fusion, ModelConfig, Precision};
 pub use glam;
 pub use net::{Mode, Net};
 pub use train::TrainConfig;
@@ -146,29 +156,6 @@ pub fn select_device(name: &str) -> anyhow::Result<Device> {
             "device `{name}`: this build has no CUDA support; rebuild with `bash scripts/build-cuda.sh` (cargo build --release --features cuda, with nvcc from pinned wheels)"
         ),
         _ => anyhow::bail!("unknown device `{name}` (expected cpu, cuda or cuda:N)"),
-    }
-}
-
-/// Keep freed activation buffers (up to 32 MiB each) in the heap instead of
-/// unmapping them: otherwise every training step pays for fresh zeroed pages
-/// (~12 % of a step in a profile). glibc only; elsewhere a no-op.
-pub fn tune_allocator() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    {
-        extern "C" {
-            fn mallopt(param: i32, value: i32) -> i32;
-        }
-        const M_TRIM_THRESHOLD: i32 = -1;
-        const M_MMAP_THRESHOLD: i32 = -3;
-        const M_ARENA_MAX: i32 = -8;
-        // SAFETY: mallopt only changes allocator tuning parameters.
-        unsafe {
-            // One arena: worker threads' arenas are separate mmap'd heaps that
-            // are unmapped when empty, which the trim threshold does not prevent.
-            mallopt(M_ARENA_MAX, 1);
-            mallopt(M_MMAP_THRESHOLD, 32 << 20);
-            mallopt(M_TRIM_THRESHOLD, 1 << 30);
-        }
     }
 }
 

@@ -2,13 +2,13 @@
 //! bounded `randint(low, high)` (masked rejection sampling on 32-bit outputs when
 //! the range fits in 32 bits), reproducing the SRNN test-point draws bit-exactly.
 
-pub struct RandomState {
+pub(crate) struct RandomState {
     mt: [u32; 624],
     index: usize,
 }
 
 impl RandomState {
-    pub fn new(seed: u32) -> RandomState {
+    pub(crate) fn new(seed: u32) -> RandomState {
         let mut mt = [0u32; 624];
         mt[0] = seed;
         for i in 1..624 {
@@ -32,7 +32,7 @@ impl RandomState {
     }
 
     /// genrand_int32.
-    pub fn next_u32(&mut self) -> u32 {
+    pub(crate) fn next_u32(&mut self) -> u32 {
         if self.index >= 624 {
             self.twist();
         }
@@ -46,7 +46,7 @@ impl RandomState {
     }
 
     /// `randint(low, high)`: uniform in low..high (high exclusive), legacy algorithm.
-    pub fn randint(&mut self, low: i64, high: i64) -> i64 {
+    pub(crate) fn randint(&mut self, low: i64, high: i64) -> i64 {
         assert!(high > low, "randint: low >= high");
         let rng = (high - 1 - low) as u64;
         if rng == 0 {
@@ -76,12 +76,15 @@ impl RandomState {
 }
 
 /// The seed of the SRNN / History Repeats Itself test-point draws.
-pub const PROTOCOL_SEED: u32 = 1234567890;
+pub(crate) const PROTOCOL_SEED: u32 = 1234567890;
 
 /// The 256 start frames of one action: a fresh RandomState(1234567890), 128
 /// rounds of `randint(16, T1)` then `randint(16, T2)`, T = frames at 25 Hz − 150.
 /// Returns (starts in subaction 1, starts in subaction 2).
-pub fn protocol_starts(frames1: usize, frames2: usize) -> anyhow::Result<(Vec<usize>, Vec<usize>)> {
+pub(crate) fn protocol_starts(
+    frames1: usize,
+    frames2: usize,
+) -> anyhow::Result<(Vec<usize>, Vec<usize>)> {
     let t1 = frames1 as i64 - 150;
     let t2 = frames2 as i64 - 150;
     anyhow::ensure!(
@@ -108,5 +111,40 @@ mod tests {
         assert_eq!(r.next_u32(), 3499211612);
         assert_eq!(r.next_u32(), 581869302);
         assert_eq!(r.next_u32(), 3890346734);
+    }
+
+    /// The SRNN draws equal numpy's legacy RandomState(1234567890) (fixture made by
+    /// tests/fixtures/make_numpy_draws.py).
+    #[test]
+    fn protocol_draws_match_numpy() {
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/numpy_draws.json"
+        ))
+        .unwrap();
+        let fx: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let mut rs = RandomState::new(1234567890);
+        for v in fx["raw_u32"].as_array().unwrap() {
+            assert_eq!(rs.next_u32() as u64, v.as_u64().unwrap());
+        }
+        let cases = fx["cases"].as_array().unwrap();
+        assert!(cases.len() >= 3);
+        for c in cases {
+            let (a, b) = protocol_starts(
+                c["frames1"].as_u64().unwrap() as usize,
+                c["frames2"].as_u64().unwrap() as usize,
+            )
+            .unwrap();
+            let want = |k: &str| -> Vec<usize> {
+                c[k].as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_u64().unwrap() as usize)
+                    .collect()
+            };
+            assert_eq!(a, want("starts1"));
+            assert_eq!(b, want("starts2"));
+        }
+        assert!(protocol_starts(160, 500).is_err());
     }
 }

@@ -2,14 +2,15 @@
 //! N-window fusions, and the residual graph convolution network in the DCT domain.
 //!
 //! Two implementations of the same function share the parameters:
-//! the *fast* path (the GCN as one hand-scheduled op, see `gcn.rs`; attention
+//! the *fast* path (the GCN as one hand-scheduled op, see `kernels/gcn`; attention
 //! applied before the DCT by linearity; im2col convolutions) and the
 //! *plain* path, an op-for-op transcription of the reference (batch-major, one DCT
 //! per sub-sequence, stock candle ops). Tests check they agree.
 
 use crate::config::{Fusion, ModelConfig, CONV_K1, CONV_K2};
-use crate::gcn::{BufferPool, GcnGrads, GcnTrain, GcnWeights};
-use crate::ops::{BatchStats, Dropout, BN_EPS};
+use crate::kernels::gcn::{BufferPool, GcnGrads, GcnWeights};
+use crate::kernels::ops::{BatchStats, Dropout};
+use crate::kernels::unit::{self, Unit};
 use crate::rng::Rng;
 use anyhow::Context;
 use candle_core::{DType, Device, Tensor, Var, D};
@@ -17,7 +18,9 @@ use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
+mod fast;
 mod infer;
+mod plain;
 
 /// Orthonormal DCT-II matrix of size n: D[k, i] = w_k cos(π (i + ½) k / n).
 pub fn dct_matrix(n: usize) -> Vec<f64> {
@@ -53,7 +56,7 @@ pub struct Forward {
     pub stats: Vec<BatchStats>,
     /// Fast path in training mode: the GCN parameters' gradients arrive here
     /// after the backward pass (see [`Net::gradients`]).
-    pub gcn_grads: Option<Arc<Mutex<Option<GcnGrads>>>>,
+    pub(crate) gcn_grads: Option<Arc<Mutex<Option<GcnGrads>>>>,
 }
 
 pub struct Net {
@@ -72,7 +75,7 @@ pub struct Net {
     /// Evaluation-mode GCN products on the AMX tile unit where there is one.
     eval_tiles: std::sync::atomic::AtomicBool,
     /// Precision of the fast path's matrix products, and the unit they run on.
-    products: Mutex<(crate::Precision, crate::bf16::Unit)>,
+    products: Mutex<(crate::Precision, Unit)>,
     dct: Tensor,
     idct: Tensor,
     device: Device,
@@ -191,7 +194,7 @@ impl Net {
                 std::thread::available_parallelism().map_or(1, |n| n.get().min(2)),
             ),
             eval_tiles: std::sync::atomic::AtomicBool::new(true),
-            products: Mutex::new((crate::Precision::F32, crate::bf16::Unit::F32)),
+            products: Mutex::new((crate::Precision::F32, Unit::F32)),
             device: dev,
         })
     }
@@ -363,7 +366,7 @@ impl Net {
             let (b, l, c) = h.dims3()?;
             let lo = l + 1 - k;
             let col = if fast {
-                h.apply_op1(crate::ops::Im2Col { k })?
+                h.apply_op1(crate::kernels::ops::Im2Col { k })?
             } else {
                 let cols: Vec<Tensor> = (0..k)
                     .map(|j| h.narrow(1, j, lo))
@@ -373,8 +376,8 @@ impl Net {
             let col = col.reshape((b * lo, k * c))?;
             let wt = self.var(&format!("att.{part}.{w}"));
             let unit = self.product_unit();
-            let prod = if fast && unit != crate::bf16::Unit::F32 {
-                col.apply_op2(wt, crate::bf16::Matmul { unit })?
+            let prod = if fast && unit != Unit::F32 {
+                col.apply_op2(wt, crate::kernels::bf16::Matmul { unit })?
             } else {
                 col.matmul(wt)?
             };
@@ -516,26 +519,26 @@ impl Net {
     }
 
     /// Whether evaluation-mode GCN products may use the AMX tile unit (default:
-    /// yes; used only where [`crate::amx::available`]). Off, they run on the
+    /// yes; used only where [`crate::runtime::amx_available`]). Off, they run on the
     /// vector units.
     pub fn set_eval_tiles(&self, tiles: bool) {
         self.eval_tiles.store(tiles, Ordering::Relaxed);
     }
 
     /// Precision of the fast path's matrix products, in training and
-    /// evaluation (default f32). bf16 runs on [`crate::bf16::Unit::selected`];
+    /// evaluation (default f32). bf16 runs on [`Unit::selected`];
     /// the plain path always computes in f32.
     pub fn set_precision(&self, precision: crate::Precision) {
-        *self.products.lock().unwrap() = (precision, crate::bf16::unit_for(precision));
+        *self.products.lock().unwrap() = (precision, unit::unit_for(precision));
     }
 
     /// bf16 products on `unit` (or the best unit below it that this CPU has):
     /// for tests and comparisons of the units.
-    pub fn force_unit(&self, unit: crate::bf16::Unit) {
-        let unit = [unit, crate::bf16::Unit::Avx512Bf16, crate::bf16::Unit::F32]
+    pub fn force_unit(&self, unit: Unit) {
+        let unit = [unit, Unit::Avx512Bf16, Unit::F32]
             .into_iter()
             .find(|u| *u <= unit && u.usable())
-            .unwrap_or(crate::bf16::Unit::F32);
+            .unwrap_or(Unit::F32);
         *self.products.lock().unwrap() = (crate::Precision::Bf16, unit);
     }
 
@@ -544,238 +547,17 @@ impl Net {
     }
 
     /// The unit the fast path's products run on (`Unit::F32` for f32).
-    pub fn product_unit(&self) -> crate::bf16::Unit {
+    pub fn product_unit(&self) -> Unit {
         self.products.lock().unwrap().1
     }
 
     /// Whether evaluation-mode GCN products run on the tile unit.
     pub fn eval_tiles(&self) -> bool {
-        self.eval_tiles.load(Ordering::Relaxed) && crate::amx::available()
+        self.eval_tiles.load(Ordering::Relaxed) && unit::amx_available()
     }
 
     fn values(&self, name: &str) -> anyhow::Result<Vec<f32>> {
         Ok(self.var(name).flatten_all()?.to_vec1::<f32>()?)
-    }
-
-    /// The GCN's parameters (and evaluation-mode batch norm folded with each
-    /// layer's bias: scale = γ/√(var + ε), shift = β + (bias − mean)·scale).
-    fn gcn_weights(&self) -> anyhow::Result<Arc<GcnWeights>> {
-        if let Some(w) = self.gcn_cache.lock().unwrap().as_ref() {
-            return Ok(w.clone());
-        }
-        let cfg = &self.cfg;
-        let (h, fx) = (cfg.hidden, 2 * cfg.dct_n);
-        let mut names = bn_layers(cfg.stages);
-        names.push("gcn.out".into());
-        let buf = self.buffers.lock().unwrap();
-        let mut layers = Vec::with_capacity(names.len());
-        for (i, name) in names.iter().enumerate() {
-            let fin = if i == 0 { fx } else { h };
-            let last = i + 1 == names.len();
-            let fout = if last { fx } else { h };
-            let b = self.values(&format!("{name}.b"))?;
-            let bn = if last {
-                None
-            } else {
-                let gamma = self.values(&format!("{name}.bn.gamma"))?;
-                let beta = self.values(&format!("{name}.bn.beta"))?;
-                let rm = &buf[&format!("{name}.bn.running_mean")];
-                let rv = &buf[&format!("{name}.bn.running_var")];
-                let scale: Vec<f32> = gamma
-                    .iter()
-                    .zip(rv)
-                    .map(|(g, v)| g / (v + BN_EPS).sqrt())
-                    .collect();
-                let shift: Vec<f32> = beta
-                    .iter()
-                    .zip(rm)
-                    .zip(&scale)
-                    .enumerate()
-                    .map(|(k, ((be, m), sc))| be + (b[k % fout] - m) * sc)
-                    .collect();
-                Some(crate::gcn::BnParams {
-                    gamma,
-                    beta,
-                    scale,
-                    shift,
-                })
-            };
-            layers.push(crate::gcn::Layer {
-                name: name.clone(),
-                fin,
-                fout,
-                w: self.values(&format!("{name}.w"))?,
-                a: self.values(&format!("{name}.a"))?,
-                b,
-                bn,
-            });
-        }
-        drop(buf);
-        let w = Arc::new(GcnWeights::new(cfg.nodes(), cfg.stages, layers));
-        *self.gcn_cache.lock().unwrap() = Some(w.clone());
-        Ok(w)
-    }
-
-    /// Fast GCN on x [B, F, N]: returns [B, dct_n, 66].
-    fn gcn_fast(
-        &self,
-        x: &Tensor,
-        mode: Mode,
-        stats: &mut Vec<BatchStats>,
-        grads: &mut Option<Arc<Mutex<Option<GcnGrads>>>>,
-    ) -> anyhow::Result<Tensor> {
-        // Node-major [N, B, F].
-        let x = x.permute((2, 0, 1))?.contiguous()?;
-        let (n, b, f) = x.dims3()?;
-        let weights = self.gcn_weights()?;
-        let out = match mode {
-            Mode::Train { seed, batch_offset } => {
-                let mut op = GcnTrain::new(
-                    weights,
-                    self.pool.clone(),
-                    self.cfg.dropout as f32,
-                    seed,
-                    batch_offset,
-                );
-                op.unit = self.product_unit();
-                let (st, gr) = (op.stats_out.clone(), op.grads_out.clone());
-                let out = x.apply_op1(op)?;
-                stats.extend(st.lock().unwrap().drain(..));
-                *grads = Some(gr);
-                out
-            }
-            Mode::Eval => {
-                let xv = x.flatten_all()?.to_vec1::<f32>()?;
-                let ov = weights.eval_forward(
-                    &xv,
-                    b,
-                    self.eval_threads(),
-                    self.eval_tiles(),
-                    self.product_unit(),
-                );
-                Tensor::from_vec(ov, (n, b, f), &self.device)?
-            }
-        };
-        // First 66 nodes, first dct_n features → [B, dct_n, 66].
-        Ok(out
-            .narrow(0, 0, self.cfg.features)?
-            .narrow(2, 0, self.cfg.dct_n)?
-            .permute((1, 2, 0))?
-            .contiguous()?)
-    }
-
-    /// Gradients of every parameter (parameter order, flattened) after
-    /// `loss.backward()` gave `store`: the fast GCN's from its side channel, the
-    /// rest from candle; a parameter off the graph gets zeros.
-    pub fn gradients(
-        &self,
-        fwd: &Forward,
-        store: &candle_core::backprop::GradStore,
-    ) -> anyhow::Result<Vec<Vec<f32>>> {
-        let mut side: std::collections::HashMap<String, Vec<f32>> = match &fwd.gcn_grads {
-            Some(slot) => slot
-                .lock()
-                .unwrap()
-                .take()
-                .context("the GCN's gradients are missing: was backward run on this forward?")?
-                .by_name
-                .into_iter()
-                .collect(),
-            None => Default::default(),
-        };
-        let mut out = Vec::with_capacity(self.vars.len());
-        for (name, var) in &self.vars {
-            out.push(match side.remove(name) {
-                Some(g) => g,
-                None => match store.get(var.as_tensor()) {
-                    Some(g) => g.flatten_all()?.to_vec1::<f32>()?,
-                    None => vec![0.0; var.elem_count()],
-                },
-            });
-        }
-        Ok(out)
-    }
-
-    /// Reference graph convolution on batch-major h [B, N, F]: X·W, then A·, plus bias.
-    fn gc_plain(&self, h: &Tensor, name: &str) -> anyhow::Result<Tensor> {
-        let s = h.broadcast_matmul(self.var(&format!("{name}.w")))?;
-        let s = self.var(&format!("{name}.a")).broadcast_matmul(&s)?;
-        Ok(s.broadcast_add(self.var(&format!("{name}.b")))?)
-    }
-
-    fn bn_act_plain(
-        &self,
-        y: &Tensor,
-        layer: usize,
-        name: &str,
-        mode: Mode,
-        stats: &mut Vec<BatchStats>,
-    ) -> anyhow::Result<Tensor> {
-        let g = self.var(&format!("{name}.bn.gamma"));
-        let be = self.var(&format!("{name}.bn.beta"));
-        let (b, n, f) = y.dims3()?;
-        match self.layer_dropout(mode, layer) {
-            Some(d) => {
-                let mean = y.mean_keepdim(0)?;
-                let c = y.broadcast_sub(&mean)?;
-                let var = c.sqr()?.mean_keepdim(0)?;
-                let xh = c.broadcast_div(&(&var + BN_EPS as f64)?.sqrt()?)?;
-                let z = xh.broadcast_mul(g)?.broadcast_add(be)?;
-                let mask = Tensor::from_vec(d.mask_bnf(b, n, f), (b, n, f), &self.device)?;
-                stats.push(BatchStats {
-                    mean: mean.flatten_all()?.to_vec1()?,
-                    var: var.flatten_all()?.to_vec1()?,
-                    count: b,
-                });
-                Ok((z.tanh()? * mask)?)
-            }
-            None => {
-                let buf = self.buffers.lock().unwrap();
-                let shape = (n, f);
-                let rm = Tensor::from_vec(
-                    buf[&format!("{name}.bn.running_mean")].clone(),
-                    shape,
-                    &self.device,
-                )?;
-                let rv = Tensor::from_vec(
-                    buf[&format!("{name}.bn.running_var")].clone(),
-                    shape,
-                    &self.device,
-                )?;
-                let xh = y
-                    .broadcast_sub(&rm)?
-                    .broadcast_div(&(rv + BN_EPS as f64)?.sqrt()?)?;
-                Ok(xh.broadcast_mul(g)?.broadcast_add(be)?.tanh()?)
-            }
-        }
-    }
-
-    fn gcn_plain(
-        &self,
-        x: &Tensor,
-        mode: Mode,
-        stats: &mut Vec<BatchStats>,
-    ) -> anyhow::Result<Tensor> {
-        let x = x.transpose(1, 2)?.contiguous()?; // [B, N, F]
-        let mut layer = 0;
-        let y = self.gc_plain(&x, "gcn.in")?;
-        let mut y = self.bn_act_plain(&y, layer, "gcn.in", mode, stats)?;
-        for s in 0..self.cfg.stages {
-            let mut z = y.clone();
-            for part in 1..=2 {
-                layer += 1;
-                let name = format!("gcn.b{s}.{part}");
-                z = self.gc_plain(&z, &name)?;
-                z = self.bn_act_plain(&z, layer, &name, mode, stats)?;
-            }
-            y = (z + y)?;
-        }
-        let out = (self.gc_plain(&y, "gcn.out")? + x)?;
-        Ok(out
-            .narrow(1, 0, self.cfg.features)?
-            .narrow(2, 0, self.cfg.dct_n)?
-            .transpose(1, 2)?
-            .contiguous()?)
     }
 
     /// Forward pass. `windows[i]` = window i (0 = current) as [B, ≥history, 66]

@@ -1,7 +1,6 @@
 //! PNG plots (plotters): training loss and validation MPJPE per epoch, and MPJPE
 //! per future frame for compared models.
 
-use crate::checkpoint::TrainState;
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
@@ -83,11 +82,16 @@ where
 }
 
 /// Training loss and validation MPJPE (mm) per epoch.
-pub fn training_curves(path: &Path, name: &str, state: &TrainState) -> anyhow::Result<()> {
+pub fn training_curves(
+    path: &Path,
+    name: &str,
+    train_loss: &[f64],
+    val_mpjpe: &[f64],
+) -> anyhow::Result<()> {
     let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err)?;
-    let n = state.train_loss.len().max(1);
-    let (lo, hi) = range_of(state.train_loss.iter().chain(&state.val_mpjpe).copied());
+    let n = train_loss.len().max(1);
+    let (lo, hi) = range_of(train_loss.iter().chain(val_mpjpe).copied());
     let mut chart = ChartBuilder::on(&root)
         .caption(
             format!("{name}: training loss and validation MPJPE"),
@@ -107,8 +111,8 @@ pub fn training_curves(path: &Path, name: &str, state: &TrainState) -> anyhow::R
         .draw()
         .map_err(plot_err)?;
     for (k, (label, ys)) in [
-        ("train loss (mean per-joint L2)", &state.train_loss),
-        ("validation MPJPE (S11)", &state.val_mpjpe),
+        ("train loss (mean per-joint L2)", train_loss),
+        ("validation MPJPE (S11)", val_mpjpe),
     ]
     .into_iter()
     .enumerate()

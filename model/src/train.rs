@@ -4,17 +4,19 @@
 //! data parallelism over single-threaded workers, a checkpoint folder committed
 //! atomically after every epoch, and exact resumption.
 
-use crate::checkpoint::{self, TrainState};
 use crate::config::ModelConfig;
 use crate::data::{self, Sample, Sequence};
+use crate::kernels::ops::BatchStats;
 use crate::net::{mpjpe_loss, Mode, Net};
-use crate::ops::BatchStats;
 use crate::rng::{mix, Rng};
 use anyhow::Context;
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
+
+mod state;
+pub use state::{read_state, TrainState, OPTIMIZER_FILE, PLOT_FILE, STATE_FILE};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -30,7 +32,7 @@ pub struct TrainConfig {
     pub workers: usize,
     /// Every `val_skip`-th start frame of the validation sequences.
     pub val_skip: usize,
-    /// Precision of the matrix products (see `bf16.rs`); checkpoints from
+    /// Precision of the matrix products (see `kernels/bf16.rs`); checkpoints from
     /// before the choice existed were trained in f32.
     #[serde(default)]
     pub precision: crate::Precision,
@@ -240,7 +242,7 @@ pub fn train(
     progress: bool,
 ) -> anyhow::Result<TrainState> {
     let (net, mut adam, mut state) = if resume {
-        let (net, adam, state) = checkpoint::load_training(out)?;
+        let (net, adam, state) = state::load_training(out)?;
         anyhow::ensure!(
             net.cfg == inputs.model,
             "{}: the checkpoint's model config differs from the one requested",
@@ -375,7 +377,7 @@ pub fn train(
                 lr
             );
         }
-        checkpoint::save_training(out, &net, &adam, &state)?;
+        state::save_training(out, &net, &adam, &state)?;
     }
     Ok(state)
 }

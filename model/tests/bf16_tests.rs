@@ -1,8 +1,8 @@
 //! Mixed-precision training against f32 training on the real data.
 
-use model::bf16::Unit;
 use model::data::Sample;
 use model::net::Net;
+use model::runtime::Unit;
 use model::train::{batch_gradients, clip_global_norm, Adam};
 use model::{Fusion, ModelConfig, Precision};
 

@@ -2,44 +2,8 @@ mod common;
 
 use common::*;
 use model::eval::{self, Protocol};
-use model::mt::{protocol_starts, RandomState};
 use model::net::Net;
 use model::Fusion;
-
-/// The SRNN draws equal numpy's legacy RandomState(1234567890) (fixture made by
-/// tests/fixtures/make_numpy_draws.py).
-#[test]
-fn protocol_draws_match_numpy() {
-    let text = std::fs::read_to_string(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/numpy_draws.json"
-    ))
-    .unwrap();
-    let fx: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let mut rs = RandomState::new(1234567890);
-    for v in fx["raw_u32"].as_array().unwrap() {
-        assert_eq!(rs.next_u32() as u64, v.as_u64().unwrap());
-    }
-    let cases = fx["cases"].as_array().unwrap();
-    assert!(cases.len() >= 3);
-    for c in cases {
-        let (a, b) = protocol_starts(
-            c["frames1"].as_u64().unwrap() as usize,
-            c["frames2"].as_u64().unwrap() as usize,
-        )
-        .unwrap();
-        let want = |k: &str| -> Vec<usize> {
-            c[k].as_array()
-                .unwrap()
-                .iter()
-                .map(|x| x.as_u64().unwrap() as usize)
-                .collect()
-        };
-        assert_eq!(a, want("starts1"));
-        assert_eq!(b, want("starts2"));
-    }
-    assert!(protocol_starts(160, 500).is_err());
-}
 
 #[test]
 fn evaluation_is_deterministic_and_complete() {

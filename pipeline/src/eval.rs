@@ -39,7 +39,7 @@ pub struct EvalArgs {
 }
 
 pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
-    crate::train::single_threaded_kernels();
+    model::runtime::configure_threads();
     if !a.compare.is_empty() {
         let mut runs = Vec::new();
         for r in &a.compare {

@@ -87,18 +87,18 @@ enum BenchCommand {
 /// Settings read from the environment, checked before any work.
 fn check_environment() -> anyhow::Result<()> {
     check_amx()?;
-    let var = model::bf16::UNIT_VAR;
+    let var = model::runtime::UNIT_VAR;
     match std::env::var(var) {
         Err(std::env::VarError::NotPresent) => Ok(()),
         Err(std::env::VarError::NotUnicode(v)) => {
             anyhow::bail!("{var}={v:?}: must be amx, avx512bf16 or f32")
         }
         Ok(v) => {
-            let unit = model::bf16::Unit::parse(&v)?;
+            let unit = model::runtime::Unit::parse(&v)?;
             anyhow::ensure!(
                 unit.usable(),
                 "{var}={v}: this CPU (or NEFT_AMX=0) does not allow that unit; the best here is {}",
-                model::bf16::Unit::selected().name()
+                model::runtime::Unit::selected().name()
             );
             Ok(())
         }

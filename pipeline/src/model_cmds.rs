@@ -132,7 +132,7 @@ pub fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
 }
 
 pub fn predict(a: &PredictArgs) -> anyhow::Result<()> {
-    crate::train::single_threaded_kernels();
+    model::runtime::configure_threads();
     let pred = Predictor::load(&a.checkpoint)?.on_device(&model::select_device(&a.device)?)?;
     pred.net().set_eval_threads(a.threads);
     pred.net()
@@ -200,7 +200,7 @@ pub fn checkpoint_precision(
 ) -> anyhow::Result<model::Precision> {
     Ok(match asked {
         Some(p) => p,
-        None => model::checkpoint::read_state(dir)?
+        None => model::train::read_state(dir)?
             .map(|s| s.train.precision)
             .unwrap_or_default(),
     })
@@ -311,7 +311,7 @@ fn bench_one(
 }
 
 pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
-    crate::train::single_threaded_kernels();
+    model::runtime::configure_threads();
     let seqs = bench_sequences(400);
     let configs = [
         ModelConfig::default(),
@@ -350,22 +350,23 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
     if a.device == "cpu" {
         println!(
             "f32 prediction products: {}",
-            if model::amx::available() {
+            if model::runtime::amx_available() {
                 "AMX tile unit (f32 split into bf16 parts, f32 accumulation; NEFT_AMX=0 for the vector units)"
             } else {
                 "vector units (no AMX tile unit here, or NEFT_AMX=0)"
             }
         );
-        let unit = model::bf16::Unit::selected();
+        let unit = model::runtime::Unit::selected();
         println!(
             "bf16 products (f32 accumulation): {} ({}; {}=avx512bf16 or f32 forces a lower unit)",
             unit.name(),
             match unit {
-                model::bf16::Unit::Amx => "AMX tile unit",
-                model::bf16::Unit::Avx512Bf16 => "AVX512-BF16 vdpbf16ps, no AMX here or NEFT_AMX=0",
-                model::bf16::Unit::F32 => "no bf16 unit here: f32 products",
+                model::runtime::Unit::Amx => "AMX tile unit",
+                model::runtime::Unit::Avx512Bf16 =>
+                    "AVX512-BF16 vdpbf16ps, no AMX here or NEFT_AMX=0",
+                model::runtime::Unit::F32 => "no bf16 unit here: f32 products",
             },
-            model::bf16::UNIT_VAR
+            model::runtime::UNIT_VAR
         );
     }
     println!("| model | precision | product unit | parameters | train samples/s | batch-1 predict median ms | p90 ms |");

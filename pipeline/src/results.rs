@@ -7,8 +7,8 @@
 //! the figures (the paper's Fig. 4 and Fig. 5) from those folders alone.
 
 use anyhow::Context;
-use model::checkpoint::TrainState;
 use model::eval::{MpjpeReport, PhaseInfo};
+use model::train::TrainState;
 use model::ModelConfig;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;

@@ -122,22 +122,13 @@ impl TrainArgs {
 /// trained yet; `--precision bf16` is the faster choice on a CPU with a bf16 unit.
 pub const DEFAULT_PRECISION: model::Precision = model::Precision::F32;
 
-/// candle's matmul and elementwise pools fight on two cores; one thread per worker
-/// is the fast setting, so it is the default unless the caller chose otherwise.
-pub fn single_threaded_kernels() {
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        std::env::set_var("RAYON_NUM_THREADS", "1");
-    }
-    model::tune_allocator();
-}
-
 pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
-    single_threaded_kernels();
+    model::runtime::configure_threads();
     let cfg = a.model_config()?;
     let mut tc = a.train_config()?;
     if a.resume && a.precision.is_none() {
         // A resumed run keeps the precision it was started with.
-        if let Some(state) = model::checkpoint::read_state(&a.out)? {
+        if let Some(state) = model::train::read_state(&a.out)? {
             tc.precision = state.train.precision;
         }
     }
@@ -187,7 +178,7 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
         tc.batch,
         tc.workers,
         tc.precision,
-        model::bf16::unit_for(tc.precision).name()
+        model::runtime::product_unit(tc.precision).name()
     );
     let state = model::train::train(&inputs, &a.out, a.resume, !a.quiet)?;
     eprintln!(

@@ -6,7 +6,7 @@
 
 use super::Net;
 use crate::config::{Fusion, CONV_K1, CONV_K2};
-use crate::gcn::RawMat;
+use crate::kernels::matrix::RawMat;
 use candle_core::Tensor;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -115,7 +115,7 @@ impl Net {
             }
         };
         if self.eval_threads() > 1 && tasks.len() > 1 {
-            crate::gcn::helper_pool().in_place_scope(|sc| {
+            crate::kernels::gcn::helper_pool().in_place_scope(|sc| {
                 sc.spawn(|_| work());
                 work();
             });
@@ -207,7 +207,7 @@ impl Net {
         let r1 = out_rows + CONV_K2 - 1;
         let unit = self.product_unit();
         let mut h1 = vec![0f32; r1 * ch];
-        crate::bf16::gemm_into(
+        crate::kernels::bf16::gemm_into(
             unit,
             &mut h1,
             ch,
@@ -218,7 +218,7 @@ impl Net {
         h1.iter_mut().for_each(|v| *v = v.max(0.0));
         let r2 = out_rows;
         let mut h2 = vec![0f32; r2 * ch];
-        crate::bf16::gemm_into(
+        crate::kernels::bf16::gemm_into(
             unit,
             &mut h2,
             ch,

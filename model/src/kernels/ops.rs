@@ -1,58 +1,15 @@
-//! Fused kernels of the graph network's inner loop (used by `gcn.rs`): batch
+//! Fused kernels of the graph network's inner loop (used by `gcn`): batch
 //! norm (training statistics or running statistics) + tanh + dropout in one
 //! pass, with a backward pass that recomputes tanh instead of storing it. Activations use the node-major
 //! layout `[nodes, batch, features]`, so per-(node, feature) statistics over the
 //! batch are contiguous, vectorisable loops.
 
+#[cfg(target_arch = "x86_64")]
+use super::simd_level;
 use candle_core::{CpuStorage, Layout, Result, Shape, Tensor};
 
 /// Batch-norm epsilon (PyTorch's default).
-pub const BN_EPS: f32 = 1e-5;
-
-/// 2 = AVX-512, 1 = AVX2+FMA, 0 = baseline (detected once).
-#[cfg(target_arch = "x86_64")]
-fn simd_level() -> u8 {
-    static LEVEL: std::sync::OnceLock<u8> = std::sync::OnceLock::new();
-    *LEVEL.get_or_init(|| {
-        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512dq") {
-            2
-        } else if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-            1
-        } else {
-            0
-        }
-    })
-}
-
-/// Compile a kernel three times (baseline, AVX2, AVX-512) and pick at run time,
-/// so the binary runs everywhere but uses the wide units where they exist.
-macro_rules! multiversion {
-    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
-        $(#[$m])*
-        #[allow(clippy::too_many_arguments)]
-        $vis fn $name($($arg: $ty),*) {
-            #[inline(always)]
-            #[allow(clippy::too_many_arguments)]
-            fn body($($arg: $ty),*) $body
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f,avx512dq,avx512bw,avx512vl,avx2,fma")]
-                #[allow(clippy::too_many_arguments)]
-                unsafe fn v4($($arg: $ty),*) { body($($arg),*) }
-                #[target_feature(enable = "avx2,fma")]
-                #[allow(clippy::too_many_arguments)]
-                unsafe fn v3($($arg: $ty),*) { body($($arg),*) }
-                match simd_level() {
-                    // SAFETY: the CPU has the enabled features (detected above).
-                    2 => return unsafe { v4($($arg),*) },
-                    1 => return unsafe { v3($($arg),*) },
-                    _ => {}
-                }
-            }
-            body($($arg),*)
-        }
-    };
-}
+pub(crate) const BN_EPS: f32 = 1e-5;
 
 multiversion! {
     /// Training forward of one row: out = mask · tanh((y − μ)·σ⁻¹·γ + β).
@@ -93,49 +50,6 @@ multiversion! {
         let it = gy.iter_mut().zip(gz).zip(xh).zip(is).zip(gg).zip(ga).zip(gb);
         for ((((((o, &z), &x), &s), &g), &a), &b) in it {
             *o = g * s * (z - b * inv_b - x * a * inv_b);
-        }
-    }
-}
-
-multiversion! {
-    /// A row split into bf16 parts for the tile unit (see `amx::split`).
-    pub(crate) fn split_row(x: &[f32], hi: &mut [u16], lo: &mut [u16]) {
-        for ((&v, h), l) in x.iter().zip(hi).zip(lo) {
-            let (a, b) = crate::amx::split(v);
-            *h = (a >> 16) as u16;
-            *l = (b >> 16) as u16;
-        }
-    }
-}
-
-multiversion! {
-    /// Two rows split into bf16 parts and interleaved into the tile unit's pair
-    /// layout: `even`'s part in the low half, `odd`'s in the high half.
-    pub(crate) fn split_pair_row(even: &[f32], odd: &[f32], hi: &mut [u32], lo: &mut [u32]) {
-        for (((&e, &o), h), l) in even.iter().zip(odd).zip(hi).zip(lo) {
-            let (eh, el) = crate::amx::split(e);
-            let (oh, ol) = crate::amx::split(o);
-            *h = (eh >> 16) | oh;
-            *l = (el >> 16) | ol;
-        }
-    }
-}
-
-multiversion! {
-    /// A row rounded to bf16 (see `bf16::round`).
-    pub(crate) fn bf16_row(x: &[f32], out: &mut [u16]) {
-        for (&v, o) in x.iter().zip(out) {
-            *o = (crate::bf16::round(v) >> 16) as u16;
-        }
-    }
-}
-
-multiversion! {
-    /// Two rows rounded to bf16 and interleaved into the pair layout: `even`'s
-    /// value in the low half, `odd`'s in the high half.
-    pub(crate) fn bf16_pair_row(even: &[f32], odd: &[f32], out: &mut [u32]) {
-        for ((&e, &o), d) in even.iter().zip(odd).zip(out) {
-            *d = (crate::bf16::round(e) >> 16) | crate::bf16::round(o);
         }
     }
 }
@@ -231,7 +145,7 @@ unsafe fn affine_tanh_avx512(src: *const f32, dst: *mut f32, n: usize, a: &[f32]
 /// compiles to straight-line, vectorisable code; max error ~1e-7 on f32.
 #[inline(always)]
 #[allow(clippy::excessive_precision)]
-pub fn fast_tanh(x: f32) -> f32 {
+pub(crate) fn fast_tanh(x: f32) -> f32 {
     const CLAMP: f32 = 7.905_311;
     let x = x.clamp(-CLAMP, CLAMP);
     let x2 = x * x;
@@ -254,7 +168,7 @@ pub fn fast_tanh(x: f32) -> f32 {
 /// mask is the same whatever the memory layout or batch split, costs a few
 /// integer multiplies per element and needs no stored state.
 #[inline(always)]
-pub fn keep(seed: u32, index: u32, threshold: u32) -> bool {
+pub(crate) fn keep(seed: u32, index: u32, threshold: u32) -> bool {
     let mut x = index.wrapping_mul(0x9E37_79B9) ^ seed;
     x ^= x >> 16;
     x = x.wrapping_mul(0x7feb_352d);
@@ -266,20 +180,20 @@ pub fn keep(seed: u32, index: u32, threshold: u32) -> bool {
 
 /// Dropout parameters of one layer call.
 #[derive(Clone, Copy, Debug)]
-pub struct Dropout {
+pub(crate) struct Dropout {
     /// Drop probability.
-    pub p: f32,
-    pub seed: u32,
+    pub(crate) p: f32,
+    pub(crate) seed: u32,
     /// Offset of this worker's first sample within the whole batch, and the
     /// whole batch's size: the mask index is the sample's logical position.
-    pub batch_offset: usize,
+    pub(crate) batch_offset: usize,
 }
 
 impl Dropout {
-    pub fn threshold(&self) -> u32 {
+    pub(crate) fn threshold(&self) -> u32 {
         (self.p as f64 * 4294967296.0).min(4294967295.0) as u32
     }
-    pub fn scale(&self) -> f32 {
+    pub(crate) fn scale(&self) -> f32 {
         if self.p >= 1.0 {
             0.0
         } else {
@@ -288,11 +202,11 @@ impl Dropout {
     }
     /// Logical index of element (sample b, node n, feature f) in a [B, N, F] batch.
     #[inline(always)]
-    pub fn index(&self, b: usize, n: usize, f: usize, nodes: usize, feats: usize) -> u32 {
+    pub(crate) fn index(&self, b: usize, n: usize, f: usize, nodes: usize, feats: usize) -> u32 {
         (((self.batch_offset + b) * nodes + n) * feats + f) as u32
     }
     /// The mask (0 or 1/(1-p)) as a [B, N, F] row-major vector.
-    pub fn mask_bnf(&self, batch: usize, nodes: usize, feats: usize) -> Vec<f32> {
+    pub(crate) fn mask_bnf(&self, batch: usize, nodes: usize, feats: usize) -> Vec<f32> {
         let (t, s) = (self.threshold(), self.scale());
         let mut out = Vec::with_capacity(batch * nodes * feats);
         for b in 0..batch {
@@ -363,8 +277,8 @@ pub(crate) fn batch_stats(
 /// im2col for a 1-D convolution over time-major frames: x [B, L, C] →
 /// [B, L − k + 1, k·C] (column j·C + c = x[t + j, c]). Its backward scatters the
 /// gradient back in one pass (a narrow + cat chain would pad with zeros per tap).
-pub struct Im2Col {
-    pub k: usize,
+pub(crate) struct Im2Col {
+    pub(crate) k: usize,
 }
 
 impl candle_core::CustomOp1 for Im2Col {

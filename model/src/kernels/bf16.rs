@@ -15,137 +15,11 @@
 //! scratch block. Operands may be strided views (transposes cost nothing but a
 //! slower packing loop).
 
-use crate::amx::{self, BLOCK};
-use crate::gcn::RawMat;
-use serde::{Deserialize, Serialize};
+use super::amx::{self, BLOCK};
+use super::convert::{self, round};
+use super::matrix::{self, RawMat};
+use super::unit::Unit;
 use std::cell::RefCell;
-use std::sync::OnceLock;
-
-/// Precision of the matrix products.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Precision {
-    /// f32 operands (checkpoints written before the choice existed read as f32).
-    #[default]
-    F32,
-    /// bf16 operands, f32 accumulation.
-    Bf16,
-}
-
-impl std::str::FromStr for Precision {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> anyhow::Result<Self> {
-        match s {
-            "f32" => Ok(Precision::F32),
-            "bf16" => Ok(Precision::Bf16),
-            _ => anyhow::bail!("unknown precision `{s}` (expected f32 or bf16)"),
-        }
-    }
-}
-
-impl std::fmt::Display for Precision {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Precision::F32 => "f32",
-            Precision::Bf16 => "bf16",
-        })
-    }
-}
-
-/// The unit that runs bf16 products.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Unit {
-    /// No bf16 unit: products in f32 on the vector units.
-    F32,
-    /// AVX512-BF16 (`vdpbf16ps`: 16 lanes of 2-term bf16 dot products).
-    Avx512Bf16,
-    /// The AMX tile unit (`tdpbf16ps`).
-    Amx,
-}
-
-/// The environment variable that forces a lower unit (for tests and
-/// comparisons): `amx`, `avx512bf16` or `f32`.
-pub const UNIT_VAR: &str = "NEFT_BF16_UNIT";
-
-impl Unit {
-    pub fn name(self) -> &'static str {
-        match self {
-            Unit::F32 => "f32",
-            Unit::Avx512Bf16 => "avx512bf16",
-            Unit::Amx => "amx",
-        }
-    }
-
-    /// Parse a [`UNIT_VAR`] value.
-    pub fn parse(s: &str) -> anyhow::Result<Unit> {
-        match s {
-            "amx" => Ok(Unit::Amx),
-            "avx512bf16" => Ok(Unit::Avx512Bf16),
-            "f32" => Ok(Unit::F32),
-            _ => anyhow::bail!("{UNIT_VAR}=`{s}`: expected amx, avx512bf16 or f32"),
-        }
-    }
-
-    /// Whether this CPU (and, for AMX, the kernel and `NEFT_AMX`) allows the unit.
-    pub fn usable(self) -> bool {
-        match self {
-            Unit::F32 => true,
-            Unit::Avx512Bf16 => avx512bf16(),
-            // The tile path also converts with AVX512-BF16-era instructions.
-            Unit::Amx => amx::available() && avx512bf16(),
-        }
-    }
-
-    /// The fastest unit here, or the one [`UNIT_VAR`] asks for when that is
-    /// lower (a higher one than the CPU has falls back to the best it has; `neft`
-    /// rejects that up front).
-    pub fn selected() -> Unit {
-        static UNIT: OnceLock<Unit> = OnceLock::new();
-        *UNIT.get_or_init(|| {
-            let best = [Unit::Amx, Unit::Avx512Bf16, Unit::F32]
-                .into_iter()
-                .find(|u| u.usable())
-                .unwrap_or(Unit::F32);
-            match std::env::var(UNIT_VAR)
-                .ok()
-                .and_then(|v| Unit::parse(&v).ok())
-            {
-                Some(u) => u.min(best),
-                None => best,
-            }
-        })
-    }
-}
-
-/// The unit products of `precision` run on here.
-pub fn unit_for(precision: Precision) -> Unit {
-    match precision {
-        Precision::F32 => Unit::F32,
-        Precision::Bf16 => Unit::selected(),
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-fn avx512bf16() -> bool {
-    static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| {
-        is_x86_feature_detected!("avx512f")
-            && is_x86_feature_detected!("avx512bw")
-            && is_x86_feature_detected!("avx512bf16")
-    })
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-fn avx512bf16() -> bool {
-    false
-}
-
-/// x rounded to bf16 (nearest, ties to even), as the high half of a u32.
-#[inline(always)]
-pub(crate) fn round(x: f32) -> u32 {
-    let b = x.to_bits();
-    b.wrapping_add(0x7fff + ((b >> 16) & 1)) & 0xffff_0000
-}
 
 /// One cache line of packed values.
 #[repr(C, align(64))]
@@ -182,7 +56,7 @@ unsafe fn pack_left(a: RawMat, dst: *mut u16, rows_p: usize, kp: usize) {
         for i in 0..m {
             let src = std::slice::from_raw_parts(a.ptr.add(i * a.rs), k);
             let d = std::slice::from_raw_parts_mut(dst.add(i * kp), kp);
-            crate::ops::bf16_row(src, &mut d[..k]);
+            convert::bf16_row(src, &mut d[..k]);
             d[k..].fill(0);
         }
     } else {
@@ -228,7 +102,7 @@ unsafe fn pack_right(b: RawMat, dst: *mut u32, kp: usize, np: usize) {
                 &zeros[..]
             };
             let d = std::slice::from_raw_parts_mut(dst.add(p * np), np);
-            crate::ops::bf16_pair_row(even, odd, &mut d[..n]);
+            convert::bf16_pair_row(even, odd, &mut d[..n]);
             d[n..].fill(0);
         }
     } else {
@@ -259,7 +133,7 @@ unsafe fn pack_right(b: RawMat, dst: *mut u32, kp: usize, np: usize) {
 /// (`Unit::F32`: f32 operands, gemm), single-threaded.
 ///
 /// # Safety
-/// As `gcn::gemm_raw`.
+/// As `matrix::gemm_raw`.
 pub(crate) unsafe fn gemm_raw(
     unit: Unit,
     dst: *mut f32,
@@ -275,7 +149,7 @@ pub(crate) unsafe fn gemm_raw(
         return;
     }
     if unit == Unit::F32 || k == 0 || !unit.usable() {
-        return crate::gcn::gemm_raw(dst, dst_rs, accumulate, a, b);
+        return matrix::gemm_raw(dst, dst_rs, accumulate, a, b);
     }
     let (mp, kp, np) = (amx::pad(m), amx::pad(k), amx::pad(n));
     PACKS.with(|packs| {
@@ -358,7 +232,7 @@ pub(crate) fn gemm_into(
             "matmul output out of bounds"
         );
     }
-    // SAFETY: as gcn::gemm_into (views bounds-checked from live slices; dst exclusive).
+    // SAFETY: views are bounds-checked from live slices (`RawMat::of`); dst is exclusive.
     unsafe { gemm_raw(unit, dst.as_mut_ptr(), dst_rs, accumulate, a, b) }
 }
 
@@ -458,7 +332,7 @@ const CONFIG: TileConfig = TileConfig {
 /// Load the tile configuration on this thread.
 ///
 /// # Safety
-/// [`amx::available`] must be true.
+/// [`super::unit::amx_available`] must be true.
 #[cfg(target_arch = "x86_64")]
 unsafe fn tile_config() {
     std::arch::asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
@@ -532,8 +406,8 @@ unsafe fn tile_block(p: &Packed, bi: usize, bj: usize, c: *mut f32, c_rs: usize,
 /// x [m, k] · w [k, n] with bf16 operands on `unit` as a candle op with its
 /// backward (dx = g·wᵀ, dw = xᵀ·g, both on the same unit): the key/query
 /// convolutions' products in training.
-pub struct Matmul {
-    pub unit: Unit,
+pub(crate) struct Matmul {
+    pub(crate) unit: Unit,
 }
 
 fn contiguous<'a>(
@@ -760,7 +634,10 @@ mod tests {
             assert_eq!(Unit::parse(u.name()).unwrap(), u);
         }
         assert!(Unit::parse("avx2").is_err());
-        assert_eq!("bf16".parse::<Precision>().unwrap(), Precision::Bf16);
-        assert!("fp16".parse::<Precision>().is_err());
+        assert_eq!(
+            "bf16".parse::<crate::config::Precision>().unwrap(),
+            crate::config::Precision::Bf16
+        );
+        assert!("fp16".parse::<crate::config::Precision>().is_err());
     }
 }

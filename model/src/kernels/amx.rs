@@ -24,7 +24,7 @@
 //!
 //! A product works on 32 × 32 output blocks (2 × 2 tiles of 16 × 16).
 
-use std::sync::OnceLock;
+use super::convert;
 
 /// Rows and columns are padded to multiples of this (one 2 × 2 tile block).
 pub(crate) const BLOCK: usize = 32;
@@ -34,75 +34,6 @@ pub(crate) fn pad(n: usize) -> usize {
     n.div_ceil(BLOCK) * BLOCK
 }
 
-/// Whether AMX products can run here: the CPU has AMX-TILE and AMX-BF16, the
-/// kernel enables tile state, and granted this process its use. Setting
-/// `NEFT_AMX=0` turns them off (for comparisons and for the vector-unit path);
-/// `neft` accepts only 0 or 1 there.
-pub fn available() -> bool {
-    static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    *AVAILABLE.get_or_init(|| {
-        if std::env::var("NEFT_AMX").is_ok_and(|v| v == "0") {
-            return false;
-        }
-        detect()
-    })
-}
-
-#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
-fn detect() -> bool {
-    use std::arch::x86_64::__cpuid_count;
-    let leaf1 = __cpuid_count(1, 0);
-    let leaf7 = __cpuid_count(7, 0);
-    let osxsave = leaf1.ecx & (1 << 27) != 0;
-    let amx_bf16 = leaf7.edx & (1 << 22) != 0;
-    let amx_tile = leaf7.edx & (1 << 24) != 0;
-    if !(osxsave && amx_bf16 && amx_tile) {
-        return false;
-    }
-    let xcr0_lo: u32;
-    // SAFETY: xgetbv is available when OSXSAVE is set (checked above).
-    unsafe {
-        std::arch::asm!("xgetbv", in("ecx") 0u32, out("eax") xcr0_lo, out("edx") _,
-            options(nomem, nostack, preserves_flags));
-    }
-    // XTILECFG (bit 17) and XTILEDATA (bit 18) enabled by the kernel.
-    if xcr0_lo & (3 << 17) != 3 << 17 {
-        return false;
-    }
-    // Linux hands tile state out per process on request.
-    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
-    const XFEATURE_XTILEDATA: libc::c_long = 18;
-    // SAFETY: a plain system call with integer arguments.
-    unsafe {
-        libc::syscall(
-            libc::SYS_arch_prctl,
-            ARCH_REQ_XCOMP_PERM,
-            XFEATURE_XTILEDATA,
-        ) == 0
-    }
-}
-
-#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
-fn detect() -> bool {
-    false
-}
-
-/// The two bf16 parts of x (as the high halves of f32 bit patterns):
-/// hi = x rounded to bf16 (nearest, ties to even), lo = (x − hi) rounded.
-/// (|x| above bf16's largest finite value, ~3.39e38, rounds to infinity; the
-/// model's operands are many orders of magnitude below that.)
-#[inline(always)]
-pub(crate) fn split(x: f32) -> (u32, u32) {
-    #[inline(always)]
-    fn round(x: f32) -> u32 {
-        let b = x.to_bits();
-        b.wrapping_add(0x7fff + ((b >> 16) & 1)) & 0xffff_0000
-    }
-    let hi = round(x);
-    (hi, round(x - f32::from_bits(hi)))
-}
-
-/// One cache line: tile rows are loaded 64 bytes at a time, and a row that
 /// straddles two lines costs two loads.
 #[repr(C, align(64))]
 #[derive(Clone, Copy)]
@@ -285,7 +216,7 @@ impl LeftWriter {
             let at = offset + r * width + (c0 - start);
             let hi = std::slice::from_raw_parts_mut(self.hi.add(at), c1 - c0);
             let lo = std::slice::from_raw_parts_mut(self.lo.add(at), c1 - c0);
-            crate::ops::split_row(s, hi, lo);
+            convert::split_row(s, hi, lo);
         }
     }
 }
@@ -399,7 +330,7 @@ impl RightWriter {
             };
             let hi = std::slice::from_raw_parts_mut(self.hi.add(p * self.stride + c0), c1 - c0);
             let lo = std::slice::from_raw_parts_mut(self.lo.add(p * self.stride + c0), c1 - c0);
-            crate::ops::split_pair_row(even, odd, hi, lo);
+            convert::split_pair_row(even, odd, hi, lo);
         }
     }
 }
@@ -572,6 +503,8 @@ impl Right {
 
 #[cfg(test)]
 mod tests {
+    use super::super::convert::split;
+    use super::super::unit::amx_available as available;
     use super::*;
 
     fn lcg(seed: &mut u64) -> f32 {
