@@ -23,7 +23,7 @@ mod infer;
 mod plain;
 
 /// Orthonormal DCT-II matrix of size n: D[k, i] = w_k cos(π (i + ½) k / n).
-pub fn dct_matrix(n: usize) -> Vec<f64> {
+pub(crate) fn dct_matrix(n: usize) -> Vec<f64> {
     let mut d = vec![0.0; n * n];
     for k in 0..n {
         let w = if k == 0 {
@@ -60,11 +60,11 @@ pub struct Forward {
 }
 
 pub struct Net {
-    pub cfg: ModelConfig,
+    pub(crate) cfg: ModelConfig,
     /// Trainable parameters by name (ordered).
-    pub vars: BTreeMap<String, Var>,
+    pub(crate) vars: BTreeMap<String, Var>,
     /// Batch-norm running statistics by name (`<layer>.running_mean|running_var`), not trained.
-    pub buffers: Mutex<BTreeMap<String, Vec<f32>>>,
+    pub(crate) buffers: Mutex<BTreeMap<String, Vec<f32>>>,
     /// The GCN's parameters as plain arrays for the fast path; rebuilt after
     /// any parameter or statistics change (see [`Net::invalidate`]).
     gcn_cache: Mutex<Option<Arc<GcnWeights>>>,
@@ -285,6 +285,15 @@ impl Net {
     /// Trainable parameter count (batch-norm running statistics excluded).
     pub fn parameter_count(&self) -> usize {
         self.vars.values().map(|v| v.elem_count()).sum()
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// Trainable parameters by name, in the order of [`Net::gradients`].
+    pub fn parameters(&self) -> &BTreeMap<String, Var> {
+        &self.vars
     }
 
     pub fn device(&self) -> &Device {
@@ -608,4 +617,23 @@ pub fn mpjpe_loss(pred: &Tensor, target: &Tensor) -> anyhow::Result<Tensor> {
     let d = (pred - target)?.reshape((b, t, f / 3, 3))?;
     let sq = d.sqr()?.sum(D::Minus1)?;
     Ok(sq.maximum(f32::MIN_POSITIVE)?.sqrt()?.mean_all()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dct_matrix_is_orthonormal() {
+        for n in [5, 20] {
+            let d = dct_matrix(n);
+            for i in 0..n {
+                for j in 0..n {
+                    let dot: f64 = (0..n).map(|k| d[i * n + k] * d[j * n + k]).sum();
+                    let want = if i == j { 1.0 } else { 0.0 };
+                    assert!((dot - want).abs() < 1e-12, "row {i}·row {j} = {dot}");
+                }
+            }
+        }
+    }
 }

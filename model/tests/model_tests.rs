@@ -2,23 +2,9 @@ mod common;
 
 use common::*;
 use model::data::{self, Sample};
-use model::net::{dct_matrix, mpjpe_loss, Mode, Net};
+use model::net::{mpjpe_loss, Mode, Net};
 use model::train::{batch_gradients, part_gradients, TrainConfig, TrainInputs};
 use model::{Fusion, ModelConfig};
-
-#[test]
-fn dct_matrix_is_orthonormal() {
-    for n in [5, 20] {
-        let d = dct_matrix(n);
-        for i in 0..n {
-            for j in 0..n {
-                let dot: f64 = (0..n).map(|k| d[i * n + k] * d[j * n + k]).sum();
-                let want = if i == j { 1.0 } else { 0.0 };
-                assert!((dot - want).abs() < 1e-12, "row {i}·row {j} = {dot}");
-            }
-        }
-    }
-}
 
 #[test]
 fn parameter_count_matches_reference() {
@@ -27,7 +13,13 @@ fn parameter_count_matches_reference() {
     let net = Net::new(&ModelConfig::default(), 0).unwrap();
     assert_eq!(net.parameter_count(), 3_415_952);
     assert_eq!(format!("{:.2}", net.parameter_count() as f64 / 1e6), "3.42");
-    let buffers: usize = net.buffers.lock().unwrap().values().map(|b| b.len()).sum();
+    let buffers: usize = net
+        .tensors()
+        .unwrap()
+        .iter()
+        .filter(|(name, _)| name.contains(".running_"))
+        .map(|(_, t)| t.elem_count())
+        .sum();
     assert_eq!(buffers, 25 * 2 * 66 * 256);
 }
 
@@ -116,7 +108,7 @@ fn fast_path_matches_plain_path() {
         // norm cancels; the plain path's is ~0 up to rounding.
         let fast_grads = net.gradients(&f, &gf).unwrap();
         let all: Vec<(String, Vec<f32>, Vec<f32>)> = net
-            .vars
+            .parameters()
             .iter()
             .zip(fast_grads)
             .map(|((name, v), a)| {
@@ -321,9 +313,9 @@ fn finite_difference_gradient_check() {
         let all_grads = net.gradients(&f, &store).unwrap();
         let mut checked = 0;
         let mut rng = model::rng::Rng::new(5);
-        let names: Vec<String> = net.vars.keys().cloned().collect();
+        let names: Vec<String> = net.parameters().keys().cloned().collect();
         for (k, name) in names.iter().enumerate() {
-            let var = &net.vars[name];
+            let var = &net.parameters()[name];
             let g: Vec<f64> = all_grads[k].iter().map(|&x| x as f64).collect();
             let norm = g.iter().map(|x| x * x).sum::<f64>().sqrt();
             if norm < 1e-2 {
@@ -503,7 +495,7 @@ fn save_load_gives_identical_outputs() {
         let dir = tempfile::tempdir().unwrap();
         model::checkpoint::save_model(&dir.path().join("m"), &net).unwrap();
         let loaded = model::checkpoint::load_model(&dir.path().join("m")).unwrap();
-        assert_eq!(loaded.cfg, cfg);
+        assert_eq!(*loaded.config(), cfg);
         let a = net
             .forward(&w, Mode::Eval, true)
             .unwrap()
@@ -709,7 +701,7 @@ fn exact_prediction_keeps_gradients_finite() {
         assert!(loss.to_scalar::<f32>().unwrap().is_finite());
         let store = loss.backward().unwrap();
         let grads = net.gradients(&f, &store).unwrap();
-        for ((name, _), g) in net.vars.iter().zip(&grads) {
+        for ((name, _), g) in net.parameters().iter().zip(&grads) {
             let bad = g.iter().filter(|x| !x.is_finite()).count();
             assert_eq!(bad, 0, "fast {fast}: {bad} non-finite gradients of {name}");
         }
