@@ -29,7 +29,7 @@ pub struct TrainState {
     pub seconds: Vec<f64>,
     pub samples_per_s: Vec<f64>,
     /// Per epoch, the unit its matrix products ran on (`amx`, `avx512bf16`
-    /// or `f32`, see `bf16.rs`); empty in checkpoints from before it was kept.
+    /// or `f32`, see `kernels/bf16.rs`); empty in checkpoints from before it was kept.
     #[serde(default)]
     pub units: Vec<String>,
 }
