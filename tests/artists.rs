@@ -361,7 +361,7 @@ fn bad_artist_input_is_a_clear_error_and_writes_nothing() {
 fn a_human36m_bvh_keeps_its_body() {
     use export::sequence::{export_ground_truth, Format};
     let dir = tempfile::tempdir().unwrap();
-    let id: retime::dataset::SequenceId = "S5/walking_1".parse().unwrap();
+    let id: motion::dataset::SequenceId = "S5/walking_1".parse().unwrap();
     let opts = retime::synth::SynthOptions {
         min_frames: 400,
         max_frames: 400,
@@ -405,7 +405,7 @@ fn overlay_of_prediction_over_ground_truth() {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("export/S5/walking_1");
     std::fs::create_dir_all(&input).unwrap();
-    let id: retime::dataset::SequenceId = "S5/walking_1".parse().unwrap();
+    let id: motion::dataset::SequenceId = "S5/walking_1".parse().unwrap();
     let opts = retime::synth::SynthOptions {
         min_frames: 400,
         max_frames: 400,

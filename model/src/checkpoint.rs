@@ -15,7 +15,7 @@ pub const WEIGHTS_FILE: &str = "model.safetensors";
 
 pub(crate) fn write_net(dir: &Path, net: &Net) -> anyhow::Result<()> {
     let cfg = serde_json::to_string_pretty(&net.cfg)?;
-    retime::atomic::write_file(&dir.join(CONFIG_FILE), cfg.as_bytes())?;
+    motion::atomic::write_file(&dir.join(CONFIG_FILE), cfg.as_bytes())?;
     let tensors: HashMap<String, Tensor> = net.tensors()?.into_iter().collect();
     let wpath = dir.join(WEIGHTS_FILE);
     candle_core::safetensors::save(&tensors, &wpath)
@@ -25,7 +25,7 @@ pub(crate) fn write_net(dir: &Path, net: &Net) -> anyhow::Result<()> {
 
 /// Save a bare model (config + weights) as the folder `dir`, atomically.
 pub fn save_model(dir: &Path, net: &Net) -> anyhow::Result<()> {
-    let staging = retime::atomic::StagingDir::for_stage(dir, "train", &[])
+    let staging = motion::atomic::StagingDir::for_stage(dir, "train", &[])
         .with_context(|| format!("creating {}", dir.display()))?;
     write_net(staging.path(), net)?;
     staging

@@ -5,9 +5,9 @@
 use crate::config::ModelConfig;
 use anyhow::Context;
 use candle_core::{Device, Tensor};
-use retime::dataset::SequenceId;
-use retime::fk::{FkOptions, Pose};
-use retime::skeleton::{ACTIONS, JOINTS_USED_22};
+use motion::dataset::SequenceId;
+use motion::fk::{FkOptions, Pose};
+use motion::skeleton::{ACTIONS, JOINTS_USED_22};
 use std::path::{Path, PathBuf};
 
 /// One sequence at 25 Hz.
@@ -56,10 +56,10 @@ impl PeriodSource {
     /// given, else the folder's own `anchors.csv` (a synthetic dataset has one).
     pub fn for_folder(dir: &Path, anchors: Option<&Path>) -> anyhow::Result<PeriodSource> {
         anyhow::ensure!(dir.is_dir(), "data folder {} does not exist", dir.display());
-        let m = dir.join(retime::manifest::MANIFEST_FILE);
+        let m = dir.join(motion::manifest::MANIFEST_FILE);
         let own_csv = dir.join("anchors.csv");
         let anchors = anchors.or_else(|| own_csv.is_file().then_some(own_csv.as_path()));
-        if m.is_file() && retime::manifest::stage_of(dir).as_deref() != Some("synth") {
+        if m.is_file() && motion::manifest::stage_of(dir).as_deref() != Some("synth") {
             return Ok(PeriodSource::Manifest(
                 retime::manifest::RetimeManifest::read(dir)?,
                 m,
@@ -99,7 +99,7 @@ impl PeriodSource {
 
 /// Load the walking sequences of `subjects` from a data folder (raw or retimed).
 pub fn load(dir: &Path, subjects: &[u32], periods: &PeriodSource) -> anyhow::Result<Vec<Sequence>> {
-    let found = retime::dataset::discover(dir)?;
+    let found = motion::dataset::discover(dir)?;
     let mut out = Vec::new();
     for &s in subjects {
         let mine: Vec<_> = found
@@ -113,8 +113,8 @@ pub fn load(dir: &Path, subjects: &[u32], periods: &PeriodSource) -> anyhow::Res
             dir.display()
         );
         for (id, path) in mine {
-            let motion = retime::format::read_motion(path)?;
-            let poses = retime::fk::positions(
+            let motion = motion::format::read_motion(path)?;
+            let poses = motion::fk::positions(
                 &motion,
                 FkOptions {
                     every: 2,

@@ -8,8 +8,8 @@
 use crate::data::{self, Sample, Sequence};
 use crate::net::{Mode, Net};
 use anyhow::Context as _;
-use retime::fk::Pose;
-use retime::skeleton::{ACTIONS, JOINTS_COPIED, JOINTS_USED_22, NUM_JOINTS};
+use motion::fk::Pose;
+use motion::skeleton::{ACTIONS, JOINTS_COPIED, JOINTS_USED_22, NUM_JOINTS};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -229,7 +229,7 @@ fn circular_mean(phases: &[f64]) -> Option<f64> {
 
 /// Left-foot placement phases of one retimed sequence (root zeroed, 25 Hz).
 fn left_foot_phases(poses: &[Pose], period: f64) -> Vec<f64> {
-    use retime::skeleton::{LEFT_FOOT, RIGHT_FOOT};
+    use motion::skeleton::{LEFT_FOOT, RIGHT_FOOT};
     let horiz = |v: glam::DVec3| glam::DVec2::new(v.x, v.z);
     let cycles = (poses.len() as f64 / period).floor() as usize;
     // Walking direction in the root frame: at a right-foot placement the right foot
@@ -458,11 +458,11 @@ pub fn predictions_csv(ev: &Evaluation) -> String {
 
 /// Write an evaluation folder atomically: mpjpe.json, mpjpe.csv, mpjpe.md, predictions.csv.
 pub fn write_evaluation(out: &Path, ev: &Evaluation) -> anyhow::Result<()> {
-    let staging = retime::atomic::StagingDir::for_stage(out, "eval", &[])?;
+    let staging = motion::atomic::StagingDir::for_stage(out, "eval", &[])?;
     let p = staging.path();
     // Errors name the file (the standard library's do not).
     let write =
-        |name: &str, text: String| retime::atomic::write_file(&p.join(name), text.as_bytes());
+        |name: &str, text: String| motion::atomic::write_file(&p.join(name), text.as_bytes());
     write("mpjpe.json", serde_json::to_string_pretty(&ev.report)?)?;
     write("mpjpe.csv", mpjpe_csv(&ev.report))?;
     write("mpjpe.md", markdown_table(&ev.report))?;

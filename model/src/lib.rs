@@ -35,7 +35,7 @@ pub use net::{Mode, Net};
 pub use train::TrainConfig;
 
 use candle_core::Tensor;
-use retime::fk::Pose;
+use motion::fk::Pose;
 use std::path::Path;
 
 /// A trained model ready to predict from 32-joint poses.

@@ -1,6 +1,7 @@
 //! A small deterministic generator (SplitMix64): one u64 of state, so training
 //! checkpoints can store and restore it exactly.
 
+use motion::hash::GOLDEN;
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -11,12 +12,7 @@ pub struct Rng {
 /// Mix two words into one (SplitMix64 finaliser); used to derive per-step and
 /// per-layer seeds.
 pub fn mix(a: u64, b: u64) -> u64 {
-    let mut z = a ^ b
-        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        .wrapping_add(0x6A09_E667_F3BC_C909);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    motion::hash::mix64(a ^ b.wrapping_mul(GOLDEN).wrapping_add(0x6A09_E667_F3BC_C909))
 }
 
 impl Rng {
@@ -24,11 +20,9 @@ impl Rng {
         Rng { state: seed }
     }
     pub fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        let out = motion::hash::splitmix64(self.state);
+        self.state = self.state.wrapping_add(GOLDEN);
+        out
     }
     /// Uniform in [0, 1).
     pub fn next_f64(&mut self) -> f64 {

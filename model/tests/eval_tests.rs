@@ -138,7 +138,7 @@ fn real_data_samples() {
     let seqs = model::data::load(&dir, &[5], &periods).unwrap();
     assert_eq!(seqs.len(), 4);
     for s in &seqs {
-        let raw = retime::format::read_motion(&s.path).unwrap();
+        let raw = motion::format::read_motion(&s.path).unwrap();
         assert_eq!(s.len(), raw.len().div_ceil(2));
         assert_eq!(s.frames.len(), s.len() * 66);
         assert!(

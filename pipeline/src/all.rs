@@ -10,7 +10,7 @@
 use crate::config::Config;
 use crate::stage::{clap_message, Stage};
 use anyhow::{bail, Context, Result};
-use retime::manifest::{sha256_hex, MANIFEST_FILE};
+use motion::manifest::{sha256_hex, MANIFEST_FILE};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
@@ -244,7 +244,7 @@ pub fn run(a: &AllArgs) -> Result<()> {
         cfg.run.anchors = x.display().to_string();
     }
     if let Some(n) = &a.name {
-        retime::names::safe_component(n, "--name").map_err(|e| anyhow::anyhow!("{e}"))?;
+        motion::names::safe_component(n, "--name").map_err(|e| anyhow::anyhow!("{e}"))?;
         cfg.run.name = n.clone();
     }
     let until = match &a.until {
@@ -274,7 +274,7 @@ pub fn run(a: &AllArgs) -> Result<()> {
         inputs.push(PathBuf::from(&cfg.run.anchors));
     }
     let inputs: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
-    retime::atomic::claim_in_place(&root, "all", &inputs)?;
+    motion::atomic::claim_in_place(&root, "all", &inputs)?;
     let state = root.join(".state");
     std::fs::create_dir_all(&state)
         .with_context(|| format!("cannot create {}", state.display()))?;
@@ -323,7 +323,7 @@ pub fn run(a: &AllArgs) -> Result<()> {
                 output_manifest_sha256: mh,
                 seconds: secs,
             };
-            retime::atomic::write_file(
+            motion::atomic::write_file(
                 &record_path,
                 serde_json::to_string_pretty(&rec)?.as_bytes(),
             )?;

@@ -23,7 +23,7 @@ pub enum AnchorsCommand {
 pub fn run(c: &AnchorsCommand) -> Result<()> {
     match c {
         AnchorsCommand::Detect { file } => {
-            let m = retime::format::read_motion(file)?;
+            let m = motion::format::read_motion(file)?;
             let a = detect(&m, DetectOptions::default());
             println!(
                 "{}",
@@ -47,7 +47,7 @@ pub fn run(c: &AnchorsCommand) -> Result<()> {
             );
             for e in &table.entries {
                 let path = e.id.path_in(data);
-                let m = retime::format::read_motion(&path)?;
+                let m = motion::format::read_motion(&path)?;
                 let d = detect(&m, DetectOptions::default());
                 // An end marker (the sequence's last frame) is not a placement.
                 let (e, _) = strip_end_marker(e, m.len());

@@ -18,7 +18,7 @@ pub struct BenchDataArgs {
 }
 
 pub fn run(a: &BenchDataArgs) -> Result<()> {
-    let files = retime::dataset::discover(&a.data)?;
+    let files = motion::dataset::discover(&a.data)?;
     let bytes: u64 = files
         .iter()
         .map(|(_, p)| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0))
@@ -38,7 +38,7 @@ pub fn run(a: &BenchDataArgs) -> Result<()> {
         let t = Instant::now();
         let frames: usize = files
             .par_iter()
-            .map(|(_, p)| retime::format::read_motion(p).map(|m| m.len()))
+            .map(|(_, p)| motion::format::read_motion(p).map(|m| m.len()))
             .collect::<Result<Vec<_>, _>>()?
             .iter()
             .sum();
@@ -54,7 +54,7 @@ pub fn run(a: &BenchDataArgs) -> Result<()> {
     for (_, p) in &files {
         let bytes = std::fs::read(p)?;
         let t = Instant::now();
-        let m = retime::format::parse_motion(&bytes, p)?;
+        let m = motion::format::parse_motion(&bytes, p)?;
         t_parse += t.elapsed().as_secs_f64();
         let t = Instant::now();
         let d = retime::anchors::detect(&m, Default::default());
@@ -66,7 +66,7 @@ pub fn run(a: &BenchDataArgs) -> Result<()> {
         let w = retime::warp::warp(&m, &d, 70.0);
         t_warp += t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let text = retime::format::format_motion(&w);
+        let text = motion::format::format_motion(&w);
         t_format += t.elapsed().as_secs_f64();
         std::hint::black_box(text);
     }

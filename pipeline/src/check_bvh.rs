@@ -5,8 +5,8 @@
 use anyhow::{bail, Context, Result};
 use export::bvh::Bvh;
 use export::check::compare;
-use retime::fk::{positions, FkOptions, Pose};
-use retime::skeleton::FRAME_RATE_HZ;
+use motion::fk::{positions, FkOptions, Pose};
+use motion::skeleton::FRAME_RATE_HZ;
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args, Clone, Debug)]
@@ -126,7 +126,7 @@ pub fn check(a: &CheckBvhArgs) -> Result<CheckOutcome> {
     let reference: Vec<Pose> = match reference_all {
         Some(r) => r.into_iter().step_by(every).collect(),
         None => {
-            let m = retime::format::read_motion(&a.against)?;
+            let m = motion::format::read_motion(&a.against)?;
             positions(
                 &m,
                 FkOptions {
@@ -168,7 +168,7 @@ fn worst_message(o: &CheckOutcome, a: &CheckBvhArgs) -> String {
         "largest error {:.6} mm (frame {}, joint {}) exceeds the tolerance of {} mm",
         o.comparison.max,
         o.comparison.worst.0,
-        retime::skeleton::JOINT_NAMES[o.comparison.worst.1],
+        motion::skeleton::JOINT_NAMES[o.comparison.worst.1],
         a.tolerance_mm
     )
 }
@@ -187,11 +187,11 @@ pub fn json_report(o: &CheckOutcome, a: &CheckBvhArgs) -> serde_json::Value {
         "file": a.file, "against": a.against, "every": o.every, "units": a.units.name(),
         "frames": c.frame_max.len(),
         "mean_mm": c.mean, "max_mm": c.max,
-        "worst": {"frame": c.worst.0, "joint": retime::skeleton::JOINT_NAMES[c.worst.1]},
+        "worst": {"frame": c.worst.0, "joint": motion::skeleton::JOINT_NAMES[c.worst.1]},
         "tolerance_mm": a.tolerance_mm, "mean_tolerance_mm": a.mean_tolerance_mm,
         "passed": o.passed, "worst_passed": o.worst_ok, "mean_passed": o.mean_ok,
-        "joints": (0..retime::skeleton::NUM_JOINTS).map(|j| serde_json::json!({
-            "joint": retime::skeleton::JOINT_NAMES[j], "mean_mm": c.joint_mean[j], "max_mm": c.joint_max[j]})).collect::<Vec<_>>(),
+        "joints": (0..motion::skeleton::NUM_JOINTS).map(|j| serde_json::json!({
+            "joint": motion::skeleton::JOINT_NAMES[j], "mean_mm": c.joint_mean[j], "max_mm": c.joint_max[j]})).collect::<Vec<_>>(),
         "frame_max_mm": c.frame_max,
     })
 }
@@ -318,7 +318,7 @@ mod tests {
             return;
         };
         let txt = dir.join("S5/walking_2.txt");
-        let m = retime::format::read_motion(&txt).unwrap();
+        let m = motion::format::read_motion(&txt).unwrap();
         let tmp = tempfile::tempdir().unwrap();
         // 25 Hz, root zeroed, against the 50 Hz text: every 2nd frame.
         let (_, f) =
@@ -363,7 +363,7 @@ mod tests {
         // Different lengths are an error naming both files.
         let short = tmp.path().join("short.bvh");
         let (_, s) = export_ground_truth(
-            &retime::Motion {
+            &motion::Motion {
                 frames: m.frames[..100].to_vec(),
             },
             2,

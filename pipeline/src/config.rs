@@ -88,7 +88,7 @@ impl Config {
                         "runs" => run.runs = PathBuf::from(s),
                         "name" => {
                             // The run name becomes one folder under `runs`.
-                            retime::names::safe_component(&s, "[run] name")
+                            motion::names::safe_component(&s, "[run] name")
                                 .map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
                             run.name = s
                         }

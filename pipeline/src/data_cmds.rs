@@ -2,7 +2,7 @@
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use retime::fk::{flatten, positions, FkOptions};
+use motion::fk::{flatten, positions, FkOptions};
 use retime::warp::{AnchorSource, PeriodRounding, RetimeOptions};
 use std::io::Write;
 use std::path::PathBuf;
@@ -68,7 +68,7 @@ pub fn retime_options(a: &RetimeArgs) -> RetimeOptions {
 }
 
 pub fn retime(a: &RetimeArgs) -> Result<()> {
-    let n = retime::dataset::discover(&a.data)?.len();
+    let n = motion::dataset::discover(&a.data)?.len();
     let bar = ProgressBar::new(n as u64).with_style(
         ProgressStyle::with_template(
             "retime {bar:30} {pos}/{len} files  {elapsed} (eta {eta})  {msg}",
@@ -112,7 +112,7 @@ pub fn fk(a: &FkArgs) -> Result<()> {
     if a.every == 0 {
         bail!("--every must be at least 1");
     }
-    let m = retime::format::read_motion(&a.file)?;
+    let m = motion::format::read_motion(&a.file)?;
     let poses = positions(
         &m,
         FkOptions {

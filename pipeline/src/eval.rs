@@ -80,11 +80,11 @@ pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
     // Claimed before the work: never over a folder the user owns or an input.
     let mut inputs = vec![ckpt.as_path(), data_dir.as_path()];
     inputs.extend(a.anchors.as_deref());
-    retime::atomic::check_output(out, "eval", &inputs)?;
+    motion::atomic::check_output(out, "eval", &inputs)?;
     let net = model::checkpoint::load_model(ckpt)?;
     net.set_precision(a.precision);
     let periods = model::data::PeriodSource::for_folder(data_dir, a.anchors.as_deref())?;
-    let seqs = model::data::load(data_dir, &retime::skeleton::TEST_SUBJECTS, &periods)?;
+    let seqs = model::data::load(data_dir, &motion::skeleton::TEST_SUBJECTS, &periods)?;
     let mut ev = eval::evaluate(&net, &seqs, protocol)?;
     // Gait phases only mean something where every cycle lasts exactly one period.
     if matches!(periods, model::data::PeriodSource::Manifest(..)) {

@@ -23,9 +23,10 @@ use crate::manifest::{
 use anyhow::{bail, Context, Result};
 use export::sequence::{export_ground_truth, export_prediction, rolling_prediction, Format};
 use indicatif::{ProgressBar, ProgressStyle};
-use retime::dataset::SequenceId;
-use retime::fk::{positions, root_trajectory, FkOptions, Pose};
-use retime::manifest::{sha256_file, RetimeManifest, MANIFEST_FILE};
+use motion::dataset::SequenceId;
+use motion::fk::{positions, root_trajectory, FkOptions, Pose};
+use motion::manifest::{sha256_file, MANIFEST_FILE};
+use retime::manifest::RetimeManifest;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -215,9 +216,9 @@ pub fn run(a: &ExportArgs) -> Result<()> {
             formats.push(*f);
         }
     }
-    retime::atomic::check_output(&a.out, "export", &export_inputs(a))?;
+    motion::atomic::check_output(&a.out, "export", &export_inputs(a))?;
     let src = a.sequence.path_in(&a.data);
-    let motion = retime::format::read_motion(&src)?;
+    let motion = motion::format::read_motion(&src)?;
     anyhow::ensure!(!motion.is_empty(), "{}: no frames", src.display());
     // Load the model and its period before writing anything.
     let predictor = match &a.checkpoint {
@@ -229,7 +230,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         None => None,
     };
 
-    let staging = retime::atomic::StagingDir::for_stage(&a.out, "export", &export_inputs(a))
+    let staging = motion::atomic::StagingDir::for_stage(&a.out, "export", &export_inputs(a))
         .with_context(|| format!("{}: cannot create the output folder", a.out.display()))?;
     let root = staging.path().to_path_buf();
     let seq_dir = root.join(a.sequence.relative_path().with_extension(""));
@@ -409,7 +410,7 @@ mod tests {
         let out = tmp.path().join("out");
         run(&args(&data, &out)).unwrap();
         let bvh = Bvh::read(&out.join("S5/walking_1/gt.bvh")).unwrap();
-        let m = retime::format::read_motion(&data.join("S5/walking_1.txt")).unwrap();
+        let m = motion::format::read_motion(&data.join("S5/walking_1.txt")).unwrap();
         assert_eq!(bvh.frames.len(), m.len().div_ceil(2));
         assert!(out.join("S5/walking_1/gt.glb").is_file());
         let man: serde_json::Value =
@@ -441,7 +442,7 @@ mod tests {
         let Some(data) = testkit::h36m_dir() else {
             return;
         };
-        let m = retime::format::read_motion(&data.join("S5/walking_1.txt")).unwrap();
+        let m = motion::format::read_motion(&data.join("S5/walking_1.txt")).unwrap();
         let observed = positions(
             &m,
             FkOptions {

@@ -7,7 +7,7 @@
 //! absent (`#[serde(default)]`).
 
 use anyhow::{Context, Result};
-use retime::manifest::MANIFEST_FILE;
+use motion::manifest::MANIFEST_FILE;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -49,7 +49,7 @@ impl AsRef<Path> for Kind {
 /// Write a manifest as pretty JSON with sorted keys, atomically.
 pub fn write<T: Serialize>(path: &Path, manifest: &T) -> Result<()> {
     let text = to_pretty(manifest)?;
-    retime::atomic::write_file(path, text.as_bytes())?;
+    motion::atomic::write_file(path, text.as_bytes())?;
     Ok(())
 }
 

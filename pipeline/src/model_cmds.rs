@@ -4,7 +4,7 @@
 use anyhow::Context;
 use model::data::{Sample, Sequence};
 use model::{Fusion, ModelConfig, Predictor};
-use retime::fk::Pose;
+use motion::fk::Pose;
 use std::io::{BufRead, Write};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -80,7 +80,7 @@ pub const MAX_POSITION_MM: f64 = 1e7;
 
 /// One stdin line: 99 expmap values (converted by forward kinematics, root
 /// zeroed) or 96 joint positions (mm). Values must be finite and within
-/// ±[`retime::format::MAX_ABS_VALUE`] (expmap) or ±[`MAX_POSITION_MM`].
+/// ±[`motion::format::MAX_ABS_VALUE`] (expmap) or ±[`MAX_POSITION_MM`].
 pub fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
     let mut vals: Vec<f64> = Vec::with_capacity(99);
     for (i, s) in line
@@ -103,7 +103,7 @@ pub fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
         vals.push(v);
     }
     let limit = if vals.len() == 99 {
-        retime::format::MAX_ABS_VALUE
+        motion::format::MAX_ABS_VALUE
     } else {
         MAX_POSITION_MM
     };
@@ -118,7 +118,7 @@ pub fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
         99 => {
             let mut f = [0.0; 99];
             f.copy_from_slice(&vals);
-            Ok(retime::fk::frame_positions(&f, None))
+            Ok(motion::fk::frame_positions(&f, None))
         }
         96 => {
             let mut p = [model::glam::DVec3::ZERO; 32];
@@ -174,7 +174,7 @@ pub fn predict(a: &PredictArgs) -> anyhow::Result<()> {
             let future = pred.predict(&h, period)?;
             lat.push(t0.elapsed().as_secs_f64() * 1e3);
             for p in &future {
-                let flat = retime::fk::flatten(p);
+                let flat = motion::fk::flatten(p);
                 let s: Vec<String> = flat.iter().map(|v| format!("{v:.3}")).collect();
                 writeln!(out, "{}", s.join(","))?;
             }
@@ -218,7 +218,7 @@ fn bench_sequences(frames: usize) -> Vec<Sequence> {
                 }
             }
             Sequence {
-                id: retime::dataset::SequenceId::new(1, "walking", k + 1),
+                id: motion::dataset::SequenceId::new(1, "walking", k + 1),
                 path: PathBuf::from("bench"),
                 poses: vec![[model::glam::DVec3::ZERO; 32]; frames],
                 frames: v,

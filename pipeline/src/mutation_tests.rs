@@ -24,7 +24,7 @@ fn mutated_configurations_never_panic_and_accepted_ones_parse_as_flags() {
         let text = String::from_utf8_lossy(&m).into_owned();
         let r = catch_unwind(AssertUnwindSafe(|| match Config::parse(&text, "m.toml") {
             Ok(mut cfg) => {
-                retime::names::safe_component(&cfg.run.name, "name").unwrap();
+                motion::names::safe_component(&cfg.run.name, "name").unwrap();
                 // Every stage's full argument list, as `neft all` would run it.
                 cfg.run.data = "synth".into();
                 let plans = crate::all::plan(&cfg, std::path::Path::new("runs/x")).unwrap();

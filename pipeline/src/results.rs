@@ -115,7 +115,7 @@ fn collect(a: &CollectArgs) -> anyhow::Result<()> {
             a.out.display()
         );
     }
-    let staging = retime::atomic::StagingDir::new(&a.out)
+    let staging = motion::atomic::StagingDir::new(&a.out)
         .with_context(|| format!("creating {}", a.out.display()))?;
     for (src, name) in sources.iter().zip(RUN_FILES) {
         if src.is_file() {

@@ -17,8 +17,8 @@ use export::comfy::{Template, NEGATIVE_PROMPT, POSITIVE_PROMPT};
 use export::render::DepthImage;
 use export::sheets::{compose, windows};
 use indicatif::{ProgressBar, ProgressStyle};
+use motion::manifest::{sha256_file, sha256_hex, MANIFEST_FILE};
 use rayon::prelude::*;
-use retime::manifest::{sha256_file, sha256_hex, MANIFEST_FILE};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -290,7 +290,7 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
     for (si, seq) in sequences.iter().enumerate() {
         let name = seq.name.clone();
         // The name becomes a folder here and in the output: it must stay inside both.
-        retime::names::safe_relative(&name, "sequence name").map_err(|e| {
+        motion::names::safe_relative(&name, "sequence name").map_err(|e| {
             anyhow::anyhow!("{}: sequences[{si}].name: {e}", manifest_path.display())
         })?;
         let mut rows = Vec::new();
@@ -389,7 +389,7 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         }
     }
 
-    let staging = retime::atomic::StagingDir::for_stage(&a.out, "sheets", &[&a.render])?;
+    let staging = motion::atomic::StagingDir::for_stage(&a.out, "sheets", &[&a.render])?;
     let root = staging.path().to_path_buf();
     let pb = ProgressBar::new(jobs.len() as u64);
     pb.set_style(
@@ -431,13 +431,13 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
                         .with_context(|| {
                             format!("sequence {} sheet {}: overlay", job.sequence, job.index)
                         })?;
-                    retime::atomic::write_file(&dir.join(format!("{stem}.overlay.png")), &png)?;
+                    motion::atomic::write_file(&dir.join(format!("{stem}.overlay.png")), &png)?;
                     Some(format!("{stem}.overlay.png"))
                 }
                 _ => None,
             };
             let png = sheet.to_png()?;
-            retime::atomic::write_file(&dir.join(format!("{stem}.png")), &png)?;
+            motion::atomic::write_file(&dir.join(format!("{stem}.png")), &png)?;
             let upload_name = format!("{}_{stem}.png", job.sequence.replace('/', "_"));
             let values: BTreeMap<String, Value> = [
                 ("sheet", json!(upload_name)),
@@ -463,7 +463,7 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
             .collect();
             let filled = template.fill(&values)?;
             let wf_text = serde_json::to_string_pretty(&filled.workflow)?;
-            retime::atomic::write_file(
+            motion::atomic::write_file(
                 &dir.join(format!("{stem}.workflow.json")),
                 wf_text.as_bytes(),
             )?;
@@ -527,7 +527,7 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         let png = overlay(&gs, &ps, &picked)
             .with_context(|| format!("sequence {}: overlay strip", job.sequence))?;
         let rel = format!("{}/overlay_strip.png", job.sequence);
-        retime::atomic::write_file(&root.join(&rel), &png)?;
+        motion::atomic::write_file(&root.join(&rel), &png)?;
         strips.push(OverlayStrip {
             sequence: job.sequence.clone(),
             strip: rel,

@@ -144,7 +144,7 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
     // The checkpoint folder is rewritten every epoch: claim it before any work.
     let mut inputs = vec![a.data.as_path()];
     inputs.extend(a.anchors.as_deref());
-    retime::atomic::check_output(&a.out, "train", &inputs)?;
+    motion::atomic::check_output(&a.out, "train", &inputs)?;
     let periods = data::PeriodSource::for_folder(&a.data, a.anchors.as_deref())?;
     if cfg.windows > 1 {
         anyhow::ensure!(
@@ -154,9 +154,9 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
             cfg.windows
         );
     }
-    let train_seqs = data::load(&a.data, &retime::skeleton::TRAIN_SUBJECTS, &periods)
+    let train_seqs = data::load(&a.data, &motion::skeleton::TRAIN_SUBJECTS, &periods)
         .with_context(|| format!("loading training subjects from {}", a.data.display()))?;
-    let val_seqs = data::load(&a.data, &retime::skeleton::VALIDATION_SUBJECTS, &periods)
+    let val_seqs = data::load(&a.data, &motion::skeleton::VALIDATION_SUBJECTS, &periods)
         .with_context(|| format!("loading validation subject from {}", a.data.display()))?;
     let inputs = model::train::TrainInputs {
         model: cfg.clone(),

@@ -7,6 +7,3 @@ pub mod anchors;
 pub mod manifest;
 pub mod synth;
 pub mod warp;
-
-pub use motion::{atomic, dataset, error, fk, format, names, rotation, skeleton};
-pub use motion::{DataError, Frame, Motion};

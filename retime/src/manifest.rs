@@ -2,7 +2,7 @@
 //! periods). What every manifest shares is in [`motion::manifest`].
 
 use motion::dataset::SequenceId;
-pub use motion::manifest::{sha256_file, sha256_hex, stage_of, MANIFEST_FILE};
+use motion::manifest::MANIFEST_FILE;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 

@@ -12,13 +12,14 @@
 //! placement.
 
 use crate::anchors::{self, DetectOptions, RepairOptions};
-use crate::manifest::{sha256_hex, RetimeManifest, RetimedSequence, MANIFEST_FILE};
+use crate::manifest::{RetimeManifest, RetimedSequence};
 use glam::{DQuat, DVec3};
 use motion::atomic::StagingDir;
 use motion::dataset::{discover, SequenceId};
 use motion::error::DataError;
 use motion::fk::{root_delta, root_trajectory, RootPose};
 use motion::format::{Frame, Motion};
+use motion::manifest::{sha256_hex, MANIFEST_FILE};
 use motion::rotation::{expmap_to_quat, matrix_to_quat, quat_to_expmap, quat_to_matrix, slerp};
 use motion::skeleton::{COLUMNS, NUM_JOINTS};
 use rayon::prelude::*;

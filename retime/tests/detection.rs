@@ -11,7 +11,7 @@ fn detection_matches_most_annotated_anchors() {
     assert_eq!(table.entries.len(), 28);
     let (mut hit, mut total) = (0, 0);
     for e in &table.entries {
-        let m = retime::format::read_motion(&e.id.path_in(&dir)).unwrap();
+        let m = motion::format::read_motion(&e.id.path_in(&dir)).unwrap();
         let d = detect(&m, DetectOptions::default());
         // Every annotated placement counts, annotation errors included; only an end
         // marker (the sequence's last frame) is not a placement.

@@ -4,10 +4,10 @@
 //! accepted input holds only values in range, and retiming what was accepted never
 //! panics nor yields a non-finite frame.
 
+use motion::dataset::SequenceId;
+use motion::format::{format_motion, parse_motion, Motion, MAX_ABS_VALUE};
+use motion::skeleton::COLUMNS;
 use retime::anchors::{parse_csv, MAX_FRAME, MAX_PERIOD};
-use retime::dataset::SequenceId;
-use retime::format::{format_motion, parse_motion, Motion, MAX_ABS_VALUE};
-use retime::skeleton::COLUMNS;
 use retime::warp::{retime_sequence, AnchorSource, RetimeOptions};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
@@ -47,9 +47,9 @@ fn mutated_expmap_files_never_panic() {
                     assert!(f.iter().all(|v| v.is_finite() && v.abs() <= MAX_ABS_VALUE));
                 }
                 // What was accepted goes through forward kinematics and detection.
-                let p = retime::fk::positions(
+                let p = motion::fk::positions(
                     mo,
-                    retime::fk::FkOptions {
+                    motion::fk::FkOptions {
                         every: 1,
                         keep_root: true,
                     },

@@ -41,7 +41,7 @@ pub(crate) fn save_training(
     adam: &Adam,
     state: &TrainState,
 ) -> anyhow::Result<()> {
-    let staging = retime::atomic::StagingDir::for_stage(dir, "train", &[])
+    let staging = motion::atomic::StagingDir::for_stage(dir, "train", &[])
         .with_context(|| format!("creating {}", dir.display()))?;
     let p = staging.path();
     checkpoint::write_net(p, net)?;
@@ -64,7 +64,7 @@ pub(crate) fn save_training(
     let opath = p.join(OPTIMIZER_FILE);
     candle_core::safetensors::save(&opt, &opath)
         .with_context(|| format!("{}: cannot write", opath.display()))?;
-    retime::atomic::write_file(
+    motion::atomic::write_file(
         &p.join(STATE_FILE),
         serde_json::to_string_pretty(state)?.as_bytes(),
     )?;

@@ -3,9 +3,9 @@
 use model::data::Sequence;
 use model::glam::DVec3;
 use model::{Fusion, ModelConfig};
-use retime::dataset::SequenceId;
-use retime::fk::Pose;
-use retime::skeleton::{JOINTS_COPIED, JOINTS_USED_22};
+use motion::dataset::SequenceId;
+use motion::fk::Pose;
+use motion::skeleton::{JOINTS_COPIED, JOINTS_USED_22};
 use std::path::PathBuf;
 
 /// A tiny network of the same structure (so tests stay fast).

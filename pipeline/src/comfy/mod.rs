@@ -21,7 +21,7 @@ use anyhow::{bail, Context, Result};
 use export::comfy::client::{Client, ClientOptions, ImageRef, Outcome};
 use export::comfy::set_input;
 use indicatif::{ProgressBar, ProgressStyle};
-use retime::manifest::{sha256_file, sha256_hex, MANIFEST_FILE};
+use motion::manifest::{sha256_file, sha256_hex, MANIFEST_FILE};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -182,7 +182,7 @@ fn check_out(out: &Path) -> Result<()> {
         .with_context(|| format!("reading {}", out.display()))?
         .next()
         .is_none();
-    if empty || retime::manifest::stage_of(out).as_deref() == Some("diffuse") {
+    if empty || motion::manifest::stage_of(out).as_deref() == Some("diffuse") {
         return Ok(());
     }
     bail!(
@@ -424,7 +424,7 @@ fn fetch_images(
             format!("{}_seed{}_{i}.png", r.stem, r.seed)
         };
         let path = out.join(&name);
-        retime::atomic::write_file(&path, &bytes)
+        motion::atomic::write_file(&path, &bytes)
             .with_context(|| format!("writing {}", path.display()))?;
         r.images.push(PromptImage {
             file: name,

@@ -3,7 +3,7 @@ use super::jobs::read_sheet;
 use super::*;
 use crate::render::{self, Engine, RenderArgs};
 use crate::sheets::{self, SheetsArgs};
-use retime::dataset::SequenceId;
+use motion::dataset::SequenceId;
 use serde_json::Value;
 use std::path::Path;
 
@@ -17,7 +17,7 @@ fn data_dir(dir: &Path, frames: usize) -> PathBuf {
     let mut motion = retime::synth::generate_sequence(&id, &opts).motion;
     motion.frames.truncate(frames);
     let data = dir.join("data");
-    retime::format::write_motion(&id.path_in(&data), &motion).unwrap();
+    motion::format::write_motion(&id.path_in(&data), &motion).unwrap();
     data
 }
 

@@ -6,8 +6,8 @@ use export::blender;
 use export::body::BodySpec;
 use export::render::render_pose;
 use export::scene::Scene;
+use motion::dataset::SequenceId;
 use rayon::prelude::*;
-use retime::dataset::SequenceId;
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -17,7 +17,7 @@ pub fn bench(a: &BenchRenderArgs) -> Result<()> {
         .parse()
         .map_err(|e| anyhow::anyhow!("--sequence {:?}: {e}", a.sequence))?;
     let motion = match &a.data {
-        Some(d) => retime::format::read_motion(&id.path_in(d))?,
+        Some(d) => motion::format::read_motion(&id.path_in(d))?,
         None => {
             let opts = retime::synth::SynthOptions {
                 min_frames: 800,

@@ -8,9 +8,9 @@ use export::bvh::Bvh;
 use export::rig::{Rig, Units};
 use export::scene::side_view_axes;
 use glam::DVec3;
-use retime::dataset::SequenceId;
-use retime::fk::Pose;
-use retime::manifest::MANIFEST_FILE;
+use motion::dataset::SequenceId;
+use motion::fk::Pose;
+use motion::manifest::MANIFEST_FILE;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -120,7 +120,7 @@ fn h36m_up(poses: &[Vec<DVec3>]) -> DVec3 {
 /// from the right foot's contacts; the start is the first right-foot contact.
 fn h36m_cycle(poses: &[Vec<DVec3>], period: Option<(f64, String)>) -> Option<(usize, f64, String)> {
     let up = h36m_up(poses);
-    let toe = retime::skeleton::RIGHT_TOE;
+    let toe = motion::skeleton::RIGHT_TOE;
     let h: Vec<f64> = poses.iter().map(|p| p[toe].dot(up)).collect();
     let found = export::rig::contact_cycle(&h);
     match period {
@@ -323,7 +323,7 @@ fn load_h36m_clips(a: &RenderArgs, work: &Path) -> Result<Vec<Clip>> {
             .parse()
             .map_err(|e| anyhow::anyhow!("--sequence {s:?}: {e}"))?;
         let path = id.path_in(data);
-        let motion = retime::format::read_motion(&path)?;
+        let motion = motion::format::read_motion(&path)?;
         anyhow::ensure!(
             !motion.is_empty(),
             "{}: the sequence has no frames",

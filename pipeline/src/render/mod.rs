@@ -35,9 +35,9 @@ use export::render::render_pose;
 use export::scene::{side_view_axes, Scene, View};
 use glam::DVec3;
 use indicatif::{ProgressBar, ProgressStyle};
+use motion::fk::Pose;
+use motion::manifest::{sha256_file, sha256_hex, MANIFEST_FILE};
 use rayon::prelude::*;
-use retime::fk::Pose;
-use retime::manifest::{sha256_file, sha256_hex, MANIFEST_FILE};
 use serde_json::json;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -227,8 +227,8 @@ fn bones_of(clip: &Clip) -> Vec<(usize, usize)> {
             .enumerate()
             .filter_map(|(c, j)| j.parent.map(|p| (p, c)))
             .collect(),
-        None => (0..retime::skeleton::NUM_JOINTS)
-            .filter_map(|c| retime::skeleton::PARENTS[c].map(|p| (p, c)))
+        None => (0..motion::skeleton::NUM_JOINTS)
+            .filter_map(|c| motion::skeleton::PARENTS[c].map(|p| (p, c)))
             .collect(),
     }
 }
@@ -325,7 +325,7 @@ fn write_skeleton(
         height: size,
         joints2d,
     };
-    retime::atomic::write_file(
+    motion::atomic::write_file(
         &dir.join(SKELETON_FILE),
         manifest::to_compact(&file)?.as_bytes(),
     )?;
@@ -403,7 +403,7 @@ fn render_clip(
                     .with_context(|| format!("removing stale {}", d.display()))?;
             }
         }
-        retime::atomic::write_file(&scene_path, scene_text.as_bytes())?;
+        motion::atomic::write_file(&scene_path, scene_text.as_bytes())?;
     }
     let bones = bones_of(clip);
     let mut kinds = BTreeMap::new();
@@ -470,7 +470,7 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     let selection = FrameSelection::parse(a.frames.as_deref())?;
     let view = View::parse(&a.artist.view)?;
     // Scratch space (BVH files of --data input), removed however the run ends.
-    let work = retime::atomic::StagingDir::new(&std::env::temp_dir().join(format!(
+    let work = motion::atomic::StagingDir::new(&std::env::temp_dir().join(format!(
         "neft-render-{}-{}",
         std::process::id(),
         RUNS.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
@@ -484,7 +484,7 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         .chain(&a.data)
         .map(PathBuf::as_path)
         .collect();
-    retime::atomic::claim_in_place(&a.out, "render", &inputs)?;
+    motion::atomic::claim_in_place(&a.out, "render", &inputs)?;
     // The export rendered, if any: its model and its copied frames.
     let export: Option<ExportManifest> = a.input.as_deref().and_then(manifest::read_in);
 

@@ -37,7 +37,7 @@ pub fn write_dataset(dir: &Path, opts: &SynthOptions) -> Result<Vec<SynthSequenc
             let text = motion::format::format_motion(&q.motion);
             motion::atomic::write_file(&q.id.path_in(staging.path()), text.as_bytes())
                 .map_err(|e| DataError::write(q.id.path_in(dir), e))?;
-            Ok(crate::manifest::sha256_hex(text.as_bytes()))
+            Ok(motion::manifest::sha256_hex(text.as_bytes()))
         })
         .collect::<Result<_, DataError>>()?;
     let csv = anchors_csv(&seqs);
@@ -54,7 +54,7 @@ pub fn write_dataset(dir: &Path, opts: &SynthOptions) -> Result<Vec<SynthSequenc
         "subactions": opts.subactions,
         "frames": [opts.min_frames, opts.max_frames],
         "tempo_variation": opts.tempo_variation,
-        "anchors_csv_sha256": crate::manifest::sha256_hex(csv.as_bytes()),
+        "anchors_csv_sha256": motion::manifest::sha256_hex(csv.as_bytes()),
         "sequences": seqs.iter().zip(&hashes).map(|(q, h)| serde_json::json!({
             "id": q.id.to_string(),
             "frames": q.motion.len(),
@@ -63,12 +63,12 @@ pub fn write_dataset(dir: &Path, opts: &SynthOptions) -> Result<Vec<SynthSequenc
             "sha256": h,
         })).collect::<Vec<_>>(),
     });
-    let mpath = staging.path().join(crate::manifest::MANIFEST_FILE);
+    let mpath = staging.path().join(motion::manifest::MANIFEST_FILE);
     motion::atomic::write_file(
         &mpath,
         serde_json::to_string_pretty(&manifest).unwrap().as_bytes(),
     )
-    .map_err(|e| DataError::write(dir.join(crate::manifest::MANIFEST_FILE), e))?;
+    .map_err(|e| DataError::write(dir.join(motion::manifest::MANIFEST_FILE), e))?;
     staging.commit().map_err(|e| DataError::write(dir, e))?;
     Ok(seqs)
 }
