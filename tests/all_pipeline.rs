@@ -5,26 +5,11 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-const SMALL: &[&str] = &[
-    "--set",
-    "train.epochs=1",
-    "--set",
-    "train.skip=60",
-    "--set",
-    "train.hidden=32",
-    "--set",
-    "train.stages=1",
-    "--set",
-    "train.conv-channels=32",
-    "--set",
-    "render.size=128",
-    "--set",
-    "render.frames=60..68",
-];
+mod support;
+use support::{config, SMALL_MODEL};
 
-fn config() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../neft.toml")
-}
+/// A small render beside the small model.
+const SMALL_RENDER: &[&str] = &["--set", "render.size=128", "--set", "render.frames=60..68"];
 
 fn all(runs: &Path, name: &str, extra: &[&str]) -> (String, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_neft"))
@@ -37,7 +22,8 @@ fn all(runs: &Path, name: &str, extra: &[&str]) -> (String, String) {
             "--name",
             name,
         ])
-        .args(SMALL)
+        .args(SMALL_MODEL)
+        .args(SMALL_RENDER)
         .args(extra)
         .output()
         .unwrap();

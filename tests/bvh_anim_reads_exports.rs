@@ -6,20 +6,9 @@
 use export::bvh::Bvh;
 use glam::DVec3;
 use std::path::Path;
-use std::process::Command;
 
-fn neft(args: &[&str]) {
-    let o = Command::new(env!("CARGO_BIN_EXE_neft"))
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        o.status.success(),
-        "neft {args:?}\n{}\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-}
+mod support;
+use support::neft_ok;
 
 /// Our reader's positions and `bvh_anim`'s, compared: the largest distance in
 /// the file's units.
@@ -40,29 +29,8 @@ fn disagreement(path: &Path) -> f64 {
 fn bvh_anim_reads_every_kind_of_export_as_we_do() {
     let tmp = tempfile::tempdir().unwrap();
     let runs = tmp.path().join("runs");
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../neft.toml");
     // Synthetic data and a small trained model, through the pipeline.
-    neft(&[
-        "all",
-        "--config",
-        config.to_str().unwrap(),
-        "--name",
-        "m",
-        "--set",
-        &format!("run.runs={}", runs.display()),
-        "--set",
-        "train.epochs=1",
-        "--set",
-        "train.skip=60",
-        "--set",
-        "train.hidden=32",
-        "--set",
-        "train.stages=1",
-        "--set",
-        "train.conv-channels=32",
-        "--until",
-        "train",
-    ]);
+    support::train_small(&runs, "m");
     let data = runs.join("m/retime");
     let checkpoint = runs.join("m/train");
     let mut files = Vec::new();
@@ -95,7 +63,7 @@ fn bvh_anim_reads_every_kind_of_export_as_we_do() {
         if keep_root {
             args.push("--keep-root");
         }
-        neft(&args);
+        neft_ok(&args);
         for kind in ["gt", "pred"] {
             let per_mm = match units {
                 "cm" => 0.1,

@@ -6,20 +6,9 @@
 
 use export::bvh::Bvh;
 use glam::DMat3;
-use std::path::Path;
-use std::process::Command;
 
-fn neft(args: &[&str]) {
-    let o = Command::new(env!("CARGO_BIN_EXE_neft"))
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        o.status.success(),
-        "{args:?}\n{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-}
+mod support;
+use support::neft_ok;
 
 fn angle_deg(a: DMat3, b: DMat3) -> f64 {
     let d = a.transpose() * b;
@@ -34,30 +23,9 @@ fn prediction_rotations_do_not_flip_where_positions_barely_move() {
     };
     let tmp = tempfile::tempdir().unwrap();
     let runs = tmp.path().join("runs");
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../neft.toml");
-    neft(&[
-        "all",
-        "--config",
-        config.to_str().unwrap(),
-        "--name",
-        "m",
-        "--set",
-        &format!("run.runs={}", runs.display()),
-        "--set",
-        "train.epochs=1",
-        "--set",
-        "train.skip=60",
-        "--set",
-        "train.hidden=32",
-        "--set",
-        "train.stages=1",
-        "--set",
-        "train.conv-channels=32",
-        "--until",
-        "train",
-    ]);
+    support::train_small(&runs, "m");
     let out = tmp.path().join("export");
-    neft(&[
+    neft_ok(&[
         "export",
         "--data",
         h36m.to_str().unwrap(),

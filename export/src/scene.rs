@@ -275,7 +275,8 @@ pub fn side_view_axes(poses: &[&Pose]) -> (DVec3, DVec3, DVec3) {
     (right, up, view)
 }
 
-fn snap_to_axis(v: DVec3) -> DVec3 {
+/// The coordinate axis (signed) nearest to `v`.
+pub(crate) fn snap_to_axis(v: DVec3) -> DVec3 {
     let a = v.abs();
     if a.x >= a.y && a.x >= a.z {
         DVec3::X * v.x.signum()

@@ -15,6 +15,7 @@
 
 use crate::body::BodySpec;
 use crate::bvh::{Bvh, Channel};
+use crate::scene::snap_to_axis;
 use anyhow::{bail, Result};
 use glam::DVec3;
 use motion::skeleton::JOINT_NAMES;
@@ -386,17 +387,6 @@ fn facing(joints: &[RigJoint], poses: &[Vec<DVec3>], up: DVec3) -> DVec3 {
         .try_normalize()
         .unwrap_or_else(|| up.any_orthonormal_vector());
     left.cross(up).normalize()
-}
-
-fn snap_to_axis(v: DVec3) -> DVec3 {
-    let a = v.abs();
-    if a.x >= a.y && a.x >= a.z {
-        DVec3::X * v.x.signum()
-    } else if a.y >= a.z {
-        DVec3::Y * v.y.signum()
-    } else {
-        DVec3::Z * v.z.signum()
-    }
 }
 
 #[cfg(test)]
