@@ -14,6 +14,7 @@
 
 /// 2 = AVX-512, 1 = AVX2+FMA, 0 = baseline (detected once).
 #[cfg(target_arch = "x86_64")]
+#[inline]
 pub(crate) fn simd_level() -> u8 {
     static LEVEL: std::sync::OnceLock<u8> = std::sync::OnceLock::new();
     *LEVEL.get_or_init(|| {
