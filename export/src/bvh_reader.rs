@@ -12,10 +12,9 @@
 //! Errors name the file, the line, the column and the offending token.
 
 use crate::bvh::{axis_rotation, Channel};
-use crate::skeletal::{SkeletalFrame, SkeletalMotion};
-use glam::{DMat3, DQuat, DVec3};
-use retime::fk::Pose;
-use retime::skeleton::{children, JOINT_NAMES, NUM_JOINTS};
+use glam::{DMat3, DVec3};
+use motion::fk::Pose;
+use motion::skeleton::{children, JOINT_NAMES, NUM_JOINTS};
 use std::path::{Path, PathBuf};
 
 /// Most frames a file may declare (a day at 120 fps is about 10 million).
@@ -346,6 +345,15 @@ impl Bvh {
         &self.joints[0]
     }
 
+    /// Set the root's channels (position and rotation) to zero in every frame:
+    /// each pose in its own root frame, as the benchmark protocol has it.
+    pub fn zero_root(&mut self) {
+        let (a, n) = (self.root().first_channel, self.root().channels.len());
+        for f in &mut self.frames {
+            f[a..a + n].fill(0.0);
+        }
+    }
+
     /// Positions of every joint and End Site from the offsets alone (the rest pose).
     pub fn rest_positions(&self) -> Vec<DVec3> {
         let mut out: Vec<DVec3> = Vec::with_capacity(self.joints.len());
@@ -412,7 +420,7 @@ impl Bvh {
         let mut used = vec![false; self.joints.len()];
         for j in 0..NUM_JOINTS {
             let name = JOINT_NAMES[j];
-            let parent = retime::skeleton::PARENTS[j].map(|p| map[p]);
+            let parent = motion::skeleton::PARENTS[j].map(|p| map[p]);
             let found = self
                 .joints
                 .iter()
@@ -439,7 +447,7 @@ impl Bvh {
                     .parent
                     .map(|p| self.joints[p].name.as_str())
                     .unwrap_or("none");
-                let want = retime::skeleton::PARENTS[j]
+                let want = motion::skeleton::PARENTS[j]
                     .map(|p| JOINT_NAMES[p])
                     .unwrap_or("none");
                 return Err(err(
@@ -476,9 +484,12 @@ impl Bvh {
             .collect())
     }
 
+    #[cfg(test)]
     /// Convert back to skeletal animation on the H3.6M skeleton (local rotations of
     /// the joints with channels; the file's offsets are not kept).
-    pub fn to_skeletal(&self) -> Result<SkeletalMotion, BvhError> {
+    pub(crate) fn to_skeletal(&self) -> Result<crate::skeletal::SkeletalMotion, BvhError> {
+        use crate::skeletal::{SkeletalFrame, SkeletalMotion};
+        use glam::DQuat;
         let map = self.h36m_joints()?;
         let frames = (0..self.frames.len())
             .map(|f| {

@@ -36,8 +36,8 @@
 
 use crate::skeletal::{SkeletalFrame, SkeletalMotion};
 use glam::{DMat3, DQuat, DVec3};
-use retime::fk::Pose;
-use retime::skeleton::{JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
+use motion::fk::Pose;
+use motion::skeleton::{children, JOINT_NAMES, NUM_JOINTS, OFFSETS_MM, PARENTS};
 
 /// Joint positions that cannot be turned into rotations.
 #[derive(Debug, thiserror::Error)]
@@ -91,7 +91,11 @@ fn offset_dir(child: usize) -> DVec3 {
 }
 
 /// Solve one frame. `frame` and `source_name` only name the input in errors.
-pub fn solve_frame(pose: &Pose, source_name: &str, frame: usize) -> Result<SkeletalFrame, IkError> {
+pub(crate) fn solve_frame(
+    pose: &Pose,
+    source_name: &str,
+    frame: usize,
+) -> Result<SkeletalFrame, IkError> {
     for (j, p) in pose.iter().enumerate() {
         for (k, axis) in ['x', 'y', 'z'].into_iter().enumerate() {
             if !p[k].is_finite() {
@@ -166,7 +170,7 @@ pub fn solve_frame(pose: &Pose, source_name: &str, frame: usize) -> Result<Skele
             20 | 28 => two_axis(offset_dir(j + 1), aim(j + 1), y, parent * y, parent),
             _ => parent,
         };
-        for c in (j + 1..NUM_JOINTS).filter(|&c| PARENTS[c] == Some(j)) {
+        for c in children(j) {
             q[c] = q[j] + g[j] * DVec3::from(OFFSETS_MM[c]);
         }
     }
@@ -183,7 +187,7 @@ pub fn solve_frame(pose: &Pose, source_name: &str, frame: usize) -> Result<Skele
 }
 
 /// Solve every frame of a sequence of joint positions.
-pub fn solve(
+pub(crate) fn solve(
     poses: &[Pose],
     frame_time: f64,
     source_name: &str,
@@ -205,8 +209,8 @@ pub fn solve(
 mod tests {
     use super::*;
     use crate::skeletal::from_motion;
-    use retime::skeleton::COLUMNS;
-    use retime::Motion;
+    use motion::skeleton::COLUMNS;
+    use motion::Motion;
 
     fn random_motion(n: usize, scale: f64) -> Motion {
         let mut frames = Vec::new();

@@ -16,8 +16,8 @@
 
 use crate::body::{BodySpec, Primitive};
 use glam::DVec3;
-use retime::fk::Pose;
-use retime::skeleton::joint_index;
+use motion::fk::Pose;
+use motion::skeleton::joint_index;
 use serde::{Deserialize, Serialize};
 
 /// Orthographic camera. `position` is the centre of the image on the camera plane.
@@ -89,7 +89,7 @@ impl View {
         })
     }
 
-    pub fn azimuth_deg(self) -> f64 {
+    pub(crate) fn azimuth_deg(self) -> f64 {
         match self {
             View::Front => 0.0,
             View::ThreeQuarter => 45.0,
@@ -275,7 +275,8 @@ pub fn side_view_axes(poses: &[&Pose]) -> (DVec3, DVec3, DVec3) {
     (right, up, view)
 }
 
-fn snap_to_axis(v: DVec3) -> DVec3 {
+/// The coordinate axis (signed) nearest to `v`.
+pub(crate) fn snap_to_axis(v: DVec3) -> DVec3 {
     let a = v.abs();
     if a.x >= a.y && a.x >= a.z {
         DVec3::X * v.x.signum()

@@ -3,8 +3,8 @@
 
 use crate::check::{compare, Comparison};
 use crate::skeletal::{from_motion, SkeletalMotion};
-use retime::fk::Pose;
-use retime::Motion;
+use motion::fk::Pose;
+use motion::Motion;
 use std::path::{Path, PathBuf};
 
 /// Output formats.
@@ -38,7 +38,7 @@ impl std::str::FromStr for Format {
 
 /// Write `motion` as `<stem>.<ext>` for every format, each file atomically.
 /// Returns the paths written.
-pub fn write_files(
+pub(crate) fn write_files(
     motion: &SkeletalMotion,
     stem: &Path,
     formats: &[Format],
@@ -84,7 +84,7 @@ pub struct SolvedPrediction {
 
 /// Rotations for predicted joint positions (mm), `frame_time` seconds apart
 /// (0.04 at the model's 25 Hz). Nothing is written when a position is not finite.
-pub fn solve_prediction(
+pub(crate) fn solve_prediction(
     poses: &[Pose],
     frame_time: f64,
     source_name: &str,
@@ -151,7 +151,7 @@ pub fn rolling_prediction(
 mod tests {
     use super::*;
     use glam::DVec3;
-    use retime::skeleton::NUM_JOINTS;
+    use motion::skeleton::NUM_JOINTS;
 
     fn pose(v: f64) -> Pose {
         [DVec3::splat(v); NUM_JOINTS]

@@ -1,8 +1,8 @@
 //! Mixed-precision training against f32 training on the real data.
 
-use model::bf16::Unit;
 use model::data::Sample;
 use model::net::Net;
+use model::runtime::Unit;
 use model::train::{batch_gradients, clip_global_norm, Adam};
 use model::{Fusion, ModelConfig, Precision};
 
@@ -43,7 +43,7 @@ fn loss_curve(
 /// but width.
 #[test]
 fn bf16_training_follows_f32_loss_curve() {
-    let Some(dir) = retime::testdata::h36m_dir() else {
+    let Some(dir) = testkit::h36m_dir() else {
         return;
     };
     let periods = model::data::PeriodSource::None;

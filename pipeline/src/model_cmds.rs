@@ -4,7 +4,7 @@
 use anyhow::Context;
 use model::data::{Sample, Sequence};
 use model::{Fusion, ModelConfig, Predictor};
-use retime::fk::Pose;
+use motion::fk::Pose;
 use std::io::{BufRead, Write};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -80,7 +80,7 @@ pub const MAX_POSITION_MM: f64 = 1e7;
 
 /// One stdin line: 99 expmap values (converted by forward kinematics, root
 /// zeroed) or 96 joint positions (mm). Values must be finite and within
-/// ±[`retime::format::MAX_ABS_VALUE`] (expmap) or ±[`MAX_POSITION_MM`].
+/// ±[`motion::format::MAX_ABS_VALUE`] (expmap) or ±[`MAX_POSITION_MM`].
 pub fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
     let mut vals: Vec<f64> = Vec::with_capacity(99);
     for (i, s) in line
@@ -103,7 +103,7 @@ pub fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
         vals.push(v);
     }
     let limit = if vals.len() == 99 {
-        retime::format::MAX_ABS_VALUE
+        motion::format::MAX_ABS_VALUE
     } else {
         MAX_POSITION_MM
     };
@@ -118,7 +118,7 @@ pub fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
         99 => {
             let mut f = [0.0; 99];
             f.copy_from_slice(&vals);
-            Ok(retime::fk::frame_positions(&f, None))
+            Ok(motion::fk::frame_positions(&f, None))
         }
         96 => {
             let mut p = [model::glam::DVec3::ZERO; 32];
@@ -132,7 +132,7 @@ pub fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
 }
 
 pub fn predict(a: &PredictArgs) -> anyhow::Result<()> {
-    crate::train::single_threaded_kernels();
+    model::runtime::configure_threads();
     let pred = Predictor::load(&a.checkpoint)?.on_device(&model::select_device(&a.device)?)?;
     pred.net().set_eval_threads(a.threads);
     pred.net()
@@ -174,7 +174,7 @@ pub fn predict(a: &PredictArgs) -> anyhow::Result<()> {
             let future = pred.predict(&h, period)?;
             lat.push(t0.elapsed().as_secs_f64() * 1e3);
             for p in &future {
-                let flat = retime::fk::flatten(p);
+                let flat = motion::fk::flatten(p);
                 let s: Vec<String> = flat.iter().map(|v| format!("{v:.3}")).collect();
                 writeln!(out, "{}", s.join(","))?;
             }
@@ -200,7 +200,7 @@ pub fn checkpoint_precision(
 ) -> anyhow::Result<model::Precision> {
     Ok(match asked {
         Some(p) => p,
-        None => model::checkpoint::read_state(dir)?
+        None => model::train::read_state(dir)?
             .map(|s| s.train.precision)
             .unwrap_or_default(),
     })
@@ -218,7 +218,7 @@ fn bench_sequences(frames: usize) -> Vec<Sequence> {
                 }
             }
             Sequence {
-                id: retime::dataset::SequenceId::new(1, "walking", k + 1),
+                id: motion::dataset::SequenceId::new(1, "walking", k + 1),
                 path: PathBuf::from("bench"),
                 poses: vec![[model::glam::DVec3::ZERO; 32]; frames],
                 frames: v,
@@ -311,7 +311,7 @@ fn bench_one(
 }
 
 pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
-    crate::train::single_threaded_kernels();
+    model::runtime::configure_threads();
     let seqs = bench_sequences(400);
     let configs = [
         ModelConfig::default(),
@@ -350,22 +350,23 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
     if a.device == "cpu" {
         println!(
             "f32 prediction products: {}",
-            if model::amx::available() {
+            if model::runtime::amx_available() {
                 "AMX tile unit (f32 split into bf16 parts, f32 accumulation; NEFT_AMX=0 for the vector units)"
             } else {
                 "vector units (no AMX tile unit here, or NEFT_AMX=0)"
             }
         );
-        let unit = model::bf16::Unit::selected();
+        let unit = model::runtime::Unit::selected();
         println!(
             "bf16 products (f32 accumulation): {} ({}; {}=avx512bf16 or f32 forces a lower unit)",
             unit.name(),
             match unit {
-                model::bf16::Unit::Amx => "AMX tile unit",
-                model::bf16::Unit::Avx512Bf16 => "AVX512-BF16 vdpbf16ps, no AMX here or NEFT_AMX=0",
-                model::bf16::Unit::F32 => "no bf16 unit here: f32 products",
+                model::runtime::Unit::Amx => "AMX tile unit",
+                model::runtime::Unit::Avx512Bf16 =>
+                    "AVX512-BF16 vdpbf16ps, no AMX here or NEFT_AMX=0",
+                model::runtime::Unit::F32 => "no bf16 unit here: f32 products",
             },
-            model::bf16::UNIT_VAR
+            model::runtime::UNIT_VAR
         );
     }
     println!("| model | precision | product unit | parameters | train samples/s | batch-1 predict median ms | p90 ms |");

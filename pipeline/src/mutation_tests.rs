@@ -5,8 +5,8 @@
 //! accepted frame holds only finite positions.
 
 use crate::config::Config;
-use retime::testdata::mutations;
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use testkit::mutations;
 
 const CASES: usize = 2000;
 
@@ -24,7 +24,7 @@ fn mutated_configurations_never_panic_and_accepted_ones_parse_as_flags() {
         let text = String::from_utf8_lossy(&m).into_owned();
         let r = catch_unwind(AssertUnwindSafe(|| match Config::parse(&text, "m.toml") {
             Ok(mut cfg) => {
-                retime::names::safe_component(&cfg.run.name, "name").unwrap();
+                motion::names::safe_component(&cfg.run.name, "name").unwrap();
                 // Every stage's full argument list, as `neft all` would run it.
                 cfg.run.data = "synth".into();
                 let plans = crate::all::plan(&cfg, std::path::Path::new("runs/x")).unwrap();
@@ -32,8 +32,7 @@ fn mutated_configurations_never_panic_and_accepted_ones_parse_as_flags() {
                     // A required flag left out (a deleted `sequence` line) is
                     // reported by `neft all` before any stage runs; anything else
                     // must have been caught by the configuration reader.
-                    if let Err(e) = crate::all::stage_command(p.stage).try_get_matches_from(&p.argv)
-                    {
+                    if let Err(e) = p.stage.command().try_get_matches_from(&p.argv) {
                         if e.kind() != clap::error::ErrorKind::MissingRequiredArgument {
                             panic!(
                                 "accepted configuration, but [{}] {:?}: {e}",

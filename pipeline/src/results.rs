@@ -7,8 +7,8 @@
 //! the figures (the paper's Fig. 4 and Fig. 5) from those folders alone.
 
 use anyhow::Context;
-use model::checkpoint::TrainState;
 use model::eval::{MpjpeReport, PhaseInfo};
+use model::train::TrainState;
 use model::ModelConfig;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -115,7 +115,7 @@ fn collect(a: &CollectArgs) -> anyhow::Result<()> {
             a.out.display()
         );
     }
-    let staging = retime::atomic::StagingDir::new(&a.out)
+    let staging = motion::atomic::StagingDir::new(&a.out)
         .with_context(|| format!("creating {}", a.out.display()))?;
     for (src, name) in sources.iter().zip(RUN_FILES) {
         if src.is_file() {

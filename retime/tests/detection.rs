@@ -4,17 +4,14 @@ use retime::anchors::{detect, matched, read_csv, strip_end_marker, DetectOptions
 
 #[test]
 fn detection_matches_most_annotated_anchors() {
-    let (Some(dir), Some(csv)) = (
-        retime::testdata::h36m_dir(),
-        retime::testdata::anchors_csv(),
-    ) else {
+    let (Some(dir), Some(csv)) = (testkit::h36m_dir(), testkit::anchors_csv()) else {
         return;
     };
     let table = read_csv(&csv).unwrap();
     assert_eq!(table.entries.len(), 28);
     let (mut hit, mut total) = (0, 0);
     for e in &table.entries {
-        let m = retime::format::read_motion(&e.id.path_in(&dir)).unwrap();
+        let m = motion::format::read_motion(&e.id.path_in(&dir)).unwrap();
         let d = detect(&m, DetectOptions::default());
         // Every annotated placement counts, annotation errors included; only an end
         // marker (the sequence's last frame) is not a placement.

@@ -99,7 +99,7 @@ pub fn check_url(url: &str) -> anyhow::Result<String> {
 }
 
 /// Percent-encode a query value (RFC 3986 unreserved characters stay).
-pub fn encode_query(s: &str) -> String {
+pub(crate) fn encode_query(s: &str) -> String {
     let mut out = String::new();
     for b in s.bytes() {
         if b.is_ascii_alphanumeric() || b"-._~".contains(&b) {
@@ -285,7 +285,7 @@ impl Client {
             "{name:?}: an upload name is one file name"
         );
         let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
-        let boundary = format!("neft-boundary-{:016x}", fnv1a(&bytes));
+        let boundary = format!("neft-boundary-{:016x}", motion::hash::fnv1a(&bytes));
         let mut body = Vec::with_capacity(bytes.len() + 512);
         body.extend_from_slice(
             format!(
@@ -405,7 +405,7 @@ impl Client {
 /// The choices of a combo input in an `/object_info` reply:
 /// `{class: {"input": {"required": {input: [[choices…], {…}]}}}}`, or the newer
 /// `[“COMBO”, {"options": [choices…]}]`.
-pub fn combo_options(info: &Value, class: &str, input: &str) -> anyhow::Result<Vec<String>> {
+pub(crate) fn combo_options(info: &Value, class: &str, input: &str) -> anyhow::Result<Vec<String>> {
     let spec = info
         .get(class)
         .with_context(|| format!("the server has no node type {class}"))?
@@ -430,7 +430,7 @@ pub fn combo_options(info: &Value, class: &str, input: &str) -> anyhow::Result<V
 
 /// One `/history` entry: `{"status": {"status_str", "completed", "messages": [[type, {…}], …]},
 /// "outputs": {node: {"images": [{filename, subfolder, type}]}}}`.
-pub fn parse_history_entry(entry: &Value) -> anyhow::Result<Option<Outcome>> {
+pub(crate) fn parse_history_entry(entry: &Value) -> anyhow::Result<Option<Outcome>> {
     let status = entry.get("status");
     let status_str = status
         .and_then(|s| s.get("status_str"))
@@ -530,7 +530,7 @@ pub fn parse_history_entry(entry: &Value) -> anyhow::Result<Option<Outcome>> {
 }
 
 /// ComfyUI's `{"error": {"type", "message", "details"}, "node_errors": {…}}`, readable.
-pub fn describe_error(v: Option<&Value>, raw: &str) -> String {
+pub(crate) fn describe_error(v: Option<&Value>, raw: &str) -> String {
     let Some(v) = v else {
         return excerpt(raw);
     };
@@ -581,16 +581,6 @@ fn excerpt(s: &str) -> String {
         Some((i, _)) => format!("{}…", &t[..i]),
         None => t.to_string(),
     }
-}
-
-/// FNV-1a: only to make a multipart boundary unlikely to occur in the data.
-fn fnv1a(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf29ce484222325;
-    for b in bytes {
-        h ^= *b as u64;
-        h = h.wrapping_mul(0x100000001b3);
-    }
-    h
 }
 
 #[cfg(test)]

@@ -1,0 +1,263 @@
+//! Workflow templates in ComfyUI's API format with `{{name}}` placeholders, and
+//! their filling.
+
+use super::workflow::validate_workflow;
+use anyhow::{bail, Context};
+use serde_json::{Map, Value};
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+/// The placeholders a template may use.
+pub const PLACEHOLDERS: [&str; 14] = [
+    "sheet",
+    "seed",
+    "width",
+    "height",
+    "positive",
+    "negative",
+    "checkpoint",
+    "controlnet",
+    "strength",
+    "steps",
+    "cfg",
+    "sampler",
+    "scheduler",
+    "prefix",
+];
+
+/// The minimal prompt of the paper's sheets.
+pub const POSITIVE_PROMPT: &str = "person walking forward, side view, consistent lighting";
+pub const NEGATIVE_PROMPT: &str =
+    "blurry, deformed, extra limbs, missing limbs, duplicate, text, watermark, inconsistent lighting";
+
+/// A workflow template read from a file.
+#[derive(Clone, Debug)]
+pub struct Template {
+    pub path: PathBuf,
+    pub text: String,
+    pub value: Value,
+}
+
+/// Where a placeholder that is a whole input value was substituted.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Substitution {
+    pub placeholder: String,
+    pub node: String,
+    pub input: String,
+}
+
+/// A filled workflow.
+#[derive(Clone, Debug)]
+pub struct Filled {
+    pub workflow: Value,
+    pub substitutions: Vec<Substitution>,
+}
+
+impl Filled {
+    /// The (node, input) pairs that received `placeholder` as their whole value.
+    pub fn inputs_of(&self, placeholder: &str) -> Vec<(String, String)> {
+        self.substitutions
+            .iter()
+            .filter(|s| s.placeholder == placeholder)
+            .map(|s| (s.node.clone(), s.input.clone()))
+            .collect()
+    }
+}
+
+/// Every `{{name}}` in `s`, with its byte offset.
+fn placeholders_in(s: &str) -> Vec<(usize, &str)> {
+    let mut out = Vec::new();
+    let mut rest = 0;
+    while let Some(a) = s[rest..].find("{{") {
+        let start = rest + a;
+        let Some(b) = s[start + 2..].find("}}") else {
+            break;
+        };
+        out.push((start, s[start + 2..start + 2 + b].trim()));
+        rest = start + 2 + b + 2;
+    }
+    out
+}
+
+impl Template {
+    pub fn load(path: &Path) -> anyhow::Result<Template> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("{}: cannot read the workflow template", path.display()))?;
+        let value: Value = serde_json::from_str(&text).map_err(|e| {
+            anyhow::anyhow!(
+                "{}:{}:{}: not valid JSON: {e}",
+                path.display(),
+                e.line(),
+                e.column()
+            )
+        })?;
+        let t = Template {
+            path: path.to_path_buf(),
+            text,
+            value,
+        };
+        t.check_placeholders()?;
+        Ok(t)
+    }
+
+    /// 1-based line of the first occurrence of `needle` in the template text.
+    fn line_of(&self, needle: &str) -> usize {
+        self.text
+            .find(needle)
+            .map(|i| self.text[..i].matches('\n').count() + 1)
+            .unwrap_or(0)
+    }
+
+    /// Unknown placeholders are errors naming the file, line, node and input.
+    pub fn check_placeholders(&self) -> anyhow::Result<()> {
+        let mut bad = Vec::new();
+        walk_strings(&self.value, &mut Vec::new(), &mut |path, s| {
+            for (_, name) in placeholders_in(s) {
+                if !PLACEHOLDERS.contains(&name) {
+                    bad.push((path.join("."), name.to_string()));
+                }
+            }
+        });
+        if let Some((at, name)) = bad.first() {
+            bail!(
+                "{}:{}: unknown placeholder {{{{{name}}}}} in {at} (known: {})",
+                self.path.display(),
+                self.line_of(&format!("{{{{{name}")),
+                PLACEHOLDERS.join(", ")
+            );
+        }
+        Ok(())
+    }
+
+    /// Substitute `values`. A string that is exactly one placeholder takes the
+    /// value as is (numbers stay numbers); placeholders inside longer strings are
+    /// replaced by the value's text. The result must pass [`validate_workflow`].
+    pub fn fill(&self, values: &BTreeMap<String, Value>) -> anyhow::Result<Filled> {
+        self.check_placeholders()?;
+        let mut subs = Vec::new();
+        let mut missing = BTreeSet::new();
+        let wf = fill_value(
+            &self.value,
+            values,
+            &mut Vec::new(),
+            &mut subs,
+            &mut missing,
+        );
+        if let Some(m) = missing.first() {
+            bail!(
+                "{}:{}: no value for placeholder {{{{{m}}}}}",
+                self.path.display(),
+                self.line_of(&format!("{{{{{m}"))
+            );
+        }
+        validate_workflow(&wf)
+            .with_context(|| format!("{}: invalid workflow", self.path.display()))?;
+        Ok(Filled {
+            workflow: wf,
+            substitutions: subs,
+        })
+    }
+}
+
+fn walk_strings(v: &Value, path: &mut Vec<String>, f: &mut impl FnMut(&[String], &str)) {
+    match v {
+        Value::String(s) => f(path, s),
+        Value::Array(a) => {
+            for (i, x) in a.iter().enumerate() {
+                path.push(i.to_string());
+                walk_strings(x, path, f);
+                path.pop();
+            }
+        }
+        Value::Object(o) => {
+            for (k, x) in o {
+                path.push(k.clone());
+                walk_strings(x, path, f);
+                path.pop();
+            }
+        }
+        _ => {}
+    }
+}
+
+fn fill_value(
+    v: &Value,
+    values: &BTreeMap<String, Value>,
+    path: &mut Vec<String>,
+    subs: &mut Vec<Substitution>,
+    missing: &mut BTreeSet<String>,
+) -> Value {
+    match v {
+        Value::String(s) => {
+            let found = placeholders_in(s);
+            if found.is_empty() {
+                return v.clone();
+            }
+            let whole = found.len() == 1 && s.trim().starts_with("{{") && s.trim().ends_with("}}");
+            if whole {
+                let name = found[0].1;
+                let Some(val) = values.get(name) else {
+                    missing.insert(name.to_string());
+                    return v.clone();
+                };
+                // Path: [node, "inputs", input]
+                if path.len() == 3 && path[1] == "inputs" {
+                    subs.push(Substitution {
+                        placeholder: name.to_string(),
+                        node: path[0].clone(),
+                        input: path[2].clone(),
+                    });
+                }
+                return val.clone();
+            }
+            let mut out = s.clone();
+            for (_, name) in found {
+                match values.get(name) {
+                    Some(Value::String(t)) => out = out.replace(&format!("{{{{{name}}}}}"), t),
+                    Some(other) => {
+                        out = out.replace(&format!("{{{{{name}}}}}"), &other.to_string())
+                    }
+                    None => {
+                        missing.insert(name.to_string());
+                    }
+                }
+            }
+            Value::String(out)
+        }
+        Value::Array(a) => Value::Array(
+            a.iter()
+                .enumerate()
+                .map(|(i, x)| {
+                    path.push(i.to_string());
+                    let r = fill_value(x, values, path, subs, missing);
+                    path.pop();
+                    r
+                })
+                .collect(),
+        ),
+        Value::Object(o) => {
+            let mut m = Map::new();
+            for (k, x) in o {
+                path.push(k.clone());
+                m.insert(k.clone(), fill_value(x, values, path, subs, missing));
+                path.pop();
+            }
+            Value::Object(m)
+        }
+        _ => v.clone(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn finds_placeholders() {
+        let p = placeholders_in("a {{seed}} b {{ width }}");
+        assert_eq!(
+            p.iter().map(|x| x.1).collect::<Vec<_>>(),
+            vec!["seed", "width"]
+        );
+    }
+}
