@@ -9,6 +9,7 @@ pub mod check;
 pub mod comfy;
 pub mod gltf;
 pub mod ik;
+mod mesh;
 pub mod render;
 pub mod rig;
 pub mod scene;
