@@ -174,6 +174,39 @@ fn bf16_run_resumes_in_bf16_and_refuses_f32() {
     assert_eq!(s["units"].as_array().unwrap().len(), 2);
 }
 
+/// Without `--precision`, training is bf16 exactly where bf16 products run on the
+/// AMX tile unit, and f32 where a lower unit is all there is (or is forced).
+#[test]
+fn default_precision_is_bf16_only_on_the_tile_unit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = synth();
+    let train = |name: &str, unit: Option<&str>| -> serde_json::Value {
+        let ckpt = tmp.path().join(name);
+        let mut cmd = neft();
+        cmd.args(["train", "--data", data.to_str().unwrap(), "--out"])
+            .arg(&ckpt)
+            .args(["--epochs", "1", "--skip", "150", "--hidden", "16"])
+            .args(["--stages", "1", "--conv-channels", "16", "--quiet"])
+            .env_remove("NEFT_BF16_UNIT");
+        if let Some(u) = unit {
+            cmd.env("NEFT_BF16_UNIT", u);
+        }
+        let o = cmd.output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_str(&std::fs::read_to_string(ckpt.join("state.json")).unwrap()).unwrap()
+    };
+    for forced in ["f32", "avx512bf16"] {
+        let s = train(forced, Some(forced));
+        assert_eq!(s["train"]["precision"], "f32", "NEFT_BF16_UNIT={forced}");
+    }
+    let s = train("default", None);
+    let (precision, unit) = (&s["train"]["precision"], &s["units"][0]);
+    assert!(
+        (precision == "bf16" && unit == "amx") || precision == "f32",
+        "default precision {precision} on unit {unit}"
+    );
+}
+
 #[test]
 fn killed_render_rerun_renders_the_rest() {
     let tmp = tempfile::tempdir().unwrap();

@@ -69,8 +69,9 @@ pub struct TrainArgs {
     #[arg(long, default_value = "cpu")]
     pub device: String,
     /// Precision of the matrix products: bf16 (bf16 operands, f32
-    /// accumulation; weights, optimizer, batch norm and loss stay f32; the
-    /// default) or f32. With --resume, the checkpoint's.
+    /// accumulation; weights, optimizer, batch norm and loss stay f32) or f32.
+    /// Default: bf16 on a CPU with the AMX tile unit, else f32; with --resume,
+    /// the checkpoint's.
     #[arg(long)]
     pub precision: Option<model::Precision>,
     /// Continue the run stored in --out exactly.
@@ -109,18 +110,29 @@ impl TrainArgs {
             lr: self.lr.unwrap_or(p.lr),
             seed: self.seed.unwrap_or(p.seed),
             workers: self.workers.unwrap_or(p.workers),
-            precision: self.precision.unwrap_or(DEFAULT_PRECISION),
+            precision: self
+                .precision
+                .unwrap_or_else(|| match self.device.as_str() {
+                    "cpu" => default_precision(),
+                    // The GPU runs the plain path, whose products are f32.
+                    _ => model::Precision::F32,
+                }),
             ..p
         })
     }
 }
 
-/// Precision of `neft train` unless told otherwise. f32 until the second half of
-/// the accuracy check is measured: bf16 follows f32's loss curve within 0.2–0.3 %
-/// over 200 steps on Human3.6M (`model/tests/bf16_tests.rs`), but a full-budget
-/// bf16 run ending within 1 % of the f32 run's MPJPE at every frame has not been
-/// trained yet; `--precision bf16` is the faster choice on a CPU with a bf16 unit.
-pub const DEFAULT_PRECISION: model::Precision = model::Precision::F32;
+/// Precision of `neft train` unless told otherwise: bf16 where bf16 products run
+/// on the AMX tile unit, f32 elsewhere. A full e50s4 run in bf16 on the tile unit
+/// ended below the f32 run's MPJPE at every frame (by 0.34–1.13 %,
+/// docs/results.md) at 1.3× its training speed; on AVX512-BF16 alone the products
+/// measured slower than f32 here, so that unit stays opt-in.
+pub fn default_precision() -> model::Precision {
+    match model::runtime::product_unit(model::Precision::Bf16) {
+        model::runtime::Unit::Amx => model::Precision::Bf16,
+        _ => model::Precision::F32,
+    }
+}
 
 pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
     model::runtime::configure_threads();
