@@ -227,6 +227,36 @@ mod tests {
         f
     }
 
+    /// The row-vector walk as the fact sheet writes it, on glam's matrices.
+    fn row_vector_walk(frame: &Frame, root: &RootPose) -> Pose {
+        let mut rot = [DMat3::IDENTITY; NUM_JOINTS];
+        let mut pos = [DVec3::ZERO; NUM_JOINTS];
+        rot[0] = root.rotation;
+        pos[0] = root.translation + DVec3::from(OFFSETS_MM[0]);
+        for j in 1..NUM_JOINTS {
+            let p = PARENTS[j].unwrap();
+            rot[j] = expmap_to_matrix(col3(frame, 3 + 3 * j)) * rot[p];
+            pos[j] = rot[p].transpose() * DVec3::from(OFFSETS_MM[j]) + pos[p];
+        }
+        pos
+    }
+
+    #[test]
+    fn column_vector_chain_is_the_row_vector_walk_bit_for_bit() {
+        for s in 0..50 {
+            let f = test_frame(s);
+            let root = RootPose {
+                rotation: expmap_to_matrix(col3(&test_frame(s + 100), 3)),
+                translation: DVec3::new(s as f64, -2.0 * s as f64, 0.5),
+            };
+            assert_eq!(frame_positions(&f, Some(&root)), row_vector_walk(&f, &root));
+            assert_eq!(
+                frame_positions(&f, None),
+                row_vector_walk(&f, &RootPose::IDENTITY)
+            );
+        }
+    }
+
     #[test]
     fn matches_independent_implementation() {
         for s in 0..50 {
