@@ -175,12 +175,13 @@ fn bf16_run_resumes_in_bf16_and_refuses_f32() {
 }
 
 /// Without `--precision`, training is bf16 exactly where bf16 products run on the
-/// AMX tile unit, and f32 where a lower unit is all there is (or is forced).
+/// AMX tile unit, and f32 where a lower unit is all there is (or the tile unit is
+/// switched off).
 #[test]
 fn default_precision_is_bf16_only_on_the_tile_unit() {
     let tmp = tempfile::tempdir().unwrap();
     let data = synth();
-    let train = |name: &str, unit: Option<&str>| -> serde_json::Value {
+    let train = |name: &str, env: Option<(&str, &str)>| -> serde_json::Value {
         let ckpt = tmp.path().join(name);
         let mut cmd = neft();
         cmd.args(["train", "--data", data.to_str().unwrap(), "--out"])
@@ -188,16 +189,20 @@ fn default_precision_is_bf16_only_on_the_tile_unit() {
             .args(["--epochs", "1", "--skip", "150", "--hidden", "16"])
             .args(["--stages", "1", "--conv-channels", "16", "--quiet"])
             .env_remove("NEFT_BF16_UNIT");
-        if let Some(u) = unit {
-            cmd.env("NEFT_BF16_UNIT", u);
+        if let Some((k, v)) = env {
+            cmd.env(k, v);
         }
         let o = cmd.output().unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         serde_json::from_str(&std::fs::read_to_string(ckpt.join("state.json")).unwrap()).unwrap()
     };
-    for forced in ["f32", "avx512bf16"] {
-        let s = train(forced, Some(forced));
-        assert_eq!(s["train"]["precision"], "f32", "NEFT_BF16_UNIT={forced}");
+    // Settings every CPU accepts: bf16 forced down to f32, and the tile unit off.
+    for (i, (k, v)) in [("NEFT_BF16_UNIT", "f32"), ("NEFT_AMX", "0")]
+        .into_iter()
+        .enumerate()
+    {
+        let s = train(&format!("forced{i}"), Some((k, v)));
+        assert_eq!(s["train"]["precision"], "f32", "{k}={v}");
     }
     let s = train("default", None);
     let (precision, unit) = (&s["train"]["precision"], &s["units"][0]);
