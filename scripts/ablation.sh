@@ -46,9 +46,9 @@ run 1w-e50s4-seed2 4 f32 --windows 1 --seed 2
 run 1w-e50s4-bf16-seed2 4 bf16 --windows 1 --seed 2
 run 3w-attend-e50s4-seed2 4 f32 --windows 3 --fusion attend --seed 2
 run 2w-attend-e50s4 4 f32 --windows 2 --fusion attend
-run 4w-attend-e50s4 4 f32 --windows 4 --fusion attend
 run 1w-e50s4-seed3 4 f32 --windows 1 --seed 3
 run 3w-attend-e50s4-seed3 4 f32 --windows 3 --fusion attend --seed 3
+run 4w-attend-e50s4 4 f32 --windows 4 --fusion attend
 run 2w-stack-e50s4 4 f32 --windows 2 --fusion stack
 run 3w-stack-e50s4 4 f32 --windows 3 --fusion stack
 run 3w-stack-zeroed-e50s4 4 f32 --windows 3 --fusion stack --zero-older

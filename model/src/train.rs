@@ -101,16 +101,30 @@ impl Adam {
         let step_size = (lr / bc1) as f32;
         let bc2_sqrt = bc2.sqrt() as f32;
         let (b1, b2) = (BETA1 as f32, BETA2 as f32);
-        for (k, (name, var)) in net.vars.iter().enumerate() {
-            let mut p = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-            let (m, v, gk) = (&mut self.m[k], &mut self.v[k], &g[k]);
-            for i in 0..p.len() {
-                m[i] = b1 * m[i] + (1.0 - b1) * gk[i];
-                v[i] = b2 * v[i] + (1.0 - b2) * gk[i] * gk[i];
-                p[i] -= step_size * m[i] / (v[i].sqrt() / bc2_sqrt + ADAM_EPS as f32);
-            }
-            net.set_parameter(name, &Tensor::from_vec(p, var.dims(), var.device())?)?;
-        }
+        // Parameters are independent: updated in parallel on the current rayon
+        // pool (the same values whatever the thread count).
+        use rayon::prelude::*;
+        let vars: Vec<_> = net.vars.iter().collect();
+        vars.par_iter()
+            .zip(self.m.par_iter_mut())
+            .zip(self.v.par_iter_mut())
+            .zip(g.par_iter())
+            .try_for_each(|(((&(name, var), m), v), gk)| -> anyhow::Result<()> {
+                let mut p = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+                anyhow::ensure!(
+                    m.len() == p.len() && v.len() == p.len() && gk.len() == p.len(),
+                    "Adam: `{name}` has {} values, its gradient {} and moments {}",
+                    p.len(),
+                    gk.len(),
+                    m.len()
+                );
+                for (((p, m), v), &gi) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(gk) {
+                    *m = b1 * *m + (1.0 - b1) * gi;
+                    *v = b2 * *v + (1.0 - b2) * gi * gi;
+                    *p -= step_size * *m / (v.sqrt() / bc2_sqrt + ADAM_EPS as f32);
+                }
+                net.set_parameter(name, &Tensor::from_vec(p, var.dims(), var.device())?)
+            })?;
         Ok(())
     }
 }
@@ -183,32 +197,42 @@ pub fn batch_gradients(
     };
     let results: Vec<PartResult> = results.into_iter().collect::<anyhow::Result<_>>()?;
     let total = batch.len() as f32;
-    let mut grads: Vec<Vec<f32>> = results[0]
-        .grads
-        .iter()
-        .map(|g| vec![0.0; g.len()])
-        .collect();
-    let mut loss = 0.0;
-    for r in &results {
+    let mut results = results.into_iter();
+    let first = results.next().context("a batch without samples")?;
+    // The first part's gradients, scaled in place, accumulate the others.
+    let w = first.samples as f32 / total;
+    let mut loss = w * first.loss;
+    let mut grads = first.grads;
+    grads.iter_mut().flatten().for_each(|a| *a *= w);
+    let mut stats = vec![first.stats];
+    for r in results {
         let w = r.samples as f32 / total;
         loss += w * r.loss;
         for (acc, g) in grads.iter_mut().zip(&r.grads) {
             acc.iter_mut().zip(g).for_each(|(a, x)| *a += w * x);
         }
+        stats.push(r.stats);
     }
-    let stats = results.into_iter().map(|r| r.stats).collect();
     Ok((loss, grads, stats))
 }
 
 /// Scale gradients so their global L2 norm is at most `max_norm` (PyTorch's
 /// clip_grad_norm_). Returns the norm before clipping.
 pub fn clip_global_norm(grads: &mut [Vec<f32>], max_norm: f64) -> f64 {
-    let norm = grads
-        .iter()
-        .flat_map(|g| g.iter())
-        .map(|&x| (x as f64) * (x as f64))
-        .sum::<f64>()
-        .sqrt();
+    // Eight running sums: one chain of dependent adds would be latency-bound.
+    let mut lanes = [0f64; 8];
+    for g in grads.iter() {
+        let chunks = g.chunks_exact(8);
+        for (i, &x) in chunks.remainder().iter().enumerate() {
+            lanes[i] += (x as f64) * (x as f64);
+        }
+        for c in chunks {
+            for (l, &x) in lanes.iter_mut().zip(c) {
+                *l += (x as f64) * (x as f64);
+            }
+        }
+    }
+    let norm = lanes.iter().sum::<f64>().sqrt();
     let coef = max_norm / (norm + 1e-6);
     if coef < 1.0 {
         for g in grads.iter_mut() {
@@ -344,7 +368,7 @@ pub fn train(
                 epoch + 1
             );
             clip_global_norm(&mut grads, tc.max_norm);
-            adam.update(&net, &grads, lr)?;
+            pool.install(|| adam.update(&net, &grads, lr))?;
             net.update_running(&stats);
             loss_sum += loss as f64 * batch.len() as f64;
             n += batch.len();

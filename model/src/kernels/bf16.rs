@@ -12,12 +12,12 @@
 //! pair layout of `amx.rs` (a `u32` at `(k / 2, col)` holding rows 2·(k/2) and
 //! 2·(k/2)+1), both zero-padded to multiples of 32, then computes 32 × 32
 //! output blocks: interior blocks straight into C, edge blocks through a small
-//! scratch block. Operands may be strided views (transposes cost nothing but a
-//! slower packing loop).
+//! scratch block. Operands may be strided views (transposes cost a slower
+//! packing loop, see `pack.rs`).
 
 use super::amx::{self, BLOCK};
-use super::convert::{self, round};
 use super::matrix::{self, RawMat};
+use super::pack::{pack_left, pack_right};
 use super::unit::Unit;
 use std::cell::RefCell;
 
@@ -43,90 +43,6 @@ fn room(v: &mut Vec<Line>, bytes: usize) {
     if v.len() < lines {
         *v = vec![Line([0; 16]); lines];
     }
-}
-
-/// Pack `a` [m, k] as bf16 rows of `kp` values (zero beyond k) into `dst`
-/// (rows ≥ m; rows m.. of the padding are zeroed too).
-///
-/// # Safety
-/// `a` readable over its span; `dst` holds `rows_p · kp` u16.
-unsafe fn pack_left(a: RawMat, dst: *mut u16, rows_p: usize, kp: usize) {
-    let (m, k) = (a.rows, a.cols);
-    if a.cs == 1 {
-        for i in 0..m {
-            let src = std::slice::from_raw_parts(a.ptr.add(i * a.rs), k);
-            let d = std::slice::from_raw_parts_mut(dst.add(i * kp), kp);
-            convert::bf16_row(src, &mut d[..k]);
-            d[k..].fill(0);
-        }
-    } else {
-        // A transposed view: walk the source along its contiguous direction.
-        for i in 0..m {
-            std::slice::from_raw_parts_mut(dst.add(i * kp + k), kp - k).fill(0);
-        }
-        // Two source rows (t, t + 1) at a time, written as one u32 pair per
-        // destination row (kp is even).
-        let d32 = dst.cast::<u32>();
-        for q in 0..k / 2 {
-            let (c0, c1) = (a.ptr.add(2 * q * a.cs), a.ptr.add((2 * q + 1) * a.cs));
-            for i in 0..m {
-                let (e, o) = (*c0.add(i * a.rs), *c1.add(i * a.rs));
-                *d32.add(i * kp / 2 + q) = (round(e) >> 16) | round(o);
-            }
-        }
-        if k % 2 == 1 {
-            let col = a.ptr.add((k - 1) * a.cs);
-            for i in 0..m {
-                *dst.add(i * kp + k - 1) = (round(*col.add(i * a.rs)) >> 16) as u16;
-            }
-        }
-    }
-    std::slice::from_raw_parts_mut(dst.add(m * kp), (rows_p - m) * kp).fill(0);
-}
-
-/// Pack `b` [k, n] in pair layout, `np` columns per pair row (zero beyond n),
-/// `kp / 2` pair rows (zero beyond k).
-///
-/// # Safety
-/// `b` readable over its span; `dst` holds `kp / 2 · np` u32.
-unsafe fn pack_right(b: RawMat, dst: *mut u32, kp: usize, np: usize) {
-    let (k, n) = (b.rows, b.cols);
-    let pairs = k.div_ceil(2);
-    if b.cs == 1 {
-        let zeros = vec![0f32; n];
-        for p in 0..pairs {
-            let even = std::slice::from_raw_parts(b.ptr.add(2 * p * b.rs), n);
-            let odd = if 2 * p + 1 < k {
-                std::slice::from_raw_parts(b.ptr.add((2 * p + 1) * b.rs), n)
-            } else {
-                &zeros[..]
-            };
-            let d = std::slice::from_raw_parts_mut(dst.add(p * np), np);
-            convert::bf16_pair_row(even, odd, &mut d[..n]);
-            d[n..].fill(0);
-        }
-    } else {
-        for p in 0..pairs {
-            std::slice::from_raw_parts_mut(dst.add(p * np + n), np - n).fill(0);
-        }
-        // Pair rows outer: the n source lines being read stay in L1 from one
-        // pair row to the next, and the writes are contiguous.
-        for p in 0..pairs {
-            let d = dst.add(p * np);
-            let odd = 2 * p + 1 < k;
-            for c in 0..n {
-                let col = b.ptr.add(c * b.cs);
-                let e = round(*col.add(2 * p * b.rs)) >> 16;
-                let o = if odd {
-                    round(*col.add((2 * p + 1) * b.rs))
-                } else {
-                    0
-                };
-                *d.add(c) = e | o;
-            }
-        }
-    }
-    std::slice::from_raw_parts_mut(dst.add(pairs * np), (kp / 2 - pairs) * np).fill(0);
 }
 
 /// dst (m × n, row stride `dst_rs`) = [dst +] a·b with bf16 operands on `unit`
@@ -494,6 +410,7 @@ impl candle_core::CustomOp2 for Matmul {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::convert::round;
 
     fn lcg(seed: &mut u64) -> f32 {
         *seed = seed

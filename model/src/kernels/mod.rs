@@ -2,15 +2,16 @@
 //!
 //! - Matrix products: [`matrix`] (f32, gemm's kernels), [`amx`] (f32 split into
 //!   bf16 parts on the AMX tile unit), [`bf16`] (bf16 operands on the tile unit
-//!   or AVX512-BF16), and [`unit`], which picks among them at run time;
-//!   [`convert`] rounds and splits f32 into bf16 for both.
+//!   or AVX512-BF16, its operands packed by [`pack`]), and [`unit`], which
+//!   picks among them at run time; [`convert`] rounds and splits f32 into bf16
+//!   for both.
 //! - [`ops`]: batch norm, tanh and dropout fused per row, and im2col.
 //! - [`gcn`]: the residual graph network as one op: its evaluation engine and
 //!   its training forward and backward.
 //!
 //! Dependencies point one way: `unit`, `convert`, `matrix`, `ops` use no other
-//! kernel; `amx` uses `convert`; `bf16` uses `amx`, `convert`, `matrix` and
-//! `unit`; `gcn` uses them all.
+//! kernel; `amx` uses `convert`; `pack` uses `convert` and `matrix`; `bf16`
+//! uses `amx`, `pack`, `matrix` and `unit`; `gcn` uses them all.
 
 /// 2 = AVX-512, 1 = AVX2+FMA, 0 = baseline (detected once).
 #[cfg(target_arch = "x86_64")]
@@ -64,4 +65,5 @@ pub(crate) mod convert;
 pub(crate) mod gcn;
 pub(crate) mod matrix;
 pub(crate) mod ops;
+pub(crate) mod pack;
 pub(crate) mod unit;

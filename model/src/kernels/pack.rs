@@ -1,0 +1,324 @@
+//! Packing f32 operands into bf16 for the products of `bf16.rs`: A rows of bf16
+//! (k contiguous), B in the pair layout of `amx.rs` (a `u32` at `(k / 2, col)`
+//! holding rows 2·(k/2) and 2·(k/2)+1), both zero-padded.
+//!
+//! Transposed views (the backward's Hᵀ, Sᵀ, Wᵀ) are the expensive case: their
+//! source runs along the other direction. With AVX-512 they are converted in
+//! 16 × 16 blocks of `u32` pairs and transposed in registers; elsewhere, and at
+//! the edges, a scalar loop does the same. Both give the same bits.
+
+use super::convert::{self, round};
+use super::matrix::RawMat;
+
+/// Pack `a` [m, k] as bf16 rows of `kp` values (zero beyond k) into `dst`
+/// (rows ≥ m; rows m.. of the padding are zeroed too).
+///
+/// # Safety
+/// `a` readable over its span; `dst` holds `rows_p · kp` u16.
+pub(crate) unsafe fn pack_left(a: RawMat, dst: *mut u16, rows_p: usize, kp: usize) {
+    let (m, k) = (a.rows, a.cols);
+    if a.cs == 1 {
+        for i in 0..m {
+            let src = std::slice::from_raw_parts(a.ptr.add(i * a.rs), k);
+            let d = std::slice::from_raw_parts_mut(dst.add(i * kp), kp);
+            convert::bf16_row(src, &mut d[..k]);
+            d[k..].fill(0);
+        }
+    } else {
+        for i in 0..m {
+            std::slice::from_raw_parts_mut(dst.add(i * kp + k), kp - k).fill(0);
+        }
+        let d32 = dst.cast::<u32>();
+        let (qv, iv) = if a.rs == 1 && wide() {
+            // Blocks of 16 pairs × 16 rows; the scalar loop takes the rest.
+            let (qv, iv) = (k / 2 / 16 * 16, m / 16 * 16);
+            #[cfg(target_arch = "x86_64")]
+            for q0 in (0..qv).step_by(16) {
+                for i0 in (0..iv).step_by(16) {
+                    left_block(a, d32, kp / 2, q0, i0);
+                }
+            }
+            (qv, iv)
+        } else {
+            (0, 0)
+        };
+        left_pairs(a, d32, kp / 2, 0..qv, iv..m);
+        left_pairs(a, d32, kp / 2, qv..k / 2, 0..m);
+        if k % 2 == 1 {
+            let col = a.ptr.add((k - 1) * a.cs);
+            for i in 0..m {
+                *dst.add(i * kp + k - 1) = (round(*col.add(i * a.rs)) >> 16) as u16;
+            }
+        }
+    }
+    std::slice::from_raw_parts_mut(dst.add(m * kp), (rows_p - m) * kp).fill(0);
+}
+
+/// Scalar transposed packing of pairs `qs` (source rows 2q, 2q + 1 of the
+/// transposed view) for destination rows `is`: one u32 pair per row.
+unsafe fn left_pairs(
+    a: RawMat,
+    d32: *mut u32,
+    pairs_per_row: usize,
+    qs: std::ops::Range<usize>,
+    is: std::ops::Range<usize>,
+) {
+    // Pairs outer: the source is read along its contiguous direction.
+    for q in qs {
+        let (c0, c1) = (a.ptr.add(2 * q * a.cs), a.ptr.add((2 * q + 1) * a.cs));
+        for i in is.clone() {
+            let (e, o) = (*c0.add(i * a.rs), *c1.add(i * a.rs));
+            *d32.add(i * pairs_per_row + q) = (round(e) >> 16) | round(o);
+        }
+    }
+}
+
+/// Pack `b` [k, n] in pair layout, `np` columns per pair row (zero beyond n),
+/// `kp / 2` pair rows (zero beyond k).
+///
+/// # Safety
+/// `b` readable over its span; `dst` holds `kp / 2 · np` u32.
+pub(crate) unsafe fn pack_right(b: RawMat, dst: *mut u32, kp: usize, np: usize) {
+    let (k, n) = (b.rows, b.cols);
+    let pairs = k.div_ceil(2);
+    if b.cs == 1 {
+        let zeros = vec![0f32; n];
+        for p in 0..pairs {
+            let even = std::slice::from_raw_parts(b.ptr.add(2 * p * b.rs), n);
+            let odd = if 2 * p + 1 < k {
+                std::slice::from_raw_parts(b.ptr.add((2 * p + 1) * b.rs), n)
+            } else {
+                &zeros[..]
+            };
+            let d = std::slice::from_raw_parts_mut(dst.add(p * np), np);
+            convert::bf16_pair_row(even, odd, &mut d[..n]);
+            d[n..].fill(0);
+        }
+    } else {
+        for p in 0..pairs {
+            std::slice::from_raw_parts_mut(dst.add(p * np + n), np - n).fill(0);
+        }
+        let (pv, cv) = if b.rs == 1 && wide() {
+            // Blocks of 16 pair rows × 16 columns; the scalar loop takes the rest.
+            let (pv, cv) = (k / 2 / 16 * 16, n / 16 * 16);
+            #[cfg(target_arch = "x86_64")]
+            for p0 in (0..pv).step_by(16) {
+                for c0 in (0..cv).step_by(16) {
+                    right_block(b, dst, np, p0, c0);
+                }
+            }
+            (pv, cv)
+        } else {
+            (0, 0)
+        };
+        right_pairs(b, dst, np, 0..pv, cv..n);
+        right_pairs(b, dst, np, pv..pairs, 0..n);
+    }
+    std::slice::from_raw_parts_mut(dst.add(pairs * np), (kp / 2 - pairs) * np).fill(0);
+}
+
+/// Scalar transposed packing of pair rows `ps`, columns `cs`.
+unsafe fn right_pairs(
+    b: RawMat,
+    dst: *mut u32,
+    np: usize,
+    ps: std::ops::Range<usize>,
+    cs: std::ops::Range<usize>,
+) {
+    let k = b.rows;
+    // Pair rows outer: the source lines being read stay in L1 from one pair
+    // row to the next, and the writes are contiguous.
+    for p in ps {
+        let d = dst.add(p * np);
+        let odd = 2 * p + 1 < k;
+        for c in cs.clone() {
+            let col = b.ptr.add(c * b.cs);
+            let e = round(*col.add(2 * p * b.rs)) >> 16;
+            let o = if odd {
+                round(*col.add((2 * p + 1) * b.rs))
+            } else {
+                0
+            };
+            *d.add(c) = e | o;
+        }
+    }
+}
+
+/// Whether the 16 × 16 block kernels can run (AVX-512 F and BW).
+fn wide() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        super::simd_level() == 2 && std::arch::is_x86_feature_detected!("avx512bw")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+/// 16 lanes rounded to bf16 (nearest, ties to even) in the high halves, as
+/// [`round`] does one value.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn round16(x: *const f32) -> __m512i {
+    let b = _mm512_loadu_si512(x.cast());
+    let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(b), _mm512_set1_epi32(1));
+    let r = _mm512_add_epi32(_mm512_add_epi32(b, _mm512_set1_epi32(0x7fff)), lsb);
+    _mm512_and_si512(r, _mm512_set1_epi32(0xffff_0000_u32 as i32))
+}
+
+/// Store the transpose of 16 rows of 16 u32: `dst[c·ds + r] = rows[r][c]`.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn transpose_store(r: &[__m512i; 16], dst: *mut u32, ds: usize) {
+    // Within 128-bit lanes: 32-bit, then 64-bit interleaves give, for each
+    // group of four rows, columns j, j + 4, j + 8, j + 12 in one register.
+    let mut t = [_mm512_setzero_si512(); 16];
+    for i in 0..8 {
+        t[2 * i] = _mm512_unpacklo_epi32(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm512_unpackhi_epi32(r[2 * i], r[2 * i + 1]);
+    }
+    let mut u = [_mm512_setzero_si512(); 16];
+    for g in 0..4 {
+        let (a, b) = (4 * g, 4 * g + 2);
+        // u[g + 4j]: column j of every lane, rows 4g..4g + 4.
+        u[g] = _mm512_unpacklo_epi64(t[a], t[b]);
+        u[g + 4] = _mm512_unpackhi_epi64(t[a], t[b]);
+        u[g + 8] = _mm512_unpacklo_epi64(t[a + 1], t[b + 1]);
+        u[g + 12] = _mm512_unpackhi_epi64(t[a + 1], t[b + 1]);
+    }
+    // Across 128-bit lanes: lane l of u[g + 4j] holds column j + 4l of rows
+    // 4g..4g + 4; gather the four row groups of each column.
+    for j in 0..4 {
+        let (q0, q1, q2, q3) = (u[4 * j], u[4 * j + 1], u[4 * j + 2], u[4 * j + 3]);
+        let v0 = _mm512_shuffle_i32x4::<0x88>(q0, q1); // cols j, j+8: rows 0-3, 4-7
+        let v1 = _mm512_shuffle_i32x4::<0xdd>(q0, q1); // cols j+4, j+12
+        let v2 = _mm512_shuffle_i32x4::<0x88>(q2, q3); // cols j, j+8: rows 8-11, 12-15
+        let v3 = _mm512_shuffle_i32x4::<0xdd>(q2, q3);
+        let col = |c: usize| dst.add(c * ds).cast::<__m512i>();
+        _mm512_storeu_si512(col(j), _mm512_shuffle_i32x4::<0x88>(v0, v2));
+        _mm512_storeu_si512(col(j + 8), _mm512_shuffle_i32x4::<0xdd>(v0, v2));
+        _mm512_storeu_si512(col(j + 4), _mm512_shuffle_i32x4::<0x88>(v1, v3));
+        _mm512_storeu_si512(col(j + 12), _mm512_shuffle_i32x4::<0xdd>(v1, v3));
+    }
+}
+
+/// Transposed left packing of pairs q0..q0 + 16 for rows i0..i0 + 16
+/// (`a.rs == 1`: the source rows 2q, 2q + 1 are contiguous over i).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn left_block(a: RawMat, d32: *mut u32, pairs_per_row: usize, q0: usize, i0: usize) {
+    let mut r = [_mm512_setzero_si512(); 16];
+    for (qq, r) in r.iter_mut().enumerate() {
+        let q = q0 + qq;
+        let e = round16(a.ptr.add(2 * q * a.cs + i0));
+        let o = round16(a.ptr.add((2 * q + 1) * a.cs + i0));
+        *r = _mm512_or_si512(_mm512_srli_epi32::<16>(e), o);
+    }
+    // r[qq][ii] belongs at row i0 + ii, pair q0 + qq.
+    transpose_store(&r, d32.add(i0 * pairs_per_row + q0), pairs_per_row);
+}
+
+/// Transposed right packing of pair rows p0..p0 + 16, columns c0..c0 + 16
+/// (`b.rs == 1`: column c's values 2p, 2p + 1 are adjacent in the source).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn right_block(b: RawMat, dst: *mut u32, np: usize, p0: usize, c0: usize) {
+    // The high halves of 32 rounded values, in order: 16 pairs.
+    let high: [u16; 32] = std::array::from_fn(|j| 2 * j as u16 + 1);
+    let idx = _mm512_loadu_si512(high.as_ptr().cast());
+    let mut r = [_mm512_setzero_si512(); 16];
+    for (cc, r) in r.iter_mut().enumerate() {
+        let src = b.ptr.add((c0 + cc) * b.cs + 2 * p0);
+        *r = _mm512_permutex2var_epi16(round16(src), idx, round16(src.add(16)));
+    }
+    // r[cc][pp] belongs at pair row p0 + pp, column c0 + cc.
+    transpose_store(&r, dst.add(p0 * np + c0), np);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(len: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..len)
+            .map(|i| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let v = ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0;
+                // Some exact ties and tiny values, where rounding is decided.
+                match i % 7 {
+                    0 => 1.0 + 2f32.powi(-8),
+                    1 => v * 1e-30,
+                    _ => v,
+                }
+            })
+            .collect()
+    }
+
+    /// The packed bits of a transposed view equal the scalar loop's, for shapes
+    /// with and without whole 16 × 16 blocks, odd k, and padding.
+    #[test]
+    fn transposed_packing_equals_the_scalar_loop() {
+        let shapes = [
+            (1, 1),
+            (16, 32),
+            (17, 33),
+            (66, 66),
+            (256, 1056),
+            (33, 97),
+            (48, 64),
+            (5, 200),
+        ];
+        for &(m, k) in &shapes {
+            // A [m, k] as the transpose of a stored [k, m] (row stride m + 3).
+            let rs = m + 3;
+            let src = values(k * rs, (m * 31 + k) as u64);
+            let view = RawMat::of(&src, 0, k, m, rs).t();
+            let (mp, kp) = (m.div_ceil(32) * 32, k.div_ceil(32) * 32);
+            let mut got = vec![0xabcdu16; mp * kp];
+            let mut want = vec![0x1234u16; mp * kp];
+            unsafe {
+                pack_left(view, got.as_mut_ptr(), mp, kp);
+                // Reference: element by element.
+                for i in 0..mp {
+                    for t in 0..kp {
+                        want[i * kp + t] = if i < m && t < k {
+                            (round(src[t * rs + i]) >> 16) as u16
+                        } else {
+                            0
+                        };
+                    }
+                }
+            }
+            assert_eq!(got, want, "left {m}×{k}");
+
+            // B [k, n] with n = m, as the transpose of a stored [n, k].
+            let n = m;
+            let rs = k + 5;
+            let src = values(n * rs, (n * 17 + k) as u64);
+            let view = RawMat::of(&src, 0, n, k, rs).t();
+            let np = n.div_ceil(32) * 32;
+            let mut got = vec![0xdead_beefu32; kp / 2 * np];
+            unsafe { pack_right(view, got.as_mut_ptr(), kp, np) };
+            for p in 0..kp / 2 {
+                for c in 0..np {
+                    let at = |t: usize| {
+                        if t < k && c < n {
+                            round(src[c * rs + t])
+                        } else {
+                            0
+                        }
+                    };
+                    let want = (at(2 * p) >> 16) | at(2 * p + 1);
+                    assert_eq!(got[p * np + c], want, "right {k}×{n} at ({p}, {c})");
+                }
+            }
+        }
+    }
+}
