@@ -66,6 +66,20 @@ impl AlignedF32 {
     }
 }
 
+impl std::ops::Deref for AlignedF32 {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        self.as_slice()
+    }
+}
+
+impl std::ops::DerefMut for AlignedF32 {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        // SAFETY: as `as_slice`, and the borrow is exclusive.
+        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast(), self.len) }
+    }
+}
+
 /// Zeroed, cache-line aligned room for `bytes` bytes (a multiple of 64).
 fn lines(bytes: usize) -> Vec<Line> {
     debug_assert_eq!(bytes % 64, 0);

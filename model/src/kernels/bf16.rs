@@ -10,7 +10,8 @@
 //!
 //! A product C (+)= A·B packs A `[m, k]` into bf16 rows and B `[k, n]` into the
 //! pair layout of `amx.rs` (a `u32` at `(k / 2, col)` holding rows 2·(k/2) and
-//! 2·(k/2)+1), both zero-padded to multiples of 32, then computes 32 × 32
+//! 2·(k/2)+1) stored as panels of 32 columns, both zero-padded to multiples of
+//! 32 (see `pack.rs`), then computes 32 × 32
 //! output blocks: interior blocks straight into C, edge blocks through a small
 //! scratch block. Operands may be strided views (transposes cost a slower
 //! packing loop, see `pack.rs`).
@@ -83,7 +84,7 @@ pub(crate) unsafe fn gemm_raw(
             a: la,
             b: rb,
             kp,
-            np,
+            panel: kp / 2 * BLOCK,
         };
         let mut edge = [0f32; BLOCK * BLOCK];
         #[cfg(target_arch = "x86_64")]
@@ -152,12 +153,13 @@ pub(crate) fn gemm_into(
     unsafe { gemm_raw(unit, dst.as_mut_ptr(), dst_rs, accumulate, a, b) }
 }
 
-/// Packed operands of one product: A rows of `kp` bf16, B pair rows of `np` u32.
+/// Packed operands of one product: A rows of `kp` bf16; B panels of `kp / 2`
+/// pair rows × 32 u32, `panel` u32 apart.
 struct Packed {
     a: *const u16,
     b: *const u32,
     kp: usize,
-    np: usize,
+    panel: usize,
 }
 
 /// One 32 × 32 output block (bi, bj): c (+)= A rows · B columns over all of k.
@@ -209,9 +211,9 @@ unsafe fn vector_block(p: &Packed, r0: usize, bj: usize, c: *mut f32, c_rs: usiz
         }
     }
     let a = p.a.add(r0 * p.kp);
-    let b = p.b.add(bj * BLOCK);
+    let b = p.b.add(bj * p.panel);
     for q in 0..p.kp / 2 {
-        let bq = b.add(q * p.np);
+        let bq = b.add(q * BLOCK);
         let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(bq.cast()));
         let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(bq.add(16).cast()));
         for (r, acc) in acc.iter_mut().enumerate() {
@@ -285,11 +287,11 @@ unsafe fn tile_block(p: &Packed, bi: usize, bj: usize, c: *mut f32, c_rs: usize,
         );
     }
     let sa = p.kp * 2; // bytes per A row
-    let sb = p.np * 4; // bytes per B pair row
+    let sb = BLOCK * 4; // bytes per B pair row within a panel
     let a0 = p.a.add(bi * BLOCK * p.kp);
     let a1 = a0.add(16 * p.kp);
     for kt in 0..p.kp / BLOCK {
-        let b = p.b.add(kt * (BLOCK / 2) * p.np + bj * BLOCK);
+        let b = p.b.add(bj * p.panel + kt * (BLOCK / 2) * BLOCK);
         asm!(
             "tileloadd tmm4, [{a0} + {sa}*1]",
             "tileloadd tmm6, [{b} + {sb}*1]",

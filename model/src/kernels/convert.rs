@@ -57,11 +57,15 @@ multiversion! {
 }
 
 multiversion! {
-    /// Two rows rounded to bf16 and interleaved into the pair layout: `even`'s
-    /// value in the low half, `odd`'s in the high half.
-    pub(crate) fn bf16_pair_row(even: &[f32], odd: &[f32], out: &mut [u32]) {
-        for ((&e, &o), d) in even.iter().zip(odd).zip(out) {
-            *d = (round(e) >> 16) | round(o);
+    /// Two rows rounded to bf16 and interleaved into the pair layout (`even`'s
+    /// value in the low half, `odd`'s in the high half), in panels of 32
+    /// columns: column c goes to `out[(c / 32)·panel + c % 32]`.
+    pub(crate) fn bf16_pair_row_panels(even: &[f32], odd: &[f32], out: &mut [u32], panel: usize) {
+        for (j, (e, o)) in even.chunks(32).zip(odd.chunks(32)).enumerate() {
+            let d = &mut out[j * panel..j * panel + e.len()];
+            for ((&e, &o), d) in e.iter().zip(o).zip(d) {
+                *d = (round(e) >> 16) | round(o);
+            }
         }
     }
 }

@@ -2,6 +2,11 @@
 //! (k contiguous), B in the pair layout of `amx.rs` (a `u32` at `(k / 2, col)`
 //! holding rows 2·(k/2) and 2·(k/2)+1), both zero-padded.
 //!
+//! B is stored as panels of [`PANEL`] columns, each panel contiguous (pair rows
+//! 128 bytes apart). Why: a product reads B one 32-column block at a time, and
+//! with whole pair rows between its rows (1–16 KB here) those rows fall into a
+//! few L1 sets and evict each other; a panel is read straight through.
+//!
 //! Transposed views (the backward's Hᵀ, Sᵀ, Wᵀ) are the expensive case: their
 //! source runs along the other direction. With AVX-512 they are converted in
 //! 16 × 16 blocks of `u32` pairs and transposed in registers; elsewhere, and at
@@ -9,6 +14,15 @@
 
 use super::convert::{self, round};
 use super::matrix::RawMat;
+
+/// Columns per panel of a packed B (one output block's width).
+pub(crate) const PANEL: usize = 32;
+
+/// Offset of pair row `p`, column `c` in a packed B of `pairs_p` pair rows.
+#[inline(always)]
+pub(crate) fn right_at(pairs_p: usize, p: usize, c: usize) -> usize {
+    (c / PANEL) * pairs_p * PANEL + p * PANEL + c % PANEL
+}
 
 /// Pack `a` [m, k] as bf16 rows of `kp` values (zero beyond k) into `dst`
 /// (rows ≥ m; rows m.. of the padding are zeroed too).
@@ -73,16 +87,31 @@ unsafe fn left_pairs(
     }
 }
 
-/// Pack `b` [k, n] in pair layout, `np` columns per pair row (zero beyond n),
-/// `kp / 2` pair rows (zero beyond k).
+/// Pack `b` [k, n] in pair layout as panels of [`PANEL`] columns (see
+/// [`right_at`]): `np` columns (zero beyond n, a multiple of `PANEL`), `kp / 2`
+/// pair rows (zero beyond k).
 ///
 /// # Safety
 /// `b` readable over its span; `dst` holds `kp / 2 · np` u32.
 pub(crate) unsafe fn pack_right(b: RawMat, dst: *mut u32, kp: usize, np: usize) {
     let (k, n) = (b.rows, b.cols);
     let pairs = k.div_ceil(2);
+    let pairs_p = kp / 2;
+    debug_assert!(np.is_multiple_of(PANEL) && np >= n && pairs_p >= pairs);
+    // Columns n.. of the last panel, in every pair row.
+    if !n.is_multiple_of(PANEL) {
+        let start = right_at(pairs_p, 0, n / PANEL * PANEL);
+        let last = std::slice::from_raw_parts_mut(dst.add(start), pairs_p * PANEL);
+        for row in last.chunks_mut(PANEL) {
+            row[n % PANEL..].fill(0);
+        }
+    }
+    // Whole padding panels beyond it.
+    let used = n.div_ceil(PANEL) * PANEL;
+    std::slice::from_raw_parts_mut(dst.add(used * pairs_p), (np - used) * pairs_p).fill(0);
     if b.cs == 1 {
         let zeros = vec![0f32; n];
+        let panels = std::slice::from_raw_parts_mut(dst, np * pairs_p);
         for p in 0..pairs {
             let even = std::slice::from_raw_parts(b.ptr.add(2 * p * b.rs), n);
             let odd = if 2 * p + 1 < k {
@@ -90,46 +119,43 @@ pub(crate) unsafe fn pack_right(b: RawMat, dst: *mut u32, kp: usize, np: usize) 
             } else {
                 &zeros[..]
             };
-            let d = std::slice::from_raw_parts_mut(dst.add(p * np), np);
-            convert::bf16_pair_row(even, odd, &mut d[..n]);
-            d[n..].fill(0);
+            convert::bf16_pair_row_panels(even, odd, &mut panels[p * PANEL..], pairs_p * PANEL);
         }
     } else {
-        for p in 0..pairs {
-            std::slice::from_raw_parts_mut(dst.add(p * np + n), np - n).fill(0);
-        }
         let (pv, cv) = if b.rs == 1 && wide() {
             // Blocks of 16 pair rows × 16 columns; the scalar loop takes the rest.
             let (pv, cv) = (k / 2 / 16 * 16, n / 16 * 16);
             #[cfg(target_arch = "x86_64")]
             for p0 in (0..pv).step_by(16) {
                 for c0 in (0..cv).step_by(16) {
-                    right_block(b, dst, np, p0, c0);
+                    right_block(b, dst.add(right_at(pairs_p, p0, c0)), p0, c0);
                 }
             }
             (pv, cv)
         } else {
             (0, 0)
         };
-        right_pairs(b, dst, np, 0..pv, cv..n);
-        right_pairs(b, dst, np, pv..pairs, 0..n);
+        right_pairs(b, dst, pairs_p, 0..pv, cv..n);
+        right_pairs(b, dst, pairs_p, pv..pairs, 0..n);
     }
-    std::slice::from_raw_parts_mut(dst.add(pairs * np), (kp / 2 - pairs) * np).fill(0);
+    // Pair rows beyond k, in every panel.
+    for panel in std::slice::from_raw_parts_mut(dst, np * pairs_p).chunks_mut(pairs_p * PANEL) {
+        panel[pairs * PANEL..].fill(0);
+    }
 }
 
 /// Scalar transposed packing of pair rows `ps`, columns `cs`.
 unsafe fn right_pairs(
     b: RawMat,
     dst: *mut u32,
-    np: usize,
+    pairs_p: usize,
     ps: std::ops::Range<usize>,
     cs: std::ops::Range<usize>,
 ) {
     let k = b.rows;
     // Pair rows outer: the source lines being read stay in L1 from one pair
-    // row to the next, and the writes are contiguous.
+    // row to the next.
     for p in ps {
-        let d = dst.add(p * np);
         let odd = 2 * p + 1 < k;
         for c in cs.clone() {
             let col = b.ptr.add(c * b.cs);
@@ -139,7 +165,7 @@ unsafe fn right_pairs(
             } else {
                 0
             };
-            *d.add(c) = e | o;
+            *dst.add(right_at(pairs_p, p, c)) = e | o;
         }
     }
 }
@@ -223,10 +249,12 @@ unsafe fn left_block(a: RawMat, d32: *mut u32, pairs_per_row: usize, q0: usize, 
 }
 
 /// Transposed right packing of pair rows p0..p0 + 16, columns c0..c0 + 16
-/// (`b.rs == 1`: column c's values 2p, 2p + 1 are adjacent in the source).
+/// (`b.rs == 1`: column c's values 2p, 2p + 1 are adjacent in the source),
+/// written from `dst`, the packed position of (p0, c0) (the 16 columns lie in
+/// one panel).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw")]
-unsafe fn right_block(b: RawMat, dst: *mut u32, np: usize, p0: usize, c0: usize) {
+unsafe fn right_block(b: RawMat, dst: *mut u32, p0: usize, c0: usize) {
     // The high halves of 32 rounded values, in order: 16 pairs.
     let high: [u16; 32] = std::array::from_fn(|j| 2 * j as u16 + 1);
     let idx = _mm512_loadu_si512(high.as_ptr().cast());
@@ -236,7 +264,7 @@ unsafe fn right_block(b: RawMat, dst: *mut u32, np: usize, p0: usize, c0: usize)
         *r = _mm512_permutex2var_epi16(round16(src), idx, round16(src.add(16)));
     }
     // r[cc][pp] belongs at pair row p0 + pp, column c0 + cc.
-    transpose_store(&r, dst.add(p0 * np + c0), np);
+    transpose_store(&r, dst, PANEL);
 }
 
 #[cfg(test)]
@@ -306,6 +334,12 @@ mod tests {
             let np = n.div_ceil(32) * 32;
             let mut got = vec![0xdead_beefu32; kp / 2 * np];
             unsafe { pack_right(view, got.as_mut_ptr(), kp, np) };
+            // The same B stored row-major [k, n]: the contiguous path, same bits.
+            let rows: Vec<f32> = (0..k * n).map(|i| src[(i % n) * rs + i / n]).collect();
+            let mut contiguous = vec![0x5555_aaaau32; kp / 2 * np];
+            let view = RawMat::of(&rows, 0, k, n, n);
+            unsafe { pack_right(view, contiguous.as_mut_ptr(), kp, np) };
+            assert_eq!(contiguous, got, "right {k}×{n}: contiguous and transposed");
             for p in 0..kp / 2 {
                 for c in 0..np {
                     let at = |t: usize| {
@@ -316,7 +350,8 @@ mod tests {
                         }
                     };
                     let want = (at(2 * p) >> 16) | at(2 * p + 1);
-                    assert_eq!(got[p * np + c], want, "right {k}×{n} at ({p}, {c})");
+                    let got = got[right_at(kp / 2, p, c)];
+                    assert_eq!(got, want, "right {k}×{n} at ({p}, {c})");
                 }
             }
         }

@@ -2,6 +2,7 @@
 //! backward needs in recycled buffers, and the backward is written out by hand.
 
 use super::{BufferPool, GcnGrads, GcnWeights, Layer};
+use crate::kernels::amx::AlignedF32;
 use crate::kernels::matrix::RawMat;
 use crate::kernels::ops::{self, BatchStats, Dropout};
 use crate::kernels::unit::Unit;
@@ -12,8 +13,8 @@ use std::sync::{Arc, Mutex};
 /// mean subtraction cancels it), and the batch mean and 1/σ of Y.
 #[derive(Default)]
 struct BnSaved {
-    s: Vec<Vec<f32>>,
-    y: Vec<Vec<f32>>,
+    s: Vec<AlignedF32>,
+    y: Vec<AlignedF32>,
     mean: Vec<Vec<f32>>,
     inv_std: Vec<Vec<f32>>,
 }
@@ -25,11 +26,11 @@ struct Saved {
     x: Vec<f32>,
     bn: BnSaved,
     /// ys[0] = input layer's output, ys[s + 1] = block s's output.
-    ys: Vec<Vec<f32>>,
+    ys: Vec<AlignedF32>,
     /// Output of block s's first layer.
-    z1: Vec<Vec<f32>>,
+    z1: Vec<AlignedF32>,
     /// The output layer's S.
-    s_out: Vec<f32>,
+    s_out: AlignedF32,
 }
 
 /// Training-mode GCN as one candle op on x [N, B, fx] → [N, B, fx].
@@ -84,7 +85,7 @@ impl GcnTrain {
     }
 
     /// Forward of one batch-norm layer: returns its output; fills s, y, mean, inv_std.
-    fn layer_fwd(&self, li: usize, inp: &[f32], batch: usize, sv: &mut BnSaved) -> Vec<f32> {
+    fn layer_fwd(&self, li: usize, inp: &[f32], batch: usize, sv: &mut BnSaved) -> AlignedF32 {
         let w = &self.weights;
         let l = &w.layers[li];
         let bn = l.bn.as_ref().unwrap();
@@ -155,7 +156,7 @@ impl GcnTrain {
         g_out: &[f32],
         sv: &Saved,
         grads: &mut Vec<(String, Vec<f32>)>,
-    ) -> Vec<f32> {
+    ) -> AlignedF32 {
         let w = &self.weights;
         let l = &w.layers[li];
         let bn = l.bn.as_ref().unwrap();
@@ -228,7 +229,7 @@ impl GcnTrain {
         gy: &[f32],
         batch: usize,
         grads: &mut Vec<(String, Vec<f32>)>,
-    ) -> Vec<f32> {
+    ) -> AlignedF32 {
         let n = self.weights.nodes;
         let (fin, fo) = (l.fin, l.fout);
         let bf = batch * fo;
@@ -308,7 +309,7 @@ impl candle_core::CustomOp1 for GcnTrain {
             bn: BnSaved::default(),
             ys: vec![],
             z1: vec![],
-            s_out: vec![],
+            s_out: AlignedF32::zeros(0),
         };
         self.stats_out.lock().unwrap().clear();
         let y0 = self.layer_fwd(0, &x, batch, &mut sv.bn);
@@ -316,7 +317,9 @@ impl candle_core::CustomOp1 for GcnTrain {
         for s in 0..w.stages {
             let z1 = self.layer_fwd(1 + 2 * s, &sv.ys[s], batch, &mut sv.bn);
             let mut z2 = self.layer_fwd(2 + 2 * s, &z1, batch, &mut sv.bn);
-            z2.iter_mut().zip(&sv.ys[s]).for_each(|(z, y)| *z += y);
+            z2.iter_mut()
+                .zip(sv.ys[s].iter())
+                .for_each(|(z, y)| *z += y);
             sv.z1.push(z1);
             sv.ys.push(z2);
         }
@@ -379,13 +382,13 @@ impl candle_core::CustomOp1 for GcnTrain {
             let g_z1 = self.layer_bwd(2 + 2 * s, &sv.z1[s], &gy, &sv, &mut grads);
             let g_y = self.layer_bwd(1 + 2 * s, &sv.ys[s], &g_z1, &sv, &mut grads);
             self.pool.give(g_z1);
-            gy.iter_mut().zip(&g_y).for_each(|(a, b)| *a += b);
+            gy.iter_mut().zip(g_y.iter()).for_each(|(a, b)| *a += b);
             self.pool.give(g_y);
         }
         let g_in = self.layer_bwd(0, &sv.x, &gy, &sv, &mut grads);
         self.pool.give(gy);
         let mut gx = g;
-        gx.iter_mut().zip(&g_in).for_each(|(a, b)| *a += b);
+        gx.iter_mut().zip(g_in.iter()).for_each(|(a, b)| *a += b);
         self.pool.give(g_in);
         for v in sv.bn.s.into_iter().chain(sv.bn.y).chain(sv.ys).chain(sv.z1) {
             self.pool.give(v);

@@ -18,6 +18,7 @@
 mod backward;
 mod eval;
 
+use crate::kernels::amx::AlignedF32;
 pub(crate) use backward::GcnTrain;
 pub(crate) use eval::helper_pool;
 use eval::{EvalScratch, TileLayer};
@@ -88,23 +89,26 @@ pub(crate) struct GcnGrads {
 }
 
 /// Buffers recycled between steps: fresh ones would be zeroed pages each time.
+/// They start on a cache line: the tile unit stores product rows whole, and a
+/// row that straddles two lines costs two (measured: a quarter of a layer's
+/// product time at 16-byte offsets, which is where large allocations start).
 #[derive(Default)]
 pub(crate) struct BufferPool {
-    free: Mutex<Vec<Vec<f32>>>,
+    free: Mutex<Vec<AlignedF32>>,
 }
 
 impl BufferPool {
     /// A buffer of `len` values with arbitrary (finite) contents.
-    pub(crate) fn take(&self, len: usize) -> Vec<f32> {
+    pub(crate) fn take(&self, len: usize) -> AlignedF32 {
         let mut free = self.free.lock().unwrap();
         if let Some(i) = free.iter().position(|v| v.len() == len) {
             return free.swap_remove(i);
         }
         drop(free);
-        vec![0.0; len]
+        AlignedF32::zeros(len)
     }
 
-    pub(crate) fn give(&self, v: Vec<f32>) {
+    pub(crate) fn give(&self, v: AlignedF32) {
         let mut free = self.free.lock().unwrap();
         // Bounded, oldest first out: sizes no longer used age out.
         if free.len() >= 256 {
