@@ -216,6 +216,38 @@ pub fn batch_gradients(
     Ok((loss, grads, stats))
 }
 
+/// One optimisation step's settings.
+pub struct Step {
+    /// Dropout seed of the step.
+    pub seed: u64,
+    pub workers: usize,
+    pub lr: f64,
+    pub max_norm: f64,
+}
+
+impl Step {
+    /// One step on `batch`: gradients over the workers ([`batch_gradients`]),
+    /// global-norm clipping, Adam (on `pool`'s threads) and the running
+    /// statistics. Returns the batch's mean loss; a non-finite loss is an error
+    /// and changes nothing.
+    pub fn run(
+        &self,
+        net: &Net,
+        adam: &mut Adam,
+        seqs: &[Sequence],
+        batch: &[Sample],
+        pool: &rayon::ThreadPool,
+    ) -> anyhow::Result<f32> {
+        let (loss, mut grads, stats) =
+            batch_gradients(net, seqs, batch, self.seed, self.workers, Some(pool))?;
+        anyhow::ensure!(loss.is_finite(), "training diverged: loss {loss}");
+        clip_global_norm(&mut grads, self.max_norm);
+        pool.install(|| adam.update(net, &grads, self.lr))?;
+        net.update_running(&stats);
+        Ok(loss)
+    }
+}
+
 /// Scale gradients so their global L2 norm is at most `max_norm` (PyTorch's
 /// clip_grad_norm_). Returns the norm before clipping.
 pub fn clip_global_norm(grads: &mut [Vec<f32>], max_norm: f64) -> f64 {
@@ -354,22 +386,15 @@ pub fn train(
         let t0 = Instant::now();
         let (mut loss_sum, mut n) = (0.0f64, 0usize);
         for (k, batch) in order.chunks(tc.batch).enumerate() {
-            let (loss, mut grads, stats) = batch_gradients(
-                &net,
-                inputs.train_seqs,
-                batch,
-                mix(epoch_seed, k as u64),
+            let step = Step {
+                seed: mix(epoch_seed, k as u64),
                 workers,
-                Some(&pool),
-            )?;
-            anyhow::ensure!(
-                loss.is_finite(),
-                "training diverged: loss {loss} at epoch {} step {k}",
-                epoch + 1
-            );
-            clip_global_norm(&mut grads, tc.max_norm);
-            pool.install(|| adam.update(&net, &grads, lr))?;
-            net.update_running(&stats);
+                lr,
+                max_norm: tc.max_norm,
+            };
+            let loss = step
+                .run(&net, &mut adam, inputs.train_seqs, batch, &pool)
+                .with_context(|| format!("epoch {} step {k}", epoch + 1))?;
             loss_sum += loss as f64 * batch.len() as f64;
             n += batch.len();
             let el = t0.elapsed().as_secs_f64();

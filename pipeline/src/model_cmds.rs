@@ -268,11 +268,13 @@ fn bench_one(
     let mut times = Vec::new();
     for s in 0..(a.warmup + a.steps) {
         let t0 = Instant::now();
-        let (_, mut g, stats) =
-            model::train::batch_gradients(&net, seqs, &batch, s as u64, workers, Some(&pool))?;
-        model::train::clip_global_norm(&mut g, 1.0);
-        adam.update(&net, &g, 1e-5)?;
-        net.update_running(&stats);
+        let step = model::train::Step {
+            seed: s as u64,
+            workers,
+            lr: 1e-5,
+            max_norm: 1.0,
+        };
+        step.run(&net, &mut adam, seqs, &batch, &pool)?;
         if s >= a.warmup {
             times.push(t0.elapsed().as_secs_f64());
         }
