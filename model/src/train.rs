@@ -94,6 +94,14 @@ impl Adam {
 
     /// One update with gradients `g` (parameter order).
     pub fn update(&mut self, net: &Net, g: &[Vec<f32>], lr: f64) -> anyhow::Result<()> {
+        let vars: Vec<_> = net.vars.iter().collect();
+        anyhow::ensure!(
+            g.len() == vars.len() && self.m.len() == vars.len() && self.v.len() == vars.len(),
+            "Adam: {} parameters, {} gradients, {} moments",
+            vars.len(),
+            g.len(),
+            self.m.len().min(self.v.len())
+        );
         net.invalidate();
         self.step += 1;
         let bc1 = 1.0 - BETA1.powi(self.step as i32);
@@ -104,7 +112,6 @@ impl Adam {
         // Parameters are independent: updated in parallel on the current rayon
         // pool (the same values whatever the thread count).
         use rayon::prelude::*;
-        let vars: Vec<_> = net.vars.iter().collect();
         vars.par_iter()
             .zip(self.m.par_iter_mut())
             .zip(self.v.par_iter_mut())

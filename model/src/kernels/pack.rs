@@ -3,9 +3,10 @@
 //! holding rows 2·(k/2) and 2·(k/2)+1), both zero-padded.
 //!
 //! B is stored as panels of [`PANEL`] columns, each panel contiguous (pair rows
-//! 128 bytes apart). Why: a product reads B one 32-column block at a time, and
-//! with whole pair rows between its rows (1–16 KB here) those rows fall into a
-//! few L1 sets and evict each other; a panel is read straight through.
+//! 128 bytes apart): a product reads B one 32-column block at a time, and a
+//! panel is read straight through, where whole pair rows apart (1–16 KB here)
+//! its rows would fall into a few L1 sets. (On this project's training step the
+//! layout measured no faster or slower on its own.)
 //!
 //! Transposed views (the backward's Hᵀ, Sᵀ, Wᵀ) are the expensive case: their
 //! source runs along the other direction. With AVX-512 they are converted in
