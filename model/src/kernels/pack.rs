@@ -111,7 +111,13 @@ pub(crate) unsafe fn pack_right(b: RawMat, dst: *mut u32, kp: usize, np: usize) 
     let used = n.div_ceil(PANEL) * PANEL;
     std::slice::from_raw_parts_mut(dst.add(used * pairs_p), (np - used) * pairs_p).fill(0);
     if b.cs == 1 {
-        let zeros = vec![0f32; n];
+        // The odd row of the last pair when k is odd (not allocated otherwise:
+        // this runs on every product).
+        let zeros = if k % 2 == 1 {
+            vec![0f32; n]
+        } else {
+            Vec::new()
+        };
         let panels = std::slice::from_raw_parts_mut(dst, np * pairs_p);
         for p in 0..pairs {
             let even = std::slice::from_raw_parts(b.ptr.add(2 * p * b.rs), n);
