@@ -18,7 +18,7 @@
 
 use super::amx::{self, BLOCK};
 use super::matrix::{self, RawMat};
-use super::pack::{pack_left, pack_right};
+use super::pack::{pack_left, pack_right, PackedLeft, PackedRight};
 use super::unit::Unit;
 use std::cell::RefCell;
 
@@ -60,78 +60,186 @@ pub(crate) unsafe fn gemm_raw(
     b: RawMat,
 ) {
     assert_eq!(a.cols, b.rows, "matmul inner dimensions");
-    assert!(dst_rs >= b.cols);
-    let (m, k, n) = (a.rows, a.cols, b.cols);
+    if a.rows == 0 || b.cols == 0 {
+        return;
+    }
+    if unit == Unit::F32 || a.cols == 0 || !unit.usable() {
+        assert!(dst_rs >= b.cols);
+        return matrix::gemm_raw(dst, dst_rs, accumulate, a, b);
+    }
+    gemm_ops_raw(unit, dst, dst_rs, accumulate, Lhs::Mat(a), Rhs::Mat(b))
+}
+
+/// A product's left operand: an f32 view (packed by the product) or one
+/// packed before.
+#[derive(Clone, Copy)]
+pub(crate) enum Lhs<'a> {
+    Mat(RawMat<'a>),
+    Packed(&'a PackedLeft),
+}
+
+/// A product's right operand, as [`Lhs`].
+#[derive(Clone, Copy)]
+pub(crate) enum Rhs<'a> {
+    Mat(RawMat<'a>),
+    Packed(&'a PackedRight),
+}
+
+impl Lhs<'_> {
+    fn dims(&self) -> (usize, usize) {
+        match self {
+            Lhs::Mat(a) => (a.rows, a.cols),
+            Lhs::Packed(p) => (p.m, p.k),
+        }
+    }
+}
+
+impl Rhs<'_> {
+    fn dims(&self) -> (usize, usize) {
+        match self {
+            Rhs::Mat(b) => (b.rows, b.cols),
+            Rhs::Packed(p) => (p.k, p.n),
+        }
+    }
+}
+
+/// [`gemm_into`] with operands that may be packed already; `unit` must be a
+/// bf16 unit this CPU has (packed operands are bf16).
+pub(crate) fn gemm_ops(
+    unit: Unit,
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    a: Lhs,
+    b: Rhs,
+) {
+    assert!(
+        unit != Unit::F32 && unit.usable(),
+        "packed bf16 operands need a bf16 unit"
+    );
+    let ((m, k), (k2, n)) = (a.dims(), b.dims());
+    assert_eq!(k, k2, "matmul inner dimensions");
     if m == 0 || n == 0 {
         return;
     }
-    if unit == Unit::F32 || k == 0 || !unit.usable() {
-        return matrix::gemm_raw(dst, dst_rs, accumulate, a, b);
+    assert!(
+        dst_rs >= n && (m - 1) * dst_rs + n <= dst.len(),
+        "matmul output out of bounds"
+    );
+    // SAFETY: views are bounds-checked from live slices, packed operands own
+    // their padded sizes; dst is exclusive and checked above.
+    unsafe { gemm_ops_raw(unit, dst.as_mut_ptr(), dst_rs, accumulate, a, b) }
+}
+
+/// The bf16 product of [`gemm_ops`] on raw memory (m, n > 0).
+///
+/// # Safety
+/// As `matrix::gemm_raw`; `unit` usable and not `Unit::F32`.
+unsafe fn gemm_ops_raw(unit: Unit, dst: *mut f32, dst_rs: usize, accumulate: bool, a: Lhs, b: Rhs) {
+    let ((m, k), (_, n)) = (a.dims(), b.dims());
+    assert!(dst_rs >= n);
+    if k == 0 {
+        // An empty sum: nothing packed to multiply.
+        if !accumulate {
+            for r in 0..m {
+                std::slice::from_raw_parts_mut(dst.add(r * dst_rs), n).fill(0.0);
+            }
+        }
+        return;
     }
     let (mp, kp, np) = (amx::pad(m), amx::pad(k), amx::pad(n));
     PACKS.with(|packs| {
         let mut packs = packs.borrow_mut();
         let Packs { left, right } = &mut *packs;
-        room(left, mp * kp * 2);
-        room(right, kp / 2 * np * 4);
-        let (la, rb) = (
-            left.as_mut_ptr().cast::<u16>(),
-            right.as_mut_ptr().cast::<u32>(),
-        );
-        pack_left(a, la, mp, kp);
-        pack_right(b, rb, kp, np);
+        let la = match a {
+            Lhs::Mat(a) => {
+                room(left, mp * kp * 2);
+                let la = left.as_mut_ptr().cast::<u16>();
+                pack_left(a, la, mp, kp);
+                la.cast_const()
+            }
+            Lhs::Packed(p) => p.as_ptr(),
+        };
+        let rb = match b {
+            Rhs::Mat(b) => {
+                room(right, kp / 2 * np * 4);
+                let rb = right.as_mut_ptr().cast::<u32>();
+                pack_right(b, rb, kp, np);
+                rb.cast_const()
+            }
+            Rhs::Packed(p) => p.as_ptr(),
+        };
         let packed = Packed {
             a: la,
             b: rb,
             kp,
             panel: kp / 2 * BLOCK,
         };
-        let mut edge = [0f32; BLOCK * BLOCK];
-        #[cfg(target_arch = "x86_64")]
-        if unit == Unit::Amx {
-            tile_config();
-        }
-        for bj in 0..np / BLOCK {
-            let c0 = bj * BLOCK;
-            let cw = (n - c0).min(BLOCK);
-            for bi in 0..mp / BLOCK {
-                let r0 = bi * BLOCK;
-                let rh = (m - r0).min(BLOCK);
-                if rh == BLOCK && cw == BLOCK {
-                    block(
-                        unit,
-                        &packed,
-                        bi,
-                        bj,
-                        dst.add(r0 * dst_rs + c0),
-                        dst_rs,
-                        accumulate,
-                    );
-                } else {
-                    // An edge block: through scratch, only its valid part
-                    // copied (the kernel writes all of the scratch block; what
-                    // lies outside the valid part never reaches dst).
-                    if accumulate {
-                        for r in 0..rh {
-                            let s = dst.add((r0 + r) * dst_rs + c0);
-                            edge[r * BLOCK..r * BLOCK + cw]
-                                .copy_from_slice(std::slice::from_raw_parts(s, cw));
-                        }
-                    }
-                    block(unit, &packed, bi, bj, edge.as_mut_ptr(), BLOCK, accumulate);
+        run_blocks(unit, dst, dst_rs, accumulate, m, n, &packed);
+    });
+}
+
+/// Every 32 × 32 output block of a packed product: interior blocks straight
+/// into dst, edge blocks through scratch.
+///
+/// # Safety
+/// As `matrix::gemm_raw` for the m × n destination; `p` covers pad(m) rows
+/// and pad(n) columns.
+unsafe fn run_blocks(
+    unit: Unit,
+    dst: *mut f32,
+    dst_rs: usize,
+    accumulate: bool,
+    m: usize,
+    n: usize,
+    packed: &Packed,
+) {
+    let (mp, np) = (amx::pad(m), amx::pad(n));
+    let mut edge = [0f32; BLOCK * BLOCK];
+    #[cfg(target_arch = "x86_64")]
+    if unit == Unit::Amx {
+        tile_config();
+    }
+    for bj in 0..np / BLOCK {
+        let c0 = bj * BLOCK;
+        let cw = (n - c0).min(BLOCK);
+        for bi in 0..mp / BLOCK {
+            let r0 = bi * BLOCK;
+            let rh = (m - r0).min(BLOCK);
+            if rh == BLOCK && cw == BLOCK {
+                block(
+                    unit,
+                    packed,
+                    bi,
+                    bj,
+                    dst.add(r0 * dst_rs + c0),
+                    dst_rs,
+                    accumulate,
+                );
+            } else {
+                // An edge block: through scratch, only its valid part
+                // copied (the kernel writes all of the scratch block; what
+                // lies outside the valid part never reaches dst).
+                if accumulate {
                     for r in 0..rh {
-                        let d = dst.add((r0 + r) * dst_rs + c0);
-                        std::slice::from_raw_parts_mut(d, cw)
-                            .copy_from_slice(&edge[r * BLOCK..r * BLOCK + cw]);
+                        let s = dst.add((r0 + r) * dst_rs + c0);
+                        edge[r * BLOCK..r * BLOCK + cw]
+                            .copy_from_slice(std::slice::from_raw_parts(s, cw));
                     }
+                }
+                block(unit, packed, bi, bj, edge.as_mut_ptr(), BLOCK, accumulate);
+                for r in 0..rh {
+                    let d = dst.add((r0 + r) * dst_rs + c0);
+                    std::slice::from_raw_parts_mut(d, cw)
+                        .copy_from_slice(&edge[r * BLOCK..r * BLOCK + cw]);
                 }
             }
         }
-        #[cfg(target_arch = "x86_64")]
-        if unit == Unit::Amx {
-            std::arch::asm!("tilerelease", options(nomem, nostack));
-        }
-    });
+    }
+    #[cfg(target_arch = "x86_64")]
+    if unit == Unit::Amx {
+        std::arch::asm!("tilerelease", options(nomem, nostack));
+    }
 }
 
 /// Safe form of [`gemm_raw`] for a whole destination slice.
@@ -531,6 +639,90 @@ mod tests {
         for unit in [Unit::Amx, Unit::Avx512Bf16] {
             if unit.usable() {
                 assert_eq!(run(unit), reference, "{}", unit.name());
+            }
+        }
+    }
+
+    /// Operands packed before the product (once, by `pack_both`, or written
+    /// row by row by a producer) give the bits of operands packed inside it.
+    #[test]
+    fn packed_operands_give_the_same_products() {
+        use crate::kernels::amx::AlignedF32;
+        use crate::kernels::pack::pack_both;
+        for unit in [Unit::Amx, Unit::Avx512Bf16] {
+            if !unit.usable() {
+                eprintln!("{}: not on this CPU, not exercised", unit.name());
+                continue;
+            }
+            for &(m, k, n) in &[
+                (1, 1, 1),
+                (37, 70, 45),
+                (66, 33, 96),
+                (5, 1, 3),
+                (64, 64, 64),
+            ] {
+                let mut s = (m * 7 + k * 3 + n) as u64;
+                let a: Vec<f32> = (0..m * k).map(|_| lcg(&mut s)).collect();
+                let b: Vec<f32> = (0..k * n).map(|_| lcg(&mut s)).collect();
+                let (av, bv) = (RawMat::of(&a, 0, m, k, k), RawMat::of(&b, 0, k, n, n));
+                let mut want = vec![0f32; m * n];
+                gemm_into(unit, &mut want, n, false, av, bv);
+                // Buffers of arbitrary contents, as the pool hands them out.
+                let dirty = |len: usize| {
+                    let mut v = AlignedF32::zeros(len);
+                    v.iter_mut().for_each(|x| *x = f32::from_bits(0x7f7f_7f7f));
+                    v
+                };
+                let pl = PackedLeft::pack(av, dirty(PackedLeft::words(m, k)));
+                let pr = PackedRight::pack(bv, dirty(PackedRight::words(k, n)));
+                let run = |a: Lhs, b: Rhs| {
+                    let mut c = vec![f32::NAN; m * n];
+                    gemm_ops(unit, &mut c, n, false, a, b);
+                    c
+                };
+                assert_eq!(
+                    run(Lhs::Packed(&pl), Rhs::Mat(bv)),
+                    want,
+                    "{m}×{k}×{n} left"
+                );
+                assert_eq!(
+                    run(Lhs::Mat(av), Rhs::Packed(&pr)),
+                    want,
+                    "{m}×{k}×{n} right"
+                );
+                assert_eq!(run(Lhs::Packed(&pl), Rhs::Packed(&pr)), want, "{m}×{k}×{n}");
+                // One pass packing both ways: the same bits as each packing.
+                let words = (PackedLeft::words(m, k), PackedRight::words(m, k));
+                let (bl, br) = pack_both(av, dirty(words.0), dirty(words.1));
+                let pr_a = PackedRight::pack(av, dirty(words.1));
+                let bits = |v: AlignedF32| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(bl.into_buffer()),
+                    bits(pl.into_buffer()),
+                    "pack_both left"
+                );
+                assert_eq!(
+                    bits(br.into_buffer()),
+                    bits(pr_a.into_buffer()),
+                    "pack_both right"
+                );
+                // A producer writing rows, then the padding.
+                let mut w = PackedRight::room(k, n, dirty(PackedRight::words(k, n)));
+                let zeros = vec![0f32; n];
+                for p in 0..k.div_ceil(2) {
+                    let odd = if 2 * p + 1 < k {
+                        &b[(2 * p + 1) * n..(2 * p + 2) * n]
+                    } else {
+                        &zeros[..]
+                    };
+                    w.write_pair_row(p, &b[2 * p * n..(2 * p + 1) * n], odd);
+                }
+                w.zero_padding();
+                assert_eq!(
+                    bits(w.into_buffer()),
+                    bits(pr.into_buffer()),
+                    "rows written"
+                );
             }
         }
     }

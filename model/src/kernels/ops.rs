@@ -240,38 +240,30 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
     }
 }
 
-/// Per-(node, feature) mean and inverse standard deviation (biased variance)
-/// over the batch of a [N, B, F] buffer, and the variance itself.
-pub(crate) fn batch_stats(
-    y: &[f32],
-    n: usize,
-    b: usize,
-    f: usize,
-) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let mut mean = vec![0f32; n * f];
-    let mut var = vec![0f32; n * f];
+/// Batch-norm statistics of one node over the batch: its [B, F] rows `y` → F
+/// means, biased variances and inverse standard deviations (the outputs are
+/// overwritten).
+pub(crate) fn node_stats(y: &[f32], b: usize, m: &mut [f32], v: &mut [f32], is: &mut [f32]) {
+    let f = m.len();
     let inv_b = 1.0 / b as f32;
-    for ni in 0..n {
-        let m = &mut mean[ni * f..(ni + 1) * f];
-        for bi in 0..b {
-            let row = &y[(ni * b + bi) * f..(ni * b + bi + 1) * f];
-            for (a, &x) in m.iter_mut().zip(row) {
-                *a += x;
-            }
+    m.fill(0.0);
+    for row in y.chunks_exact(f).take(b) {
+        for (a, &x) in m.iter_mut().zip(row) {
+            *a += x;
         }
-        m.iter_mut().for_each(|a| *a *= inv_b);
-        let v = &mut var[ni * f..(ni + 1) * f];
-        for bi in 0..b {
-            let row = &y[(ni * b + bi) * f..(ni * b + bi + 1) * f];
-            for ((a, &x), &mu) in v.iter_mut().zip(row).zip(m.iter()) {
-                let d = x - mu;
-                *a += d * d;
-            }
-        }
-        v.iter_mut().for_each(|a| *a *= inv_b);
     }
-    let inv_std = var.iter().map(|v| 1.0 / (v + BN_EPS).sqrt()).collect();
-    (mean, inv_std, var)
+    m.iter_mut().for_each(|a| *a *= inv_b);
+    v.fill(0.0);
+    for row in y.chunks_exact(f).take(b) {
+        for ((a, &x), &mu) in v.iter_mut().zip(row).zip(m.iter()) {
+            let d = x - mu;
+            *a += d * d;
+        }
+    }
+    v.iter_mut().for_each(|a| *a *= inv_b);
+    for (s, &v) in is.iter_mut().zip(v.iter()) {
+        *s = 1.0 / (v + BN_EPS).sqrt();
+    }
 }
 
 /// im2col for a 1-D convolution over time-major frames: x [B, L, C] →

@@ -13,6 +13,7 @@
 //! 16 × 16 blocks of `u32` pairs and transposed in registers; elsewhere, and at
 //! the edges, a scalar loop does the same. Both give the same bits.
 
+use super::amx::{pad, AlignedF32};
 use super::convert::{self, round};
 use super::matrix::RawMat;
 
@@ -99,17 +100,7 @@ pub(crate) unsafe fn pack_right(b: RawMat, dst: *mut u32, kp: usize, np: usize) 
     let pairs = k.div_ceil(2);
     let pairs_p = kp / 2;
     debug_assert!(np.is_multiple_of(PANEL) && np >= n && pairs_p >= pairs);
-    // Columns n.. of the last panel, in every pair row.
-    if !n.is_multiple_of(PANEL) {
-        let start = right_at(pairs_p, 0, n / PANEL * PANEL);
-        let last = std::slice::from_raw_parts_mut(dst.add(start), pairs_p * PANEL);
-        for row in last.chunks_mut(PANEL) {
-            row[n % PANEL..].fill(0);
-        }
-    }
-    // Whole padding panels beyond it.
-    let used = n.div_ceil(PANEL) * PANEL;
-    std::slice::from_raw_parts_mut(dst.add(used * pairs_p), (np - used) * pairs_p).fill(0);
+    right_padding_columns(dst, pairs_p, n, np);
     if b.cs == 1 {
         // The odd row of the last pair when k is odd (not allocated otherwise:
         // this runs on every product).
@@ -145,9 +136,216 @@ pub(crate) unsafe fn pack_right(b: RawMat, dst: *mut u32, kp: usize, np: usize) 
         right_pairs(b, dst, pairs_p, 0..pv, cv..n);
         right_pairs(b, dst, pairs_p, pv..pairs, 0..n);
     }
-    // Pair rows beyond k, in every panel.
+    right_padding_rows(dst, pairs_p, pairs, np);
+}
+
+/// Zero columns n..np of a packed B (`pairs_p` pair rows) in every pair row.
+///
+/// # Safety
+/// `dst` holds `pairs_p · np` u32.
+unsafe fn right_padding_columns(dst: *mut u32, pairs_p: usize, n: usize, np: usize) {
+    // Columns n.. of the last panel, in every pair row.
+    if !n.is_multiple_of(PANEL) {
+        let start = right_at(pairs_p, 0, n / PANEL * PANEL);
+        let last = std::slice::from_raw_parts_mut(dst.add(start), pairs_p * PANEL);
+        for row in last.chunks_mut(PANEL) {
+            row[n % PANEL..].fill(0);
+        }
+    }
+    // Whole padding panels beyond it.
+    let used = n.div_ceil(PANEL) * PANEL;
+    std::slice::from_raw_parts_mut(dst.add(used * pairs_p), (np - used) * pairs_p).fill(0);
+}
+
+/// Zero pair rows `pairs`.. of a packed B in every panel.
+///
+/// # Safety
+/// `dst` holds `pairs_p · np` u32.
+unsafe fn right_padding_rows(dst: *mut u32, pairs_p: usize, pairs: usize, np: usize) {
     for panel in std::slice::from_raw_parts_mut(dst, np * pairs_p).chunks_mut(pairs_p * PANEL) {
         panel[pairs * PANEL..].fill(0);
+    }
+}
+
+/// A left operand `[m, k]` packed once (the layout of [`pack_left`], in a
+/// recycled buffer): for operands that several products read, or that their
+/// producer writes packed directly.
+pub(crate) struct PackedLeft {
+    buf: AlignedF32,
+    pub(crate) m: usize,
+    pub(crate) k: usize,
+}
+
+impl PackedLeft {
+    /// u32 words (two bf16 each) that `[m, k]` packs into.
+    pub(crate) fn words(m: usize, k: usize) -> usize {
+        pad(m) * pad(k) / 2
+    }
+
+    /// `a` packed into `buf` (of [`Self::words`] values, any contents).
+    pub(crate) fn pack(a: RawMat, buf: AlignedF32) -> PackedLeft {
+        let mut p = PackedLeft::room(a.rows, a.cols, buf);
+        // SAFETY: a is a live view; the buffer holds pad(m) · pad(k) u16.
+        unsafe { pack_left(a, p.as_mut_ptr(), pad(a.rows), pad(a.cols)) };
+        p
+    }
+
+    /// Room for `[m, k]` in `buf`, contents unset: the writer packs every
+    /// row (see [`Self::row_mut`]) and then calls [`Self::zero_padding`].
+    pub(crate) fn room(m: usize, k: usize, buf: AlignedF32) -> PackedLeft {
+        assert_eq!(
+            buf.len(),
+            PackedLeft::words(m, k),
+            "packed left operand size"
+        );
+        PackedLeft { buf, m, k }
+    }
+
+    /// bf16 values per packed row.
+    pub(crate) fn kp(&self) -> usize {
+        pad(self.k)
+    }
+
+    pub(crate) fn as_ptr(&self) -> *const u16 {
+        self.buf.as_ptr().cast()
+    }
+
+    fn as_mut_ptr(&mut self) -> *mut u16 {
+        self.buf.as_mut_ptr().cast()
+    }
+
+    /// Row i's first k values.
+    pub(crate) fn row_mut(&mut self, i: usize) -> &mut [u16] {
+        assert!(i < self.m);
+        let kp = self.kp();
+        // SAFETY: row i < m lies within the pad(m) · kp values.
+        unsafe { std::slice::from_raw_parts_mut(self.as_mut_ptr().add(i * kp), self.k) }
+    }
+
+    /// Zero what lies beyond `[m, k]`: columns k.. of every row, rows m...
+    pub(crate) fn zero_padding(&mut self) {
+        let (m, k, kp, mp) = (self.m, self.k, self.kp(), pad(self.m));
+        // SAFETY: the buffer holds mp · kp u16.
+        let all = unsafe { std::slice::from_raw_parts_mut(self.as_mut_ptr(), mp * kp) };
+        for row in all[..m * kp].chunks_mut(kp) {
+            row[k..].fill(0);
+        }
+        all[m * kp..].fill(0);
+    }
+
+    /// The buffer back, for recycling.
+    pub(crate) fn into_buffer(self) -> AlignedF32 {
+        self.buf
+    }
+}
+
+/// A row-major `[r, c]` packed both ways in one pass over it: as the left
+/// operand `[r, c]` and as the right operand `[r, c]` (same bits as
+/// [`PackedLeft::pack`] and [`PackedRight::pack`]; for a gradient that is
+/// the left operand of one product and the right of another).
+pub(crate) fn pack_both(
+    m: RawMat,
+    left: AlignedF32,
+    right: AlignedF32,
+) -> (PackedLeft, PackedRight) {
+    assert_eq!(m.cs, 1, "pack_both reads rows");
+    let (r, c) = (m.rows, m.cols);
+    let mut l = PackedLeft::room(r, c, left);
+    let mut rt = PackedRight::room(r, c, right);
+    let zeros = if r % 2 == 1 {
+        vec![0f32; c]
+    } else {
+        Vec::new()
+    };
+    // SAFETY: `m` is a live view (`RawMat::of` checked its span).
+    let row = |i: usize| unsafe { std::slice::from_raw_parts(m.ptr.add(i * m.rs), c) };
+    for p in 0..r.div_ceil(2) {
+        let even = row(2 * p);
+        convert::bf16_row(even, l.row_mut(2 * p));
+        let odd = if 2 * p + 1 < r {
+            let odd = row(2 * p + 1);
+            convert::bf16_row(odd, l.row_mut(2 * p + 1));
+            odd
+        } else {
+            &zeros[..]
+        };
+        rt.write_pair_row(p, even, odd);
+    }
+    l.zero_padding();
+    rt.zero_padding();
+    (l, rt)
+}
+
+/// A right operand `[k, n]` packed once (the layout of [`pack_right`]), as
+/// [`PackedLeft`] for left ones.
+pub(crate) struct PackedRight {
+    buf: AlignedF32,
+    pub(crate) k: usize,
+    pub(crate) n: usize,
+}
+
+impl PackedRight {
+    /// u32 words that `[k, n]` packs into.
+    pub(crate) fn words(k: usize, n: usize) -> usize {
+        pad(k) / 2 * pad(n)
+    }
+
+    /// `b` packed into `buf` (of [`Self::words`] values, any contents).
+    pub(crate) fn pack(b: RawMat, buf: AlignedF32) -> PackedRight {
+        let mut p = PackedRight::room(b.rows, b.cols, buf);
+        // SAFETY: b is a live view; the buffer holds pad(k) / 2 · pad(n) u32.
+        unsafe { pack_right(b, p.as_mut_ptr(), pad(b.rows), pad(b.cols)) };
+        p
+    }
+
+    /// Room for `[k, n]` in `buf`, contents unset: the writer fills every
+    /// pair row (see [`Self::write_pair_row`]) and calls [`Self::zero_padding`].
+    pub(crate) fn room(k: usize, n: usize, buf: AlignedF32) -> PackedRight {
+        assert_eq!(
+            buf.len(),
+            PackedRight::words(k, n),
+            "packed right operand size"
+        );
+        PackedRight { buf, k, n }
+    }
+
+    /// Pair rows per panel.
+    pub(crate) fn pairs_p(&self) -> usize {
+        pad(self.k) / 2
+    }
+
+    pub(crate) fn as_ptr(&self) -> *const u32 {
+        self.buf.as_ptr().cast()
+    }
+
+    fn as_mut_ptr(&mut self) -> *mut u32 {
+        self.buf.as_mut_ptr().cast()
+    }
+
+    /// Pair row p from rows 2p (`even`) and 2p + 1 (`odd`, zeros when k is
+    /// odd and this is the last pair), n values each.
+    pub(crate) fn write_pair_row(&mut self, p: usize, even: &[f32], odd: &[f32]) {
+        assert!(p < self.k.div_ceil(2) && even.len() == self.n && odd.len() == self.n);
+        let panel = self.pairs_p() * PANEL;
+        let len = panel * pad(self.n).div_ceil(PANEL);
+        // SAFETY: the buffer holds pairs_p · pad(n) u32.
+        let all = unsafe { std::slice::from_raw_parts_mut(self.as_mut_ptr(), len) };
+        convert::bf16_pair_row_panels(even, odd, &mut all[p * PANEL..], panel);
+    }
+
+    /// Zero what lies beyond `[k, n]`.
+    pub(crate) fn zero_padding(&mut self) {
+        let (pairs_p, np) = (self.pairs_p(), pad(self.n));
+        let (n, pairs) = (self.n, self.k.div_ceil(2));
+        // SAFETY: the buffer holds pairs_p · np u32.
+        unsafe {
+            right_padding_columns(self.as_mut_ptr(), pairs_p, n, np);
+            right_padding_rows(self.as_mut_ptr(), pairs_p, pairs, np);
+        }
+    }
+
+    pub(crate) fn into_buffer(self) -> AlignedF32 {
+        self.buf
     }
 }
 
