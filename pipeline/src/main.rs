@@ -120,6 +120,22 @@ fn check_amx() -> anyhow::Result<()> {
     }
 }
 
+/// Freed memory stays with the process for reuse. A training step frees and
+/// allocates the same tens of megabytes every time; with glibc's defaults,
+/// blocks above its mmap threshold go back to the kernel on free and the top of
+/// the heap is trimmed, so each step faulted its pages in again (measured on an
+/// Intel Xeon with AMX: about a tenth of a 1-window bf16 step, in page faults).
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; called before any thread starts.
+    unsafe {
+        // 32 MiB is glibc's largest mmap threshold; setting it also stops the
+        // threshold from moving. Trimming: never.
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
 fn main() {
     // Rust ignores SIGPIPE, so printing into a closed pipe would panic; the
     // default action ends the process quietly, as `head` expects.
@@ -128,6 +144,7 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    keep_freed_memory();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("NEFT_LOG")
