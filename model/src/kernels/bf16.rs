@@ -450,6 +450,21 @@ fn contiguous<'a>(
     }
 }
 
+/// `f` on a tensor's f32 values in row-major order: read in place when it is
+/// a contiguous CPU tensor (the common case here), else from a copy.
+fn with_values<R>(t: &candle_core::Tensor, f: impl FnOnce(&[f32]) -> R) -> candle_core::Result<R> {
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let candle_core::Storage::Cpu(cpu) = &*storage {
+            if let Ok(v) = contiguous(cpu, layout) {
+                return Ok(f(v));
+            }
+        }
+    }
+    let v = t.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+    Ok(f(&v))
+}
+
 impl candle_core::CustomOp2 for Matmul {
     fn name(&self) -> &'static str {
         "bf16-matmul"
@@ -489,27 +504,30 @@ impl candle_core::CustomOp2 for Matmul {
     ) -> candle_core::Result<(Option<candle_core::Tensor>, Option<candle_core::Tensor>)> {
         let (m, k) = x.dims2()?;
         let n = w.dim(1)?;
-        let xv = x.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let wv = w.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
         let mut gx = vec![0f32; m * k];
-        gemm_into(
-            self.unit,
-            &mut gx,
-            k,
-            false,
-            RawMat::of(&g, 0, m, n, n),
-            RawMat::of(&wv, 0, k, n, n).t(),
-        );
         let mut gw = vec![0f32; k * n];
-        gemm_into(
-            self.unit,
-            &mut gw,
-            n,
-            false,
-            RawMat::of(&xv, 0, m, k, k).t(),
-            RawMat::of(&g, 0, m, n, n),
-        );
+        with_values(x, |xv| {
+            with_values(w, |wv| {
+                with_values(grad, |g| {
+                    gemm_into(
+                        self.unit,
+                        &mut gx,
+                        k,
+                        false,
+                        RawMat::of(g, 0, m, n, n),
+                        RawMat::of(wv, 0, k, n, n).t(),
+                    );
+                    gemm_into(
+                        self.unit,
+                        &mut gw,
+                        n,
+                        false,
+                        RawMat::of(xv, 0, m, k, k).t(),
+                        RawMat::of(g, 0, m, n, n),
+                    );
+                })
+            })
+        })???; // one `?` per nested `with_values`
         Ok((
             Some(candle_core::Tensor::from_vec(gx, (m, k), x.device())?),
             Some(candle_core::Tensor::from_vec(gw, (k, n), w.device())?),
