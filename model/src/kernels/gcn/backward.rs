@@ -265,7 +265,6 @@ impl GcnTrain {
                 );
             }
         };
-        let bf = batch * fo;
         let g_in = if self.packed() {
             // dY goes straight into its two packed forms, two node rows at a
             // time: in f32 it would be written out and read back twice.
