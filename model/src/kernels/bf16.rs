@@ -89,7 +89,7 @@ impl Lhs<'_> {
     fn dims(&self) -> (usize, usize) {
         match self {
             Lhs::Mat(a) => (a.rows, a.cols),
-            Lhs::Packed(p) => (p.m, p.k),
+            Lhs::Packed(p) => p.dims(),
         }
     }
 }
@@ -98,7 +98,7 @@ impl Rhs<'_> {
     fn dims(&self) -> (usize, usize) {
         match self {
             Rhs::Mat(b) => (b.rows, b.cols),
-            Rhs::Packed(p) => (p.k, p.n),
+            Rhs::Packed(p) => p.dims(),
         }
     }
 }

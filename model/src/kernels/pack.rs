@@ -172,8 +172,9 @@ unsafe fn right_padding_rows(dst: *mut u32, pairs_p: usize, pairs: usize, np: us
 /// producer writes packed directly.
 pub(crate) struct PackedLeft {
     buf: AlignedF32,
-    pub(crate) m: usize,
-    pub(crate) k: usize,
+    // Private: the products trust them to match the buffer's size.
+    m: usize,
+    k: usize,
 }
 
 impl PackedLeft {
@@ -199,6 +200,11 @@ impl PackedLeft {
             "packed left operand size"
         );
         PackedLeft { buf, m, k }
+    }
+
+    /// `[m, k]` before padding.
+    pub(crate) fn dims(&self) -> (usize, usize) {
+        (self.m, self.k)
     }
 
     /// bf16 values per packed row.
@@ -280,8 +286,9 @@ pub(crate) fn pack_both(
 /// [`PackedLeft`] for left ones.
 pub(crate) struct PackedRight {
     buf: AlignedF32,
-    pub(crate) k: usize,
-    pub(crate) n: usize,
+    // Private, as `PackedLeft`'s.
+    k: usize,
+    n: usize,
 }
 
 impl PackedRight {
@@ -307,6 +314,11 @@ impl PackedRight {
             "packed right operand size"
         );
         PackedRight { buf, k, n }
+    }
+
+    /// `[k, n]` before padding.
+    pub(crate) fn dims(&self) -> (usize, usize) {
+        (self.k, self.n)
     }
 
     /// Pair rows per panel.
