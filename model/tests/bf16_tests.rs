@@ -104,7 +104,13 @@ fn bf16_training_follows_f32_loss_curve() {
         compared += 1;
     }
     if compared == 0 {
-        eprintln!("no bf16 unit on this CPU: bf16 training runs in f32 here");
+        // No bf16 unit: `--precision bf16` must be exactly the f32 run, not a
+        // third arithmetic that nothing above compared.
+        let net = Net::new(&cfg, 3).unwrap();
+        net.set_precision(Precision::Bf16);
+        assert_eq!(net.product_unit(), Unit::F32);
+        assert_eq!(loss_curve(&net, &seqs, &samples, steps), f32_curve);
+        eprintln!("no bf16 unit on this CPU: bf16 training ran in f32, the same losses");
     }
 }
 
@@ -193,5 +199,12 @@ fn bf16_predictions_stay_close_to_f32() {
         );
         assert!(worst < 1e-2 * scale, "{}: {worst} of {scale}", unit.name());
         assert_ne!(got, reference, "{} computed in f32", unit.name());
+    }
+    // Without a bf16 unit, bf16 evaluation is the f32 evaluation, bit for bit.
+    net.set_eval_tiles(true);
+    net.set_precision(Precision::Bf16);
+    if net.product_unit() == Unit::F32 {
+        assert_eq!(predict(&net), reference);
+        eprintln!("no bf16 unit on this CPU: bf16 evaluation ran in f32, the same outputs");
     }
 }
