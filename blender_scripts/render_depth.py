@@ -32,6 +32,7 @@ Progress goes to stdout as JSON lines ({"event": ...}); errors as
 import json
 import math
 import os
+import re
 import sys
 import time
 import traceback
@@ -83,6 +84,26 @@ def capsule_faces(segments, rings):
     return faces
 
 
+def process_gone(pid):
+    """Whether no process `pid` runs (a permission error means one does)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:
+        return False
+    return False
+
+
+def remove_stale_frames(out_dir):
+    """Remove the half-written frames (".frame_NNNN.PID.tmp.png") of killed runs."""
+    for name in os.listdir(out_dir):
+        m = re.fullmatch(r"\.frame_\d+\.(\d+)\.tmp\.png", name)
+        path = os.path.join(out_dir, name)
+        if m and process_gone(int(m.group(1))) and os.path.isfile(path) and not os.path.islink(path):
+            os.remove(path)
+
+
 def main(job_path):
     import bpy
     from mathutils import Matrix, Vector
@@ -96,6 +117,7 @@ def main(job_path):
     frames = [int(x) for x in job["frames"]]
     parents = job["joints"]
     os.makedirs(out_dir, exist_ok=True)
+    remove_stale_frames(out_dir)
 
     todo = [f for f in frames if not os.path.exists(os.path.join(out_dir, "frame_%04d.png" % f))]
     emit(event="start", total=len(frames), todo=len(todo))

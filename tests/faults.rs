@@ -23,11 +23,17 @@ fn synth() -> &'static Path {
     })
 }
 
-/// Start `args`, SIGKILL it once `ready()` holds (or it has run `max`), and return
-/// whether it was killed before finishing.
-fn kill_when(args: &[&str], ready: impl Fn() -> bool, max: Duration) -> bool {
+/// Start `args` (with `envs` set), SIGKILL it once `ready()` holds (or it has run
+/// `max`), and return whether it was killed before finishing.
+fn kill_when(
+    args: &[&str],
+    envs: &[(&str, &Path)],
+    ready: impl Fn() -> bool,
+    max: Duration,
+) -> bool {
     let mut child = neft()
         .args(args)
+        .envs(envs.iter().copied())
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -48,9 +54,15 @@ fn kill_when(args: &[&str], ready: impl Fn() -> bool, max: Duration) -> bool {
 /// [`kill_when`] until a kill lands before the run finishes (after `reset()`
 /// clears a finished run's output), at most five tries: a test of what a kill
 /// leaves behind must not pass because the run was quicker than the kill.
-fn kill_mid_run(args: &[&str], ready: impl Fn() -> bool, max: Duration, reset: impl Fn()) {
+fn kill_mid_run(
+    args: &[&str],
+    envs: &[(&str, &Path)],
+    ready: impl Fn() -> bool,
+    max: Duration,
+    reset: impl Fn(),
+) {
     for _ in 0..5 {
-        if kill_when(args, &ready, max) {
+        if kill_when(args, envs, &ready, max) {
             return;
         }
         reset();
@@ -85,7 +97,13 @@ fn killed_training_resumes_and_completes() {
     let reset = || {
         let _ = std::fs::remove_dir_all(&ckpt);
     };
-    kill_mid_run(&base, || state.is_file(), Duration::from_secs(300), reset);
+    kill_mid_run(
+        &base,
+        &[],
+        || state.is_file(),
+        Duration::from_secs(300),
+        reset,
+    );
     // What is there is a whole checkpoint of a completed epoch.
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
@@ -234,6 +252,10 @@ fn killed_render_rerun_renders_the_rest() {
         "--threads",
         "1",
     ];
+    // The runs' own temporary folder, to see what they leave there.
+    let temp = tmp.path().join("temp");
+    std::fs::create_dir_all(&temp).unwrap();
+    let envs = [("TMPDIR", temp.as_path())];
     // Kill it once some frames exist (the render folder or its staging sibling).
     let parent = tmp.path().to_path_buf();
     let reset = || {
@@ -241,6 +263,7 @@ fn killed_render_rerun_renders_the_rest() {
     };
     kill_mid_run(
         &args,
+        &envs,
         || pngs(&parent).len() >= 3,
         Duration::from_secs(120),
         reset,
@@ -249,13 +272,35 @@ fn killed_render_rerun_renders_the_rest() {
         pngs(&parent).len() < 40,
         "the killed render had already rendered every frame"
     );
-    let o = neft().args(args).output().unwrap();
+    let scratch = |d: &Path| -> Vec<String> {
+        std::fs::read_dir(d)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with("neft-render-"))
+            .collect()
+    };
+    assert!(
+        !scratch(&temp).is_empty(),
+        "the killed render left no scratch folder, so its removal is not tested"
+    );
+    // A frame a killed run had half written.
+    let frames_dir = out.join("S5").join("walking_1").join("gt");
+    let half = frames_dir.join(".frame_0039.png.tmp-999999999");
+    std::fs::write(&half, b"half a PNG").unwrap();
+    let o = neft().args(args).envs(envs).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let all = pngs(&out);
     assert_eq!(all.len(), 40, "every frame rendered after the rerun");
     for p in all {
         image::open(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     }
+    assert!(!half.exists(), "the half-written frame was left");
+    assert_eq!(
+        scratch(&temp),
+        Vec::<String>::new(),
+        "scratch folders left in the temporary folder"
+    );
 }
 
 /// Blender's Python, or None (a skip, except under CI=true where it is a failure).
@@ -350,12 +395,32 @@ fn blender_crash_mid_render_is_reported_and_rerun_completes() {
         "--frames",
         "0..6",
     ];
+    // The run's own temporary folder, to see what Blender and the run leave there.
+    let temp = tmp.path().join("temp");
+    std::fs::create_dir_all(&temp).unwrap();
     let o = neft()
         .args(args)
         .env("NEFT_BLENDER_PYTHON", &wrapper)
+        .env("TMPDIR", &temp)
         .output()
         .unwrap();
     assert!(!o.status.success(), "a crashed Blender must fail the stage");
+    let left: Vec<_> = std::fs::read_dir(&temp)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    assert!(left.is_empty(), "left in the temporary folder: {left:?}");
+    let hidden: Vec<_> = std::fs::read_dir(out.join("S5").join("walking_1").join("gt"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.') && !n.ends_with(".tmp.png"))
+        .collect();
+    assert!(
+        hidden.is_empty(),
+        "job files left in the output: {hidden:?}"
+    );
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("Blender"), "{e}");
     let partial = pngs(&out);
@@ -366,6 +431,13 @@ fn blender_crash_mid_render_is_reported_and_rerun_completes() {
         "half-written frames left: {partial:?}"
     );
     assert!(partial.len() < 6, "the crash happened before the end");
+    // A frame a killed Blender had half written (its pid gone).
+    let half = out
+        .join("S5")
+        .join("walking_1")
+        .join("gt")
+        .join(".frame_0005.999999999.tmp.png");
+    std::fs::write(&half, b"half a PNG").unwrap();
     // The rerun with a working Blender renders the rest.
     let o = neft()
         .args(args)
@@ -373,6 +445,7 @@ fn blender_crash_mid_render_is_reported_and_rerun_completes() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(!half.exists(), "the half-written frame was left");
     let all = pngs(&out);
     assert_eq!(all.len(), 6, "{all:?}");
     for p in all {

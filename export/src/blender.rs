@@ -243,14 +243,18 @@ pub fn render(job: &Job, mut on_event: impl FnMut(&Event)) -> anyhow::Result<()>
         "threads": job.threads,
         "placement": placement,
     });
-    let pid = std::process::id();
-    let job_path = job.out_dir.join(format!(".blender-job-{pid}.json"));
-    let script_path = job.out_dir.join(format!(".render_depth-{pid}.py"));
+    // The job, the script and Blender's own temporary files go in a scratch folder
+    // rather than the user's output folder: removed when this returns, and by the
+    // next run if this one is killed.
+    let scratch = motion::atomic::ScratchDir::new("blender")?;
+    let job_path = scratch.path().join("job.json");
+    let script_path = scratch.path().join("render_depth.py");
+    let tmp = scratch.path().join("tmp");
+    std::fs::create_dir_all(&tmp).map_err(|e| motion::atomic::named(&tmp, e))?;
     motion::atomic::write_file(&job_path, serde_json::to_string_pretty(&spec)?.as_bytes())?;
     motion::atomic::write_file(&script_path, SCRIPT.as_bytes())?;
-    let result = run_script(&python, &script_path, &job_path, &mut on_event);
-    let _ = std::fs::remove_file(&job_path);
-    let _ = std::fs::remove_file(&script_path);
+    let result = run_script(&python, &script_path, &job_path, &tmp, &mut on_event);
+    drop(scratch);
     result.with_context(|| format!("Blender rendering of {}", job.bvh.display()))
 }
 
@@ -258,11 +262,15 @@ fn run_script(
     python: &Path,
     script: &Path,
     job: &Path,
+    tmp: &Path,
     on_event: &mut impl FnMut(&Event),
 ) -> anyhow::Result<()> {
     let mut child = Command::new(python)
         .arg(script)
         .arg(job)
+        .env("TMPDIR", tmp)
+        .env("TEMP", tmp)
+        .env("TMP", tmp)
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())

@@ -278,6 +278,130 @@ impl Drop for StagingDir {
     }
 }
 
+/// Whether process `pid` still runs: `None` where the system cannot say (no
+/// `/proc`), so that nothing of a possibly live run is removed there.
+fn process_alive(pid: u32) -> Option<bool> {
+    if !Path::new("/proc/self").exists() {
+        return None;
+    }
+    Some(pid == std::process::id() || Path::new(&format!("/proc/{pid}")).exists())
+}
+
+/// Written into every scratch folder: the kind of scratch, so that only the
+/// program's own leftovers are ever removed.
+const SCRATCH_MARKER: &str = ".neft-scratch";
+
+/// A private working folder under the system's temporary folder (`$TMPDIR`),
+/// `neft-KIND-PID-N`, removed when dropped. A run killed before it could remove its
+/// own leaves it behind, so making one also removes the scratch folders of the same
+/// kind whose process is gone (only folders that hold the scratch marker).
+pub struct ScratchDir {
+    path: PathBuf,
+}
+
+impl ScratchDir {
+    /// A scratch folder of `kind` (letters, digits and `-`) under `$TMPDIR`.
+    pub fn new(kind: &str) -> std::io::Result<Self> {
+        Self::new_in(&std::env::temp_dir(), kind)
+    }
+
+    /// A scratch folder of `kind` under `parent`.
+    pub fn new_in(parent: &Path, kind: &str) -> std::io::Result<Self> {
+        static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        assert!(
+            !kind.is_empty() && kind.chars().all(|c| c.is_ascii_alphanumeric() || c == '-'),
+            "scratch kind {kind:?}"
+        );
+        std::fs::create_dir_all(parent).map_err(|e| named(parent, e))?;
+        remove_stale_scratch(parent, kind);
+        let pid = std::process::id();
+        // A folder of this name can only be left by an earlier process that had
+        // this pid: skip it rather than reuse what it held.
+        for _ in 0..1000 {
+            let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let path = parent.join(format!("neft-{kind}-{pid}-{n}"));
+            match std::fs::create_dir(&path) {
+                Ok(()) => {
+                    let s = ScratchDir { path };
+                    write_file(&s.path.join(SCRATCH_MARKER), kind.as_bytes())?;
+                    return Ok(s);
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+                Err(e) => return Err(named(&path, e)),
+            }
+        }
+        Err(refused(format!(
+            "{}: no free name for a scratch folder neft-{kind}-{pid}-N",
+            parent.display()
+        )))
+    }
+
+    /// Where to work.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl Drop for ScratchDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.path);
+    }
+}
+
+/// Remove `neft-KIND-PID-N` scratch folders under `parent` whose process is gone
+/// and whose marker names `kind`.
+fn remove_stale_scratch(parent: &Path, kind: &str) {
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return;
+    };
+    let prefix = format!("neft-{kind}-");
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some((pid, n)) = name.strip_prefix(&prefix).and_then(|r| r.split_once('-')) else {
+            continue;
+        };
+        let (Ok(pid), true) = (pid.parse::<u32>(), n.bytes().all(|b| b.is_ascii_digit())) else {
+            continue;
+        };
+        if n.is_empty() || process_alive(pid) != Some(false) {
+            continue;
+        }
+        let path = e.path();
+        // Not following links: a link named like a scratch folder is not one.
+        let is_dir = std::fs::symlink_metadata(&path).is_ok_and(|m| m.is_dir());
+        let ours = std::fs::read(path.join(SCRATCH_MARKER)).is_ok_and(|m| m == kind.as_bytes());
+        if is_dir && ours {
+            let _ = std::fs::remove_dir_all(&path);
+        }
+    }
+}
+
+/// Remove the temporary files of [`write_file`] (`.NAME.tmp-PID`) that killed runs
+/// left directly in `dir`, only those whose process is gone: for folders a stage
+/// writes into in place, where no folder rename clears them.
+pub fn remove_stale_temp_files(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some((_, pid)) = name.strip_prefix('.').and_then(|r| r.rsplit_once(".tmp-")) else {
+            continue;
+        };
+        // This process's own may be being written right now by another thread.
+        if !pid
+            .parse::<u32>()
+            .is_ok_and(|p| process_alive(p) == Some(false))
+        {
+            continue;
+        }
+        let path = e.path();
+        if std::fs::symlink_metadata(&path).is_ok_and(|m| m.is_file()) {
+            let _ = std::fs::remove_file(&path);
+        }
+    }
+}
+
 /// Remove `.NAME.staging-*` / `.NAME.old-*` / `.NAME.tmp-*` left by killed runs
 /// (only those whose process is gone).
 fn remove_stale(target: &Path) {
@@ -296,11 +420,12 @@ fn remove_stale(target: &Path) {
         for tag in ["staging", "old", "tmp"] {
             let prefix = format!(".{name}.{tag}-");
             if let Some(pid) = n.strip_prefix(&prefix) {
-                let alive = pid
+                // Gone, or this process's own (left by an earlier run with the
+                // same pid, or replaced by this run).
+                let stale = pid
                     .parse::<u32>()
-                    .map(|p| p == std::process::id() || Path::new(&format!("/proc/{p}")).exists())
-                    .unwrap_or(false);
-                if !alive || pid.parse::<u32>().ok() == Some(std::process::id()) {
+                    .is_ok_and(|p| p == std::process::id() || process_alive(p) == Some(false));
+                if stale {
                     let p = e.path();
                     let _ = if p.is_dir() {
                         std::fs::remove_dir_all(&p)
@@ -411,5 +536,77 @@ mod tests {
         let s = StagingDir::new(&out).unwrap();
         assert!(!stale.exists());
         drop(s);
+    }
+
+    #[test]
+    fn scratch_is_removed_when_dropped() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = ScratchDir::new_in(dir.path(), "render").unwrap();
+        let p = s.path().to_path_buf();
+        std::fs::write(p.join("a.bvh"), b"x").unwrap();
+        let other = ScratchDir::new_in(dir.path(), "render").unwrap();
+        assert_ne!(p, other.path());
+        assert!(
+            p.join("a.bvh").exists(),
+            "a second scratch folder removed the first"
+        );
+        drop(s);
+        assert!(!p.exists());
+        assert!(other.path().exists());
+    }
+
+    #[test]
+    fn stale_scratch_of_dead_process_is_removed_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        let make = |name: &str, marker: Option<&str>| {
+            let p = dir.path().join(name);
+            std::fs::create_dir_all(&p).unwrap();
+            std::fs::write(p.join("frame.png"), b"x").unwrap();
+            if let Some(m) = marker {
+                std::fs::write(p.join(SCRATCH_MARKER), m).unwrap();
+            }
+            p
+        };
+        let dead = make("neft-render-999999999-0", Some("render"));
+        // Not ours: no marker, another kind's marker, another kind, a name that only
+        // looks alike, and a live process's folder.
+        let unmarked = make("neft-render-999999998-0", None);
+        let other_marker = make("neft-render-999999997-0", Some("bench-render"));
+        let other_kind = make("neft-bench-render-999999999-0", Some("bench-render"));
+        let odd = make("neft-render-999999999-x", Some("render"));
+        let live = make(
+            &format!("neft-render-{}-77", std::process::id()),
+            Some("render"),
+        );
+        let s = ScratchDir::new_in(dir.path(), "render").unwrap();
+        assert!(!dead.exists(), "a dead run's scratch was kept");
+        for p in [&unmarked, &other_marker, &other_kind, &odd, &live] {
+            assert!(p.join("frame.png").exists(), "{} was removed", p.display());
+        }
+        drop(s);
+    }
+
+    #[test]
+    fn stale_temp_files_of_dead_processes_are_removed_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = |name: &str| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, b"x").unwrap();
+            p
+        };
+        let dead = file(".frame_0001.png.tmp-999999999");
+        let kept = [
+            file(&format!(".frame_0002.png.tmp-{}", std::process::id())),
+            file("frame_0003.png"),
+            file(".frame_0004.png.tmp-abc"),
+            file("frame_0005.png.tmp-999999999"),
+        ];
+        let dead_dir = dir.path().join(".d.tmp-999999999");
+        std::fs::create_dir(&dead_dir).unwrap();
+        remove_stale_temp_files(dir.path());
+        assert!(!dead.exists(), "a dead run's temporary file was kept");
+        for p in kept.iter().chain([&dead_dir]) {
+            assert!(p.exists(), "{} was removed", p.display());
+        }
     }
 }

@@ -23,7 +23,8 @@ pub fn run(a: &BenchDataArgs) -> Result<()> {
         .iter()
         .map(|(_, p)| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0))
         .sum();
-    let out = std::env::temp_dir().join(format!("neft-bench-retime-{}", std::process::id()));
+    let scratch = motion::atomic::ScratchDir::new("bench-retime")?;
+    let out = scratch.path().join("retimed");
     let opts = retime::warp::RetimeOptions {
         anchors: match &a.anchors {
             Some(p) => retime::warp::AnchorSource::Csv(p.clone()),
@@ -48,7 +49,7 @@ pub fn run(a: &BenchDataArgs) -> Result<()> {
         retime::warp::retime_dataset(&a.data, &out, &opts, &|_| {})?;
         all_s.push(t.elapsed().as_secs_f64());
     }
-    let _ = std::fs::remove_dir_all(&out);
+    drop(scratch);
     // Where the time goes, one thread, summed over files.
     let (mut t_parse, mut t_detect, mut t_warp, mut t_format) = (0.0, 0.0, 0.0, 0.0);
     for (_, p) in &files {

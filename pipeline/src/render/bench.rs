@@ -63,9 +63,8 @@ pub fn bench(a: &BenchRenderArgs) -> Result<()> {
     match blender::find_python() {
         Err(e) => println!("blender: not measured ({e:#})"),
         Ok(_) => {
-            let dir =
-                std::env::temp_dir().join(format!("neft-bench-render-{}", std::process::id()));
-            std::fs::create_dir_all(&dir)?;
+            let scratch = motion::atomic::ScratchDir::new("bench-render")?;
+            let dir = scratch.path();
             let result = (|| -> Result<(f64, f64)> {
                 let bvh = dir.join("bench.bvh");
                 export::bvh::write_bvh(&bvh, &sk)?;
@@ -94,7 +93,7 @@ pub fn bench(a: &BenchRenderArgs) -> Result<()> {
                     (frames.len() - 1).max(1) as f64 / steady,
                 ))
             })();
-            let _ = std::fs::remove_dir_all(&dir);
+            drop(scratch);
             let (overall, steady) = result?;
             println!(
                 "blender  {}x{}: {overall:.2} frames/s including start-up, {steady:.2} frames/s after the first frame (Cycles, CPU)",

@@ -151,9 +151,6 @@ fn frame_file(dir: &Path, f: usize) -> PathBuf {
     dir.join(format!("frame_{f:04}.png"))
 }
 
-/// Runs in this process (keeps concurrent runs' scratch folders apart).
-static RUNS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-
 /// The engine `--engine` asks for: `auto` is Blender where its Python module is installed.
 fn engine_of(a: &RenderArgs) -> Result<Engine> {
     let engine = match a.engine {
@@ -370,6 +367,7 @@ fn render_clip(
     let scene = clip_scene(clip, view, a.size)?;
     let seq_dir = a.out.join(&clip.name);
     std::fs::create_dir_all(&seq_dir)?;
+    motion::atomic::remove_stale_temp_files(&seq_dir);
     let mut hashes = BTreeMap::new();
     for s in &clip.sources {
         let h = sha256_file(&s.file).with_context(|| format!("hashing {}", s.file.display()))?;
@@ -410,6 +408,8 @@ fn render_clip(
     for (s, frames) in clip.sources.iter().zip(clip_frames) {
         let dir = seq_dir.join(s.kind);
         std::fs::create_dir_all(&dir)?;
+        // Half-written frames of a killed run.
+        motion::atomic::remove_stale_temp_files(&dir);
         let todo: Vec<usize> = frames
             .iter()
             .copied()
@@ -470,11 +470,8 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     let selection = FrameSelection::parse(a.frames.as_deref())?;
     let view = View::parse(&a.artist.view)?;
     // Scratch space (BVH files of --data input), removed however the run ends.
-    let work = motion::atomic::StagingDir::new(&std::env::temp_dir().join(format!(
-        "neft-render-{}-{}",
-        std::process::id(),
-        RUNS.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
-    )))?;
+    // (A killed run's is removed by the next run.)
+    let work = motion::atomic::ScratchDir::new("render")?;
     let clips = load_clips(a, work.path())?;
     // Check every input (and choose every frame) before anything is written.
     let chosen = selection.choose(&clips)?;
