@@ -672,12 +672,19 @@ fn one_writer_per_run_folder() {
             "in use by another `neft all`",
         ],
     );
-    // The holder killed: its stale lock is taken over.
+    // The holder killed: its stale lock is taken over, and the stage record it had
+    // half written is removed.
+    let half = sb.p(&format!("runs/r/.state/.synth.json.tmp-{}", holder.id()));
+    std::fs::write(&half, "{").unwrap();
     holder.kill().unwrap();
     holder.wait().unwrap();
     let o = sb.ok(&args);
     assert!(String::from_utf8_lossy(&o.stderr).contains("unchanged, skipped"));
     assert!(!lock.exists());
+    assert!(
+        !half.exists(),
+        "a killed run's half-written record was left"
+    );
 }
 
 #[test]

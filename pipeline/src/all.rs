@@ -279,6 +279,8 @@ pub fn run(a: &AllArgs) -> Result<()> {
     std::fs::create_dir_all(&state)
         .with_context(|| format!("cannot create {}", state.display()))?;
     let _lock = crate::lock::RunLock::acquire(&root.join(".state").join("lock"))?;
+    // Stage records a killed run had half written.
+    motion::atomic::remove_stale_temp_files(&state);
     let mut summary: Vec<(Stage, &'static str, f64)> = Vec::new();
     let mut upstream_ran = false;
     for (p, args) in &plans {
