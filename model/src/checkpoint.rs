@@ -65,7 +65,26 @@ pub(crate) fn read_tensors(path: &Path) -> anyhow::Result<BTreeMap<String, Tenso
 /// Load a model (config + weights) from a checkpoint folder, checking that the
 /// weights match the config.
 pub fn load_model(dir: &Path) -> anyhow::Result<Net> {
-    let cfg = read_config(dir)?;
+    load_with(dir, read_config(dir)?)
+}
+
+/// [`load_model`] for a `stack` checkpoint of more than one window, with its older
+/// windows zeroed (the input of the `--zero-older` control): what the same weights
+/// predict without the older windows. The model's name gains `-zeroed`.
+pub fn load_model_zero_older(dir: &Path) -> anyhow::Result<Net> {
+    let mut cfg = read_config(dir)?;
+    anyhow::ensure!(
+        cfg.windows > 1 && cfg.fusion == crate::config::Fusion::Stack,
+        "checkpoint {} is a {} model: zeroing the older windows needs a `stack` model of \
+         more than one window",
+        dir.display(),
+        cfg.name()
+    );
+    cfg.zero_older = true;
+    load_with(dir, cfg)
+}
+
+fn load_with(dir: &Path, cfg: ModelConfig) -> anyhow::Result<Net> {
     let path = dir.join(WEIGHTS_FILE);
     let tensors = read_tensors(&path)?;
     Net::from_tensors(&cfg, &tensors).with_context(|| {

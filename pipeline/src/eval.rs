@@ -36,6 +36,11 @@ pub struct EvalArgs {
     /// accumulation, as `neft predict` serves a bf16-trained checkpoint).
     #[arg(long, default_value = "f32")]
     pub precision: model::Precision,
+    /// Evaluate a `stack` checkpoint of more than one window with its older
+    /// windows zeroed (the `--zero-older` control's input): what the same
+    /// weights predict without them. The report names the model `…-zeroed`.
+    #[arg(long)]
+    pub zero_older: bool,
 }
 
 pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
@@ -81,7 +86,11 @@ pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
     let mut inputs = vec![ckpt.as_path(), data_dir.as_path()];
     inputs.extend(a.anchors.as_deref());
     motion::atomic::check_output(out, "eval", &inputs)?;
-    let net = model::checkpoint::load_model(ckpt)?;
+    let net = if a.zero_older {
+        model::checkpoint::load_model_zero_older(ckpt)?
+    } else {
+        model::checkpoint::load_model(ckpt)?
+    };
     net.set_precision(a.precision);
     let periods = model::data::PeriodSource::for_folder(data_dir, a.anchors.as_deref())?;
     let seqs = model::data::load(data_dir, &motion::skeleton::TEST_SUBJECTS, &periods)?;
