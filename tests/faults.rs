@@ -453,6 +453,96 @@ fn blender_crash_mid_render_is_reported_and_rerun_completes() {
     }
 }
 
+/// Whether process `pid` runs (a zombie has ended).
+fn running(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| s.rsplit_once(") ").map(|(_, r)| !r.starts_with('Z')))
+        .unwrap_or(false)
+}
+
+/// A `neft render` killed on its own (not its process group) takes its Blender
+/// with it: here a "Blender" that passes the bpy probe and then waits silently, so
+/// that only the run's death can end it.
+#[test]
+#[cfg(target_os = "linux")]
+fn killed_render_takes_its_blender_with_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let pid_file = tmp.path().join("blender.pid");
+    let wrapper = tmp.path().join("silent-python");
+    std::fs::write(
+        &wrapper,
+        format!(
+            "#!/usr/bin/env bash\n\
+             if [ \"$1\" = \"-c\" ]; then echo 4.5.15; exit 0; fi\n\
+             echo $$ > {pid:?}.tmp && mv {pid:?}.tmp {pid:?}\n\
+             exec sleep 300\n",
+            pid = pid_file
+        ),
+    )
+    .unwrap();
+    Command::new("chmod")
+        .arg("+x")
+        .arg(&wrapper)
+        .status()
+        .unwrap();
+    let data = synth();
+    let out = tmp.path().join("render");
+    let mut run = neft()
+        .args([
+            "render",
+            "--data",
+            data.to_str().unwrap(),
+            "--sequence",
+            "S5/walking_1",
+            "--out",
+            out.to_str().unwrap(),
+            "--engine",
+            "blender",
+            "--size",
+            "64",
+            "--frames",
+            "0..6",
+        ])
+        .env("NEFT_BLENDER_PYTHON", &wrapper)
+        .env("TMPDIR", tmp.path())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    let blender = loop {
+        if let Some(pid) = std::fs::read_to_string(&pid_file)
+            .ok()
+            .and_then(|s| s.trim().parse::<u32>().ok())
+        {
+            break pid;
+        }
+        assert!(
+            run.try_wait().unwrap().is_none(),
+            "the render ended before starting its Blender"
+        );
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no Blender started"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(running(blender), "the stand-in Blender is not running");
+    run.kill().unwrap();
+    run.wait().unwrap();
+    let killed = Instant::now();
+    while running(blender) && killed.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let orphaned = running(blender);
+    if orphaned {
+        // SAFETY: a plain kill(2) of the pid the stand-in wrote.
+        unsafe { libc::kill(blender as i32, libc::SIGKILL) };
+    }
+    assert!(!orphaned, "Blender outlived the killed render by 10 s");
+}
+
 /// A PyTorch interpreter that was asked for but lacks torch, or a device this
 /// build cannot use, fails `neft bench model` before it measures anything.
 #[test]

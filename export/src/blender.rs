@@ -265,7 +265,10 @@ fn run_script(
     tmp: &Path,
     on_event: &mut impl FnMut(&Event),
 ) -> anyhow::Result<()> {
-    let mut child = Command::new(python)
+    let mut cmd = Command::new(python);
+    // A run killed on its own takes its Blender with it.
+    motion::child::end_with_parent(&mut cmd);
+    let mut child = cmd
         .arg(script)
         .arg(job)
         .env("TMPDIR", tmp)

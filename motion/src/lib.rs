@@ -1,9 +1,10 @@
 //! The foundation every stage builds on: the Human3.6M exponential-map format,
 //! the 32-joint skeleton and its forward kinematics, rotation conversions, stage
-//! folders written atomically, what all manifests share, checked names and small
-//! stable hashes.
+//! folders written atomically, child processes that end with the run, what all
+//! manifests share, checked names and small stable hashes.
 
 pub mod atomic;
+pub mod child;
 pub mod dataset;
 pub mod error;
 pub mod fk;

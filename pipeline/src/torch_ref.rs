@@ -119,7 +119,10 @@ pub fn run_reference(
         python.display(),
         script.display()
     );
-    let out = Command::new(&python)
+    let mut cmd = Command::new(&python);
+    // A benchmark killed on its own does not leave PyTorch holding the CPU.
+    motion::child::end_with_parent(&mut cmd);
+    let out = cmd
         .arg(&script)
         .args(["--models", &models.join(",")])
         .args(["--steps", &steps.to_string()])
