@@ -347,6 +347,30 @@ fn pngs(dir: &Path) -> Vec<PathBuf> {
     out
 }
 
+/// `neft render` of six small frames of the synthetic S5/walking_1 into `out` with
+/// Blender.
+fn blender_render_args(out: &Path) -> Vec<String> {
+    let data = synth().to_str().unwrap();
+    let out = out.to_str().unwrap();
+    [
+        "render",
+        "--data",
+        data,
+        "--sequence",
+        "S5/walking_1",
+        "--out",
+        out,
+        "--engine",
+        "blender",
+        "--size",
+        "64",
+        "--frames",
+        "0..6",
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
 #[test]
 fn blender_crash_mid_render_is_reported_and_rerun_completes() {
     let Some(python) = blender_python() else {
@@ -379,27 +403,12 @@ fn blender_crash_mid_render_is_reported_and_rerun_completes() {
         .arg(&wrapper)
         .status()
         .unwrap();
-    let data = synth();
-    let args = [
-        "render",
-        "--data",
-        data.to_str().unwrap(),
-        "--sequence",
-        "S5/walking_1",
-        "--out",
-        out.to_str().unwrap(),
-        "--engine",
-        "blender",
-        "--size",
-        "64",
-        "--frames",
-        "0..6",
-    ];
+    let args = blender_render_args(&out);
     // The run's own temporary folder, to see what Blender and the run leave there.
     let temp = tmp.path().join("temp");
     std::fs::create_dir_all(&temp).unwrap();
     let o = neft()
-        .args(args)
+        .args(&args)
         .env("NEFT_BLENDER_PYTHON", &wrapper)
         .env("TMPDIR", &temp)
         .output()
@@ -440,7 +449,7 @@ fn blender_crash_mid_render_is_reported_and_rerun_completes() {
     std::fs::write(&half, b"half a PNG").unwrap();
     // The rerun with a working Blender renders the rest.
     let o = neft()
-        .args(args)
+        .args(&args)
         .env("NEFT_BLENDER_PYTHON", &python)
         .output()
         .unwrap();
@@ -451,14 +460,6 @@ fn blender_crash_mid_render_is_reported_and_rerun_completes() {
     for p in all {
         image::open(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     }
-}
-
-/// Whether process `pid` runs (a zombie has ended).
-fn running(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .ok()
-        .and_then(|s| s.rsplit_once(") ").map(|(_, r)| !r.starts_with('Z')))
-        .unwrap_or(false)
 }
 
 /// A `neft render` killed on its own (not its process group) takes its Blender
@@ -486,24 +487,9 @@ fn killed_render_takes_its_blender_with_it() {
         .arg(&wrapper)
         .status()
         .unwrap();
-    let data = synth();
     let out = tmp.path().join("render");
     let mut run = neft()
-        .args([
-            "render",
-            "--data",
-            data.to_str().unwrap(),
-            "--sequence",
-            "S5/walking_1",
-            "--out",
-            out.to_str().unwrap(),
-            "--engine",
-            "blender",
-            "--size",
-            "64",
-            "--frames",
-            "0..6",
-        ])
+        .args(blender_render_args(&out))
         .env("NEFT_BLENDER_PYTHON", &wrapper)
         .env("TMPDIR", tmp.path())
         .stdout(std::process::Stdio::null())
@@ -528,14 +514,17 @@ fn killed_render_takes_its_blender_with_it() {
         );
         std::thread::sleep(Duration::from_millis(20));
     };
-    assert!(running(blender), "the stand-in Blender is not running");
+    assert!(
+        motion::child::running(blender),
+        "the stand-in Blender is not running"
+    );
     run.kill().unwrap();
     run.wait().unwrap();
     let killed = Instant::now();
-    while running(blender) && killed.elapsed() < Duration::from_secs(10) {
+    while motion::child::running(blender) && killed.elapsed() < Duration::from_secs(10) {
         std::thread::sleep(Duration::from_millis(20));
     }
-    let orphaned = running(blender);
+    let orphaned = motion::child::running(blender);
     if orphaned {
         // SAFETY: a plain kill(2) of the pid the stand-in wrote.
         unsafe { libc::kill(blender as i32, libc::SIGKILL) };

@@ -35,18 +35,19 @@ pub fn end_with_parent(cmd: &mut Command) -> &mut Command {
     cmd
 }
 
+/// Whether process `pid` is running, from Linux's `/proc` (false without it). A
+/// zombie has ended: only its parent has not yet collected it.
+pub fn running(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| s.rsplit_once(") ").map(|(_, r)| !r.starts_with('Z')))
+        .unwrap_or(false)
+}
+
 #[cfg(all(test, target_os = "linux"))]
 mod tests {
     use super::*;
     use std::time::{Duration, Instant};
-
-    fn alive(pid: u32) -> bool {
-        // A zombie (state Z) has ended; only its parent has not yet collected it.
-        std::fs::read_to_string(format!("/proc/{pid}/stat"))
-            .ok()
-            .and_then(|s| s.rsplit_once(") ").map(|(_, r)| !r.starts_with('Z')))
-            .unwrap_or(false)
-    }
 
     /// A grandchild started through `end_with_parent` by a thread that then ends
     /// is killed; one started without it lives on.
@@ -67,11 +68,11 @@ mod tests {
         let mut guarded = start(true);
         let mut free = start(false);
         let t = Instant::now();
-        while alive(guarded.id()) && t.elapsed() < Duration::from_secs(10) {
+        while running(guarded.id()) && t.elapsed() < Duration::from_secs(10) {
             std::thread::sleep(Duration::from_millis(20));
         }
-        let guarded_alive = alive(guarded.id());
-        let free_alive = alive(free.id());
+        let guarded_alive = running(guarded.id());
+        let free_alive = running(free.id());
         let _ = free.kill();
         let _ = guarded.kill();
         let _ = free.wait();
