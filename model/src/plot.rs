@@ -237,9 +237,14 @@ pub fn mpjpe_by_phase(
     series: &[(String, Vec<f64>)],
     placements: &[(String, f64)],
 ) -> anyhow::Result<()> {
-    let root = BitMapBackend::new(path, (1000, 560)).into_drawing_area();
+    const HEIGHT: u32 = 560;
+    let root = BitMapBackend::new(path, (1000, HEIGHT)).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err)?;
     let (lo, hi) = range_of(series.iter().flat_map(|(_, v)| v.iter().copied()));
+    // Room below the curves for the legend (about 22 px a series in a plot area
+    // about 130 px shorter than the image), so that it hides none of them.
+    let legend = ((series.len() as f64 * 22.0 + 16.0) / (HEIGHT as f64 - 130.0)).min(0.6);
+    let lo = lo - (hi - lo) * legend / (1.0 - legend);
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 22))
         .margin(12)
