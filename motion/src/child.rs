@@ -49,7 +49,7 @@ mod tests {
     use super::*;
     use std::time::{Duration, Instant};
 
-    /// A grandchild started through `end_with_parent` by a thread that then ends
+    /// A child started through `end_with_parent` by a thread that then ends
     /// is killed; one started without it lives on.
     #[test]
     fn child_is_killed_when_its_starting_thread_ends() {
