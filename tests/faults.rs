@@ -248,7 +248,7 @@ fn killed_render_rerun_renders_the_rest() {
         "--size",
         "128",
         "--frames",
-        "0..40",
+        "0..240",
         "--threads",
         "1",
     ];
@@ -269,7 +269,7 @@ fn killed_render_rerun_renders_the_rest() {
         reset,
     );
     assert!(
-        pngs(&parent).len() < 40,
+        pngs(&parent).len() < 240,
         "the killed render had already rendered every frame"
     );
     let scratch = |d: &Path| -> Vec<String> {
@@ -286,12 +286,12 @@ fn killed_render_rerun_renders_the_rest() {
     );
     // A frame a killed run had half written.
     let frames_dir = out.join("S5").join("walking_1").join("gt");
-    let half = frames_dir.join(".frame_0039.png.tmp-999999999");
+    let half = frames_dir.join(".frame_0239.png.tmp-999999999");
     std::fs::write(&half, b"half a PNG").unwrap();
     let o = neft().args(args).envs(envs).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let all = pngs(&out);
-    assert_eq!(all.len(), 40, "every frame rendered after the rerun");
+    assert_eq!(all.len(), 240, "every frame rendered after the rerun");
     for p in all {
         image::open(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     }
