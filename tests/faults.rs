@@ -347,6 +347,12 @@ fn pngs(dir: &Path) -> Vec<PathBuf> {
     out
 }
 
+/// Mark a stand-in interpreter script executable.
+fn make_executable(path: &Path) {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o755)).unwrap();
+}
+
 /// `neft render` of six small frames of the synthetic S5/walking_1 into `out` with
 /// Blender.
 fn blender_render_args(out: &Path) -> Vec<String> {
@@ -398,11 +404,7 @@ fn blender_crash_mid_render_is_reported_and_rerun_completes() {
         ),
     )
     .unwrap();
-    std::process::Command::new("chmod")
-        .arg("+x")
-        .arg(&wrapper)
-        .status()
-        .unwrap();
+    make_executable(&wrapper);
     let args = blender_render_args(&out);
     // The run's own temporary folder, to see what Blender and the run leave there.
     let temp = tmp.path().join("temp");
@@ -482,11 +484,7 @@ fn killed_render_takes_its_blender_with_it() {
         ),
     )
     .unwrap();
-    Command::new("chmod")
-        .arg("+x")
-        .arg(&wrapper)
-        .status()
-        .unwrap();
+    make_executable(&wrapper);
     let out = tmp.path().join("render");
     let mut run = neft()
         .args(blender_render_args(&out))
