@@ -55,3 +55,4 @@ run 3w-stack-zeroed-e50s4 4 f32 --windows 3 --fusion stack --zero-older
 run 1w-e50s4-seed1 4 f32 --windows 1 --seed 1
 run 3w-attend-e50s4-seed1 4 f32 --windows 3 --fusion attend --seed 1
 run 1w-paper 1 f32 --windows 1
+run 3w-stack-tau200-e50s4 4 f32 --windows 3 --fusion stack --tau 200
