@@ -6,6 +6,9 @@ use std::process::Command;
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+mod support;
+use support::SMALL_NETWORK;
+
 fn neft() -> Command {
     Command::new(env!("CARGO_BIN_EXE_neft"))
 }
@@ -75,7 +78,7 @@ fn killed_training_resumes_and_completes() {
     let tmp = tempfile::tempdir().unwrap();
     let ckpt = tmp.path().join("ckpt");
     let data = synth();
-    let base = [
+    let mut base = vec![
         "train",
         "--data",
         data.to_str().unwrap(),
@@ -85,14 +88,9 @@ fn killed_training_resumes_and_completes() {
         "3",
         "--skip",
         "150",
-        "--hidden",
-        "16",
-        "--stages",
-        "1",
-        "--conv-channels",
-        "16",
         "--quiet",
     ];
+    base.extend_from_slice(SMALL_NETWORK);
     let state = ckpt.join("state.json");
     let reset = || {
         let _ = std::fs::remove_dir_all(&ckpt);
@@ -112,7 +110,7 @@ fn killed_training_resumes_and_completes() {
     for f in ["config.json", "model.safetensors", "optimizer.safetensors"] {
         assert!(ckpt.join(f).is_file(), "{f} missing from a checkpoint");
     }
-    let mut args: Vec<&str> = base.to_vec();
+    let mut args = base.clone();
     args.push("--resume");
     let o = neft().args(&args).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -149,14 +147,9 @@ fn bf16_run_resumes_in_bf16_and_refuses_f32() {
             epochs,
             "--skip",
             "150",
-            "--hidden",
-            "16",
-            "--stages",
-            "1",
-            "--conv-channels",
-            "16",
             "--quiet",
         ];
+        args.extend_from_slice(SMALL_NETWORK);
         args.extend_from_slice(extra);
         neft().args(&args).output().unwrap()
     };
@@ -204,8 +197,8 @@ fn default_precision_is_bf16_only_on_the_tile_unit() {
         let mut cmd = neft();
         cmd.args(["train", "--data", data.to_str().unwrap(), "--out"])
             .arg(&ckpt)
-            .args(["--epochs", "1", "--skip", "150", "--hidden", "16"])
-            .args(["--stages", "1", "--conv-channels", "16", "--quiet"])
+            .args(["--epochs", "1", "--skip", "150", "--quiet"])
+            .args(SMALL_NETWORK)
             .env_remove("NEFT_BF16_UNIT");
         if let Some((k, v)) = env {
             cmd.env(k, v);

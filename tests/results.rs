@@ -4,6 +4,9 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+mod support;
+use support::SMALL_NETWORK;
+
 fn neft(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_neft"))
         .args(args)
@@ -25,20 +28,8 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-/// A small network, trained quickly over every 60th start frame.
-const SMALL: [&str; 11] = [
-    "--preset",
-    "quick",
-    "--skip",
-    "60",
-    "--hidden",
-    "16",
-    "--stages",
-    "1",
-    "--conv-channels",
-    "16",
-    "--quiet",
-];
+/// Quick training of the small network over every 60th start frame.
+const QUICK: [&str; 5] = ["--preset", "quick", "--skip", "60", "--quiet"];
 
 /// Synthetic data under `t/syn`, retimed on its own anchors into `t/ret`.
 fn retimed_synth(t: &Path) -> PathBuf {
@@ -65,7 +56,8 @@ fn collected_runs_make_tables_and_figures() {
     let t = tmp.path();
     let (ret, ck, ev) = (retimed_synth(t), t.join("ck"), t.join("ev"));
     let mut train = vec!["train", "--data", s(&ret), "--out", s(&ck), "--epochs", "2"];
-    train.extend(SMALL);
+    train.extend(QUICK);
+    train.extend_from_slice(SMALL_NETWORK);
     ok(&train);
     ok(&[
         "eval",
@@ -204,7 +196,8 @@ fn eval_with_older_windows_zeroed() {
     let ret = retimed_synth(t);
     let train = |out: &Path, extra: &[&str]| {
         let mut args = vec!["train", "--data", s(&ret), "--out", s(out), "--epochs", "1"];
-        args.extend(SMALL);
+        args.extend(QUICK);
+        args.extend_from_slice(SMALL_NETWORK);
         args.extend(extra);
         ok(&args);
     };

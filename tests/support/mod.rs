@@ -19,6 +19,9 @@ pub const SMALL_MODEL: &[&str] = &[
     "train.conv-channels=32",
 ];
 
+/// `neft train` flags for a network small enough to train in seconds.
+pub const SMALL_NETWORK: &[&str] = &["--hidden", "16", "--stages", "1", "--conv-channels", "16"];
+
 /// The repository's `neft.toml`.
 pub fn config() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../neft.toml")
