@@ -85,6 +85,26 @@ impl Default for ModelConfig {
 
 /// First conv kernel 6, second 5: over the 40 key frames they leave 31 positions,
 /// one per sliding sub-sequence; over the M = 10 query frames they leave one.
+/// Multiply-adds of one sample's matrix products ([`ModelConfig::product_count`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ProductCount {
+    /// The forward pass (what a prediction costs).
+    pub forward: u64,
+    /// The backward pass of a training step.
+    pub backward: u64,
+}
+
+impl ProductCount {
+    /// FLOP of one training sample (forward and backward; a multiply-add is 2).
+    pub fn training_flop(&self) -> f64 {
+        2.0 * (self.forward + self.backward) as f64
+    }
+    /// FLOP of one prediction.
+    pub fn prediction_flop(&self) -> f64 {
+        2.0 * self.forward as f64
+    }
+}
+
 pub const CONV_K1: usize = 6;
 pub const CONV_K2: usize = 5;
 
@@ -177,6 +197,38 @@ impl ModelConfig {
             self.features
         }
     }
+    /// Multiply-adds of the network's matrix products for one sample: the
+    /// graph network's X·W and A·(XW) per layer, and the key and query
+    /// convolutions as matrix products (the attention's scores, sums and DCTs,
+    /// a fraction of a percent, are left out). See [`ProductCount`].
+    pub fn product_count(&self) -> ProductCount {
+        let (n, h, fx) = (self.nodes(), self.hidden, 2 * self.dct_n);
+        let layer = |fin: usize, fout: usize| (n * fin * fout + n * n * fout) as u64;
+        let gcn = layer(fx, h) + 2 * self.stages as u64 * layer(h, h) + layer(h, fx);
+        // Keys: one output row per position; queries: the rows the last M
+        // frames give (one for M = k1 + k2 − 1). The first convolution
+        // computes k2 − 1 more rows than the second.
+        let (c, ch) = (self.features, self.conv_channels);
+        let conv = |rows: usize| {
+            let first = ((rows + CONV_K2 - 1) * CONV_K1 * c * ch) as u64;
+            let second = (rows * CONV_K2 * ch * ch) as u64;
+            (first, second)
+        };
+        let stack = self.fusion == Fusion::Stack || self.windows == 1;
+        let queries = if stack { self.windows } else { 1 };
+        let (k1, k2) = conv(self.positions());
+        let (q1, q2) = conv(self.kernel + 2 - CONV_K1 - CONV_K2);
+        let (first, second) = (
+            self.windows as u64 * k1 + queries as u64 * q1,
+            self.windows as u64 * k2 + queries as u64 * q2,
+        );
+        ProductCount {
+            forward: gcn + first + second,
+            // Every product's weight gradient and input gradient, except the
+            // input gradient of the first convolution, whose input is data.
+            backward: 2 * gcn + first + 2 * second,
+        }
+    }
     /// Window shift in 25 Hz frames for a period: round(p) + offset, at least 1.
     /// The period is rounded half away from zero to whole 25 Hz frames.
     pub fn shift(&self, period_25hz: f64) -> usize {
@@ -241,5 +293,49 @@ impl std::fmt::Display for Precision {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Counted by hand from the layer shapes (66 or 198 nodes, 40 → 256 → … →
+    /// 40 features, 24 hidden layers; keys 31 rows, the first convolution 4 more;
+    /// queries 1 row).
+    #[test]
+    fn product_count_of_the_paper_networks() {
+        // GCN, 66 nodes: 66·40·256 + 66²·256 + 24·(66·256² + 66²·256) + 66·256·40 + 66²·40.
+        let gcn66 = 1_790_976 + 24 * 5_440_512 + 850_080;
+        // Key convolution: 35·396·256 and 31·1280·256; query: 5·396·256 and 1·1280·256.
+        let (k1, k2, q1, q2) = (3_548_160u64, 10_158_080u64, 506_880u64, 327_680u64);
+        let one = ModelConfig::default().product_count();
+        assert_eq!(one.forward, gcn66 + k1 + k2 + q1 + q2);
+        assert_eq!(one.forward, 147_754_144);
+        assert_eq!(one.backward, 2 * gcn66 + k1 + q1 + 2 * (k2 + q2));
+        assert!((one.training_flop() / 1e9 - 0.878).abs() < 1e-3);
+
+        let attend = ModelConfig {
+            windows: 3,
+            fusion: Fusion::Attend,
+            ..ModelConfig::default()
+        };
+        // Three windows' keys, window 0's query, the same 66-node GCN.
+        assert_eq!(
+            attend.product_count().forward,
+            gcn66 + 3 * (k1 + k2) + q1 + q2
+        );
+
+        let stack = ModelConfig {
+            windows: 3,
+            fusion: Fusion::Stack,
+            ..ModelConfig::default()
+        };
+        // 198 nodes: 198·40·256 + 198²·256 + 24·(198·256² + 198²·256) + 198·256·40 + 198²·40.
+        let gcn198 = 12_063_744 + 24 * 23_012_352 + 3_595_680;
+        let c = stack.product_count();
+        assert_eq!(c.forward, gcn198 + 3 * (k1 + k2 + q1 + q2));
+        assert_eq!(c.backward, 2 * gcn198 + 3 * (k1 + q1 + 2 * (k2 + q2)));
+        assert_eq!(c.prediction_flop(), 2.0 * 611_578_272.0);
     }
 }

@@ -29,7 +29,7 @@ pub mod runtime;
 pub mod train;
 
 pub use candle_core::Device;
-pub use config::{Fusion, ModelConfig, Precision};
+pub use config::{Fusion, ModelConfig, Precision, ProductCount};
 pub use glam;
 pub use net::{Mode, Net};
 pub use train::TrainConfig;

@@ -2,6 +2,7 @@
 //! allocator, and the units its matrix products run on.
 
 use crate::config::Precision;
+pub use crate::kernels::peak::{measure as fma_peak, FmaPeak};
 pub use crate::kernels::unit::{Unit, UNIT_VAR};
 
 /// Whether f32 products can run on the AMX tile unit here (the CPU has it, the

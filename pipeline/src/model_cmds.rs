@@ -230,6 +230,8 @@ fn bench_sequences(frames: usize) -> Vec<Sequence> {
 
 struct BenchRow {
     name: String,
+    /// Multiply-adds of one sample's matrix products.
+    products: model::ProductCount,
     precision: model::Precision,
     unit: &'static str,
     params: usize,
@@ -303,6 +305,7 @@ fn bench_one(
     lat.sort_by(|x, y| x.partial_cmp(y).unwrap());
     Ok(BenchRow {
         name: cfg.name(),
+        products: cfg.product_count(),
         precision,
         unit,
         params: pred.net().parameter_count(),
@@ -310,6 +313,31 @@ fn bench_one(
         median_ms: percentile(&lat, 0.5),
         p90_ms: percentile(&lat, 0.9),
     })
+}
+
+/// The f32 FMA peak (GFLOP/s) on `train` and on `predict` threads, printed.
+fn fma_peaks(train: usize, predict: usize) -> (Option<f64>, Option<f64>) {
+    let time = std::time::Duration::from_millis(300);
+    let Some(p) = model::runtime::fma_peak(train, time) else {
+        println!("f32 FMA peak: no vector FMA unit to measure here");
+        return (None, None);
+    };
+    let on = |threads: usize| match threads {
+        1 => Some(p.one),
+        t if t == p.threads => Some(p.all),
+        t => model::runtime::fma_peak(t, time).map(|q| q.all),
+    };
+    let (t, q) = (on(train), on(predict));
+    let mut line = format!(
+        "f32 FMA peak measured now ({} loop): {:.1} GFLOP/s on one thread, {:.1} on {} at once",
+        p.isa, p.one, p.all, p.threads
+    );
+    if let (Some(q), false) = (q, predict == 1 || predict == p.threads) {
+        line += &format!(", {q:.1} on {predict}");
+    }
+    println!("{line}");
+    println!("GFLOP/s count one sample's matrix products (ModelConfig::product_count); % is of the peak on the threads the workload uses (products on the AMX tile unit can exceed it)");
+    (t, q)
 }
 
 pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
@@ -371,8 +399,18 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
             model::runtime::UNIT_VAR
         );
     }
-    println!("| model | precision | product unit | parameters | train samples/s | batch-1 predict median ms | p90 ms |");
-    println!("|---|---|---|---|---|---|---|");
+    // The arithmetic units' ceiling, measured now: training runs on `workers`
+    // threads, a prediction on `predict_threads`.
+    let (train_peak, predict_peak) = match a.device.as_str() {
+        "cpu" => fma_peaks(a.workers, a.predict_threads),
+        _ => (None, None),
+    };
+    let share = |gflops: f64, peak: Option<f64>| match peak {
+        Some(p) => format!("{gflops:.1} ({:.0} %)", 100.0 * gflops / p),
+        None => format!("{gflops:.1}"),
+    };
+    println!("| model | precision | product unit | parameters | train samples/s | batch-1 predict median ms | p90 ms | train GFLOP/s | predict GFLOP/s |");
+    println!("|---|---|---|---|---|---|---|---|---|");
     let mut rows = Vec::new();
     let wanted: Vec<&str> = a.models.split(',').map(str::trim).collect();
     for w in &wanted {
@@ -388,8 +426,19 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
         for &precision in &precisions {
             let r = bench_one(cfg, precision, a, &seqs)?;
             println!(
-                "| {} | {} | {} | {} | {:.1} | {:.2} | {:.2} |",
-                r.name, r.precision, r.unit, r.params, r.train_sps, r.median_ms, r.p90_ms
+                "| {} | {} | {} | {} | {:.1} | {:.2} | {:.2} | {} | {} |",
+                r.name,
+                r.precision,
+                r.unit,
+                r.params,
+                r.train_sps,
+                r.median_ms,
+                r.p90_ms,
+                share(r.products.training_flop() * r.train_sps / 1e9, train_peak),
+                share(
+                    r.products.prediction_flop() / r.median_ms / 1e6,
+                    predict_peak
+                )
             );
             rows.push(r);
         }
@@ -425,8 +474,8 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
                 );
             }
             println!("Ours against the fastest PyTorch configuration of each model (training: highest samples/s; prediction: lowest median); ratios > 1: ours faster");
-            println!("| model | precision | fastest PyTorch training | train ours/PyTorch | fastest PyTorch prediction | median PyTorch/ours | p90 PyTorch/ours |");
-            println!("|---|---|---|---|---|---|---|");
+            println!("| model | precision | fastest PyTorch training | train ours/PyTorch | 3× that, GFLOP/s | fastest PyTorch prediction | median PyTorch/ours | p90 PyTorch/ours |");
+            println!("|---|---|---|---|---|---|---|---|");
             for r in &rows {
                 let peers: Vec<_> = t.models.iter().filter(|p| p.name == r.name).collect();
                 anyhow::ensure!(
@@ -452,12 +501,16 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
                     .min_by(|x, y| x.predict_median_ms.total_cmp(&y.predict_median_ms))
                     .unwrap();
                 println!(
-                    "| {} | {} | {} {:.1}/s | {:.2} | {} {:.2} ms | {:.2} | {:.2} |",
+                    "| {} | {} | {} {:.1}/s | {:.2} | {} | {} {:.2} ms | {:.2} | {:.2} |",
                     r.name,
                     r.precision,
                     train.config,
                     train.train_samples_per_s,
                     r.train_sps / train.train_samples_per_s,
+                    share(
+                        3.0 * r.products.training_flop() * train.train_samples_per_s / 1e9,
+                        train_peak
+                    ),
                     pred.config,
                     pred.predict_median_ms,
                     pred.predict_median_ms / r.median_ms,

@@ -66,4 +66,5 @@ pub(crate) mod gcn;
 pub(crate) mod matrix;
 pub(crate) mod ops;
 pub(crate) mod pack;
+pub(crate) mod peak;
 pub(crate) mod unit;
