@@ -523,8 +523,9 @@ fn killed_render_takes_its_blender_with_it() {
     assert!(!orphaned, "Blender outlived the killed render by 10 s");
 }
 
-/// A PyTorch interpreter that was asked for but lacks torch, or a device this
-/// build cannot use, fails `neft bench model` before it measures anything.
+/// A PyTorch interpreter that was asked for but lacks torch, an unknown model,
+/// or a device this build cannot use, fails `neft bench model` before it
+/// measures anything.
 #[test]
 fn bench_model_rejects_what_it_cannot_use_up_front() {
     let out = neft()
@@ -535,6 +536,15 @@ fn bench_model_rejects_what_it_cannot_use_up_front() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("NEFT_TORCH_PYTHON=/bin/false"), "{err}");
+    assert!(out.stdout.is_empty(), "printed before failing");
+    let out = neft()
+        .args(["bench", "model", "--models", "1w,2w"])
+        .env_remove("NEFT_TORCH_PYTHON")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("unknown model `2w`"), "{err}");
     assert!(out.stdout.is_empty(), "printed before failing");
     if !cfg!(feature = "cuda") {
         let out = neft()

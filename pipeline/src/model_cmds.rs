@@ -366,6 +366,13 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
         .map(|p| p.trim().parse::<model::Precision>())
         .collect::<anyhow::Result<_>>()
         .context("--precision")?;
+    let wanted: Vec<&str> = a.models.split(',').map(str::trim).collect();
+    for w in &wanted {
+        anyhow::ensure!(
+            configs.iter().any(|c| c.name() == *w),
+            "--models: unknown model `{w}` (expected 1w, 3w-stack, 3w-attend)"
+        );
+    }
 
     println!(
         "neft bench model: device {}, batch {}, {} workers, {} threads per prediction, RAYON_NUM_THREADS={}, median of {} steps after {} warm-up",
@@ -412,13 +419,6 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
     println!("| model | precision | product unit | parameters | train samples/s | batch-1 predict median ms | p90 ms | train GFLOP/s | predict GFLOP/s |");
     println!("|---|---|---|---|---|---|---|---|---|");
     let mut rows = Vec::new();
-    let wanted: Vec<&str> = a.models.split(',').map(str::trim).collect();
-    for w in &wanted {
-        anyhow::ensure!(
-            configs.iter().any(|c| c.name() == *w),
-            "--models: unknown model `{w}` (expected 1w, 3w-stack, 3w-attend)"
-        );
-    }
     for cfg in configs
         .iter()
         .filter(|c| wanted.contains(&c.name().as_str()))
