@@ -83,8 +83,6 @@ impl Default for ModelConfig {
     }
 }
 
-/// First conv kernel 6, second 5: over the 40 key frames they leave 31 positions,
-/// one per sliding sub-sequence; over the M = 10 query frames they leave one.
 /// Multiply-adds of one sample's matrix products ([`ModelConfig::product_count`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ProductCount {
@@ -105,6 +103,8 @@ impl ProductCount {
     }
 }
 
+/// First conv kernel 6, second 5: over the 40 key frames they leave 31 positions,
+/// one per sliding sub-sequence; over the M = 10 query frames they leave one.
 pub const CONV_K1: usize = 6;
 pub const CONV_K2: usize = 5;
 
