@@ -474,7 +474,7 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
                 );
             }
             println!("Ours against the fastest PyTorch configuration of each model (training: highest samples/s; prediction: lowest median); ratios > 1: ours faster");
-            println!("| model | precision | fastest PyTorch training | train ours/PyTorch | 3× that, GFLOP/s | fastest PyTorch prediction | median PyTorch/ours | p90 PyTorch/ours |");
+            println!("| model | precision | fastest PyTorch training | train ours/PyTorch | 3× PyTorch training, GFLOP/s (share of peak) | fastest PyTorch prediction | median PyTorch/ours | p90 PyTorch/ours |");
             println!("|---|---|---|---|---|---|---|---|");
             for r in &rows {
                 let peers: Vec<_> = t.models.iter().filter(|p| p.name == r.name).collect();
