@@ -528,34 +528,26 @@ fn killed_render_takes_its_blender_with_it() {
 /// measures anything.
 #[test]
 fn bench_model_rejects_what_it_cannot_use_up_front() {
-    let out = neft()
-        .args(["bench", "model", "--models", "1w"])
-        .env("NEFT_TORCH_PYTHON", "/bin/false")
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    // Fails, prints nothing on stdout, and returns what it said on stderr.
+    let fails_up_front = |args: &[&str], python: Option<&str>| -> String {
+        let mut cmd = neft();
+        cmd.args(["bench", "model"]).args(args);
+        match python {
+            Some(p) => cmd.env("NEFT_TORCH_PYTHON", p),
+            None => cmd.env_remove("NEFT_TORCH_PYTHON"),
+        };
+        let out = cmd.output().unwrap();
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(out.stdout.is_empty(), "{args:?} printed before failing");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let err = fails_up_front(&["--models", "1w"], Some("/bin/false"));
     assert!(err.contains("NEFT_TORCH_PYTHON=/bin/false"), "{err}");
-    assert!(out.stdout.is_empty(), "printed before failing");
-    let out = neft()
-        .args(["bench", "model", "--models", "1w,2w"])
-        .env_remove("NEFT_TORCH_PYTHON")
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = fails_up_front(&["--models", "1w,2w"], None);
     assert!(err.contains("unknown model `2w`"), "{err}");
-    assert!(out.stdout.is_empty(), "printed before failing");
     if !cfg!(feature = "cuda") {
-        let out = neft()
-            .args(["bench", "model", "--models", "1w", "--device", "cuda"])
-            .env_remove("NEFT_TORCH_PYTHON")
-            .output()
-            .unwrap();
-        assert!(!out.status.success());
-        let err = String::from_utf8_lossy(&out.stderr);
+        let err = fails_up_front(&["--models", "1w", "--device", "cuda"], None);
         assert!(err.contains("no CUDA support"), "{err}");
-        assert!(out.stdout.is_empty(), "printed before failing");
     }
 }
 
