@@ -299,6 +299,98 @@ fn outputs_never_replace_what_the_user_owns() {
 }
 
 #[test]
+fn reruns_keep_what_the_user_added_to_an_output() {
+    let sb = Sandbox::new();
+    let notes = |dir: &str| {
+        std::fs::write(sb.p(&format!("{dir}/NOTES.md")), "mine\n").unwrap();
+        std::fs::create_dir_all(sb.p(&format!("{dir}/work"))).unwrap();
+        std::fs::write(sb.p(&format!("{dir}/work/a.txt")), "a\n").unwrap();
+    };
+    let kept = |dir: &str| {
+        assert_eq!(
+            std::fs::read_to_string(sb.p(&format!("{dir}/NOTES.md"))).unwrap(),
+            "mine\n",
+            "{dir}"
+        );
+        assert!(sb.p(&format!("{dir}/work/a.txt")).is_file(), "{dir}");
+    };
+    sb.ok(&strs(&retime(&sb, "data", &sb.s("retimed"))));
+    notes("retimed");
+    std::fs::write(sb.p("retimed/S5/mine.txt"), "x").unwrap();
+    sb.ok(&strs(&retime(&sb, "data", &sb.s("retimed"))));
+    kept("retimed");
+    assert!(sb.p("retimed/S5/mine.txt").is_file());
+    assert!(sb.p("retimed/S5/walking_1.txt").is_file());
+    // A training run saves its checkpoint folder every epoch.
+    let train = |extra: &[&str]| {
+        let mut a = vec![
+            "train".to_string(),
+            "--data".into(),
+            synth().display().to_string(),
+            "--out".into(),
+            sb.s("ck"),
+        ];
+        a.extend(
+            [
+                "--epochs",
+                "2",
+                "--skip",
+                "400",
+                "--val-skip",
+                "400",
+                "--hidden",
+                "8",
+                "--stages",
+                "1",
+                "--conv-channels",
+                "8",
+                "--batch",
+                "16",
+                "--quiet",
+            ]
+            .map(String::from),
+        );
+        a.extend(extra.iter().map(|x| x.to_string()));
+        sb.ok(&strs(&a));
+    };
+    train(&["--stop-after", "1"]);
+    notes("ck");
+    train(&["--resume"]);
+    kept("ck");
+    train(&[]);
+    kept("ck");
+    let ev = sb.s("ev");
+    let eval = [
+        "eval",
+        "--checkpoint",
+        &sb.s("ck"),
+        "--data",
+        synth().to_str().unwrap(),
+        "--out",
+        &ev,
+    ];
+    sb.ok(&eval);
+    notes("ev");
+    sb.ok(&eval);
+    kept("ev");
+    // A plot replaces only a plot of its own.
+    let plot = |to: &str| ["eval", "--compare", "ev", "--plot", to].map(String::from);
+    sb.refused(
+        &strs(&plot("home/docs/thesis.tex")),
+        1,
+        &[
+            "home/docs/thesis.tex: exists and is not a plot written by neft",
+            "nothing was changed",
+        ],
+    );
+    sb.refused(&strs(&plot("home")), 1, &["home: is a folder"]);
+    sb.refused(&strs(&plot("nowhere/p.png")), 1, &["writing nowhere/p.png"]);
+    sb.ok(&strs(&plot("p.png")));
+    sb.ok(&strs(&plot("p.png")));
+    assert!(image::open(sb.p("p.png")).unwrap().width() >= 800);
+}
+
+#[test]
 fn names_from_outside_stay_inside_their_folder() {
     let sb = Sandbox::new();
     std::fs::create_dir_all(sb.p("victim")).unwrap();

@@ -125,11 +125,31 @@ fn collected_runs_make_tables_and_figures() {
         s(&own),
     ]);
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("not a collected run"));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("is not a previous output of `neft results`")
+    );
     assert_eq!(
         std::fs::read_to_string(own.join("notes.txt")).unwrap(),
         "mine"
     );
+    // Never inside its own inputs.
+    let inside = ck.join("collected");
+    let o = neft(&[
+        "results",
+        "collect",
+        "--checkpoint",
+        s(&ck),
+        "--eval",
+        s(&ev),
+        "--commands",
+        s(&commands),
+        "--out",
+        s(&inside),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("is inside the input"), "{err}");
+    assert!(!inside.exists());
 
     let doc = t.join("results.md");
     std::fs::write(
@@ -167,6 +187,32 @@ fn collected_runs_make_tables_and_figures() {
         assert!(img.width() >= 800, "{f}");
     }
     ok(&check);
+    // A rerun replaces its own figures; a file of the user's at a figure's path
+    // stops it before anything is written, the document included.
+    ok(&report);
+    let before = std::fs::read_to_string(&doc).unwrap();
+    std::fs::write(&doc, before.replace("| small-seed1 |", "| edited |")).unwrap();
+    std::fs::write(figs.join("fig5-phase.png"), "my own picture").unwrap();
+    let o = neft(&report);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("fig5-phase.png: exists and is not a figure written by neft"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(figs.join("fig5-phase.png")).unwrap(),
+        "my own picture"
+    );
+    assert!(std::fs::read_to_string(&doc)
+        .unwrap()
+        .contains("| edited |"));
+    let leftovers: Vec<_> = std::fs::read_dir(&figs)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.'))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
 }
 
 /// The committed tables are generated from the committed runs.

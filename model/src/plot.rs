@@ -36,8 +36,65 @@ fn range_of(values: impl Iterator<Item = f64>) -> (f64, f64) {
     ((lo - pad).max(0.0), hi + pad)
 }
 
-fn plot_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
-    anyhow::anyhow!("plot: {e:?}")
+fn plot_err<E: std::fmt::Display>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("drawing the plot: {e}")
+}
+
+/// The text chunk that marks a PNG as one of ours, so that a rerun may replace it.
+const SOFTWARE: (&str, &str) = ("Software", "neft");
+
+/// Whether `path` is a PNG that this program wrote (it carries [`SOFTWARE`]).
+pub fn is_own_png(path: &Path) -> bool {
+    let Ok(f) = std::fs::File::open(path) else {
+        return false;
+    };
+    let Ok(reader) = png::Decoder::new(std::io::BufReader::new(f)).read_info() else {
+        return false;
+    };
+    reader
+        .info()
+        .uncompressed_latin1_text
+        .iter()
+        .any(|t| t.keyword == SOFTWARE.0 && t.text == SOFTWARE.1)
+}
+
+/// Write the RGB `pixels` to `path` as a PNG, atomically (a temporary sibling,
+/// then a rename). An existing file is replaced only when it is a plot this
+/// program wrote; anything else there is refused and left as it was.
+fn save_png(path: &Path, width: u32, height: u32, pixels: &[u8]) -> anyhow::Result<()> {
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if m.is_dir() => anyhow::bail!(
+            "{}: is a folder, not a plot file; nothing was changed",
+            path.display()
+        ),
+        Ok(_) if !is_own_png(path) => anyhow::bail!(
+            "{}: exists and is not a plot written by neft; nothing was changed (choose another path, or move it away yourself)",
+            path.display()
+        ),
+        _ => {}
+    }
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "plot.png".into());
+    let tmp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
+    let written = (|| -> anyhow::Result<()> {
+        let file = std::fs::File::create(&tmp)?;
+        let mut enc = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.add_text_chunk(SOFTWARE.0.into(), SOFTWARE.1.into())?;
+        let mut w = enc.write_header()?;
+        w.write_image_data(pixels)?;
+        w.finish()?;
+        std::fs::rename(&tmp, path)?;
+        Ok(())
+    })();
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e.context(format!("writing {}", path.display())));
+    }
+    Ok(())
 }
 
 /// One line per series over `xs`, each labelled for the legend.
@@ -88,128 +145,22 @@ pub fn training_curves(
     train_loss: &[f64],
     val_mpjpe: &[f64],
 ) -> anyhow::Result<()> {
-    let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
-    root.fill(&WHITE).map_err(plot_err)?;
-    let n = train_loss.len().max(1);
-    let (lo, hi) = range_of(train_loss.iter().chain(val_mpjpe).copied());
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!("{name}: training loss and validation MPJPE"),
-            ("sans-serif", 22),
-        )
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(1f64..(n as f64).max(2.0), lo..hi)
-        .map_err(plot_err)?;
-    chart
-        .configure_mesh()
-        .x_desc("epoch")
-        .y_desc("mm")
-        .label_style(LABEL_FONT)
-        .axis_desc_style(LABEL_FONT)
-        .draw()
-        .map_err(plot_err)?;
-    for (k, (label, ys)) in [
-        ("train loss (mean per-joint L2)", train_loss),
-        ("validation MPJPE (S11)", val_mpjpe),
-    ]
-    .into_iter()
-    .enumerate()
+    let (width, height) = (800, 500);
+    let mut pixels = vec![0u8; width as usize * height as usize * 3];
     {
-        let c = COLORS[k];
-        chart
-            .draw_series(LineSeries::new(
-                ys.iter().enumerate().map(|(i, &y)| ((i + 1) as f64, y)),
-                c.stroke_width(2),
-            ))
-            .map_err(plot_err)?
-            .label(label)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
-        chart
-            .draw_series(
-                ys.iter()
-                    .enumerate()
-                    .map(|(i, &y)| Circle::new(((i + 1) as f64, y), 3, c.filled())),
+        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let n = train_loss.len().max(1);
+        let (lo, hi) = range_of(train_loss.iter().chain(val_mpjpe).copied());
+        let mut chart = ChartBuilder::on(&root)
+            .caption(
+                format!("{name}: training loss and validation MPJPE"),
+                ("sans-serif", 22),
             )
-            .map_err(plot_err)?;
-    }
-    chart
-        .configure_series_labels()
-        .label_font(LABEL_FONT)
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(plot_err)?;
-    root.present().map_err(plot_err)?;
-    Ok(())
-}
-
-/// MPJPE (mm) per future frame (ms) for several models.
-pub fn mpjpe_per_frame(
-    path: &Path,
-    title: &str,
-    frames_ms: &[f64],
-    series: &[(String, Vec<f64>)],
-) -> anyhow::Result<()> {
-    let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
-    root.fill(&WHITE).map_err(plot_err)?;
-    let (lo, hi) = range_of(series.iter().flat_map(|(_, v)| v.iter().copied()));
-    let x0 = frames_ms.first().copied().unwrap_or(0.0);
-    let x1 = frames_ms.last().copied().unwrap_or(1.0).max(x0 + 1.0);
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(x0..x1, lo.min(0.0)..hi)
-        .map_err(plot_err)?;
-    chart
-        .configure_mesh()
-        .x_desc("future time (ms)")
-        .y_desc("MPJPE (mm)")
-        .label_style(LABEL_FONT)
-        .axis_desc_style(LABEL_FONT)
-        .draw()
-        .map_err(plot_err)?;
-    draw_lines(&mut chart, frames_ms, series)?;
-    draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
-    root.present().map_err(plot_err)?;
-    Ok(())
-}
-
-/// One curve per model on two panels: training loss (left) and validation MPJPE
-/// (right) per epoch, as the paper's Fig. 4.
-pub fn training_comparison(
-    path: &Path,
-    series: &[(String, Vec<f64>, Vec<f64>)],
-) -> anyhow::Result<()> {
-    let root = BitMapBackend::new(path, (1400, 560)).into_drawing_area();
-    root.fill(&WHITE).map_err(plot_err)?;
-    let panels = root.split_evenly((1, 2));
-    for (p, (area, title)) in panels
-        .iter()
-        .zip([
-            "training loss (mean per-joint L2, mm)",
-            "validation MPJPE (S11, mm)",
-        ])
-        .enumerate()
-    {
-        let pick =
-            |s: &(String, Vec<f64>, Vec<f64>)| if p == 0 { s.1.clone() } else { s.2.clone() };
-        let n = series
-            .iter()
-            .map(|s| pick(s).len())
-            .max()
-            .unwrap_or(1)
-            .max(2);
-        let (lo, hi) = range_of(series.iter().flat_map(|s| pick(s).into_iter()));
-        let mut chart = ChartBuilder::on(area)
-            .caption(title, ("sans-serif", 22))
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(60)
-            .build_cartesian_2d(1f64..n as f64, lo..hi)
+            .build_cartesian_2d(1f64..(n as f64).max(2.0), lo..hi)
             .map_err(plot_err)?;
         chart
             .configure_mesh()
@@ -219,13 +170,134 @@ pub fn training_comparison(
             .axis_desc_style(LABEL_FONT)
             .draw()
             .map_err(plot_err)?;
-        let ys: Vec<(String, Vec<f64>)> = series.iter().map(|s| (s.0.clone(), pick(s))).collect();
-        let xs: Vec<f64> = (1..=n).map(|e| e as f64).collect();
-        draw_lines(&mut chart, &xs, &ys)?;
-        draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
+        for (k, (label, ys)) in [
+            ("train loss (mean per-joint L2)", train_loss),
+            ("validation MPJPE (S11)", val_mpjpe),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let c = COLORS[k];
+            chart
+                .draw_series(LineSeries::new(
+                    ys.iter().enumerate().map(|(i, &y)| ((i + 1) as f64, y)),
+                    c.stroke_width(2),
+                ))
+                .map_err(plot_err)?
+                .label(label)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                });
+            chart
+                .draw_series(
+                    ys.iter()
+                        .enumerate()
+                        .map(|(i, &y)| Circle::new(((i + 1) as f64, y), 3, c.filled())),
+                )
+                .map_err(plot_err)?;
+        }
+        chart
+            .configure_series_labels()
+            .label_font(LABEL_FONT)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(plot_err)?;
+        root.present().map_err(plot_err)?;
     }
-    root.present().map_err(plot_err)?;
-    Ok(())
+    save_png(path, width, height, &pixels)
+}
+
+/// MPJPE (mm) per future frame (ms) for several models.
+pub fn mpjpe_per_frame(
+    path: &Path,
+    title: &str,
+    frames_ms: &[f64],
+    series: &[(String, Vec<f64>)],
+) -> anyhow::Result<()> {
+    let (width, height) = (800, 500);
+    let mut pixels = vec![0u8; width as usize * height as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let (lo, hi) = range_of(series.iter().flat_map(|(_, v)| v.iter().copied()));
+        let x0 = frames_ms.first().copied().unwrap_or(0.0);
+        let x1 = frames_ms.last().copied().unwrap_or(1.0).max(x0 + 1.0);
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(x0..x1, lo.min(0.0)..hi)
+            .map_err(plot_err)?;
+        chart
+            .configure_mesh()
+            .x_desc("future time (ms)")
+            .y_desc("MPJPE (mm)")
+            .label_style(LABEL_FONT)
+            .axis_desc_style(LABEL_FONT)
+            .draw()
+            .map_err(plot_err)?;
+        draw_lines(&mut chart, frames_ms, series)?;
+        draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
+        root.present().map_err(plot_err)?;
+    }
+    save_png(path, width, height, &pixels)
+}
+
+/// One curve per model on two panels: training loss (left) and validation MPJPE
+/// (right) per epoch, as the paper's Fig. 4.
+pub fn training_comparison(
+    path: &Path,
+    series: &[(String, Vec<f64>, Vec<f64>)],
+) -> anyhow::Result<()> {
+    let (width, height) = (1400, 560);
+    let mut pixels = vec![0u8; width as usize * height as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let panels = root.split_evenly((1, 2));
+        for (p, (area, title)) in panels
+            .iter()
+            .zip([
+                "training loss (mean per-joint L2, mm)",
+                "validation MPJPE (S11, mm)",
+            ])
+            .enumerate()
+        {
+            let pick =
+                |s: &(String, Vec<f64>, Vec<f64>)| if p == 0 { s.1.clone() } else { s.2.clone() };
+            let n = series
+                .iter()
+                .map(|s| pick(s).len())
+                .max()
+                .unwrap_or(1)
+                .max(2);
+            let (lo, hi) = range_of(series.iter().flat_map(|s| pick(s).into_iter()));
+            let mut chart = ChartBuilder::on(area)
+                .caption(title, ("sans-serif", 22))
+                .margin(12)
+                .x_label_area_size(40)
+                .y_label_area_size(60)
+                .build_cartesian_2d(1f64..n as f64, lo..hi)
+                .map_err(plot_err)?;
+            chart
+                .configure_mesh()
+                .x_desc("epoch")
+                .y_desc("mm")
+                .label_style(LABEL_FONT)
+                .axis_desc_style(LABEL_FONT)
+                .draw()
+                .map_err(plot_err)?;
+            let ys: Vec<(String, Vec<f64>)> =
+                series.iter().map(|s| (s.0.clone(), pick(s))).collect();
+            let xs: Vec<f64> = (1..=n).map(|e| e as f64).collect();
+            draw_lines(&mut chart, &xs, &ys)?;
+            draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
+        }
+        root.present().map_err(plot_err)?;
+    }
+    save_png(path, width, height, &pixels)
 }
 
 /// MPJPE (mm) against the gait phase of the first predicted frame, one curve per
@@ -238,45 +310,49 @@ pub fn mpjpe_by_phase(
     placements: &[(String, f64)],
 ) -> anyhow::Result<()> {
     const HEIGHT: u32 = 560;
-    let root = BitMapBackend::new(path, (1000, HEIGHT)).into_drawing_area();
-    root.fill(&WHITE).map_err(plot_err)?;
-    let (lo, hi) = range_of(series.iter().flat_map(|(_, v)| v.iter().copied()));
-    // Room below the curves for the legend (about 22 px a series in a plot area
-    // about 130 px shorter than the image), so that it hides none of them.
-    let legend = ((series.len() as f64 * 22.0 + 16.0) / (HEIGHT as f64 - 130.0)).min(0.6);
-    let lo = lo - (hi - lo) * legend / (1.0 - legend);
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0f64..1f64, lo..hi)
-        .map_err(plot_err)?;
-    chart
-        .configure_mesh()
-        .x_desc("gait phase of the first predicted frame (0 = right-foot placement)")
-        .y_desc("MPJPE, mean over 400 ms (mm)")
-        .label_style(LABEL_FONT)
-        .axis_desc_style(LABEL_FONT)
-        .draw()
-        .map_err(plot_err)?;
-    for (label, x) in placements {
-        chart
-            .draw_series(std::iter::once(PathElement::new(
-                vec![(*x, lo), (*x, hi)],
-                BLACK.mix(0.5).stroke_width(1),
-            )))
+    let (width, height) = (1000, HEIGHT);
+    let mut pixels = vec![0u8; width as usize * height as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let (lo, hi) = range_of(series.iter().flat_map(|(_, v)| v.iter().copied()));
+        // Room below the curves for the legend (about 22 px a series in a plot area
+        // about 130 px shorter than the image), so that it hides none of them.
+        let legend = ((series.len() as f64 * 22.0 + 16.0) / (HEIGHT as f64 - 130.0)).min(0.6);
+        let lo = lo - (hi - lo) * legend / (1.0 - legend);
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0f64..1f64, lo..hi)
             .map_err(plot_err)?;
         chart
-            .draw_series(std::iter::once(Text::new(
-                label.clone(),
-                ((*x + 0.01).min(0.8), hi - (hi - lo) * 0.04),
-                LABEL_FONT,
-            )))
+            .configure_mesh()
+            .x_desc("gait phase of the first predicted frame (0 = right-foot placement)")
+            .y_desc("MPJPE, mean over 400 ms (mm)")
+            .label_style(LABEL_FONT)
+            .axis_desc_style(LABEL_FONT)
+            .draw()
             .map_err(plot_err)?;
+        for (label, x) in placements {
+            chart
+                .draw_series(std::iter::once(PathElement::new(
+                    vec![(*x, lo), (*x, hi)],
+                    BLACK.mix(0.5).stroke_width(1),
+                )))
+                .map_err(plot_err)?;
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    label.clone(),
+                    ((*x + 0.01).min(0.8), hi - (hi - lo) * 0.04),
+                    LABEL_FONT,
+                )))
+                .map_err(plot_err)?;
+        }
+        draw_lines(&mut chart, bin_centres, series)?;
+        draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
+        root.present().map_err(plot_err)?;
     }
-    draw_lines(&mut chart, bin_centres, series)?;
-    draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
-    root.present().map_err(plot_err)?;
-    Ok(())
+    save_png(path, width, height, &pixels)
 }

@@ -10,6 +10,10 @@
 //! [`OUTPUT_MARKER`], or for outputs written before the marker existed, its
 //! `manifest.json`, says so) or empty, and an output equal to, inside, or around
 //! one of the stage's inputs is refused. Every error names its path.
+//!
+//! Replacing a previous output keeps what the user put into it: the marker lists
+//! every file the stage wrote, and whatever else the old folder holds is linked
+//! into the new one at the same place before the swap (see [`StagingDir::commit`]).
 
 use std::io::Write;
 use std::path::{Component, Path, PathBuf};
@@ -87,6 +91,8 @@ fn legacy_output_of(dir: &Path, stage: &str) -> bool {
     match stage {
         "train" => has("config.json") && has("model.safetensors"),
         "eval" => has("mpjpe.json"),
+        // A run collected by `neft results collect` before it wrote the marker.
+        "results" => has(".neft-results-run"),
         // A run folder of `neft all`.
         "all" => dir.join(".state").is_dir(),
         _ => false,
@@ -167,6 +173,13 @@ fn marker_text(stage: &str) -> String {
     serde_json::json!({"stage": stage, "version": env!("CARGO_PKG_VERSION")}).to_string() + "\n"
 }
 
+/// The marker of a finished output: also every file and folder the stage wrote.
+fn marker_text_listing(stage: &str, written: &[String]) -> String {
+    serde_json::json!({"stage": stage, "version": env!("CARGO_PKG_VERSION"), "written": written})
+        .to_string()
+        + "\n"
+}
+
 /// For stages that write into their folder in place (caching frames between runs):
 /// [`check_output`], then create the folder and its marker.
 pub fn claim_in_place(target: &Path, stage: &str, inputs: &[&Path]) -> std::io::Result<PathBuf> {
@@ -211,6 +224,9 @@ pub fn write_file(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 pub struct StagingDir {
     target: PathBuf,
     tmp: PathBuf,
+    /// The stage whose output this is ([`StagingDir::for_stage`]): its marker then
+    /// lists what the stage wrote.
+    stage: Option<String>,
     committed: bool,
 }
 
@@ -219,13 +235,14 @@ impl StagingDir {
     /// [`check_output`]; the staged folder gets the stage's [`OUTPUT_MARKER`].
     pub fn for_stage(target: &Path, stage: &str, inputs: &[&Path]) -> std::io::Result<Self> {
         let resolved = check_output(target, stage, inputs)?;
-        let s = StagingDir::new(&resolved)?;
+        let mut s = StagingDir::new(&resolved)?;
         write_file(&s.tmp.join(OUTPUT_MARKER), marker_text(stage).as_bytes())?;
+        s.stage = Some(stage.to_string());
         Ok(s)
     }
 
-    /// Start building `target`, replacing whatever is there on commit: for scratch
-    /// folders of the program's own; stage outputs use [`StagingDir::for_stage`].
+    /// Start building `target`, replacing whatever is there on commit: for
+    /// folders wholly the program's own; stage outputs use [`StagingDir::for_stage`].
     /// Removes stale temporary folders of earlier runs.
     pub fn new(target: &Path) -> std::io::Result<Self> {
         let parent = target
@@ -242,6 +259,7 @@ impl StagingDir {
         Ok(StagingDir {
             target: target.to_path_buf(),
             tmp,
+            stage: None,
             committed: false,
         })
     }
@@ -252,8 +270,27 @@ impl StagingDir {
     }
 
     /// Replace `target` with the staged folder.
+    ///
+    /// Whatever the previous output holds that its stage did not write (a file or
+    /// folder the user added) is kept: hard-linked into the staged folder at the
+    /// same place before the swap, so that at every moment it exists in the target.
+    /// For a previous output whose marker lists no files (written by an earlier
+    /// version) everything the new output does not replace is kept. A kept file
+    /// where the new output writes one is refused, and then nothing is changed.
+    /// A folder made with [`StagingDir::new`] (the program's own) is replaced whole.
     pub fn commit(mut self) -> std::io::Result<PathBuf> {
+        if let Some(stage) = &self.stage {
+            let written = entries_under(&self.tmp)?;
+            write_file(
+                &self.tmp.join(OUTPUT_MARKER),
+                marker_text_listing(stage, &written).as_bytes(),
+            )?;
+        }
         if self.target.exists() {
+            if self.stage.is_some() {
+                let written = written_by_stage(&self.target);
+                keep_foreign(&self.target, &self.tmp, "", written.as_ref())?;
+            }
             let old = tmp_sibling(&self.target, "old");
             std::fs::rename(&self.target, &old).map_err(|e| named(&self.target, e))?;
             if let Err(e) = std::fs::rename(&self.tmp, &self.target) {
@@ -267,6 +304,118 @@ impl StagingDir {
         }
         self.committed = true;
         Ok(self.target.clone())
+    }
+}
+
+/// Every entry under `dir` as a `/`-separated relative path, folders ending in
+/// `/`, sorted; the marker itself left out. Links are entries, not followed.
+fn entries_under(dir: &Path) -> std::io::Result<Vec<String>> {
+    fn walk(root: &Path, rel: &str, out: &mut Vec<String>) -> std::io::Result<()> {
+        let here = root.join(rel);
+        for e in std::fs::read_dir(&here).map_err(|e| named(&here, e))? {
+            let e = e.map_err(|e| named(&here, e))?;
+            let name = e.file_name().to_string_lossy().into_owned();
+            if rel.is_empty() && name == OUTPUT_MARKER {
+                continue;
+            }
+            let is_dir = e.file_type().map_err(|err| named(&e.path(), err))?.is_dir();
+            if is_dir {
+                let sub = format!("{rel}{name}/");
+                out.push(sub.clone());
+                walk(root, &sub, out)?;
+            } else {
+                out.push(format!("{rel}{name}"));
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    walk(dir, "", &mut out)?;
+    out.sort();
+    Ok(out)
+}
+
+/// What the stage that wrote `dir` listed in its marker; `None` where the marker
+/// lists nothing (an earlier version's output, or none at all).
+fn written_by_stage(dir: &Path) -> Option<std::collections::HashSet<String>> {
+    let text = std::fs::read_to_string(dir.join(OUTPUT_MARKER)).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let list = v.get("written")?.as_array()?;
+    Some(
+        list.iter()
+            .filter_map(|x| x.as_str().map(str::to_string))
+            .collect(),
+    )
+}
+
+/// Link into `new` every entry of `old` (under `rel`) that is not the program's:
+/// not in `written`, or, where nothing is listed, not replaced by `new`.
+fn keep_foreign(
+    old: &Path,
+    new: &Path,
+    rel: &str,
+    written: Option<&std::collections::HashSet<String>>,
+) -> std::io::Result<()> {
+    let here = old.join(rel);
+    for e in std::fs::read_dir(&here).map_err(|e| named(&here, e))? {
+        let e = e.map_err(|e| named(&here, e))?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        if rel.is_empty() && name == OUTPUT_MARKER {
+            continue;
+        }
+        let from = e.path();
+        let to = new.join(rel).join(e.file_name());
+        let is_dir = e.file_type().map_err(|err| named(&from, err))?.is_dir();
+        let key = if is_dir {
+            format!("{rel}{name}/")
+        } else {
+            format!("{rel}{name}")
+        };
+        let taken = std::fs::symlink_metadata(&to).ok();
+        let listed = written.is_some_and(|w| w.contains(&key));
+        if is_dir && (listed || written.is_none()) {
+            // The program's folder (or maybe so): look inside.
+            keep_foreign(old, new, &key, written)?;
+        } else if listed || (written.is_none() && taken.is_some()) {
+            // The program's file, replaced by the new output.
+        } else if taken.is_some() {
+            return Err(refused(format!(
+                "{}: not written by neft, and the new output writes {}; nothing was changed (move it out of the folder)",
+                from.display(),
+                to.display()
+            )));
+        } else {
+            link_tree(&from, &to)?;
+        }
+    }
+    Ok(())
+}
+
+/// Hard-link the file or folder tree `from` to `to` (folders made anew).
+fn link_tree(from: &Path, to: &Path) -> std::io::Result<()> {
+    let cannot = |e: std::io::Error| {
+        std::io::Error::new(
+            e.kind(),
+            format!(
+                "{}: cannot keep it in the new output ({e}); nothing was changed (move it out of the folder)",
+                from.display()
+            ),
+        )
+    };
+    if let Some(parent) = to.parent() {
+        std::fs::create_dir_all(parent).map_err(cannot)?;
+    }
+    let meta = std::fs::symlink_metadata(from).map_err(cannot)?;
+    if meta.is_dir() {
+        std::fs::create_dir(to).map_err(cannot)?;
+        for e in std::fs::read_dir(from).map_err(cannot)? {
+            let e = e.map_err(cannot)?;
+            link_tree(&e.path(), &to.join(e.file_name()))?;
+        }
+        Ok(())
+    } else {
+        // A link to a symbolic link is a link to the link, not to its target.
+        std::fs::hard_link(from, to).map_err(cannot)
     }
 }
 
@@ -464,6 +613,83 @@ mod tests {
         assert!(!out.join("b.txt").exists());
         assert!(out.join("c.txt").exists());
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn replacing_an_output_keeps_what_the_user_added() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("out");
+        let s = StagingDir::for_stage(&out, "eval", &[]).unwrap();
+        std::fs::create_dir_all(s.path().join("S5")).unwrap();
+        std::fs::write(s.path().join("S5/old.csv"), "old").unwrap();
+        std::fs::write(s.path().join("report.json"), "1").unwrap();
+        s.commit().unwrap();
+        // The user's own files, beside and inside the program's.
+        std::fs::write(out.join("NOTES.md"), "mine").unwrap();
+        std::fs::write(out.join("S5/mine.txt"), "also mine").unwrap();
+        std::fs::create_dir_all(out.join("work/deep")).unwrap();
+        std::fs::write(out.join("work/deep/x"), "x").unwrap();
+        #[cfg(unix)]
+        std::os::unix::fs::symlink("/nonexistent", out.join("link")).unwrap();
+        let s = StagingDir::for_stage(&out, "eval", &[]).unwrap();
+        std::fs::create_dir_all(s.path().join("S5")).unwrap();
+        std::fs::write(s.path().join("S5/new.csv"), "new").unwrap();
+        std::fs::write(s.path().join("report.json"), "2").unwrap();
+        s.commit().unwrap();
+        let read = |p: &str| std::fs::read_to_string(out.join(p)).unwrap();
+        assert_eq!(read("NOTES.md"), "mine");
+        assert_eq!(read("S5/mine.txt"), "also mine");
+        assert_eq!(read("work/deep/x"), "x");
+        assert_eq!(read("report.json"), "2");
+        assert_eq!(read("S5/new.csv"), "new");
+        // What the previous run wrote and this one did not is gone.
+        assert!(!out.join("S5/old.csv").exists());
+        #[cfg(unix)]
+        assert_eq!(
+            std::fs::read_link(out.join("link")).unwrap(),
+            Path::new("/nonexistent")
+        );
+        // The kept files stay the user's on the next run too.
+        let s = StagingDir::for_stage(&out, "eval", &[]).unwrap();
+        std::fs::write(s.path().join("report.json"), "3").unwrap();
+        s.commit().unwrap();
+        assert_eq!(read("NOTES.md"), "mine");
+        assert_eq!(read("S5/mine.txt"), "also mine");
+        assert!(!out.join("S5/new.csv").exists());
+        // A user's file where the new output writes one: refused, nothing changed.
+        let s = StagingDir::for_stage(&out, "eval", &[]).unwrap();
+        std::fs::write(s.path().join("report.json"), "4").unwrap();
+        std::fs::write(s.path().join("NOTES.md"), "the program's").unwrap();
+        let e = s.commit().unwrap_err().to_string();
+        assert!(e.contains("NOTES.md: not written by neft"), "{e}");
+        assert_eq!(read("NOTES.md"), "mine");
+        assert_eq!(read("report.json"), "3");
+        let names: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names, ["out"], "nothing left beside the output");
+    }
+
+    #[test]
+    fn replacing_an_earlier_versions_output_keeps_all_it_does_not_replace() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("out");
+        std::fs::create_dir_all(&out).unwrap();
+        std::fs::write(out.join(OUTPUT_MARKER), marker_text("eval")).unwrap();
+        std::fs::write(out.join("report.json"), "1").unwrap();
+        std::fs::write(out.join("precious.txt"), "mine").unwrap();
+        let s = StagingDir::for_stage(&out, "eval", &[]).unwrap();
+        std::fs::write(s.path().join("report.json"), "2").unwrap();
+        s.commit().unwrap();
+        assert_eq!(
+            std::fs::read_to_string(out.join("report.json")).unwrap(),
+            "2"
+        );
+        assert_eq!(
+            std::fs::read_to_string(out.join("precious.txt")).unwrap(),
+            "mine"
+        );
     }
 
     #[test]

@@ -60,14 +60,12 @@ pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
                 .iter()
                 .map(|(n, r)| (n.clone(), r.average.clone()))
                 .collect();
-            let tmp = p.with_extension("tmp.png");
             model::plot::mpjpe_per_frame(
-                &tmp,
+                p,
                 "MPJPE per future frame (S5, average)",
                 &runs[0].1.frames_ms,
                 &series,
             )?;
-            std::fs::rename(&tmp, p).with_context(|| format!("writing {}", p.display()))?;
         }
         return Ok(());
     }

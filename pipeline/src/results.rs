@@ -68,6 +68,8 @@ const RUN_FILES: [&str; 7] = [
     "phase.json",
 ];
 const MARKER: &str = ".neft-results-run";
+/// The figures `results report` writes: the paper's Fig. 4 and Fig. 5.
+const FIGURES: [&str; 2] = ["fig4-training.png", "fig5-phase.png"];
 
 pub fn run(c: &ResultsCommand) -> anyhow::Result<()> {
     match c {
@@ -108,15 +110,12 @@ fn collect(a: &CollectArgs) -> anyhow::Result<()> {
         state.train.epochs
     );
     model::eval::read_report(&a.eval)?;
-    if a.out.exists() {
-        anyhow::ensure!(
-            a.out.join(MARKER).is_file(),
-            "{}: exists and is not a collected run (no {MARKER}); not replacing it",
-            a.out.display()
-        );
-    }
-    let staging = motion::atomic::StagingDir::new(&a.out)
-        .with_context(|| format!("creating {}", a.out.display()))?;
+    // A collected run is replaced only by another; never written inside its inputs.
+    let staging = motion::atomic::StagingDir::for_stage(
+        &a.out,
+        "results",
+        &[&a.checkpoint, &a.eval, &a.commands],
+    )?;
     for (src, name) in sources.iter().zip(RUN_FILES) {
         if src.is_file() {
             std::fs::copy(src, staging.path().join(name))
@@ -460,8 +459,8 @@ fn figures(groups: &[Group], dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
             )
         })
         .collect();
-    let fig4 = dir.join("fig4-training.png");
-    write_png(&fig4, |p| model::plot::training_comparison(p, &series))?;
+    let fig4 = dir.join(FIGURES[0]);
+    model::plot::training_comparison(&fig4, &series)?;
     written.push(fig4);
 
     // Fig. 5: binned by phase, only runs evaluated on retimed data.
@@ -503,30 +502,31 @@ fn figures(groups: &[Group], dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
         if !left.is_empty() {
             placements.push(("left foot".to_string(), mean(&left)));
         }
-        let fig5 = dir.join("fig5-phase.png");
-        write_png(&fig5, |p| {
-            model::plot::mpjpe_by_phase(
-                p,
-                "S5: MPJPE by gait phase (12 bins over one cycle)",
-                &centres,
-                &series,
-                &placements,
-            )
-        })?;
+        let fig5 = dir.join(FIGURES[1]);
+        model::plot::mpjpe_by_phase(
+            &fig5,
+            "S5: MPJPE by gait phase (12 bins over one cycle)",
+            &centres,
+            &series,
+            &placements,
+        )?;
         written.push(fig5);
     }
     Ok(written)
 }
 
 /// Draw to a temporary sibling, then rename.
-fn write_png(path: &Path, draw: impl FnOnce(&Path) -> anyhow::Result<()>) -> anyhow::Result<()> {
-    let tmp = path.with_extension("tmp.png");
-    draw(&tmp).with_context(|| format!("drawing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
-}
 
 /// The document with its generated section replaced.
 fn splice(doc: &str, path: &Path, generated: &str) -> anyhow::Result<String> {
+    for marker in [BEGIN, END] {
+        let n = doc.matches(marker).count();
+        anyhow::ensure!(
+            n <= 1,
+            "{}: the line `{marker}` appears {n} times; keep one (the text between the markers is replaced)",
+            path.display()
+        );
+    }
     let b = doc.find(BEGIN).with_context(|| {
         format!(
             "{}: no line `{BEGIN}` marking the generated section",
@@ -560,10 +560,23 @@ fn report(a: &ReportArgs) -> anyhow::Result<()> {
         eprintln!("{}: up to date ({} runs)", a.doc.display(), runs.len());
         return Ok(());
     }
-    let tmp = a.doc.with_extension("md.tmp");
-    std::fs::write(&tmp, &new).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &a.doc).with_context(|| format!("writing {}", a.doc.display()))?;
+    // Every output checked before any is written: the figures (the program's own
+    // or none) and their folder; then the figures, then the document.
+    for name in FIGURES {
+        let p = a.figures.join(name);
+        anyhow::ensure!(
+            !p.exists() || (p.is_file() && model::plot::is_own_png(&p)),
+            "{}: exists and is not a figure written by neft; nothing was changed",
+            p.display()
+        );
+    }
+    anyhow::ensure!(
+        groups.is_empty() || a.figures.is_dir(),
+        "{}: the figures' folder does not exist; nothing was changed",
+        a.figures.display()
+    );
     let figs = figures(&groups, &a.figures)?;
+    motion::atomic::write_file(&a.doc, new.as_bytes())?;
     eprintln!(
         "{}: {} runs in {} groups; figures {}",
         a.doc.display(),
@@ -601,5 +614,10 @@ mod tests {
         let out = splice(&doc, Path::new("d.md"), "new\n").unwrap();
         assert_eq!(out, format!("head\n{BEGIN}\n\nnew\n\n{END}\ntail\n"));
         assert!(splice("no markers", Path::new("d.md"), "x").is_err());
+        let twice = format!("head\n{BEGIN}\nmine\n{BEGIN}\nold\n{END}\n");
+        let e = splice(&twice, Path::new("d.md"), "x")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("appears 2 times"), "{e}");
     }
 }
