@@ -388,6 +388,50 @@ fn reruns_keep_what_the_user_added_to_an_output() {
     sb.ok(&strs(&plot("p.png")));
     sb.ok(&strs(&plot("p.png")));
     assert!(image::open(sb.p("p.png")).unwrap().width() >= 800);
+    // A render writes its frames in place: a rerun keeps the user's files there,
+    // renders again a frame that is not whole, and on a new scene removes only
+    // what it rendered.
+    let render = |size: &str, frames: &str| {
+        [
+            "render",
+            "--data",
+            "data",
+            "--sequence",
+            "S5/walking_1",
+            "--out",
+            "r",
+            "--engine",
+            "builtin",
+            "--size",
+            size,
+            "--frames",
+            frames,
+        ]
+        .map(String::from)
+    };
+    sb.ok(&strs(&render("16", "0..3")));
+    let gt = "r/S5/walking_1/gt";
+    notes(gt);
+    std::fs::write(sb.p(&format!("{gt}/frame_0001.png")), "").unwrap();
+    let png = std::fs::read(sb.p(&format!("{gt}/frame_0002.png"))).unwrap();
+    std::fs::write(sb.p(&format!("{gt}/frame_0002.png")), &png[..png.len() / 2]).unwrap();
+    let o = sb.ok(&strs(&render("16", "0..3")));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("rendered 2 frames"), "{e}");
+    for f in 0..3 {
+        let img = image::open(sb.p(&format!("{gt}/frame_{f:04}.png"))).unwrap();
+        assert_eq!(img.width(), 16);
+    }
+    kept(gt);
+    sb.ok(&strs(&render("20", "0..2")));
+    kept(gt);
+    assert!(!sb.p(&format!("{gt}/frame_0002.png")).exists());
+    assert_eq!(
+        image::open(sb.p(&format!("{gt}/frame_0001.png")))
+            .unwrap()
+            .width(),
+        20
+    );
 }
 
 #[test]

@@ -140,3 +140,26 @@ pub fn median_depth_difference(a: &DepthImage, b: &DepthImage) -> Option<f64> {
     let (_, m, _) = diffs.select_nth_unstable(mid);
     Some(*m as f64 / 65535.0)
 }
+
+/// Whether `path` holds a whole `size`×`size` PNG (its header says so and it ends
+/// with the image-end chunk): a frame a rerun may keep. Anything else there is
+/// rendered again.
+pub fn is_whole_frame(path: &std::path::Path, size: u32) -> bool {
+    const IEND: [u8; 12] = [0, 0, 0, 0, b'I', b'E', b'N', b'D', 0xAE, 0x42, 0x60, 0x82];
+    let dims = image::ImageReader::open(path)
+        .and_then(|r| r.with_guessed_format())
+        .ok()
+        .and_then(|r| r.into_dimensions().ok());
+    if dims != Some((size, size)) {
+        return false;
+    }
+    use std::io::{Read, Seek, SeekFrom};
+    let mut tail = [0u8; 12];
+    std::fs::File::open(path)
+        .and_then(|mut f| {
+            f.seek(SeekFrom::End(-12))?;
+            f.read_exact(&mut tail)
+        })
+        .is_ok()
+        && tail == IEND
+}

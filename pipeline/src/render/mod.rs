@@ -151,6 +151,29 @@ fn frame_file(dir: &Path, f: usize) -> PathBuf {
     dir.join(format!("frame_{f:04}.png"))
 }
 
+/// Remove what a render wrote into the frame folder `dir` (its frames, skeleton
+/// file and temporary frames), for a scene that changed; anything else there
+/// (the user's) stays, and so does the folder.
+fn remove_rendered(dir: &Path) -> Result<()> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Ok(());
+    };
+    for e in entries {
+        let e = e.with_context(|| format!("reading {}", dir.display()))?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        let frame = name
+            .strip_prefix("frame_")
+            .and_then(|r| r.strip_suffix(".png"))
+            .is_some_and(|n| n.len() >= 4 && n.bytes().all(|b| b.is_ascii_digit()));
+        let ours = frame || name == SKELETON_FILE || name.starts_with(".frame_");
+        if ours && e.file_type().is_ok_and(|t| t.is_file()) {
+            std::fs::remove_file(e.path())
+                .with_context(|| format!("removing stale {}", e.path().display()))?;
+        }
+    }
+    Ok(())
+}
+
 /// The engine `--engine` asks for: `auto` is Blender where its Python module is installed.
 fn engine_of(a: &RenderArgs) -> Result<Engine> {
     let engine = match a.engine {
@@ -395,11 +418,7 @@ fn render_clip(
         .unwrap_or(false);
     if !same {
         for s in &clip.sources {
-            let d = seq_dir.join(s.kind);
-            if d.exists() {
-                std::fs::remove_dir_all(&d)
-                    .with_context(|| format!("removing stale {}", d.display()))?;
-            }
+            remove_rendered(&seq_dir.join(s.kind))?;
         }
         motion::atomic::write_file(&scene_path, scene_text.as_bytes())?;
     }
@@ -413,7 +432,7 @@ fn render_clip(
         let todo: Vec<usize> = frames
             .iter()
             .copied()
-            .filter(|&f| !frame_file(&dir, f).exists())
+            .filter(|&f| !export::render::is_whole_frame(&frame_file(&dir, f), a.size))
             .collect();
         let pb = bar(frames.len() as u64, &format!("{} {}", clip.name, s.kind));
         pb.set_position((frames.len() - todo.len()) as u64);
