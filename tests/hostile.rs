@@ -654,6 +654,49 @@ fn numbers_are_bounded_before_use() {
         2,
         &["--every"],
     );
+    // Periods read from a retimed folder's manifest, edited by hand.
+    sb.ok(&strs(&retime(&sb, "data", &sb.s("retimed"))));
+    let manifest = std::fs::read_to_string(sb.p("retimed/manifest.json")).unwrap();
+    let mut doc: serde_json::Value = serde_json::from_str(&manifest).unwrap();
+    let export = [
+        "export",
+        "--data",
+        "retimed",
+        "--sequence",
+        "S5/walking_1",
+        "--checkpoint",
+        &ck,
+        "--out",
+        "x",
+    ];
+    for bad in [0.0, -50.0, 0.25, 1e300] {
+        doc["sequences"][1]["period"] = serde_json::json!(bad);
+        std::fs::write(
+            sb.p("retimed/manifest.json"),
+            serde_json::to_string_pretty(&doc).unwrap(),
+        )
+        .unwrap();
+        sb.refused(
+            &export,
+            1,
+            &[
+                "retimed/manifest.json:",
+                "sequences[1].period (S5/walking_2)",
+                "is not a period",
+            ],
+        );
+    }
+    doc["sequences"][1] = doc["sequences"][0].clone();
+    std::fs::write(
+        sb.p("retimed/manifest.json"),
+        serde_json::to_string_pretty(&doc).unwrap(),
+    )
+    .unwrap();
+    sb.refused(
+        &export,
+        1,
+        &["sequences[1].id", "S5/walking_1 is listed twice"],
+    );
 }
 
 #[test]
@@ -699,6 +742,45 @@ fn non_finite_values_never_reach_an_output() {
         );
         assert!(o.stdout.is_empty());
     }
+    // Weights that are not finite: every stage that loads them refuses them.
+    let nan_ck = sb.p("nan-ck");
+    std::fs::create_dir_all(&nan_ck).unwrap();
+    for f in ["config.json", "model.safetensors"] {
+        std::fs::copy(checkpoint().join(f), nan_ck.join(f)).unwrap();
+    }
+    let mut bytes = std::fs::read(nan_ck.join("model.safetensors")).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let (name, info) = header
+        .as_object()
+        .unwrap()
+        .iter()
+        .find(|(k, v)| *k != "__metadata__" && v["dtype"] == "F32")
+        .unwrap();
+    let at = 8 + n + info["data_offsets"][0].as_u64().unwrap() as usize;
+    bytes[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    std::fs::write(nan_ck.join("model.safetensors"), bytes).unwrap();
+    let nan_ck = nan_ck.display().to_string();
+    let want = format!("tensor `{name}`: value 0 is NaN");
+    sb.refused(
+        &[
+            "eval",
+            "--checkpoint",
+            &nan_ck,
+            "--data",
+            synth().to_str().unwrap(),
+            "--out",
+            "ev",
+        ],
+        1,
+        &["model.safetensors", &want],
+    );
+    sb.refused_with(
+        &["predict", "--checkpoint", &nan_ck],
+        Some(&format!("{}\n", line.join(","))),
+        1,
+        &[&want],
+    );
 }
 
 #[test]

@@ -87,6 +87,20 @@ pub fn load_model_zero_older(dir: &Path) -> anyhow::Result<Net> {
 fn load_with(dir: &Path, cfg: ModelConfig) -> anyhow::Result<Net> {
     let path = dir.join(WEIGHTS_FILE);
     let tensors = read_tensors(&path)?;
+    // Weights that are not finite would predict NaN everywhere: refused at once.
+    for (name, tensor) in &tensors {
+        let values = tensor
+            .to_dtype(candle_core::DType::F32)
+            .and_then(|t| t.flatten_all()?.to_vec1::<f32>())
+            .map_err(|e| anyhow::anyhow!("{}: tensor `{name}`: {e}", path.display()))?;
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            anyhow::bail!(
+                "{}: tensor `{name}`: value {i} is {} (the weights are not finite)",
+                path.display(),
+                values[i]
+            );
+        }
+    }
     Net::from_tensors(&cfg, &tensors).with_context(|| {
         format!(
             "{}: weights do not match {} ({} windows, {})",

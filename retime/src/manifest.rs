@@ -46,6 +46,11 @@ impl RetimedSequence {
     }
 }
 
+/// The shortest period a manifest may give (50 Hz frames): one 25 Hz frame.
+pub const MIN_PERIOD: f64 = 2.0;
+/// The longest period a manifest may give (50 Hz frames), as for an anchor CSV's.
+pub const MAX_PERIOD: f64 = crate::anchors::MAX_PERIOD;
+
 /// The manifest of `neft retime`'s output folder.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RetimeManifest {
@@ -68,12 +73,60 @@ impl RetimeManifest {
     pub fn read(dir: &Path) -> Result<Self, motion::DataError> {
         let path = dir.join(MANIFEST_FILE);
         let text = std::fs::read_to_string(&path).map_err(|e| motion::DataError::io(&path, e))?;
-        serde_json::from_str(&text).map_err(|e| motion::DataError::Field {
-            path: path.clone(),
-            line: e.line(),
-            field: "manifest".into(),
-            message: e.to_string(),
-        })
+        let m: RetimeManifest =
+            serde_json::from_str(&text).map_err(|e| motion::DataError::Field {
+                path: path.clone(),
+                line: e.line(),
+                field: "manifest".into(),
+                message: e.to_string(),
+            })?;
+        m.check(&path, &text)?;
+        Ok(m)
+    }
+
+    /// The periods and names a reader relies on: every period finite and within
+    /// what the retime stage writes, every sequence listed once.
+    fn check(&self, path: &Path, text: &str) -> Result<(), motion::DataError> {
+        // The line of the i-th sequence's `"period":` (the file is pretty-printed).
+        let line_of = |i: usize| {
+            text.match_indices("\"period\":")
+                .nth(i)
+                .map(|(at, _)| text[..at].lines().count())
+                .unwrap_or(0)
+        };
+        let mut seen = std::collections::HashSet::new();
+        for (i, s) in self.sequences.iter().enumerate() {
+            // The requested period may be below the output's (rounding lifts it).
+            for (name, v, min, least) in [
+                ("period", s.period, MIN_PERIOD, "at least 2"),
+                (
+                    "period_requested",
+                    s.period_requested,
+                    f64::MIN_POSITIVE,
+                    "above 0",
+                ),
+            ] {
+                if !(v.is_finite() && (min..=MAX_PERIOD).contains(&v)) {
+                    return Err(motion::DataError::Field {
+                        path: path.to_path_buf(),
+                        line: line_of(i),
+                        field: format!("sequences[{i}].{name} ({})", s.id),
+                        message: format!(
+                            "{v} is not a period: one is {least} and at most {MAX_PERIOD} frames at 50 Hz"
+                        ),
+                    });
+                }
+            }
+            if !seen.insert(&s.id) {
+                return Err(motion::DataError::Field {
+                    path: path.to_path_buf(),
+                    line: line_of(i),
+                    field: format!("sequences[{i}].id"),
+                    message: format!("{} is listed twice", s.id),
+                });
+            }
+        }
+        Ok(())
     }
     pub fn sequence(&self, id: &SequenceId) -> Option<&RetimedSequence> {
         self.sequences.iter().find(|s| &s.id == id)

@@ -226,6 +226,15 @@ pub fn retime_sequence(
         ));
     }
     let period = opts.rounding.apply(requested);
+    if period < crate::manifest::MIN_PERIOD {
+        return Err(DataError::invalid(
+            source,
+            format!(
+                "{id}: period {period} is shorter than {} frames at 50 Hz (one frame at the model's 25 Hz)",
+                crate::manifest::MIN_PERIOD
+            ),
+        ));
+    }
     // Bounded before allocating: a period can stretch a sequence, not explode it.
     let n_out = output_frames(repaired.anchors.len() - 1, period);
     let max_out = 10 * motion.len() + 10_000;
