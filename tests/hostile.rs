@@ -697,6 +697,29 @@ fn numbers_are_bounded_before_use() {
         1,
         &["sequences[1].id", "S5/walking_1 is listed twice"],
     );
+    // A sequence shorter than one history has no prediction to export.
+    let text = std::fs::read_to_string(sb.p("data/S5/walking_1.txt")).unwrap();
+    std::fs::create_dir_all(sb.p("short/S5")).unwrap();
+    let head: Vec<&str> = text.lines().take(100).collect();
+    std::fs::write(sb.p("short/S5/walking_1.txt"), head.join("\n") + "\n").unwrap();
+    sb.refused(
+        &[
+            "export",
+            "--data",
+            "short",
+            "--sequence",
+            "S5/walking_1",
+            "--checkpoint",
+            &ck,
+            "--out",
+            "x",
+        ],
+        1,
+        &[
+            "walking_1.txt: 50 frames at 25 Hz",
+            "needs 50 frames of history",
+        ],
+    );
 }
 
 #[test]
@@ -741,6 +764,22 @@ fn non_finite_values_never_reach_an_output() {
             &["stdin:2: field 4"],
         );
         assert!(o.stdout.is_empty());
+    }
+    // Too few frames for one prediction, an endless line, a huge field.
+    for (input, want) in [
+        (String::new(), "stdin ended after 0 frame(s)"),
+        (
+            format!("{}\n", line.join(",")),
+            "stdin ended after 1 frame(s)",
+        ),
+        ("0".repeat(200_000), "stdin:1: longer than 65536 bytes"),
+        (
+            format!("{}\n", "x".repeat(5000)),
+            "`xxxxxxxxxxxxxxxxxxxxxxxxxxxxxxxxxxxxxxxx… (cut)`",
+        ),
+    ] {
+        let o = sb.refused_with(&["predict", "--checkpoint", &ck], Some(&input), 1, &[want]);
+        assert!(o.stderr.len() < 1000, "the error echoes too much");
     }
     // Weights that are not finite: every stage that loads them refuses them.
     let nan_ck = sb.p("nan-ck");

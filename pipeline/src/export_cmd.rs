@@ -268,6 +268,15 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         );
         let history = model.history_frames(*period);
         let future = model.future_frames();
+        // A prediction needs its whole history and one frame after it; a shorter
+        // sequence would export the ground truth copied under the prediction's name.
+        anyhow::ensure!(
+            observed.len() > history,
+            "{}: {} frames at 25 Hz, but the model needs {} frames of history (and one more to predict); nothing was written",
+            src.display(),
+            observed.len(),
+            history
+        );
         let calls = observed
             .len()
             .saturating_sub(history)

@@ -5,7 +5,7 @@ use anyhow::Context;
 use model::data::{Sample, Sequence};
 use model::{Fusion, ModelConfig, Predictor};
 use motion::fk::Pose;
-use std::io::{BufRead, Write};
+use std::io::{BufRead, Read, Write};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -81,6 +81,22 @@ pub const MAX_POSITION_MM: f64 = 1e7;
 /// One stdin line: 99 expmap values (converted by forward kinematics, root
 /// zeroed) or 96 joint positions (mm). Values must be finite and within
 /// ±[`motion::format::MAX_ABS_VALUE`] (expmap) or ±[`MAX_POSITION_MM`].
+/// A field as an error shows it: at most 40 characters, control characters escaped.
+fn shown(field: &str) -> String {
+    let mut out: String = field
+        .chars()
+        .take(40)
+        .flat_map(char::escape_debug)
+        .collect();
+    if field.chars().nth(40).is_some() {
+        out.push_str("… (cut)");
+    }
+    out
+}
+
+/// The longest line `neft predict` reads (99 numbers need far fewer bytes).
+const MAX_LINE: usize = 64 * 1024;
+
 pub fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
     let mut vals: Vec<f64> = Vec::with_capacity(99);
     for (i, s) in line
@@ -93,12 +109,17 @@ pub fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
             "stdin:{lineno}: more than 99 values, expected 99 (expmap) or 96 (positions)"
         );
         let v = s.parse::<f64>().map_err(|_| {
-            anyhow::anyhow!("stdin:{lineno}: field {}: `{s}` is not a number", i + 1)
+            anyhow::anyhow!(
+                "stdin:{lineno}: field {}: `{}` is not a number",
+                i + 1,
+                shown(s)
+            )
         })?;
         anyhow::ensure!(
             v.is_finite(),
-            "stdin:{lineno}: field {}: `{s}` is not finite",
-            i + 1
+            "stdin:{lineno}: field {}: `{}` is not finite",
+            i + 1,
+            shown(s)
         );
         vals.push(v);
     }
@@ -159,12 +180,31 @@ pub fn predict(a: &PredictArgs) -> anyhow::Result<()> {
     let mut history: std::collections::VecDeque<Pose> =
         std::collections::VecDeque::with_capacity(need + 1);
     let mut lat = Vec::new();
-    for (i, line) in stdin.lock().lines().enumerate() {
-        let line = line.context("reading stdin")?;
+    let mut input = stdin.lock();
+    let mut raw = Vec::new();
+    let mut frames = 0usize;
+    for i in 0.. {
+        // Lines bounded as they are read: an endless line is an error, not memory.
+        raw.clear();
+        let n = (&mut input)
+            .take(MAX_LINE as u64 + 1)
+            .read_until(b'\n', &mut raw)
+            .context("reading stdin")?;
+        if n == 0 {
+            break;
+        }
+        anyhow::ensure!(
+            raw.len() <= MAX_LINE || raw.ends_with(b"\n"),
+            "stdin:{}: longer than {MAX_LINE} bytes; a frame is one line of 96 or 99 numbers",
+            i + 1
+        );
+        let line = std::str::from_utf8(&raw)
+            .map_err(|_| anyhow::anyhow!("stdin:{}: not UTF-8 text", i + 1))?;
         if line.trim().is_empty() {
             continue;
         }
-        history.push_back(parse_frame(&line, i + 1)?);
+        history.push_back(parse_frame(line, i + 1)?);
+        frames += 1;
         if history.len() > need {
             history.pop_front();
         }
@@ -182,6 +222,11 @@ pub fn predict(a: &PredictArgs) -> anyhow::Result<()> {
         }
     }
     out.flush()?;
+    anyhow::ensure!(
+        frames >= need,
+        "stdin ended after {frames} frame(s); the {} model needs {need} before its first prediction, so nothing was predicted",
+        pred.config().name()
+    );
     lat.sort_by(|a, b| a.partial_cmp(b).unwrap());
     eprintln!(
         "{} predictions, latency per frame: median {:.2} ms, p90 {:.2} ms",
