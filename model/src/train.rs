@@ -295,6 +295,31 @@ pub struct TrainInputs<'a> {
     pub device: candle_core::Device,
 }
 
+/// The fields in which two configurations differ, as `name: stored in the
+/// checkpoint, X requested` (for the resume error).
+fn differences<T: serde::Serialize>(stored: &T, asked: &T) -> String {
+    let (Ok(serde_json::Value::Object(a)), Ok(serde_json::Value::Object(b))) =
+        (serde_json::to_value(stored), serde_json::to_value(asked))
+    else {
+        return "the settings differ".into();
+    };
+    let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
+    keys.sort();
+    keys.dedup();
+    let null = serde_json::Value::Null;
+    keys.into_iter()
+        .filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| {
+            format!(
+                "{k}: {} in the checkpoint, {} requested",
+                a.get(k).unwrap_or(&null),
+                b.get(k).unwrap_or(&null)
+            )
+        })
+        .collect::<Vec<_>>()
+        .join("; ")
+}
+
 /// Train into the checkpoint folder `out` (committed atomically after each
 /// epoch). With `resume`, continue the run stored in `out` exactly.
 /// Returns the final state.
@@ -308,8 +333,9 @@ pub fn train(
         let (net, adam, state) = state::load_training(out)?;
         anyhow::ensure!(
             net.cfg == inputs.model,
-            "{}: the checkpoint's model config differs from the one requested",
-            out.display()
+            "{}: the checkpoint's model config differs from the one requested ({}); resume with the run's own settings",
+            out.display(),
+            differences(&net.cfg, &inputs.model)
         );
         anyhow::ensure!(
             state.train.precision == inputs.train.precision,
@@ -321,8 +347,9 @@ pub fn train(
         );
         anyhow::ensure!(
             state.train == inputs.train,
-            "{}: the checkpoint's training config differs from the one requested",
-            out.display()
+            "{}: the checkpoint's training config differs from the one requested ({}); resume with the run's own settings",
+            out.display(),
+            differences(&state.train, &inputs.train)
         );
         (net, adam, state)
     } else {

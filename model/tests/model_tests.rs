@@ -472,6 +472,10 @@ fn resume_equals_uninterrupted() {
         format!("{err:#}").contains("training config differs"),
         "{err:#}"
     );
+    assert!(
+        format!("{err:#}").contains("lr: 0.002 in the checkpoint, 0.001 requested"),
+        "{err:#}"
+    );
 }
 
 #[test]
