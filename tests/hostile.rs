@@ -437,6 +437,25 @@ fn reruns_keep_what_the_user_added_to_an_output() {
 #[test]
 fn names_from_outside_stay_inside_their_folder() {
     let sb = Sandbox::new();
+    // A path that is not UTF-8 cannot go into a manifest: refused before any work.
+    #[cfg(unix)]
+    {
+        use std::os::unix::ffi::OsStrExt;
+        let bad = std::ffi::OsStr::from_bytes(b"walk\xff.bvh");
+        let before = snapshot(sb.dir.path());
+        let o = neft()
+            .arg("render")
+            .arg("--bvh")
+            .arg(bad)
+            .args(["--out", "r", "--engine", "builtin"])
+            .current_dir(sb.dir.path())
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{e}");
+        assert!(e.contains("argument 3 (walk\u{fffd}.bvh) is not UTF-8 text"), "{e}");
+        assert!(before == snapshot(sb.dir.path()));
+    }
     std::fs::create_dir_all(sb.p("victim")).unwrap();
     std::fs::copy(sb.p("data/S5/walking_1.txt"), sb.p("victim/evil_1.txt")).unwrap();
     let data = sb.s("data");

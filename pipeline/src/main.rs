@@ -152,6 +152,19 @@ fn main() {
         )
         .with_writer(std::io::stderr)
         .init();
+    // Paths go into JSON manifests, which hold text only: a name that is not
+    // UTF-8 is refused before anything runs, not after the work is done.
+    if let Some((i, a)) = std::env::args_os()
+        .enumerate()
+        .skip(1)
+        .find(|(_, a)| a.to_str().is_none())
+    {
+        eprintln!(
+            "error: argument {i} ({}) is not UTF-8 text; neft records the paths it reads and writes in JSON manifests, so rename it",
+            a.to_string_lossy()
+        );
+        std::process::exit(2);
+    }
     let cli = Cli::parse();
     if let Err(e) = check_environment() {
         eprintln!("error: {e:#}");
