@@ -34,11 +34,19 @@ fn snapshot(root: &Path) -> BTreeMap<PathBuf, Option<Vec<u8>>> {
         for e in std::fs::read_dir(d).unwrap().flatten() {
             let p = e.path();
             let rel = p.strip_prefix(root).unwrap().to_path_buf();
-            if p.is_dir() && !p.is_symlink() {
+            let t = std::fs::symlink_metadata(&p).unwrap().file_type();
+            if t.is_dir() {
                 out.insert(rel, None);
                 walk(&p, root, out);
-            } else {
+            } else if t.is_symlink() {
+                // The link itself, never what it leads to (a device, say).
+                let to = std::fs::read_link(&p).unwrap();
+                out.insert(rel, Some(to.to_string_lossy().as_bytes().to_vec()));
+            } else if t.is_file() {
                 out.insert(rel, Some(std::fs::read(&p).unwrap_or_default()));
+            } else {
+                // A pipe or a device: its name only (reading could block).
+                out.insert(rel, Some(b"<special>".to_vec()));
             }
         }
     }
@@ -453,7 +461,10 @@ fn names_from_outside_stay_inside_their_folder() {
             .unwrap();
         let e = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{e}");
-        assert!(e.contains("argument 3 (walk\u{fffd}.bvh) is not UTF-8 text"), "{e}");
+        assert!(
+            e.contains("argument 3 (walk\u{fffd}.bvh) is not UTF-8 text"),
+            "{e}"
+        );
         assert!(before == snapshot(sb.dir.path()));
     }
     std::fs::create_dir_all(sb.p("victim")).unwrap();
@@ -993,6 +1004,34 @@ fn os_errors_name_their_path() {
         ],
     ] {
         sb.refused(&strs(&args), 1, &["blocker"]);
+    }
+    // A data file that is a device or a pipe: an error, not a hang or all memory.
+    #[cfg(unix)]
+    {
+        let walking_1 = sb.p("data/S5/walking_1.txt");
+        let kept = std::fs::read(&walking_1).unwrap();
+        std::fs::remove_file(&walking_1).unwrap();
+        std::os::unix::fs::symlink("/dev/zero", &walking_1).unwrap();
+        sb.refused(
+            &strs(&retime(&sb, "data", &sb.s("out"))),
+            1,
+            &["walking_1.txt", "not a regular file"],
+        );
+        sb.refused(
+            &["fk", &sb.s("data/S5/walking_1.txt")],
+            1,
+            &["not a regular file"],
+        );
+        std::fs::remove_file(&walking_1).unwrap();
+        let made = Command::new("mkfifo").arg(&walking_1).status().unwrap();
+        assert!(made.success());
+        sb.refused(
+            &strs(&retime(&sb, "data", &sb.s("out"))),
+            1,
+            &["walking_1.txt", "not a regular file"],
+        );
+        std::fs::remove_file(&walking_1).unwrap();
+        std::fs::write(&walking_1, kept).unwrap();
     }
     // A folder no one may write into, even root.
     sb.refused(&["synth", "--out", "/proc/neft-out"], 1, &["/proc"]);

@@ -175,7 +175,7 @@ fn checked_number(t: &str) -> Result<f64, String> {
 impl Bvh {
     /// Read and parse a BVH file.
     pub fn read(path: &Path) -> Result<Bvh, BvhError> {
-        let bytes = std::fs::read(path).map_err(|source| BvhError::Io {
+        let bytes = motion::format::read_input(path).map_err(|source| BvhError::Io {
             path: path.into(),
             source,
         })?;

@@ -32,9 +32,46 @@ impl Motion {
     }
 }
 
+/// The largest input file read whole (the largest Human3.6M file is about 5 MB).
+pub const MAX_INPUT_BYTES: u64 = 512 * 1024 * 1024;
+
+/// Read the input file `path` whole: only a regular file (links followed) of at
+/// most [`MAX_INPUT_BYTES`], so that a device, a pipe or an endless file is an
+/// error rather than a hang or exhausted memory.
+pub fn read_input(path: &Path) -> std::io::Result<Vec<u8>> {
+    use std::io::Read;
+    let meta = std::fs::metadata(path)?;
+    if !meta.is_file() {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "not a regular file (a folder, device or pipe is not read as data)",
+        ));
+    }
+    let too_big = || {
+        std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!(
+                "larger than {} MiB, the most read as one input",
+                MAX_INPUT_BYTES >> 20
+            ),
+        )
+    };
+    if meta.len() > MAX_INPUT_BYTES {
+        return Err(too_big());
+    }
+    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    std::fs::File::open(path)?
+        .take(MAX_INPUT_BYTES + 1)
+        .read_to_end(&mut bytes)?;
+    if bytes.len() as u64 > MAX_INPUT_BYTES {
+        return Err(too_big());
+    }
+    Ok(bytes)
+}
+
 /// Read a file in the expmap format.
 pub fn read_motion(path: &Path) -> Result<Motion, DataError> {
-    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    let bytes = read_input(path).map_err(|e| DataError::io(path, e))?;
     parse_motion(&bytes, path)
 }
 

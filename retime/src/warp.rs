@@ -280,7 +280,7 @@ pub fn retime_dataset(
     let files = discover(data)?;
     let (table, csv_hash) = match &opts.anchors {
         AnchorSource::Csv(p) => {
-            let bytes = std::fs::read(p).map_err(|e| DataError::io(p, e))?;
+            let bytes = motion::format::read_input(p).map_err(|e| DataError::io(p, e))?;
             let text = String::from_utf8(bytes.clone())
                 .map_err(|_| DataError::invalid(p, "anchor CSV is not valid UTF-8"))?;
             let table = anchors::parse_csv(&text, p)?;
@@ -326,7 +326,7 @@ pub fn retime_dataset(
     let results: Result<Vec<RetimedSequence>, DataError> = files
         .par_iter()
         .map(|(id, path)| {
-            let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+            let bytes = motion::format::read_input(path).map_err(|e| DataError::io(path, e))?;
             let motion = motion::format::parse_motion(&bytes, path)?;
             let annotated = table
                 .as_ref()
