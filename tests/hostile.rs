@@ -936,6 +936,34 @@ fn configuration_is_checked_whole_before_any_stage() {
         1,
         &["sheets.k=x"],
     );
+    // Values a later stage checks itself, checked before the first stage runs.
+    for (set, want) in [
+        ("render.frames=4..0", "[render] --frames \"4..0\" is empty"),
+        ("render.frames=every=0", "[render] --frames \"every=0\""),
+        (
+            "render.view=azimuth=9999",
+            "[render] --view \"azimuth=9999\"",
+        ),
+        (
+            "render.bvh=missing.bvh",
+            "[render] --bvh missing.bvh: no such file",
+        ),
+        ("sheets.cell=5", "[sheets] --cell 5"),
+        ("sheets.strength=NaN", "[sheets] --strength NaN"),
+        ("sheets.steps=0", "[sheets] --steps 0"),
+        (
+            "sheets.template=missing.json",
+            "[sheets] missing.json: cannot read",
+        ),
+        ("sheets.seeds=1,1", "[sheets] --seeds: 1 is given twice"),
+        ("export.rate=30", "[export] --rate 30"),
+    ] {
+        sb.refused(
+            &["all", "--set", &runs, "--set", set],
+            1,
+            &[want, &format!("with --set {runs} --set {set}")],
+        );
+    }
     // Only the default neft.toml may be absent (the sandbox has none).
     sb.ok(&["config", "show"]);
 }

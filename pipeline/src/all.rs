@@ -258,11 +258,20 @@ pub fn run(a: &AllArgs) -> Result<()> {
     };
     let root = cfg.run.runs.join(&cfg.run.name);
     // Every stage's parameters are checked before the run folder is touched.
+    // Where the values came from, for errors: the file, and the flags over it.
+    let source = if a.set.is_empty() {
+        cfg.source.clone()
+    } else {
+        format!("{} with --set {}", cfg.source, a.set.join(" --set "))
+    };
     let mut plans = Vec::new();
     for p in plan(&cfg, &root)? {
-        let args = p.stage.parse(&p.argv).map_err(|e| {
-            anyhow::anyhow!("[{}] {} (from {})", p.stage, clap_message(&e), cfg.source)
-        })?;
+        let args = p
+            .stage
+            .parse(&p.argv)
+            .map_err(|e| anyhow::anyhow!("[{}] {} (from {source})", p.stage, clap_message(&e)))?;
+        args.check()
+            .map_err(|e| anyhow::anyhow!("[{}] {e:#} (from {source})", p.stage))?;
         plans.push((p, args));
     }
     // The run folder: new, empty, or an earlier run's; never an input's.

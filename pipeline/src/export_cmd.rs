@@ -199,8 +199,9 @@ fn checkpoint_inputs(dir: &Path) -> Result<Vec<InputFile>> {
     Ok(out)
 }
 
-pub fn run(a: &ExportArgs) -> Result<()> {
-    let t0 = Instant::now();
+/// The checks of `neft export`'s flags that need no input (for `neft all`, before
+/// any stage runs); returns the frame step of `--rate`.
+pub fn check_args(a: &ExportArgs) -> Result<usize> {
     anyhow::ensure!(!a.format.is_empty(), "--format: nothing to write");
     let every = match a.rate {
         25 => 2,
@@ -210,6 +211,12 @@ pub fn run(a: &ExportArgs) -> Result<()> {
     if every == 1 && a.checkpoint.is_some() {
         bail!("--rate 50 exports ground truth only (the model predicts at 25 Hz): drop --checkpoint or use --rate 25");
     }
+    Ok(every)
+}
+
+pub fn run(a: &ExportArgs) -> Result<()> {
+    let t0 = Instant::now();
+    let every = check_args(a)?;
     let mut formats: Vec<Format> = Vec::new();
     for f in &a.format {
         if !formats.contains(f) {

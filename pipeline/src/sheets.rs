@@ -247,8 +247,9 @@ fn frames_in(dir: &Path) -> Result<Vec<usize>> {
     Ok(out)
 }
 
-pub fn run(a: &SheetsArgs) -> Result<()> {
-    let t0 = Instant::now();
+/// The checks of `neft sheets`' flags that need no input (for `neft all`, before
+/// any stage runs); [`run`] makes them too.
+pub fn check_args(a: &SheetsArgs) -> Result<()> {
     anyhow::ensure!(a.k >= 1, "--k must be at least 1");
     anyhow::ensure!(!a.seeds.is_empty(), "--seeds: give at least one seed");
     let d = a.preset.defaults();
@@ -257,8 +258,20 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         (16..=2048).contains(&cell),
         "--cell {cell}: expected 16 to 2048 pixels"
     );
-    let checkpoint = a.checkpoint.clone().unwrap_or_else(|| d.checkpoint.into());
-    let controlnet = a.controlnet.clone().unwrap_or_else(|| d.controlnet.into());
+    let mut seeds = a.seeds.clone();
+    seeds.sort_unstable();
+    if let Some(w) = seeds.windows(2).find(|w| w[0] == w[1]) {
+        bail!("--seeds: {} is given twice (each seed makes one job)", w[0]);
+    }
+    for (flag, v) in [
+        ("--checkpoint", &a.checkpoint),
+        ("--controlnet", &a.controlnet),
+    ] {
+        anyhow::ensure!(
+            v.as_deref().is_none_or(|v| !v.trim().is_empty()),
+            "{flag}: an empty model name"
+        );
+    }
     let strength = a.strength.unwrap_or(d.strength);
     let steps = a.steps.unwrap_or(d.steps);
     let cfg = a.cfg.unwrap_or(d.cfg);
@@ -274,6 +287,20 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         cfg.is_finite() && (0.0..=100.0).contains(&cfg),
         "--cfg {cfg}: expected 0 to 100"
     );
+    load_template(a)?;
+    Ok(())
+}
+
+pub fn run(a: &SheetsArgs) -> Result<()> {
+    let t0 = Instant::now();
+    check_args(a)?;
+    let d = a.preset.defaults();
+    let cell = a.cell.unwrap_or(d.cell);
+    let checkpoint = a.checkpoint.clone().unwrap_or_else(|| d.checkpoint.into());
+    let controlnet = a.controlnet.clone().unwrap_or_else(|| d.controlnet.into());
+    let strength = a.strength.unwrap_or(d.strength);
+    let steps = a.steps.unwrap_or(d.steps);
+    let cfg = a.cfg.unwrap_or(d.cfg);
     let template = load_template(a)?;
     let (manifest_path, manifest): (PathBuf, RenderManifest) =
         manifest::read(&a.render, "no render manifest (run `neft render` first)")?;

@@ -183,6 +183,17 @@ pub enum StageArgs {
 }
 
 impl StageArgs {
+    /// What can be checked of the stage's flags before any stage runs (its inputs
+    /// may not exist yet): `neft all` checks every stage's first.
+    pub fn check(&self) -> Result<()> {
+        match self {
+            StageArgs::Export(a) => crate::export_cmd::check_args(a).map(drop),
+            StageArgs::Render(a) => crate::render::check_args(a).map(drop),
+            StageArgs::Sheets(a) => crate::sheets::check_args(a),
+            _ => Ok(()),
+        }
+    }
+
     pub fn run(&self) -> Result<()> {
         match self {
             StageArgs::Synth(a) => crate::data_cmds::synth(a),

@@ -111,13 +111,49 @@ impl Template {
     /// Unknown placeholders are errors naming the file, line, node and input.
     pub fn check_placeholders(&self) -> anyhow::Result<()> {
         let mut bad = Vec::new();
+        let mut used = BTreeSet::new();
+        let mut unclosed = None;
         walk_strings(&self.value, &mut Vec::new(), &mut |path, s| {
-            for (_, name) in placeholders_in(s) {
-                if !PLACEHOLDERS.contains(&name) {
+            let found = placeholders_in(s);
+            for (_, name) in &found {
+                used.insert(name.to_string());
+                if !PLACEHOLDERS.contains(name) {
                     bad.push((path.join("."), name.to_string()));
                 }
             }
+            // A `{{` after the last placeholder that no `}}` closes.
+            let after = found.last().map_or(0, |(at, n)| {
+                at + s[*at..].find("}}").map_or(n.len(), |e| e + 2)
+            });
+            if let (None, Some(open)) = (&unclosed, s[after..].find("{{")) {
+                let frag: String = s[after + open..]
+                    .chars()
+                    .take_while(|c| *c != '"' && *c != '\\')
+                    .take(20)
+                    .collect();
+                unclosed = Some((path.join("."), frag));
+            }
         });
+        if let Some((at, frag)) = unclosed {
+            bail!(
+                "{}:{}: `{{{{` without `}}}}` in {at} ({frag:?}): a placeholder is written {{{{name}}}}",
+                self.path.display(),
+                self.line_of(&frag)
+            );
+        }
+        // The sheet is what the workflow conditions on, and each seed one job.
+        for needed in ["sheet", "seed"] {
+            anyhow::ensure!(
+                used.contains(needed),
+                "{}: the workflow has no {{{{{needed}}}}} placeholder ({})",
+                self.path.display(),
+                if needed == "sheet" {
+                    "the depth sheet would not reach the ControlNet"
+                } else {
+                    "every seed would make the same image"
+                }
+            );
+        }
         if let Some((at, name)) = bad.first() {
             bail!(
                 "{}:{}: unknown placeholder {{{{{name}}}}} in {at} (known: {})",
@@ -259,5 +295,40 @@ mod tests {
             p.iter().map(|x| x.1).collect::<Vec<_>>(),
             vec!["seed", "width"]
         );
+    }
+
+    fn template(text: &str) -> Template {
+        Template {
+            path: PathBuf::from("t.json"),
+            text: text.to_string(),
+            value: serde_json::from_str(text).unwrap(),
+        }
+    }
+
+    #[test]
+    fn a_template_needs_the_sheet_and_the_seed_and_closed_placeholders() {
+        let ok = r#"{"1": {"inputs": {"image": "{{sheet}}", "seed": "{{seed}}"}}}"#;
+        template(ok).check_placeholders().unwrap();
+        for (text, want) in [
+            (
+                r#"{"1": {"inputs": {"seed": "{{seed}}"}}}"#,
+                "no {{sheet}} placeholder",
+            ),
+            (
+                r#"{"1": {"inputs": {"image": "{{sheet}}"}}}"#,
+                "no {{seed}} placeholder",
+            ),
+            (
+                "{\"1\": {\"inputs\": {\"image\": \"{{sheet}}\",\n \"seed\": \"{{seed\"}}}",
+                "t.json:2: `{{` without `}}` in 1.inputs.seed",
+            ),
+            (
+                r#"{"1": {"inputs": {"image": "{{sheet}} and {{ more", "seed": "{{seed}}"}}}"#,
+                "`{{` without `}}` in 1.inputs.image",
+            ),
+        ] {
+            let e = template(text).check_placeholders().unwrap_err().to_string();
+            assert!(e.contains(want), "{text}: {e}");
+        }
     }
 }

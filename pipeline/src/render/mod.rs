@@ -477,8 +477,9 @@ fn render_clip(
     })
 }
 
-pub fn run(a: &RenderArgs) -> Result<()> {
-    let t0 = Instant::now();
+/// The checks of `neft render`'s flags that need no input but its named files (for
+/// `neft all`, before any stage runs).
+pub fn check_args(a: &RenderArgs) -> Result<(Engine, FrameSelection, View)> {
     let engine = engine_of(a)?;
     anyhow::ensure!(
         (8..=export::scene::MAX_SIZE).contains(&a.size),
@@ -488,6 +489,15 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     );
     let selection = FrameSelection::parse(a.frames.as_deref())?;
     let view = View::parse(&a.artist.view)?;
+    for f in &a.artist.bvh {
+        anyhow::ensure!(f.is_file(), "--bvh {}: no such file", f.display());
+    }
+    Ok((engine, selection, view))
+}
+
+pub fn run(a: &RenderArgs) -> Result<()> {
+    let t0 = Instant::now();
+    let (engine, selection, view) = check_args(a)?;
     // Scratch space (BVH files of --data input), removed however the run ends.
     // (A killed run's is removed by the next run.)
     let work = motion::atomic::ScratchDir::new("render")?;
