@@ -326,6 +326,67 @@ fn killed_retime_leaves_nothing_and_rerun_completes() {
     assert!(left.is_empty(), "stale temporary folders: {left:?}");
 }
 
+/// Ctrl-C (SIGINT) or SIGTERM while the output is being staged: the process
+/// removes its staging folder before it ends, and an earlier output stays whole.
+#[cfg(unix)]
+#[test]
+fn interrupted_retime_removes_its_staging_folder() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("retimed");
+    let data = synth();
+    let csv = data.join("anchors.csv");
+    let args = [
+        "retime",
+        "--data",
+        data.to_str().unwrap(),
+        "--anchors",
+        csv.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let first = run(&args);
+    assert!(first.status.success(), "{}", stderr(&first));
+    let manifest = std::fs::read(out.join("manifest.json")).unwrap();
+    for (signal, code) in [(libc::SIGINT, 130), (libc::SIGTERM, 143)] {
+        let mut interrupted = false;
+        for _ in 0..5 {
+            let child = neft()
+                .args(args)
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap();
+            let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+            let staging = || {
+                std::fs::read_dir(d.path()).unwrap().flatten().any(|e| {
+                    e.file_name()
+                        .to_string_lossy()
+                        .starts_with(".retimed.staging")
+                })
+            };
+            while !staging() && std::time::Instant::now() < deadline {
+                std::thread::sleep(std::time::Duration::from_millis(1));
+            }
+            // SAFETY: sending a signal to our own child.
+            unsafe { libc::kill(child.id() as i32, signal) };
+            let o = child.wait_with_output().unwrap();
+            if o.status.success() {
+                continue; // finished first: proves nothing
+            }
+            assert_eq!(o.status.code(), Some(code), "{}", stderr(&o));
+            assert!(
+                stderr(&o).contains("unfinished folder(s) removed"),
+                "{}",
+                stderr(&o)
+            );
+            assert!(!staging(), "an interrupted run left its staging folder");
+            assert_eq!(std::fs::read(out.join("manifest.json")).unwrap(), manifest);
+            interrupted = true;
+            break;
+        }
+        assert!(interrupted, "retime finished before the signal, five times");
+    }
+}
+
 #[test]
 fn fk_prints_96_values_per_protocol_frame() {
     let file = synth().join("S5/walking_1.txt");

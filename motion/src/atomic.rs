@@ -30,6 +30,58 @@ fn refused(message: String) -> std::io::Error {
     std::io::Error::new(std::io::ErrorKind::AlreadyExists, message)
 }
 
+/// Unfinished folders of this process (staged outputs, scratch folders): removed
+/// if the process is interrupted ([`clean_up_on_interrupt`]).
+static UNFINISHED: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+fn unfinished() -> std::sync::MutexGuard<'static, Vec<PathBuf>> {
+    UNFINISHED.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn forget_unfinished(path: &Path) {
+    unfinished().retain(|p| p != path);
+}
+
+/// Make Ctrl-C (SIGINT), SIGTERM and SIGHUP end the process only after removing
+/// its unfinished folders, which a killed run would otherwise leave behind until
+/// the next run into the same place. Call first thing in `main`, before any other
+/// thread starts: the signals are blocked in every thread and taken by one that
+/// waits for them. (Children get the default mask: the standard library resets it.)
+#[cfg(unix)]
+pub fn clean_up_on_interrupt() {
+    // SAFETY: sigset_t is plain data that sigemptyset initialises; the calls are
+    // given valid pointers, and blocking signals has no other effect.
+    let set = unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        for s in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
+            libc::sigaddset(&mut set, s);
+        }
+        libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut());
+        set
+    };
+    std::thread::spawn(move || loop {
+        let mut sig = 0;
+        // SAFETY: `set` is initialised above; `sig` is a valid out-pointer.
+        if unsafe { libc::sigwait(&set, &mut sig) } != 0 {
+            continue;
+        }
+        // Held to the end: a commit in progress finishes first, and none starts.
+        let open = unfinished();
+        for p in open.iter() {
+            let _ = std::fs::remove_dir_all(p);
+        }
+        eprintln!(
+            "\ninterrupted (signal {sig}); {} unfinished folder(s) removed, earlier outputs kept",
+            open.len()
+        );
+        std::process::exit(128 + sig);
+    });
+}
+
+#[cfg(not(unix))]
+pub fn clean_up_on_interrupt() {}
+
 /// The absolute form of `path`, links resolved, without requiring it to exist: its
 /// longest existing ancestor canonicalised, the rest appended (`.` dropped, `..`
 /// taken lexically).
@@ -256,6 +308,7 @@ impl StagingDir {
             std::fs::remove_dir_all(&tmp).map_err(|e| named(&tmp, e))?;
         }
         std::fs::create_dir_all(&tmp).map_err(|e| named(&tmp, e))?;
+        unfinished().push(tmp.clone());
         Ok(StagingDir {
             target: target.to_path_buf(),
             tmp,
@@ -292,15 +345,21 @@ impl StagingDir {
                 keep_foreign(&self.target, &self.tmp, "", written.as_ref())?;
             }
             let old = tmp_sibling(&self.target, "old");
+            // No interruption between the two renames (it waits for this lock).
+            let mut open = unfinished();
             std::fs::rename(&self.target, &old).map_err(|e| named(&self.target, e))?;
             if let Err(e) = std::fs::rename(&self.tmp, &self.target) {
                 // Put the previous output back rather than leave none.
                 let _ = std::fs::rename(&old, &self.target);
                 return Err(named(&self.target, e));
             }
+            open.retain(|p| p != &self.tmp);
+            drop(open);
             let _ = std::fs::remove_dir_all(&old);
         } else {
+            let mut open = unfinished();
             std::fs::rename(&self.tmp, &self.target).map_err(|e| named(&self.target, e))?;
+            open.retain(|p| p != &self.tmp);
         }
         self.committed = true;
         Ok(self.target.clone())
@@ -423,6 +482,7 @@ impl Drop for StagingDir {
     fn drop(&mut self) {
         if !self.committed {
             let _ = std::fs::remove_dir_all(&self.tmp);
+            forget_unfinished(&self.tmp);
         }
     }
 }
@@ -471,6 +531,7 @@ impl ScratchDir {
             let path = parent.join(format!("neft-{kind}-{pid}-{n}"));
             match std::fs::create_dir(&path) {
                 Ok(()) => {
+                    unfinished().push(path.clone());
                     let s = ScratchDir { path };
                     write_file(&s.path.join(SCRATCH_MARKER), kind.as_bytes())?;
                     return Ok(s);
@@ -494,6 +555,7 @@ impl ScratchDir {
 impl Drop for ScratchDir {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.path);
+        forget_unfinished(&self.path);
     }
 }
 

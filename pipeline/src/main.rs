@@ -145,6 +145,9 @@ fn main() {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
     keep_freed_memory();
+    // Before any other thread starts: interrupted runs remove their unfinished
+    // folders.
+    motion::atomic::clean_up_on_interrupt();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("NEFT_LOG")
