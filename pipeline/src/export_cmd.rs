@@ -26,7 +26,6 @@ use indicatif::{ProgressBar, ProgressStyle};
 use motion::dataset::SequenceId;
 use motion::fk::{positions, root_trajectory, FkOptions, Pose};
 use motion::manifest::{sha256_file, MANIFEST_FILE};
-use retime::manifest::RetimeManifest;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -128,19 +127,20 @@ impl PosePredictor for model::Predictor {
 }
 
 /// The sequence's period (25 Hz frames) and where it came from: the data folder's
-/// retiming manifest, else `--period`; `None` when neither gives one.
+/// retiming manifest (or a synthetic folder's own anchor CSV), as `neft eval`
+/// finds it, else `--period`; `None` when neither gives one.
 fn period_for(a: &ExportArgs) -> Result<Option<(f64, String)>> {
-    if a.data.join(MANIFEST_FILE).is_file() {
-        let m = RetimeManifest::read(&a.data)?;
-        if let Some(s) = m.sequence(&a.sequence) {
-            if a.period.is_some() {
-                eprintln!(
-                    "warning: --period ignored: {} gives the period",
-                    a.data.join(MANIFEST_FILE).display()
-                );
-            }
-            return Ok(Some((s.period_25hz(), "retiming manifest".into())));
+    let source = model::data::PeriodSource::for_folder(&a.data, None)?;
+    let from = match &source {
+        model::data::PeriodSource::Manifest(_, p) => format!("retiming manifest {}", p.display()),
+        model::data::PeriodSource::Anchors(_, p) => format!("anchor CSV {}", p.display()),
+        model::data::PeriodSource::None => String::new(),
+    };
+    if let Some(p) = source.period_25hz(&a.sequence)? {
+        if a.period.is_some() {
+            eprintln!("warning: --period ignored: the {from} gives the period");
         }
+        return Ok(Some((p, from)));
     }
     match a.period {
         Some(p) if p.is_finite() && p > 0.0 => Ok(Some((p, "--period".into()))),

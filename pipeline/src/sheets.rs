@@ -322,6 +322,8 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         })?;
         let mut rows = Vec::new();
         let mut common: Option<Vec<usize>> = None;
+        // The prediction's leading frames that are copied ground truth (left out).
+        let mut copied = 0usize;
         for kind in Kind::ALL {
             let Some(info) = seq.kinds.get(&kind) else {
                 continue;
@@ -349,6 +351,9 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
             }
             // Leading prediction frames that are copied ground truth make no comparison.
             let first = info.copied_frames.unwrap_or(0);
+            if first > 0 {
+                copied = copied.max(first);
+            }
             let listed: Vec<usize> = listed_all.into_iter().filter(|&f| f >= first).collect();
             common = Some(match common {
                 None => listed,
@@ -402,9 +407,16 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         });
         anyhow::ensure!(
             !wins.is_empty(),
-            "sequence {name}: {} rendered frame(s) in common, fewer than one window of --k {}",
+            "sequence {name}: {} rendered frame(s) in common, fewer than one window of --k {}{}",
             frames.len(),
-            a.k
+            a.k,
+            if copied > 0 {
+                format!(
+                    " (frames 0..{copied} of the prediction are ground truth copied before the first full history, and are left out: render frames from {copied} on)"
+                )
+            } else {
+                String::new()
+            }
         );
         for (index, w) in wins.into_iter().enumerate() {
             jobs.push(Job {

@@ -94,6 +94,17 @@ impl RetimeManifest {
                 .map(|(at, _)| text[..at].lines().count())
                 .unwrap_or(0)
         };
+        if self.stage != "retime" {
+            return Err(motion::DataError::Field {
+                path: path.to_path_buf(),
+                line: text
+                    .lines()
+                    .position(|l| l.contains("\"stage\""))
+                    .map_or(0, |i| i + 1),
+                field: "stage".into(),
+                message: format!("{:?}: not the manifest of a retimed folder", self.stage),
+            });
+        }
         let mut seen = std::collections::HashSet::new();
         for (i, s) in self.sequences.iter().enumerate() {
             // The requested period may be below the output's (rounding lifts it).

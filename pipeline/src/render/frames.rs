@@ -106,23 +106,24 @@ pub fn cycle_frames(start: usize, period: f64, k: usize, n: usize) -> Vec<usize>
 /// Parse `a..b`, `a..=b` or `a` into a half-open range.
 pub fn parse_frames(spec: &str) -> Result<std::ops::Range<usize>> {
     let bad = || format!("--frames {spec:?}: expected a..b, a..=b or a single frame index");
+    // Far beyond any sequence, and far from overflowing `b + 1`.
+    const MAX_FRAME: usize = 100_000_000;
+    let index = |t: &str| -> Result<usize> {
+        let v: usize = t.trim().parse().with_context(bad)?;
+        anyhow::ensure!(
+            v <= MAX_FRAME,
+            "--frames {spec:?}: frame {v} is beyond {MAX_FRAME}"
+        );
+        Ok(v)
+    };
     let s = spec.trim();
     let r = if let Some((a, b)) = s.split_once("..=") {
-        let (a, b): (usize, usize) = (
-            a.trim().parse().with_context(bad)?,
-            b.trim().parse().with_context(bad)?,
-        );
-        a..b + 1
+        index(a)?..index(b)? + 1
     } else if let Some((a, b)) = s.split_once("..") {
-        let a: usize = if a.trim().is_empty() {
-            0
-        } else {
-            a.trim().parse().with_context(bad)?
-        };
-        let b: usize = b.trim().parse().with_context(bad)?;
-        a..b
+        let a = if a.trim().is_empty() { 0 } else { index(a)? };
+        a..index(b)?
     } else {
-        let a: usize = s.parse().with_context(bad)?;
+        let a = index(s)?;
         a..a + 1
     };
     anyhow::ensure!(r.start < r.end, "--frames {spec:?} is empty");
@@ -138,6 +139,10 @@ mod tests {
         assert_eq!(parse_frames("2..5").unwrap(), 2..5);
         assert_eq!(parse_frames("2..=5").unwrap(), 2..6);
         assert_eq!(parse_frames("7").unwrap(), 7..8);
+        for huge in ["0..=18446744073709551615", "5..100000001", "100000001"] {
+            let e = parse_frames(huge).unwrap_err().to_string();
+            assert!(e.contains("is beyond 100000000"), "{huge}: {e}");
+        }
         assert!(parse_frames("5..5").is_err());
         assert!(parse_frames("a..b").is_err());
     }
