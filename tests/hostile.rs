@@ -727,6 +727,20 @@ fn numbers_are_bounded_before_use() {
         1,
         &["sequences[1].id", "S5/walking_1 is listed twice"],
     );
+    // A synthetic folder's manifest is not a retimed folder's: its anchor CSV gives
+    // the period, as for `neft eval`.
+    let o = sb.ok(&[
+        "export",
+        "--data",
+        synth().to_str().unwrap(),
+        "--sequence",
+        "S5/walking_1",
+        "--checkpoint",
+        &ck,
+        "--out",
+        "synth-export",
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("prediction:"));
     // A sequence shorter than one history has no prediction to export.
     let text = std::fs::read_to_string(sb.p("data/S5/walking_1.txt")).unwrap();
     std::fs::create_dir_all(sb.p("short/S5")).unwrap();
