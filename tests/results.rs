@@ -150,6 +150,60 @@ fn collected_runs_make_tables_and_figures() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("is inside the input"), "{err}");
     assert!(!inside.exists());
+    // The evaluation must be of this checkpoint, and the commands must be text.
+    let other = t.join("other-eval");
+    std::fs::create_dir(&other).unwrap();
+    for f in std::fs::read_dir(&ev).unwrap() {
+        let f = f.unwrap();
+        if f.file_type().unwrap().is_file() {
+            std::fs::copy(f.path(), other.join(f.file_name())).unwrap();
+        }
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ev.join("mpjpe.json")).unwrap()).unwrap();
+    let empty = t.join("empty.txt");
+    std::fs::write(&empty, "\n").unwrap();
+    for (field, value, commands, want) in [
+        (
+            "model",
+            serde_json::json!("2w-stack"),
+            &commands,
+            "evaluates a 2w-stack model",
+        ),
+        (
+            "checkpoint",
+            serde_json::json!(s(&ret)),
+            &commands,
+            "evaluates the checkpoint",
+        ),
+        (
+            "model",
+            report["model"].clone(),
+            &empty,
+            "expected the run's commands as text",
+        ),
+    ] {
+        let mut r = report.clone();
+        r[field] = value;
+        std::fs::write(other.join("mpjpe.json"), r.to_string()).unwrap();
+        let out = t.join("mismatch");
+        let o = neft(&[
+            "results",
+            "collect",
+            "--checkpoint",
+            s(&ck),
+            "--eval",
+            s(&other),
+            "--commands",
+            s(commands),
+            "--out",
+            s(&out),
+        ]);
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(want), "{err}");
+        assert!(!out.exists());
+    }
 
     let doc = t.join("results.md");
     std::fs::write(

@@ -91,14 +91,22 @@ fn collect(a: &CollectArgs) -> anyhow::Result<()> {
     for s in &sources[..4] {
         anyhow::ensure!(
             s.is_file(),
-            "{}: missing (a finished run has it)",
-            s.display()
+            "{}: {} (a finished run has this file)",
+            s.display(),
+            if s.exists() { "not a file" } else { "missing" }
         );
     }
+    let commands =
+        std::fs::read(&a.commands).with_context(|| format!("reading {}", a.commands.display()))?;
+    anyhow::ensure!(
+        std::str::from_utf8(&commands).is_ok_and(|t| !t.trim().is_empty()),
+        "{}: expected the run's commands as text, one per line",
+        a.commands.display()
+    );
     // Check that the files parse before anything is written.
     let loaded =
         |p: &Path| std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()));
-    serde_json::from_str::<ModelConfig>(&loaded(&sources[0])?)
+    let model = serde_json::from_str::<ModelConfig>(&loaded(&sources[0])?)
         .with_context(|| format!("{}: not a model configuration", sources[0].display()))?;
     let state: TrainState = serde_json::from_str(&loaded(&sources[1])?)
         .with_context(|| format!("{}: not a training state", sources[1].display()))?;
@@ -109,7 +117,26 @@ fn collect(a: &CollectArgs) -> anyhow::Result<()> {
         state.epoch,
         state.train.epochs
     );
-    model::eval::read_report(&a.eval)?;
+    // The evaluation must be of this checkpoint.
+    let report = model::eval::read_report(&a.eval)?;
+    anyhow::ensure!(
+        report.model == model.name(),
+        "{}: evaluates a {} model, but {} is a {} model; nothing was collected",
+        sources[2].display(),
+        report.model,
+        a.checkpoint.display(),
+        model.name()
+    );
+    let evaluated = Path::new(&report.checkpoint);
+    if let (Ok(e), Ok(c)) = (evaluated.canonicalize(), a.checkpoint.canonicalize()) {
+        anyhow::ensure!(
+            e == c,
+            "{}: evaluates the checkpoint {}, not {}; nothing was collected",
+            sources[2].display(),
+            report.checkpoint,
+            a.checkpoint.display()
+        );
+    }
     // A collected run is replaced only by another; never written inside its inputs.
     let staging = motion::atomic::StagingDir::for_stage(
         &a.out,
