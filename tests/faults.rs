@@ -545,6 +545,9 @@ fn bench_model_rejects_what_it_cannot_use_up_front() {
     assert!(err.contains("NEFT_TORCH_PYTHON=/bin/false"), "{err}");
     let err = fails_up_front(&["--models", "1w,2w"], None);
     assert!(err.contains("unknown model `2w`"), "{err}");
+    // Even where no PyTorch would run.
+    let err = fails_up_front(&["--models", "1w", "--torch-configs", "eager,fast"], None);
+    assert!(err.contains("unknown configuration `fast`"), "{err}");
     if !cfg!(feature = "cuda") {
         let err = fails_up_front(&["--models", "1w", "--device", "cuda"], None);
         assert!(err.contains("no CUDA support"), "{err}");

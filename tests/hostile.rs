@@ -392,6 +392,27 @@ fn reruns_keep_what_the_user_added_to_an_output() {
         ],
     );
     sb.refused(&strs(&plot("home")), 1, &["home: is a folder"]);
+    // Flags that would be ignored are errors.
+    sb.refused(
+        &[
+            "eval",
+            "--checkpoint",
+            "ck",
+            "--data",
+            "data",
+            "--out",
+            "e2",
+            "--plot",
+            "p.png",
+        ],
+        1,
+        &["--plot draws a comparison"],
+    );
+    sb.refused(
+        &["eval", "--compare", "ev", "--checkpoint", "ck"],
+        2,
+        &["cannot be used with"],
+    );
     sb.refused(&strs(&plot("nowhere/p.png")), 1, &["writing nowhere/p.png"]);
     sb.ok(&strs(&plot("p.png")));
     sb.ok(&strs(&plot("p.png")));

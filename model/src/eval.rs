@@ -54,9 +54,14 @@ pub fn test_points(
             seqs.iter()
                 .position(|s| s.id.action == action && s.id.subaction == sub)
                 .ok_or_else(|| {
+                    let subject = seqs.first().map(|s| s.id.subject).unwrap_or(5);
+                    let folder = seqs
+                        .first()
+                        .and_then(|s| s.path.parent())
+                        .map(|p| format!(" in {}", p.display()))
+                        .unwrap_or_default();
                     anyhow::anyhow!(
-                        "test data lack {action}_{sub} of subject S{}",
-                        seqs.first().map(|s| s.id.subject).unwrap_or(5)
+                        "the test data lack S{subject}/{action}_{sub}{folder} (the protocol needs both subactions of every action)"
                     )
                 })
         };

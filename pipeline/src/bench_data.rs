@@ -12,8 +12,8 @@ pub struct BenchDataArgs {
     /// Anchor CSV (default: detect anchors).
     #[arg(long)]
     pub anchors: Option<PathBuf>,
-    /// Repetitions (the median is reported).
-    #[arg(long, default_value_t = 5)]
+    /// Repetitions (the median is reported; 1 to 1000).
+    #[arg(long, default_value_t = 5, value_parser = crate::limits::count(1, 1000))]
     pub repeat: usize,
 }
 

@@ -85,7 +85,13 @@ impl Config {
                     let s = value_text(v)
                         .with_context(|| format!("{origin}: [run] {k}: unsupported value"))?;
                     match k.as_str() {
-                        "runs" => run.runs = PathBuf::from(s),
+                        "runs" => {
+                            anyhow::ensure!(
+                                !s.trim().is_empty(),
+                                "{origin}: [run] runs: an empty folder name (use \".\" for the current folder)"
+                            );
+                            run.runs = PathBuf::from(s)
+                        }
                         "name" => {
                             // The run name becomes one folder under `runs`.
                             motion::names::safe_component(&s, "[run] name")

@@ -26,10 +26,10 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 5, value_parser = crate::limits::count(1, 100_000))]
     pub dense_step: usize,
     /// Compare evaluated runs (folders with mpjpe.json) instead.
-    #[arg(long, num_args = 1..)]
+    #[arg(long, num_args = 1.., conflicts_with_all = ["checkpoint", "data", "out", "anchors", "zero_older"])]
     pub compare: Vec<PathBuf>,
     /// With --compare: also plot MPJPE per future frame to this PNG.
-    #[arg(long)]
+    #[arg(long, requires = "compare")]
     pub plot: Option<PathBuf>,
     /// Precision of the matrix products: f32 (the default: the reported error
     /// is the weights', whatever they were trained in), or bf16 (f32
@@ -45,6 +45,10 @@ pub struct EvalArgs {
 
 pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
     model::runtime::configure_threads();
+    anyhow::ensure!(
+        a.plot.is_none() || !a.compare.is_empty(),
+        "--plot draws a comparison: give the evaluated runs with --compare"
+    );
     if !a.compare.is_empty() {
         let mut runs = Vec::new();
         for r in &a.compare {

@@ -411,6 +411,14 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
         .map(|p| p.trim().parse::<model::Precision>())
         .collect::<anyhow::Result<_>>()
         .context("--precision")?;
+    let known: Vec<&str> = crate::torch_ref::CONFIGS.split(',').collect();
+    for c in a.torch_configs.split(',').map(str::trim) {
+        anyhow::ensure!(
+            known.contains(&c),
+            "--torch-configs: unknown configuration `{c}` (expected a subset of {})",
+            crate::torch_ref::CONFIGS
+        );
+    }
     let wanted: Vec<&str> = a.models.split(',').map(str::trim).collect();
     for w in &wanted {
         anyhow::ensure!(
