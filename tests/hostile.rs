@@ -605,6 +605,8 @@ fn numbers_are_bounded_before_use() {
         ("1e17", "is beyond 10000 frames"),
         ("1e20", "is beyond"),
         ("inf", "positive"),
+        ("3", "but its anchors are a median"),
+        ("500", "more than a factor 2"),
     ] {
         std::fs::write(sb.p("big.csv"), set_period(p)).unwrap();
         sb.refused(

@@ -190,6 +190,24 @@ pub fn retime_sequence(
             let (entry, end) = anchors::strip_end_marker(entry, motion.len());
             end_marker = end;
             anchors::validate(&entry, motion.len(), csv, opts.strict)?;
+            // A period far from the anchors' own spacing is a typo: retiming to
+            // it would squeeze or stretch every cycle by that factor.
+            if entry.anchors.len() >= 3 {
+                let spacing = anchors::median_cycle(&entry.anchors);
+                let ratio = entry.period / spacing;
+                if !(0.5..=2.0).contains(&ratio) {
+                    return Err(DataError::field(
+                        csv,
+                        entry.line,
+                        "Period",
+                        format!(
+                            "{} gives period {}, but its anchors are a median {spacing} frames apart (more than a factor 2 from it)",
+                            entry.id.csv_name(),
+                            entry.period
+                        ),
+                    ));
+                }
+            }
             (entry.anchors.clone(), entry.period)
         }
         None => {

@@ -490,7 +490,16 @@ pub fn check_args(a: &RenderArgs) -> Result<(Engine, FrameSelection, View)> {
     let selection = FrameSelection::parse(a.frames.as_deref())?;
     let view = View::parse(&a.artist.view)?;
     for f in &a.artist.bvh {
-        anyhow::ensure!(f.is_file(), "--bvh {}: no such file", f.display());
+        anyhow::ensure!(
+            f.is_file(),
+            "--bvh {}: no such file{}",
+            f.display(),
+            if a.artist.bvh.len() > 1 {
+                " (--bvh takes a list split at commas and spaces)"
+            } else {
+                ""
+            }
+        );
     }
     Ok((engine, selection, view))
 }
