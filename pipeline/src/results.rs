@@ -542,8 +542,6 @@ fn figures(groups: &[Group], dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(written)
 }
 
-/// Draw to a temporary sibling, then rename.
-
 /// The document with its generated section replaced.
 fn splice(doc: &str, path: &Path, generated: &str) -> anyhow::Result<String> {
     for marker in [BEGIN, END] {
