@@ -253,37 +253,48 @@ fn unwritable_output_folder() {
     assert!(e.contains("blocker"), "{e}");
 }
 
+/// `neft retime` of the whole synthetic set into `out`.
+fn retime_synth(out: &Path) -> Vec<String> {
+    let data = synth();
+    ["retime", "--data"]
+        .iter()
+        .map(|a| a.to_string())
+        .chain([data.display().to_string(), "--anchors".into()])
+        .chain([
+            data.join("anchors.csv").display().to_string(),
+            "--out".into(),
+        ])
+        .chain([out.display().to_string()])
+        .collect()
+}
+
+/// Whether `dir` holds the staging folder of an output `retimed`.
+fn staging_in(dir: &Path) -> bool {
+    std::fs::read_dir(dir).unwrap().flatten().any(|e| {
+        e.file_name()
+            .to_string_lossy()
+            .starts_with(".retimed.staging")
+    })
+}
+
 #[test]
 fn killed_retime_leaves_nothing_and_rerun_completes() {
     let d = tempfile::tempdir().unwrap();
     let out = d.path().join("retimed");
-    let data = synth();
-    let csv = data.join("anchors.csv");
-    let args = [
-        "retime",
-        "--data",
-        data.to_str().unwrap(),
-        "--anchors",
-        csv.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ];
+    let args = retime_synth(&out);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     // Kill it as soon as it has started writing into its staging folder; a run
     // that finished first proves nothing, so it is cleared and tried again.
     let mut killed_mid_run = false;
     for _ in 0..5 {
         let mut child = neft()
-            .args(args)
+            .args(&args)
             .stderr(std::process::Stdio::null())
             .spawn()
             .unwrap();
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
         loop {
-            let staging = std::fs::read_dir(d.path()).unwrap().flatten().any(|e| {
-                e.file_name()
-                    .to_string_lossy()
-                    .starts_with(".retimed.staging")
-            });
+            let staging = staging_in(d.path());
             if staging || std::time::Instant::now() > deadline {
                 break;
             }
@@ -304,7 +315,7 @@ fn killed_retime_leaves_nothing_and_rerun_completes() {
         killed_mid_run,
         "retime finished before it could be killed, five times"
     );
-    let o = neft().args(args).output().unwrap();
+    let o = neft().args(&args).output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
@@ -333,17 +344,8 @@ fn killed_retime_leaves_nothing_and_rerun_completes() {
 fn interrupted_retime_removes_its_staging_folder() {
     let d = tempfile::tempdir().unwrap();
     let out = d.path().join("retimed");
-    let data = synth();
-    let csv = data.join("anchors.csv");
-    let args = [
-        "retime",
-        "--data",
-        data.to_str().unwrap(),
-        "--anchors",
-        csv.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ];
+    let args = retime_synth(&out);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let first = run(&args);
     assert!(first.status.success(), "{}", stderr(&first));
     let manifest = std::fs::read(out.join("manifest.json")).unwrap();
@@ -351,18 +353,12 @@ fn interrupted_retime_removes_its_staging_folder() {
         let mut interrupted = false;
         for _ in 0..5 {
             let child = neft()
-                .args(args)
+                .args(&args)
                 .stderr(std::process::Stdio::piped())
                 .spawn()
                 .unwrap();
             let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
-            let staging = || {
-                std::fs::read_dir(d.path()).unwrap().flatten().any(|e| {
-                    e.file_name()
-                        .to_string_lossy()
-                        .starts_with(".retimed.staging")
-                })
-            };
+            let staging = || staging_in(d.path());
             while !staging() && std::time::Instant::now() < deadline {
                 std::thread::sleep(std::time::Duration::from_millis(1));
             }

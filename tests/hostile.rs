@@ -166,6 +166,23 @@ fn strs(v: &[String]) -> Vec<&str> {
     v.iter().map(String::as_str).collect()
 }
 
+/// Training flags of a very small model over a few samples (seconds per epoch).
+const TINY_TRAINING: &[&str] = &[
+    "--skip",
+    "400",
+    "--val-skip",
+    "400",
+    "--hidden",
+    "8",
+    "--stages",
+    "1",
+    "--conv-channels",
+    "8",
+    "--batch",
+    "16",
+    "--quiet",
+];
+
 /// A tiny trained checkpoint (one epoch of a very small model).
 fn checkpoint() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
@@ -180,25 +197,8 @@ fn checkpoint() -> &'static Path {
                 "--out",
                 dir.to_str().unwrap(),
             ])
-            .args([
-                "--epochs",
-                "1",
-                "--skip",
-                "400",
-                "--val-skip",
-                "400",
-                "--hidden",
-                "8",
-            ])
-            .args([
-                "--stages",
-                "1",
-                "--conv-channels",
-                "8",
-                "--batch",
-                "16",
-                "--quiet",
-            ])
+            .args(["--epochs", "1"])
+            .args(TINY_TRAINING)
             .output()
             .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -338,26 +338,8 @@ fn reruns_keep_what_the_user_added_to_an_output() {
             "--out".into(),
             sb.s("ck"),
         ];
-        a.extend(
-            [
-                "--epochs",
-                "2",
-                "--skip",
-                "400",
-                "--val-skip",
-                "400",
-                "--hidden",
-                "8",
-                "--stages",
-                "1",
-                "--conv-channels",
-                "8",
-                "--batch",
-                "16",
-                "--quiet",
-            ]
-            .map(String::from),
-        );
+        a.extend(["--epochs", "2"].map(String::from));
+        a.extend(TINY_TRAINING.iter().map(|x| x.to_string()));
         a.extend(extra.iter().map(|x| x.to_string()));
         sb.ok(&strs(&a));
     };

@@ -77,22 +77,26 @@ fn collected_runs_make_tables_and_figures() {
         assert!((0.0..1.0).contains(&phase), "{r}");
     }
     let commands = t.join("commands.txt");
-    std::fs::write(&commands, "neft train ...\n").unwrap();
-    let res = t.join("results");
-    for run in ["small-seed1", "small-seed2"] {
-        let out = res.join(run);
-        ok(&[
+    let collect = |eval: &Path, commands: &Path, out: &Path| {
+        neft(&[
             "results",
             "collect",
             "--checkpoint",
             s(&ck),
             "--eval",
-            s(&ev),
+            s(eval),
             "--commands",
-            s(&commands),
+            s(commands),
             "--out",
-            s(&out),
-        ]);
+            s(out),
+        ])
+    };
+    std::fs::write(&commands, "neft train ...\n").unwrap();
+    let res = t.join("results");
+    for run in ["small-seed1", "small-seed2"] {
+        let out = res.join(run);
+        let o = collect(&ev, &commands, &out);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         for f in [
             "config.json",
             "state.json",
@@ -112,18 +116,7 @@ fn collected_runs_make_tables_and_figures() {
     let own = t.join("own");
     std::fs::create_dir(&own).unwrap();
     std::fs::write(own.join("notes.txt"), "mine").unwrap();
-    let o = neft(&[
-        "results",
-        "collect",
-        "--checkpoint",
-        s(&ck),
-        "--eval",
-        s(&ev),
-        "--commands",
-        s(&commands),
-        "--out",
-        s(&own),
-    ]);
+    let o = collect(&ev, &commands, &own);
     assert!(!o.status.success());
     assert!(
         String::from_utf8_lossy(&o.stderr).contains("is not a previous output of `neft results`")
@@ -134,18 +127,7 @@ fn collected_runs_make_tables_and_figures() {
     );
     // Never inside its own inputs.
     let inside = ck.join("collected");
-    let o = neft(&[
-        "results",
-        "collect",
-        "--checkpoint",
-        s(&ck),
-        "--eval",
-        s(&ev),
-        "--commands",
-        s(&commands),
-        "--out",
-        s(&inside),
-    ]);
+    let o = collect(&ev, &commands, &inside);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("is inside the input"), "{err}");
@@ -187,18 +169,7 @@ fn collected_runs_make_tables_and_figures() {
         r[field] = value;
         std::fs::write(other.join("mpjpe.json"), r.to_string()).unwrap();
         let out = t.join("mismatch");
-        let o = neft(&[
-            "results",
-            "collect",
-            "--checkpoint",
-            s(&ck),
-            "--eval",
-            s(&other),
-            "--commands",
-            s(commands),
-            "--out",
-            s(&out),
-        ]);
+        let o = collect(&other, commands, &out);
         assert!(!o.status.success());
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains(want), "{err}");

@@ -58,6 +58,23 @@ pub fn is_own_png(path: &Path) -> bool {
         .any(|t| t.keyword == SOFTWARE.0 && t.text == SOFTWARE.1)
 }
 
+/// Draw a `width`×`height` plot on a white background with `draw`, and write it to
+/// `path` with [`save_png`].
+fn draw_png(
+    path: &Path,
+    (width, height): (u32, u32),
+    draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    let mut pixels = vec![0u8; width as usize * height as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        draw(&root)?;
+        root.present().map_err(plot_err)?;
+    }
+    save_png(path, width, height, &pixels)
+}
+
 /// Write the RGB `pixels` to `path` as a PNG, atomically (a temporary sibling,
 /// then a rename). An existing file is replaced only when it is a plot this
 /// program wrote; anything else there is refused and left as it was.
@@ -145,14 +162,10 @@ pub fn training_curves(
     train_loss: &[f64],
     val_mpjpe: &[f64],
 ) -> anyhow::Result<()> {
-    let (width, height) = (800, 500);
-    let mut pixels = vec![0u8; width as usize * height as usize * 3];
-    {
-        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
-        root.fill(&WHITE).map_err(plot_err)?;
+    draw_png(path, (800, 500), |root| {
         let n = train_loss.len().max(1);
         let (lo, hi) = range_of(train_loss.iter().chain(val_mpjpe).copied());
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(root)
             .caption(
                 format!("{name}: training loss and validation MPJPE"),
                 ("sans-serif", 22),
@@ -203,9 +216,8 @@ pub fn training_curves(
             .border_style(BLACK)
             .draw()
             .map_err(plot_err)?;
-        root.present().map_err(plot_err)?;
-    }
-    save_png(path, width, height, &pixels)
+        Ok(())
+    })
 }
 
 /// MPJPE (mm) per future frame (ms) for several models.
@@ -215,15 +227,11 @@ pub fn mpjpe_per_frame(
     frames_ms: &[f64],
     series: &[(String, Vec<f64>)],
 ) -> anyhow::Result<()> {
-    let (width, height) = (800, 500);
-    let mut pixels = vec![0u8; width as usize * height as usize * 3];
-    {
-        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
-        root.fill(&WHITE).map_err(plot_err)?;
+    draw_png(path, (800, 500), |root| {
         let (lo, hi) = range_of(series.iter().flat_map(|(_, v)| v.iter().copied()));
         let x0 = frames_ms.first().copied().unwrap_or(0.0);
         let x1 = frames_ms.last().copied().unwrap_or(1.0).max(x0 + 1.0);
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(root)
             .caption(title, ("sans-serif", 22))
             .margin(12)
             .x_label_area_size(40)
@@ -240,9 +248,8 @@ pub fn mpjpe_per_frame(
             .map_err(plot_err)?;
         draw_lines(&mut chart, frames_ms, series)?;
         draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
-        root.present().map_err(plot_err)?;
-    }
-    save_png(path, width, height, &pixels)
+        Ok(())
+    })
 }
 
 /// One curve per model on two panels: training loss (left) and validation MPJPE
@@ -251,11 +258,7 @@ pub fn training_comparison(
     path: &Path,
     series: &[(String, Vec<f64>, Vec<f64>)],
 ) -> anyhow::Result<()> {
-    let (width, height) = (1400, 560);
-    let mut pixels = vec![0u8; width as usize * height as usize * 3];
-    {
-        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
-        root.fill(&WHITE).map_err(plot_err)?;
+    draw_png(path, (1400, 560), |root| {
         let panels = root.split_evenly((1, 2));
         for (p, (area, title)) in panels
             .iter()
@@ -295,9 +298,8 @@ pub fn training_comparison(
             draw_lines(&mut chart, &xs, &ys)?;
             draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         }
-        root.present().map_err(plot_err)?;
-    }
-    save_png(path, width, height, &pixels)
+        Ok(())
+    })
 }
 
 /// MPJPE (mm) against the gait phase of the first predicted frame, one curve per
@@ -310,17 +312,13 @@ pub fn mpjpe_by_phase(
     placements: &[(String, f64)],
 ) -> anyhow::Result<()> {
     const HEIGHT: u32 = 560;
-    let (width, height) = (1000, HEIGHT);
-    let mut pixels = vec![0u8; width as usize * height as usize * 3];
-    {
-        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
-        root.fill(&WHITE).map_err(plot_err)?;
+    draw_png(path, (1000, HEIGHT), |root| {
         let (lo, hi) = range_of(series.iter().flat_map(|(_, v)| v.iter().copied()));
         // Room below the curves for the legend (about 22 px a series in a plot area
         // about 130 px shorter than the image), so that it hides none of them.
         let legend = ((series.len() as f64 * 22.0 + 16.0) / (HEIGHT as f64 - 130.0)).min(0.6);
         let lo = lo - (hi - lo) * legend / (1.0 - legend);
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(root)
             .caption(title, ("sans-serif", 22))
             .margin(12)
             .x_label_area_size(40)
@@ -352,7 +350,6 @@ pub fn mpjpe_by_phase(
         }
         draw_lines(&mut chart, bin_centres, series)?;
         draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
-        root.present().map_err(plot_err)?;
-    }
-    save_png(path, width, height, &pixels)
+        Ok(())
+    })
 }
