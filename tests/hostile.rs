@@ -704,13 +704,16 @@ fn numbers_are_bounded_before_use() {
         "--out",
         "x",
     ];
-    for bad in [0.0, -50.0, 0.25, 1e300] {
-        doc["sequences"][1]["period"] = serde_json::json!(bad);
+    let write = |doc: &serde_json::Value| {
         std::fs::write(
             sb.p("retimed/manifest.json"),
-            serde_json::to_string_pretty(&doc).unwrap(),
+            serde_json::to_string_pretty(doc).unwrap(),
         )
-        .unwrap();
+        .unwrap()
+    };
+    for bad in [0.0, -50.0, 0.25, 1e300] {
+        doc["sequences"][1]["period"] = serde_json::json!(bad);
+        write(&doc);
         sb.refused(
             &export,
             1,
@@ -722,11 +725,7 @@ fn numbers_are_bounded_before_use() {
         );
     }
     doc["sequences"][1] = doc["sequences"][0].clone();
-    std::fs::write(
-        sb.p("retimed/manifest.json"),
-        serde_json::to_string_pretty(&doc).unwrap(),
-    )
-    .unwrap();
+    write(&doc);
     sb.refused(
         &export,
         1,
