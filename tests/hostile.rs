@@ -691,6 +691,23 @@ fn numbers_are_bounded_before_use() {
     );
     // Periods read from a retimed folder's manifest, edited by hand.
     sb.ok(&strs(&retime(&sb, "data", &sb.s("retimed"))));
+    // An anchor CSV beside a retimed folder would be ignored: refused instead.
+    sb.refused(
+        &[
+            "train",
+            "--data",
+            "retimed",
+            "--anchors",
+            "anchors.csv",
+            "--out",
+            "t",
+        ],
+        1,
+        &[
+            "--anchors anchors.csv: retimed is a retimed folder",
+            "drop --anchors",
+        ],
+    );
     let manifest = std::fs::read_to_string(sb.p("retimed/manifest.json")).unwrap();
     let mut doc: serde_json::Value = serde_json::from_str(&manifest).unwrap();
     let export = [

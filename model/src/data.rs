@@ -57,9 +57,17 @@ impl PeriodSource {
     pub fn for_folder(dir: &Path, anchors: Option<&Path>) -> anyhow::Result<PeriodSource> {
         anyhow::ensure!(dir.is_dir(), "data folder {} does not exist", dir.display());
         let m = dir.join(motion::manifest::MANIFEST_FILE);
+        let retimed = m.is_file() && motion::manifest::stage_of(dir).as_deref() != Some("synth");
+        if let (true, Some(a)) = (retimed, anchors) {
+            anyhow::bail!(
+                "--anchors {}: {} is a retimed folder, whose manifest gives the periods; drop --anchors",
+                a.display(),
+                dir.display()
+            );
+        }
         let own_csv = dir.join("anchors.csv");
         let anchors = anchors.or_else(|| own_csv.is_file().then_some(own_csv.as_path()));
-        if m.is_file() && motion::manifest::stage_of(dir).as_deref() != Some("synth") {
+        if retimed {
             return Ok(PeriodSource::Manifest(
                 retime::manifest::RetimeManifest::read(dir)?,
                 m,
