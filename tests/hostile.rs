@@ -762,6 +762,21 @@ fn numbers_are_bounded_before_use() {
         "synth-export",
     ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("prediction:"));
+    // An anchor CSV row for a sequence the folder lacks names the CSV's line.
+    std::fs::create_dir_all(sb.p("one/S5")).unwrap();
+    std::fs::copy(sb.p("data/S5/walking_1.txt"), sb.p("one/S5/walking_1.txt")).unwrap();
+    sb.refused(
+        &[
+            "anchors",
+            "compare",
+            "--data",
+            "one",
+            "--anchors",
+            "anchors.csv",
+        ],
+        1,
+        &["anchors.csv:3: Dataset: walking2_s5.txt names S5/walking_2, which is not in one"],
+    );
     // A sequence shorter than one history has no prediction to export.
     let text = std::fs::read_to_string(sb.p("data/S5/walking_1.txt")).unwrap();
     std::fs::create_dir_all(sb.p("short/S5")).unwrap();

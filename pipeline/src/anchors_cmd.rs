@@ -40,6 +40,18 @@ pub fn run(c: &AnchorsCommand) -> Result<()> {
             tolerance,
         } => {
             let table = read_csv(anchors)?;
+            // Every row's sequence present before anything is printed.
+            for e in &table.entries {
+                anyhow::ensure!(
+                    e.id.path_in(data).is_file(),
+                    "{}:{}: Dataset: {} names {}, which is not in {}",
+                    anchors.display(),
+                    e.line,
+                    e.id.csv_name(),
+                    e.id,
+                    data.display()
+                );
+            }
             let (mut hit, mut total) = (0, 0);
             println!(
                 "{:<24} {:>8} {:>8} {:>8} {:>7}",
