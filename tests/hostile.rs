@@ -765,7 +765,7 @@ fn numbers_are_bounded_before_use() {
     // An anchor CSV row for a sequence the folder lacks names the CSV's line.
     std::fs::create_dir_all(sb.p("one/S5")).unwrap();
     std::fs::copy(sb.p("data/S5/walking_1.txt"), sb.p("one/S5/walking_1.txt")).unwrap();
-    sb.refused(
+    let o = sb.refused(
         &[
             "anchors",
             "compare",
@@ -777,6 +777,7 @@ fn numbers_are_bounded_before_use() {
         1,
         &["anchors.csv:3: Dataset: walking2_s5.txt names S5/walking_2, which is not in one"],
     );
+    assert!(o.stdout.is_empty(), "printed before failing");
     // A sequence shorter than one history has no prediction to export.
     let text = std::fs::read_to_string(sb.p("data/S5/walking_1.txt")).unwrap();
     std::fs::create_dir_all(sb.p("short/S5")).unwrap();
