@@ -78,9 +78,6 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 /// Largest joint position accepted on stdin (mm).
 pub const MAX_POSITION_MM: f64 = 1e7;
 
-/// One stdin line: 99 expmap values (converted by forward kinematics, root
-/// zeroed) or 96 joint positions (mm). Values must be finite and within
-/// ±[`motion::format::MAX_ABS_VALUE`] (expmap) or ±[`MAX_POSITION_MM`].
 /// A field as an error shows it: at most 40 characters, control characters escaped.
 fn shown(field: &str) -> String {
     let mut out: String = field
@@ -97,6 +94,9 @@ fn shown(field: &str) -> String {
 /// The longest line `neft predict` reads (99 numbers need far fewer bytes).
 const MAX_LINE: usize = 64 * 1024;
 
+/// One stdin line: 99 expmap values (converted by forward kinematics, root
+/// zeroed) or 96 joint positions (mm). Values must be finite and within
+/// ±[`motion::format::MAX_ABS_VALUE`] (expmap) or ±[`MAX_POSITION_MM`].
 pub fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
     let mut vals: Vec<f64> = Vec::with_capacity(99);
     for (i, s) in line
