@@ -762,6 +762,45 @@ fn numbers_are_bounded_before_use() {
         "synth-export",
     ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("prediction:"));
+    // Its manifest, edited, is checked before a render trusts it.
+    let text = std::fs::read_to_string(sb.p("synth-export/manifest.json")).unwrap();
+    let mut doc: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for (field, bad, want) in [
+        (
+            "copied_frames",
+            serde_json::json!(1_000_000_000_000u64),
+            "prediction.copied_frames 1000000000000 is more than",
+        ),
+        ("copied_frames", serde_json::json!(-1), "not valid JSON"),
+        (
+            "period_25hz",
+            serde_json::json!(1e300),
+            "prediction.period_25hz",
+        ),
+    ] {
+        let kept = doc["prediction"][field].clone();
+        doc["prediction"][field] = bad;
+        std::fs::write(sb.p("synth-export/manifest.json"), doc.to_string()).unwrap();
+        sb.refused(
+            &[
+                "render",
+                "--input",
+                "synth-export",
+                "--out",
+                "r-edit",
+                "--engine",
+                "builtin",
+                "--size",
+                "16",
+                "--frames",
+                "0..2",
+            ],
+            1,
+            &["synth-export/manifest.json", want],
+        );
+        doc["prediction"][field] = kept;
+    }
+    std::fs::write(sb.p("synth-export/manifest.json"), text).unwrap();
     // An anchor CSV row for a sequence the folder lacks names the CSV's line.
     std::fs::create_dir_all(sb.p("one/S5")).unwrap();
     std::fs::copy(sb.p("data/S5/walking_1.txt"), sb.p("one/S5/walking_1.txt")).unwrap();

@@ -507,6 +507,33 @@ pub fn check_args(a: &RenderArgs) -> Result<(Engine, FrameSelection, View)> {
 pub fn run(a: &RenderArgs) -> Result<()> {
     let t0 = Instant::now();
     let (engine, selection, view) = check_args(a)?;
+    // An export folder's manifest says which prediction frames are copied ground
+    // truth and the cycle period: read whole and checked, never half-trusted.
+    let export: Option<ExportManifest> = match a.input.as_deref() {
+        Some(d) if motion::manifest::stage_of(d).as_deref() == Some("export") => {
+            let (path, m): (PathBuf, ExportManifest) = manifest::read(d, "unreadable")?;
+            if let Some(p) = &m.prediction {
+                if let Some(t) = p.period_25hz {
+                    anyhow::ensure!(
+                        t.is_finite() && t > 0.0 && t <= model::config::MAX_PERIOD_25HZ,
+                        "{}: prediction.period_25hz {t} is not a period (above 0, at most {})",
+                        path.display(),
+                        model::config::MAX_PERIOD_25HZ
+                    );
+                }
+                if let Some(c) = p.copied_frames {
+                    anyhow::ensure!(
+                        c <= p.horizon.len(),
+                        "{}: prediction.copied_frames {c} is more than the {} frames the prediction has",
+                        path.display(),
+                        p.horizon.len()
+                    );
+                }
+            }
+            Some(m)
+        }
+        _ => None,
+    };
     // Scratch space (BVH files of --data input), removed however the run ends.
     // (A killed run's is removed by the next run.)
     let work = motion::atomic::ScratchDir::new("render")?;
@@ -520,8 +547,6 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         .map(PathBuf::as_path)
         .collect();
     motion::atomic::claim_in_place(&a.out, "render", &inputs)?;
-    // The export rendered, if any: its model and its copied frames.
-    let export: Option<ExportManifest> = a.input.as_deref().and_then(manifest::read_in);
 
     let mut inputs = Vec::new();
     let mut seq_entries = Vec::new();
