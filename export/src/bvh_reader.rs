@@ -32,11 +32,12 @@ pub const MAX_ABS_VALUE: f64 = 1e9;
 /// A problem with a BVH file, located by line, column and token.
 #[derive(Debug, thiserror::Error)]
 pub enum BvhError {
-    #[error("{}: cannot read: {source}", path.display())]
+    // The I/O error is part of the message, not a source: a chain of errors
+    // prints it once.
+    #[error("{}: cannot read: {error}", path.display())]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("{}:{line}:{column}: {message}, found {token:?}", path.display())]
     Syntax {
@@ -175,9 +176,9 @@ fn checked_number(t: &str) -> Result<f64, String> {
 impl Bvh {
     /// Read and parse a BVH file.
     pub fn read(path: &Path) -> Result<Bvh, BvhError> {
-        let bytes = motion::format::read_input(path).map_err(|source| BvhError::Io {
+        let bytes = motion::format::read_input(path).map_err(|error| BvhError::Io {
             path: path.into(),
-            source,
+            error,
         })?;
         let text = String::from_utf8(bytes).map_err(|e| {
             let valid = &e.as_bytes()[..e.utf8_error().valid_up_to()];
