@@ -710,17 +710,23 @@ fn numbers_are_bounded_before_use() {
     );
     let manifest = std::fs::read_to_string(sb.p("retimed/manifest.json")).unwrap();
     let mut doc: serde_json::Value = serde_json::from_str(&manifest).unwrap();
-    let export = [
-        "export",
-        "--data",
-        "retimed",
-        "--sequence",
-        "S5/walking_1",
-        "--checkpoint",
-        &ck,
-        "--out",
-        "x",
-    ];
+    // `neft export` of S5/walking_1 from `data` with the tiny checkpoint.
+    let export_from = |data: &str, out: &str| {
+        [
+            "export",
+            "--data",
+            data,
+            "--sequence",
+            "S5/walking_1",
+            "--checkpoint",
+            &ck,
+            "--out",
+            out,
+        ]
+        .map(String::from)
+    };
+    let export = export_from("retimed", "x");
+    let export = strs(&export);
     let write = |doc: &serde_json::Value| {
         std::fs::write(
             sb.p("retimed/manifest.json"),
@@ -750,17 +756,10 @@ fn numbers_are_bounded_before_use() {
     );
     // A synthetic folder's manifest is not a retimed folder's: its anchor CSV gives
     // the period, as for `neft eval`.
-    let o = sb.ok(&[
-        "export",
-        "--data",
+    let o = sb.ok(&strs(&export_from(
         synth().to_str().unwrap(),
-        "--sequence",
-        "S5/walking_1",
-        "--checkpoint",
-        &ck,
-        "--out",
         "synth-export",
-    ]);
+    )));
     assert!(String::from_utf8_lossy(&o.stderr).contains("prediction:"));
     // Its manifest, edited, is checked before a render trusts it.
     let text = std::fs::read_to_string(sb.p("synth-export/manifest.json")).unwrap();
@@ -823,17 +822,7 @@ fn numbers_are_bounded_before_use() {
     let head: Vec<&str> = text.lines().take(100).collect();
     std::fs::write(sb.p("short/S5/walking_1.txt"), head.join("\n") + "\n").unwrap();
     sb.refused(
-        &[
-            "export",
-            "--data",
-            "short",
-            "--sequence",
-            "S5/walking_1",
-            "--checkpoint",
-            &ck,
-            "--out",
-            "x",
-        ],
+        &strs(&export_from("short", "x")),
         1,
         &[
             "walking_1.txt: 50 frames at 25 Hz",

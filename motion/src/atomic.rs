@@ -284,11 +284,10 @@ pub struct StagingDir {
 
 impl StagingDir {
     /// Start building the output folder `target` of `stage`, after
-    /// [`check_output`]; the staged folder gets the stage's [`OUTPUT_MARKER`].
+    /// [`check_output`]; the committed folder gets the stage's [`OUTPUT_MARKER`].
     pub fn for_stage(target: &Path, stage: &str, inputs: &[&Path]) -> std::io::Result<Self> {
         let resolved = check_output(target, stage, inputs)?;
         let mut s = StagingDir::new(&resolved)?;
-        write_file(&s.tmp.join(OUTPUT_MARKER), marker_text(stage).as_bytes())?;
         s.stage = Some(stage.to_string());
         Ok(s)
     }

@@ -29,7 +29,7 @@ pub struct EvalArgs {
     #[arg(long, num_args = 1.., conflicts_with_all = ["checkpoint", "data", "out", "anchors", "zero_older"])]
     pub compare: Vec<PathBuf>,
     /// With --compare: also plot MPJPE per future frame to this PNG.
-    #[arg(long, requires = "compare")]
+    #[arg(long)]
     pub plot: Option<PathBuf>,
     /// Precision of the matrix products: f32 (the default: the reported error
     /// is the weights', whatever they were trained in), or bf16 (f32

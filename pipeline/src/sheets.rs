@@ -247,9 +247,26 @@ fn frames_in(dir: &Path) -> Result<Vec<usize>> {
     Ok(out)
 }
 
+/// `neft sheets`' flags resolved against the preset, checked, with the template.
+struct Settings {
+    cell: u32,
+    checkpoint: String,
+    controlnet: String,
+    strength: f64,
+    steps: u32,
+    cfg: f64,
+    sampler: &'static str,
+    scheduler: &'static str,
+    template: Template,
+}
+
 /// The checks of `neft sheets`' flags that need no input (for `neft all`, before
 /// any stage runs); [`run`] makes them too.
 pub fn check_args(a: &SheetsArgs) -> Result<()> {
+    settings(a).map(drop)
+}
+
+fn settings(a: &SheetsArgs) -> Result<Settings> {
     anyhow::ensure!(a.k >= 1, "--k must be at least 1");
     anyhow::ensure!(!a.seeds.is_empty(), "--seeds: give at least one seed");
     let d = a.preset.defaults();
@@ -287,21 +304,32 @@ pub fn check_args(a: &SheetsArgs) -> Result<()> {
         cfg.is_finite() && (0.0..=100.0).contains(&cfg),
         "--cfg {cfg}: expected 0 to 100"
     );
-    load_template(a)?;
-    Ok(())
+    Ok(Settings {
+        cell,
+        checkpoint: a.checkpoint.clone().unwrap_or_else(|| d.checkpoint.into()),
+        controlnet: a.controlnet.clone().unwrap_or_else(|| d.controlnet.into()),
+        strength,
+        steps,
+        cfg,
+        sampler: d.sampler,
+        scheduler: d.scheduler,
+        template: load_template(a)?,
+    })
 }
 
 pub fn run(a: &SheetsArgs) -> Result<()> {
     let t0 = Instant::now();
-    check_args(a)?;
-    let d = a.preset.defaults();
-    let cell = a.cell.unwrap_or(d.cell);
-    let checkpoint = a.checkpoint.clone().unwrap_or_else(|| d.checkpoint.into());
-    let controlnet = a.controlnet.clone().unwrap_or_else(|| d.controlnet.into());
-    let strength = a.strength.unwrap_or(d.strength);
-    let steps = a.steps.unwrap_or(d.steps);
-    let cfg = a.cfg.unwrap_or(d.cfg);
-    let template = load_template(a)?;
+    let Settings {
+        cell,
+        checkpoint,
+        controlnet,
+        strength,
+        steps,
+        cfg,
+        sampler,
+        scheduler,
+        template,
+    } = settings(a)?;
     let (manifest_path, manifest): (PathBuf, RenderManifest) =
         manifest::read(&a.render, "no render manifest (run `neft render` first)")?;
     let sequences = &manifest.sequences;
@@ -351,9 +379,7 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
             }
             // Leading prediction frames that are copied ground truth make no comparison.
             let first = info.copied_frames.unwrap_or(0);
-            if first > 0 {
-                copied = copied.max(first);
-            }
+            copied = copied.max(first);
             let listed: Vec<usize> = listed_all.into_iter().filter(|&f| f >= first).collect();
             common = Some(match common {
                 None => listed,
@@ -490,8 +516,8 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
                 ("strength", json!(strength)),
                 ("steps", json!(steps)),
                 ("cfg", json!(cfg)),
-                ("sampler", json!(d.sampler)),
-                ("scheduler", json!(d.scheduler)),
+                ("sampler", json!(sampler)),
+                ("scheduler", json!(scheduler)),
                 (
                     "prefix",
                     json!(format!("{}_{stem}", job.sequence.replace('/', "_"))),
@@ -597,8 +623,8 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
             strength,
             steps,
             cfg,
-            sampler: d.sampler.into(),
-            scheduler: d.scheduler.into(),
+            sampler: sampler.into(),
+            scheduler: scheduler.into(),
             positive: a.positive.clone(),
             negative: a.negative.clone(),
         },

@@ -109,12 +109,17 @@ impl RetimeManifest {
         for (i, s) in self.sequences.iter().enumerate() {
             // The requested period may be below the output's (rounding lifts it).
             for (name, v, min, least) in [
-                ("period", s.period, MIN_PERIOD, "at least 2"),
+                (
+                    "period",
+                    s.period,
+                    MIN_PERIOD,
+                    format!("at least {MIN_PERIOD}"),
+                ),
                 (
                     "period_requested",
                     s.period_requested,
                     f64::MIN_POSITIVE,
-                    "above 0",
+                    "above 0".to_string(),
                 ),
             ] {
                 if !(v.is_finite() && (min..=MAX_PERIOD).contains(&v)) {

@@ -66,17 +66,23 @@ impl Filled {
 
 /// Every `{{name}}` in `s`, with its byte offset.
 fn placeholders_in(s: &str) -> Vec<(usize, &str)> {
+    scan_placeholders(s).0
+}
+
+/// Every `{{name}}` in `s` with its byte offset, and the offset of a `{{` that no
+/// `}}` closes, if any (the scan stops there).
+fn scan_placeholders(s: &str) -> (Vec<(usize, &str)>, Option<usize>) {
     let mut out = Vec::new();
     let mut rest = 0;
     while let Some(a) = s[rest..].find("{{") {
         let start = rest + a;
         let Some(b) = s[start + 2..].find("}}") else {
-            break;
+            return (out, Some(start));
         };
         out.push((start, s[start + 2..start + 2 + b].trim()));
         rest = start + 2 + b + 2;
     }
-    out
+    (out, None)
 }
 
 impl Template {
@@ -114,19 +120,15 @@ impl Template {
         let mut used = BTreeSet::new();
         let mut unclosed = None;
         walk_strings(&self.value, &mut Vec::new(), &mut |path, s| {
-            let found = placeholders_in(s);
+            let (found, open) = scan_placeholders(s);
             for (_, name) in &found {
                 used.insert(name.to_string());
                 if !PLACEHOLDERS.contains(name) {
                     bad.push((path.join("."), name.to_string()));
                 }
             }
-            // A `{{` after the last placeholder that no `}}` closes.
-            let after = found.last().map_or(0, |(at, n)| {
-                at + s[*at..].find("}}").map_or(n.len(), |e| e + 2)
-            });
-            if let (None, Some(open)) = (&unclosed, s[after..].find("{{")) {
-                let frag: String = s[after + open..]
+            if let (None, Some(open)) = (&unclosed, open) {
+                let frag: String = s[open..]
                     .chars()
                     .take_while(|c| *c != '"' && *c != '\\')
                     .take(20)
