@@ -754,6 +754,43 @@ fn numbers_are_bounded_before_use() {
         1,
         &["sequences[1].id", "S5/walking_1 is listed twice"],
     );
+    // A retimed folder that lost a file, or whose file was cut after retiming, is
+    // damaged: refused by the stages that read it, naming the manifest's entry.
+    std::fs::write(sb.p("retimed/manifest.json"), &manifest).unwrap();
+    let eval = [
+        "eval",
+        "--checkpoint",
+        &ck,
+        "--data",
+        "retimed",
+        "--out",
+        "ev",
+    ];
+    std::fs::rename(sb.p("retimed/S5/walking_2.txt"), sb.p("walking_2.kept")).unwrap();
+    sb.refused(
+        &eval,
+        1,
+        &[
+            "retimed/manifest.json:",
+            "sequences[1].id",
+            "S5/walking_2 is listed but its file",
+            "is missing",
+        ],
+    );
+    std::fs::rename(sb.p("walking_2.kept"), sb.p("retimed/S5/walking_2.txt")).unwrap();
+    let mut doc: serde_json::Value = serde_json::from_str(&manifest).unwrap();
+    let written = doc["sequences"][0]["frames_out"].as_u64().unwrap();
+    doc["sequences"][0]["frames_out"] = serde_json::json!(written + 1);
+    write(&doc);
+    let cut = [
+        "retimed/manifest.json:",
+        "sequences[0].frames_out (S5/walking_1)",
+        &format!("{} frames written, but", written + 1),
+        &format!("has {written}; retime again"),
+    ];
+    sb.refused(&eval, 1, &cut);
+    sb.refused(&export, 1, &cut);
+    std::fs::write(sb.p("retimed/manifest.json"), &manifest).unwrap();
     // A synthetic folder's manifest is not a retimed folder's: its anchor CSV gives
     // the period, as for `neft eval`.
     let o = sb.ok(&strs(&export_from(

@@ -108,11 +108,21 @@ impl PeriodSource {
 /// Load the walking sequences of `subjects` from a data folder (raw or retimed).
 pub fn load(dir: &Path, subjects: &[u32], periods: &PeriodSource) -> anyhow::Result<Vec<Sequence>> {
     let found = motion::dataset::discover(dir)?;
+    let wanted =
+        |id: &SequenceId| subjects.contains(&id.subject) && ACTIONS.contains(&id.action.as_str());
+    let manifest = match periods {
+        PeriodSource::Manifest(m, _) => {
+            let ids: Vec<_> = found.iter().map(|(id, _)| id).collect();
+            m.check_present(dir, &ids, wanted)?;
+            Some(m)
+        }
+        _ => None,
+    };
     let mut out = Vec::new();
     for &s in subjects {
         let mine: Vec<_> = found
             .iter()
-            .filter(|(id, _)| id.subject == s && ACTIONS.contains(&id.action.as_str()))
+            .filter(|(id, _)| id.subject == s && wanted(id))
             .collect();
         anyhow::ensure!(
             !mine.is_empty(),
@@ -122,6 +132,9 @@ pub fn load(dir: &Path, subjects: &[u32], periods: &PeriodSource) -> anyhow::Res
         );
         for (id, path) in mine {
             let motion = motion::format::read_motion(path)?;
+            if let Some(m) = manifest {
+                m.check_frames(dir, id, motion.len())?;
+            }
             let poses = motion::fk::positions(
                 &motion,
                 FkOptions {

@@ -23,6 +23,7 @@ use crate::manifest::{
 use anyhow::{bail, Context, Result};
 use export::sequence::{export_ground_truth, export_prediction, rolling_prediction, Format};
 use indicatif::{ProgressBar, ProgressStyle};
+use model::data::PeriodSource;
 use motion::dataset::SequenceId;
 use motion::fk::{positions, root_trajectory, FkOptions, Pose};
 use motion::manifest::{sha256_file, MANIFEST_FILE};
@@ -129,12 +130,11 @@ impl PosePredictor for model::Predictor {
 /// The sequence's period (25 Hz frames) and where it came from: the data folder's
 /// retiming manifest (or a synthetic folder's own anchor CSV), as `neft eval`
 /// finds it, else `--period`; `None` when neither gives one.
-fn period_for(a: &ExportArgs) -> Result<Option<(f64, String)>> {
-    let source = model::data::PeriodSource::for_folder(&a.data, None)?;
-    let from = match &source {
-        model::data::PeriodSource::Manifest(_, p) => format!("retiming manifest {}", p.display()),
-        model::data::PeriodSource::Anchors(_, p) => format!("anchor CSV {}", p.display()),
-        model::data::PeriodSource::None => String::new(),
+fn period_for(a: &ExportArgs, source: &PeriodSource) -> Result<Option<(f64, String)>> {
+    let from = match source {
+        PeriodSource::Manifest(_, p) => format!("retiming manifest {}", p.display()),
+        PeriodSource::Anchors(_, p) => format!("anchor CSV {}", p.display()),
+        PeriodSource::None => String::new(),
     };
     if let Some(p) = source.period_25hz(&a.sequence)? {
         if a.period.is_some() {
@@ -150,8 +150,12 @@ fn period_for(a: &ExportArgs) -> Result<Option<(f64, String)>> {
 }
 
 /// The period a predictor is called with: required by multi-window models.
-fn model_period(a: &ExportArgs, model: &dyn PosePredictor) -> Result<(f64, String)> {
-    match period_for(a)? {
+fn model_period(
+    a: &ExportArgs,
+    source: &PeriodSource,
+    model: &dyn PosePredictor,
+) -> Result<(f64, String)> {
+    match period_for(a, source)? {
         Some(p) => Ok(p),
         None if !model.needs_period() => Ok((0.0, "not needed (one window)".into())),
         None => bail!(
@@ -227,11 +231,15 @@ pub fn run(a: &ExportArgs) -> Result<()> {
     let src = a.sequence.path_in(&a.data);
     let motion = motion::format::read_motion(&src)?;
     anyhow::ensure!(!motion.is_empty(), "{}: no frames", src.display());
+    let periods = PeriodSource::for_folder(&a.data, None)?;
+    if let PeriodSource::Manifest(m, _) = &periods {
+        m.check_frames(&a.data, &a.sequence, motion.len())?;
+    }
     // Load the model and its period before writing anything.
     let predictor = match &a.checkpoint {
         Some(c) => {
             let model = load_predictor(c)?;
-            let period = model_period(a, model.as_ref())?;
+            let period = model_period(a, &periods, model.as_ref())?;
             Some((model, period))
         }
         None => None,

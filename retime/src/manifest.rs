@@ -147,4 +147,69 @@ impl RetimeManifest {
     pub fn sequence(&self, id: &SequenceId) -> Option<&RetimedSequence> {
         self.sequences.iter().find(|s| &s.id == id)
     }
+
+    /// Every listed sequence that `wanted` selects has its file in `dir` (one of
+    /// `found`): a folder that lost a file is damaged, not smaller.
+    pub fn check_present(
+        &self,
+        dir: &Path,
+        found: &[&SequenceId],
+        wanted: impl Fn(&SequenceId) -> bool,
+    ) -> Result<(), motion::DataError> {
+        for (i, s) in self.sequences.iter().enumerate() {
+            if wanted(&s.id) && !found.contains(&&s.id) {
+                let path = dir.join(MANIFEST_FILE);
+                return Err(motion::DataError::Field {
+                    line: entry_line(&path, i),
+                    path,
+                    field: format!("sequences[{i}].id"),
+                    message: format!(
+                        "{} is listed but its file {} is missing; retime again",
+                        s.id,
+                        s.id.path_in(dir).display()
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The file of `id` as read has the frames the manifest says were written: one
+    /// that differs was edited or cut after retiming, and its cycles no longer
+    /// last one period.
+    pub fn check_frames(
+        &self,
+        dir: &Path,
+        id: &SequenceId,
+        frames: usize,
+    ) -> Result<(), motion::DataError> {
+        let Some((i, s)) = self.sequences.iter().enumerate().find(|(_, s)| &s.id == id) else {
+            return Ok(());
+        };
+        if s.frames_out == frames {
+            return Ok(());
+        }
+        let path = dir.join(MANIFEST_FILE);
+        Err(motion::DataError::Field {
+            line: entry_line(&path, i),
+            path,
+            field: format!("sequences[{i}].frames_out ({id})"),
+            message: format!(
+                "{} frames written, but {} has {frames}; retime again",
+                s.frames_out,
+                id.path_in(dir).display()
+            ),
+        })
+    }
+}
+
+/// The line of the `i`-th sequence's `"id"` in a (pretty-printed) manifest, 0 when
+/// it cannot be read again; only for messages.
+fn entry_line(path: &Path, i: usize) -> usize {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return 0;
+    };
+    text.match_indices("\"id\":")
+        .nth(i)
+        .map_or(0, |(at, _)| text[..at].lines().count())
 }
