@@ -395,6 +395,21 @@ fn reruns_keep_what_the_user_added_to_an_output() {
         2,
         &["cannot be used with"],
     );
+    sb.refused(
+        &[
+            "eval",
+            "--checkpoint",
+            "ck",
+            "--data",
+            "data",
+            "--out",
+            "e2",
+            "--dense-step",
+            "3",
+        ],
+        1,
+        &["--dense-step applies to --protocol dense only"],
+    );
     sb.refused(&strs(&plot("nowhere/p.png")), 1, &["writing nowhere/p.png"]);
     sb.ok(&strs(&plot("p.png")));
     sb.ok(&strs(&plot("p.png")));

@@ -22,9 +22,9 @@ pub struct EvalArgs {
     /// srnn256 (the benchmark) or dense.
     #[arg(long, default_value = "srnn256")]
     pub protocol: String,
-    /// Start-frame step of the dense protocol (1 to 100000).
-    #[arg(long, default_value_t = 5, value_parser = crate::limits::count(1, 100_000))]
-    pub dense_step: usize,
+    /// Start-frame step of the dense protocol (1 to 100000; default 5).
+    #[arg(long, value_parser = crate::limits::count(1, 100_000))]
+    pub dense_step: Option<usize>,
     /// Compare evaluated runs (folders with mpjpe.json) instead.
     #[arg(long, num_args = 1.., conflicts_with_all = ["checkpoint", "data", "out", "anchors", "zero_older"])]
     pub compare: Vec<PathBuf>,
@@ -42,6 +42,9 @@ pub struct EvalArgs {
     #[arg(long)]
     pub zero_older: bool,
 }
+
+/// The dense protocol's start-frame step when `--dense-step` is not given.
+const DENSE_STEP: usize = 5;
 
 pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
     model::runtime::configure_threads();
@@ -80,8 +83,17 @@ pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
     let data_dir = a.data.as_ref().context("--data is required")?;
     let out = a.out.as_ref().context("--out is required")?;
     let protocol = match a.protocol.as_str() {
-        "srnn256" => Protocol::Srnn256,
-        "dense" => Protocol::Dense { step: a.dense_step },
+        "srnn256" => {
+            // srnn256's start frames are fixed: a step would be silently ignored.
+            anyhow::ensure!(
+                a.dense_step.is_none(),
+                "--dense-step applies to --protocol dense only (srnn256's 256 start frames are fixed)"
+            );
+            Protocol::Srnn256
+        }
+        "dense" => Protocol::Dense {
+            step: a.dense_step.unwrap_or(DENSE_STEP),
+        },
         p => anyhow::bail!("unknown --protocol `{p}` (expected srnn256 or dense)"),
     };
     // Claimed before the work: never over a folder the user owns or an input.
