@@ -375,8 +375,8 @@ fn reruns_keep_what_the_user_added_to_an_output() {
     );
     sb.refused(&strs(&plot("home")), 1, &["home: is a folder"]);
     // Flags that would be ignored are errors.
-    sb.refused(
-        &[
+    let eval_with = |flag: &str, value: &str| {
+        let args = [
             "eval",
             "--checkpoint",
             "ck",
@@ -384,9 +384,13 @@ fn reruns_keep_what_the_user_added_to_an_output() {
             "data",
             "--out",
             "e2",
-            "--plot",
-            "p.png",
-        ],
+            flag,
+            value,
+        ];
+        args.map(String::from)
+    };
+    sb.refused(
+        &strs(&eval_with("--plot", "p.png")),
         1,
         &["--plot draws a comparison"],
     );
@@ -396,17 +400,7 @@ fn reruns_keep_what_the_user_added_to_an_output() {
         &["cannot be used with"],
     );
     sb.refused(
-        &[
-            "eval",
-            "--checkpoint",
-            "ck",
-            "--data",
-            "data",
-            "--out",
-            "e2",
-            "--dense-step",
-            "3",
-        ],
+        &strs(&eval_with("--dense-step", "3")),
         1,
         &["--dense-step applies to --protocol dense only"],
     );

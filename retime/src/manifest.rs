@@ -158,17 +158,16 @@ impl RetimeManifest {
     ) -> Result<(), motion::DataError> {
         for (i, s) in self.sequences.iter().enumerate() {
             if wanted(&s.id) && !found.contains(&&s.id) {
-                let path = dir.join(MANIFEST_FILE);
-                return Err(motion::DataError::Field {
-                    line: entry_line(&path, i),
-                    path,
-                    field: format!("sequences[{i}].id"),
-                    message: format!(
+                return Err(entry_error(
+                    dir,
+                    i,
+                    format!("sequences[{i}].id"),
+                    format!(
                         "{} is listed but its file {} is missing; retime again",
                         s.id,
                         s.id.path_in(dir).display()
                     ),
-                });
+                ));
             }
         }
         Ok(())
@@ -189,27 +188,32 @@ impl RetimeManifest {
         if s.frames_out == frames {
             return Ok(());
         }
-        let path = dir.join(MANIFEST_FILE);
-        Err(motion::DataError::Field {
-            line: entry_line(&path, i),
-            path,
-            field: format!("sequences[{i}].frames_out ({id})"),
-            message: format!(
+        Err(entry_error(
+            dir,
+            i,
+            format!("sequences[{i}].frames_out ({id})"),
+            format!(
                 "{} frames written, but {} has {frames}; retime again",
                 s.frames_out,
                 id.path_in(dir).display()
             ),
-        })
+        ))
     }
 }
 
-/// The line of the `i`-th sequence's `"id"` in a (pretty-printed) manifest, 0 when
-/// it cannot be read again; only for messages.
-fn entry_line(path: &Path, i: usize) -> usize {
-    let Ok(text) = std::fs::read_to_string(path) else {
-        return 0;
-    };
-    text.match_indices("\"id\":")
-        .nth(i)
-        .map_or(0, |(at, _)| text[..at].lines().count())
+/// An error in the `i`-th sequence's entry of `dir`'s manifest, at the line of its
+/// `"id"` (the manifest is read again for it: errors only; 0 when it cannot be).
+fn entry_error(dir: &Path, i: usize, field: String, message: String) -> motion::DataError {
+    let path = dir.join(MANIFEST_FILE);
+    let line = std::fs::read_to_string(&path).map_or(0, |text| {
+        text.match_indices("\"id\":")
+            .nth(i)
+            .map_or(0, |(at, _)| text[..at].lines().count())
+    });
+    motion::DataError::Field {
+        path,
+        line,
+        field,
+        message,
+    }
 }
