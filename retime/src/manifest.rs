@@ -87,13 +87,7 @@ impl RetimeManifest {
     /// The periods and names a reader relies on: every period finite and within
     /// what the retime stage writes, every sequence listed once.
     fn check(&self, path: &Path, text: &str) -> Result<(), motion::DataError> {
-        // The line of the i-th sequence's `"period":` (the file is pretty-printed).
-        let line_of = |i: usize| {
-            text.match_indices("\"period\":")
-                .nth(i)
-                .map(|(at, _)| text[..at].lines().count())
-                .unwrap_or(0)
-        };
+        let line_of = |i: usize| entry_line(text, i, "period");
         if self.stage != "retime" {
             return Err(motion::DataError::Field {
                 path: path.to_path_buf(),
@@ -205,15 +199,33 @@ impl RetimeManifest {
 /// `"id"` (the manifest is read again for it: errors only; 0 when it cannot be).
 fn entry_error(dir: &Path, i: usize, field: String, message: String) -> motion::DataError {
     let path = dir.join(MANIFEST_FILE);
-    let line = std::fs::read_to_string(&path).map_or(0, |text| {
-        text.match_indices("\"id\":")
-            .nth(i)
-            .map_or(0, |(at, _)| text[..at].lines().count())
-    });
+    let line = std::fs::read_to_string(&path).map_or(0, |text| entry_line(&text, i, "id"));
     motion::DataError::Field {
         path,
         line,
         field,
         message,
+    }
+}
+
+/// The line of the `i`-th sequence's `"key":` in a manifest's text (pretty-printed,
+/// so each key of an entry is on its own line), 0 when there is none.
+fn entry_line(text: &str, i: usize, key: &str) -> usize {
+    text.match_indices(&format!("\"{key}\":"))
+        .nth(i)
+        .map_or(0, |(at, _)| text[..at].lines().count())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::entry_line;
+
+    #[test]
+    fn entry_line_finds_each_sequence_key() {
+        let text = "{\n  \"sequences\": [\n    {\n      \"id\": \"S5/walking_1\",\n      \"period\": 80.0\n    },\n    {\n      \"id\": \"S5/walking_2\",\n      \"period\": 76.0\n    }\n  ]\n}\n";
+        assert_eq!(entry_line(text, 0, "id"), 4);
+        assert_eq!(entry_line(text, 1, "id"), 8);
+        assert_eq!(entry_line(text, 1, "period"), 9);
+        assert_eq!(entry_line(text, 2, "id"), 0);
     }
 }
