@@ -59,3 +59,10 @@ run 1w-e50s4-seed1 4 f32 --windows 1 --seed 1
 run 3w-attend-e50s4-seed1 4 f32 --windows 3 --fusion attend --seed 1
 run 1w-paper 1 f32 --windows 1
 run 3w-stack-tau200-e50s4 4 f32 --windows 3 --fusion stack --tau 200
+# What would let history help: seeds for the best model, a gate that opens, the offset.
+run 2w-stack-e50s4-seed2 4 f32 --windows 2 --fusion stack --seed 2
+run 2w-stack-e50s4-seed3 4 f32 --windows 2 --fusion stack --seed 3
+run 3w-stack-tau50-e50s4 4 f32 --windows 3 --fusion stack --tau 50
+run 3w-stack-tau1000-e50s4 4 f32 --windows 3 --fusion stack --tau 1000
+run 3w-attend-offm2-e50s4 4 f32 --windows 3 --fusion attend --offset=-2
+run 3w-attend-offp2-e50s4 4 f32 --windows 3 --fusion attend --offset 2

@@ -176,3 +176,56 @@ fn bad_configuration_is_a_clear_error() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("bad.toml"));
 }
+
+/// The cache is keyed on the program that made an output: the same executable
+/// (even copied elsewhere) skips, a different one (here: one extra byte, as any
+/// code change makes) reruns every stage, and the record names the build.
+#[test]
+fn a_different_build_recomputes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let runs = tmp.path().join("runs");
+    let exe = |name: &str, extra: &[u8]| {
+        let p = tmp.path().join(name);
+        let mut bytes = std::fs::read(env!("CARGO_BIN_EXE_neft")).unwrap();
+        bytes.extend_from_slice(extra);
+        std::fs::write(&p, bytes).unwrap();
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o755)).unwrap();
+        }
+        p
+    };
+    let (same, other) = (exe("neft-copy", &[]), exe("neft-other", b"\0rebuilt"));
+    let run = |bin: &Path| {
+        let o = Command::new(bin)
+            .args(["all", "--config"])
+            .arg(config())
+            .args(["--set", &format!("run.runs={}", runs.display())])
+            .args(["--name", "b", "--until", "retime"])
+            .output()
+            .unwrap();
+        let out = String::from_utf8_lossy(&o.stdout).into_owned();
+        assert!(
+            o.status.success(),
+            "{out}\n{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        out
+    };
+    let first = run(Path::new(env!("CARGO_BIN_EXE_neft")));
+    assert_eq!(first.matches(" ran ").count(), 2, "{first}");
+    let copied = run(&same);
+    assert_eq!(copied.matches(" skipped").count(), 2, "{copied}");
+    let rebuilt = run(&other);
+    assert_eq!(rebuilt.matches(" ran ").count(), 2, "{rebuilt}");
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(runs.join("b/.state/retime.json")).unwrap()).unwrap();
+    let hash = record["build"]["executable_sha256"].as_str().unwrap();
+    assert_eq!(hash.len(), 64, "{record}");
+    let sha = {
+        use sha2::Digest;
+        hex::encode(sha2::Sha256::digest(std::fs::read(&other).unwrap()))
+    };
+    assert_eq!(hash, sha, "the record names the build that ran");
+}

@@ -41,6 +41,11 @@ fn python_candidates() -> Vec<PathBuf> {
 
 /// The Python interpreter with a working `bpy`, or a clear error.
 pub fn find_python() -> anyhow::Result<PathBuf> {
+    find_bpy().map(|(python, _)| python)
+}
+
+/// The Python interpreter with a working `bpy` and the version `bpy` reports.
+pub fn find_bpy() -> anyhow::Result<(PathBuf, String)> {
     let candidates = python_candidates();
     let mut tried = Vec::new();
     for p in &candidates {
@@ -53,7 +58,10 @@ pub fn find_python() -> anyhow::Result<PathBuf> {
             .stdin(Stdio::null())
             .output()
         {
-            Ok(o) if o.status.success() => return Ok(p.clone()),
+            Ok(o) if o.status.success() => {
+                let version = String::from_utf8_lossy(&o.stdout).trim().to_string();
+                return Ok((p.clone(), version));
+            }
             Ok(o) => tried.push(format!(
                 "{} (import bpy failed: {})",
                 p.display(),

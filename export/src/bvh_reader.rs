@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 
 /// Most frames a file may declare (a day at 120 fps is about 10 million).
 pub const MAX_FRAMES: usize = 20_000_000;
-/// Most joints and End Sites in a hierarchy.
+/// Most joints in a hierarchy (End Sites, at most one per joint, come on top).
 pub const MAX_JOINTS: usize = 10_000;
 /// Deepest nesting of joints.
 pub const MAX_DEPTH: usize = 256;
@@ -106,38 +106,138 @@ pub struct Bvh {
 /// A token: 1-based line, 1-based character column, text.
 type Tok<'a> = (usize, usize, &'a str);
 
-/// The whitespace-separated tokens of one line with their columns.
-fn line_tokens(line_no: usize, l: &str) -> impl Iterator<Item = Tok<'_>> {
-    l.split_whitespace().map(move |t| {
-        let byte = t.as_ptr() as usize - l.as_ptr() as usize;
-        (line_no, l[..byte].chars().count() + 1, t)
-    })
+/// The whitespace-separated tokens of one line with their columns, in one pass
+/// over the line (a column is counted from the previous token, never from the
+/// line's start, so a long line costs linear time).
+struct LineTokens<'a> {
+    line_no: usize,
+    rest: std::str::CharIndices<'a>,
+    text: &'a str,
+    /// Characters consumed so far.
+    col: usize,
 }
 
+impl<'a> LineTokens<'a> {
+    fn new(line_no: usize, text: &'a str) -> Self {
+        LineTokens {
+            line_no,
+            rest: text.char_indices(),
+            text,
+            col: 0,
+        }
+    }
+}
+
+impl<'a> Iterator for LineTokens<'a> {
+    type Item = Tok<'a>;
+    fn next(&mut self) -> Option<Tok<'a>> {
+        let (start, start_col) = loop {
+            let (i, c) = self.rest.next()?;
+            self.col += 1;
+            if !c.is_whitespace() {
+                break (i, self.col);
+            }
+        };
+        let mut end = self.text.len();
+        for (i, c) in self.rest.by_ref() {
+            self.col += 1;
+            if c.is_whitespace() {
+                end = i;
+                break;
+            }
+        }
+        Some((self.line_no, start_col, &self.text[start..end]))
+    }
+}
+
+/// The lines of `text`, ended by `\n`, `\r\n` or a lone `\r` (old Mac files).
+fn split_lines(text: &str) -> Vec<&str> {
+    let mut out = Vec::new();
+    let bytes = text.as_bytes();
+    let (mut start, mut i) = (0, 0);
+    while i < bytes.len() {
+        match bytes[i] {
+            b'\n' => {
+                out.push(&text[start..i]);
+                start = i + 1;
+            }
+            b'\r' => {
+                out.push(&text[start..i]);
+                if bytes.get(i + 1) == Some(&b'\n') {
+                    i += 1;
+                }
+                start = i + 1;
+            }
+            _ => {}
+        }
+        i += 1;
+    }
+    if start < bytes.len() {
+        out.push(&text[start..]);
+    }
+    out
+}
+
+/// The header's tokens, read lazily line by line (a token list of a huge header
+/// line would cost many times the line's size).
 struct Tokens<'a> {
     path: &'a Path,
-    /// Tokens of the hierarchy and the motion header.
-    toks: Vec<Tok<'a>>,
-    pos: usize,
+    lines: &'a [&'a str],
+    /// Index of the line `cur` reads.
+    line: usize,
+    /// The header's lines end before this index.
+    end: usize,
+    cur: LineTokens<'a>,
+    peeked: Option<Tok<'a>>,
     last_line: usize,
 }
 
 impl<'a> Tokens<'a> {
-    fn next(&mut self, expected: &str) -> Result<Tok<'a>, BvhError> {
-        match self.toks.get(self.pos) {
-            Some(&t) => {
-                self.pos += 1;
-                Ok(t)
-            }
-            None => Err(BvhError::Truncated {
-                path: self.path.into(),
-                line: self.last_line,
-                expected: expected.into(),
-            }),
+    fn new(path: &'a Path, lines: &'a [&'a str], end: usize) -> Self {
+        Tokens {
+            path,
+            lines,
+            line: 0,
+            end,
+            cur: LineTokens::new(1, lines.first().copied().unwrap_or("")),
+            peeked: None,
+            last_line: lines.len().max(1),
         }
     }
-    fn peek(&self) -> Option<Tok<'a>> {
-        self.toks.get(self.pos).copied()
+    fn advance(&mut self) -> Option<Tok<'a>> {
+        if let Some(t) = self.peeked.take() {
+            return Some(t);
+        }
+        loop {
+            if self.line >= self.end {
+                return None;
+            }
+            if let Some(t) = self.cur.next() {
+                return Some(t);
+            }
+            self.line += 1;
+            if self.line >= self.end {
+                return None;
+            }
+            self.cur = LineTokens::new(self.line + 1, self.lines[self.line]);
+        }
+    }
+    fn next(&mut self, expected: &str) -> Result<Tok<'a>, BvhError> {
+        self.advance().ok_or_else(|| BvhError::Truncated {
+            path: self.path.into(),
+            line: self.last_line,
+            expected: expected.into(),
+        })
+    }
+    fn peek(&mut self) -> Option<Tok<'a>> {
+        if self.peeked.is_none() {
+            self.peeked = self.advance();
+        }
+        self.peeked
+    }
+    /// Drop the token [`Tokens::peek`] returned.
+    fn bump(&mut self) {
+        self.peeked = None;
     }
     fn expect(&mut self, word: &str) -> Result<usize, BvhError> {
         let tok = self.next(&format!("{word:?}"))?;
@@ -201,41 +301,28 @@ impl Bvh {
 
     /// Parse BVH text; `path` only names the source in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Bvh, BvhError> {
-        let lines: Vec<&str> = text.lines().collect();
+        // A byte-order mark (some Windows exporters write one) is not text.
+        let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+        let lines = split_lines(text);
         // The hierarchy and the motion header are token streams; frames are lines.
-        let mut toks = Vec::new();
-        let mut frames_start = lines.len();
-        for (i, l) in lines.iter().enumerate() {
-            toks.extend(line_tokens(i + 1, l));
-            // The header ends with the line holding "Frame Time: <t>".
-            let mut w = l.split_whitespace();
-            if w.next() == Some("Frame") && w.next() == Some("Time:") {
-                frames_start = i + 1;
-                break;
-            }
-        }
-        let mut tk = Tokens {
-            path,
-            last_line: lines.len().max(1),
-            toks,
-            pos: 0,
-        };
+        // The header ends with the line holding "Frame Time: <t>".
+        let frames_start = lines
+            .iter()
+            .position(|l| {
+                let mut w = l.split_whitespace();
+                w.next() == Some("Frame") && w.next() == Some("Time:")
+            })
+            .map_or(lines.len(), |i| i + 1);
+        let mut tk = Tokens::new(path, &lines, frames_start);
         tk.expect("HIERARCHY")?;
         let mut joints = Vec::new();
         let root = tk.next("\"ROOT\"")?;
         if root.2 != "ROOT" {
             return Err(tk.syntax(root, "expected \"ROOT\"".into()));
         }
-        let mut n_channels = 0;
-        parse_joint(
-            &mut tk,
-            &mut joints,
-            None,
-            root.0,
-            false,
-            &mut n_channels,
-            0,
-        )?;
+        let mut counts = Counts::default();
+        parse_joint(&mut tk, &mut joints, None, root.0, false, &mut counts, 0)?;
+        let n_channels = counts.channels;
         let tok = tk.next("\"MOTION\"")?;
         if tok.2 != "MOTION" {
             let msg = if tok.2 == "ROOT" {
@@ -288,18 +375,19 @@ impl Bvh {
         let mut frames = Vec::with_capacity(declared.min(last.saturating_sub(frames_start)));
         for (i, l) in lines.iter().enumerate().take(last).skip(frames_start) {
             let line = i + 1;
-            let vals: Vec<Tok> = line_tokens(line, l).collect();
-            if vals.len() != n_channels {
+            // Counted before anything is kept: a line is never held as tokens.
+            let found = l.split_whitespace().count();
+            if found != n_channels {
                 return Err(BvhError::ChannelCount {
                     path: path.into(),
                     line,
                     frame: frames.len(),
                     expected: n_channels,
-                    found: vals.len(),
+                    found,
                 });
             }
             let mut row = Vec::with_capacity(n_channels);
-            for (k, &tok) in vals.iter().enumerate() {
+            for (k, tok) in LineTokens::new(line, l).enumerate() {
                 let x = checked_number(tok.2).map_err(|why| {
                     tk.syntax(
                         tok,
@@ -533,13 +621,22 @@ fn channel_label(joints: &[BvhJoint], k: usize) -> String {
     "?".into()
 }
 
+/// What the hierarchy holds so far.
+#[derive(Default)]
+struct Counts {
+    /// Channel values per frame.
+    channels: usize,
+    /// Joints, End Sites not counted.
+    named: usize,
+}
+
 fn parse_joint(
     tk: &mut Tokens,
     joints: &mut Vec<BvhJoint>,
     parent: Option<usize>,
     line: usize,
     end_site: bool,
-    n_channels: &mut usize,
+    counts: &mut Counts,
     depth: usize,
 ) -> Result<(), BvhError> {
     // The name is the rest of the keyword's line.
@@ -551,7 +648,7 @@ fn parse_joint(
         }
         first_tok.get_or_insert(t);
         name_parts.push(t.2);
-        tk.pos += 1;
+        tk.bump();
     }
     let name = if end_site {
         if name_parts.first() != Some(&"Site") {
@@ -575,7 +672,7 @@ fn parse_joint(
         }
         name_parts.join(" ")
     };
-    if joints.len() >= MAX_JOINTS {
+    if !end_site && counts.named >= MAX_JOINTS || joints.len() >= 2 * MAX_JOINTS {
         return Err(tk.syntax(
             first_tok.unwrap_or((line, 0, "")),
             format!("more than {MAX_JOINTS} joints"),
@@ -626,22 +723,21 @@ fn parse_joint(
         name,
         parent,
         offset,
-        first_channel: *n_channels,
+        first_channel: counts.channels,
         channels,
         end_site,
         line,
     });
-    *n_channels += joints[me].channels.len();
+    counts.channels += joints[me].channels.len();
+    counts.named += usize::from(!end_site);
     loop {
         let t = tk.next("\"}\"")?;
         match t.2 {
             "}" => return Ok(()),
             "JOINT" if !end_site => {
-                parse_joint(tk, joints, Some(me), t.0, false, n_channels, depth + 1)?
+                parse_joint(tk, joints, Some(me), t.0, false, counts, depth + 1)?
             }
-            "End" if !end_site => {
-                parse_joint(tk, joints, Some(me), t.0, true, n_channels, depth + 1)?
-            }
+            "End" if !end_site => parse_joint(tk, joints, Some(me), t.0, true, counts, depth + 1)?,
             _ => {
                 let msg = if end_site {
                     "expected \"}\" closing the End Site"

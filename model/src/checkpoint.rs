@@ -41,7 +41,7 @@ fn read_config(dir: &Path) -> anyhow::Result<ModelConfig> {
         dir.display()
     );
     let path = dir.join(CONFIG_FILE);
-    let text = std::fs::read_to_string(&path)
+    let text = motion::format::read_text(&path)
         .with_context(|| format!("checkpoint {}: cannot read {CONFIG_FILE}", dir.display()))?;
     parse_config(&text, &path)
 }
@@ -55,8 +55,105 @@ pub fn parse_config(text: &str, path: &Path) -> anyhow::Result<ModelConfig> {
     Ok(cfg)
 }
 
-pub(crate) fn read_tensors(path: &Path) -> anyhow::Result<BTreeMap<String, Tensor>> {
+/// Read a safetensors file of at most `max_bytes` whole (the optimizer state,
+/// whose tensors the caller checks by name and size).
+pub(crate) fn read_tensors_bounded(
+    path: &Path,
+    max_bytes: u64,
+) -> anyhow::Result<BTreeMap<String, Tensor>> {
     anyhow::ensure!(path.is_file(), "{} is missing", path.display());
+    let size = std::fs::metadata(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?
+        .len();
+    anyhow::ensure!(
+        size <= max_bytes,
+        "{}: {size} bytes, more than the {max_bytes} this model's state can take; not loaded",
+        path.display()
+    );
+    let t = candle_core::safetensors::load(path, &Device::Cpu)
+        .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors file: {e}", path.display()))?;
+    Ok(t.into_iter().collect())
+}
+
+/// Most bytes of a safetensors header (names, dtypes, shapes and offsets).
+const MAX_HEADER_BYTES: u64 = 1 << 20;
+
+/// Read the weights of a model of configuration `cfg`. The file's header is
+/// checked against the tensors the configuration needs (names, shapes, f32)
+/// and its size against theirs before any tensor is read, so a file holding
+/// anything else is refused without loading it.
+pub(crate) fn read_tensors(
+    path: &Path,
+    cfg: &ModelConfig,
+) -> anyhow::Result<BTreeMap<String, Tensor>> {
+    use std::io::Read;
+    anyhow::ensure!(path.is_file(), "{} is missing", path.display());
+    let wanted: BTreeMap<String, Vec<usize>> = Net::new(cfg, 0)?
+        .tensors()?
+        .into_iter()
+        .map(|(k, t)| (k, t.dims().to_vec()))
+        .collect();
+    let data_bytes: u64 = wanted
+        .values()
+        .map(|d| d.iter().product::<usize>() as u64 * 4)
+        .sum();
+    let size = std::fs::metadata(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?
+        .len();
+    anyhow::ensure!(
+        size <= data_bytes + 8 + MAX_HEADER_BYTES,
+        "{}: {size} bytes, more than the {data_bytes} bytes of weights the config needs (and a header); not loaded",
+        path.display()
+    );
+    let mut f =
+        std::fs::File::open(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len)
+        .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors file: {e}", path.display()))?;
+    let len = u64::from_le_bytes(len);
+    anyhow::ensure!(
+        len <= MAX_HEADER_BYTES.min(size.saturating_sub(8)),
+        "{}: not a valid safetensors file: a header of {len} bytes",
+        path.display()
+    );
+    let mut header = vec![0u8; len as usize];
+    f.read_exact(&mut header)
+        .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors file: {e}", path.display()))?;
+    let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&header)
+        .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors header: {e}", path.display()))?;
+    for (name, entry) in &header {
+        if name == "__metadata__" {
+            continue;
+        }
+        let shown = motion::names::shown(name);
+        let Some(dims) = wanted.get(name) else {
+            anyhow::bail!(
+                "{}: weights hold tensor `{shown}` that the config does not use",
+                path.display()
+            );
+        };
+        let dtype = entry
+            .get("dtype")
+            .and_then(|d| d.as_str())
+            .unwrap_or("none");
+        anyhow::ensure!(
+            dtype == "F32",
+            "{}: tensor `{shown}` is stored as {}, but checkpoints hold F32 weights",
+            path.display(),
+            motion::names::shown(dtype)
+        );
+        let shape: Option<Vec<usize>> = entry.get("shape").and_then(|s| {
+            s.as_array()?
+                .iter()
+                .map(|d| d.as_u64().map(|d| d as usize))
+                .collect()
+        });
+        anyhow::ensure!(
+            shape.as_ref() == Some(dims),
+            "{}: tensor `{shown}` has shape {shape:?} but the config needs {dims:?}",
+            path.display()
+        );
+    }
     let t = candle_core::safetensors::load(path, &Device::Cpu)
         .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors file: {e}", path.display()))?;
     Ok(t.into_iter().collect())
@@ -86,7 +183,7 @@ pub fn load_model_zero_older(dir: &Path) -> anyhow::Result<Net> {
 
 fn load_with(dir: &Path, cfg: ModelConfig) -> anyhow::Result<Net> {
     let path = dir.join(WEIGHTS_FILE);
-    let tensors = read_tensors(&path)?;
+    let tensors = read_tensors(&path, &cfg)?;
     // Weights that are not finite would predict NaN everywhere: refused at once.
     for (name, tensor) in &tensors {
         let values = tensor

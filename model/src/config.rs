@@ -32,7 +32,10 @@ impl std::fmt::Display for Fusion {
     }
 }
 
+/// A checkpoint's `config.json`: a field it does not know is an error (a typo
+/// would otherwise silently train or load another model).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ModelConfig {
     /// Number of windows N (1 = History Repeats Itself).
     pub windows: usize,

@@ -495,7 +495,7 @@ pub fn read_report(run: &Path) -> anyhow::Result<MpjpeReport> {
         run.to_path_buf()
     };
     let text =
-        std::fs::read_to_string(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        motion::format::read_text(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     serde_json::from_str(&text)
         .map_err(|e| anyhow::anyhow!("{}:{}: field mpjpe: {e}", path.display(), e.line()))
 }

@@ -130,7 +130,7 @@ pub fn resolve(path: &Path) -> std::io::Result<PathBuf> {
 /// Which stage wrote `dir`, if it says so.
 pub fn stage_of_output(dir: &Path) -> Option<String> {
     let read = |name: &str| -> Option<String> {
-        let text = std::fs::read_to_string(dir.join(name)).ok()?;
+        let text = crate::format::read_text(&dir.join(name)).ok()?;
         let v: serde_json::Value = serde_json::from_str(&text).ok()?;
         v.get("stage")?.as_str().map(str::to_string)
     };
@@ -232,13 +232,46 @@ fn marker_text_listing(stage: &str, written: &[String]) -> String {
         + "\n"
 }
 
+/// The lock of an output folder, refused while another process writes it.
+fn lock_output(target: &Path, resolved: &Path) -> std::io::Result<crate::lock::Lock> {
+    crate::lock::lock_output(
+        resolved,
+        &format!(
+            "{}: another neft is writing this output folder",
+            target.display()
+        ),
+    )
+}
+
+/// An output folder a stage writes into in place, held for this process until
+/// dropped ([`crate::lock`]).
+#[derive(Debug)]
+pub struct InPlace {
+    pub path: PathBuf,
+    _lock: crate::lock::Lock,
+}
+
 /// For stages that write into their folder in place (caching frames between runs):
-/// [`check_output`], then create the folder and its marker.
-pub fn claim_in_place(target: &Path, stage: &str, inputs: &[&Path]) -> std::io::Result<PathBuf> {
+/// [`check_output`], take the folder's lock (one writer at a time), then create
+/// the folder and its marker.
+pub fn claim_in_place(target: &Path, stage: &str, inputs: &[&Path]) -> std::io::Result<InPlace> {
+    let resolved = check_output(target, stage, inputs)?;
+    let lock = lock_output(target, &resolved)?;
+    // Checked again under the lock: another writer may have finished meanwhile.
     let resolved = check_output(target, stage, inputs)?;
     std::fs::create_dir_all(&resolved).map_err(|e| named(target, e))?;
     write_file(&resolved.join(OUTPUT_MARKER), marker_text(stage).as_bytes())?;
-    Ok(resolved)
+    Ok(InPlace {
+        path: resolved,
+        _lock: lock,
+    })
+}
+
+/// Hold the output folder `target` of a stage for this whole process's run (a
+/// training that commits every epoch): a second writer is refused until dropped.
+pub fn hold_output(target: &Path) -> std::io::Result<crate::lock::Lock> {
+    let resolved = resolve(target)?;
+    lock_output(target, &resolved)
 }
 
 fn tmp_sibling(path: &Path, tag: &str) -> PathBuf {
@@ -280,6 +313,8 @@ pub struct StagingDir {
     /// lists what the stage wrote.
     stage: Option<String>,
     committed: bool,
+    /// One writer per output folder ([`crate::lock`]), held until commit or drop.
+    _lock: Option<crate::lock::Lock>,
 }
 
 impl StagingDir {
@@ -287,8 +322,10 @@ impl StagingDir {
     /// [`check_output`]; the committed folder gets the stage's [`OUTPUT_MARKER`].
     pub fn for_stage(target: &Path, stage: &str, inputs: &[&Path]) -> std::io::Result<Self> {
         let resolved = check_output(target, stage, inputs)?;
+        let lock = lock_output(target, &resolved)?;
         let mut s = StagingDir::new(&resolved)?;
         s.stage = Some(stage.to_string());
+        s._lock = Some(lock);
         Ok(s)
     }
 
@@ -313,6 +350,7 @@ impl StagingDir {
             tmp,
             stage: None,
             committed: false,
+            _lock: None,
         })
     }
 
@@ -396,7 +434,7 @@ fn entries_under(dir: &Path) -> std::io::Result<Vec<String>> {
 /// What the stage that wrote `dir` listed in its marker; `None` where the marker
 /// lists nothing (an earlier version's output, or none at all).
 fn written_by_stage(dir: &Path) -> Option<std::collections::HashSet<String>> {
-    let text = std::fs::read_to_string(dir.join(OUTPUT_MARKER)).ok()?;
+    let text = crate::format::read_text(&dir.join(OUTPUT_MARKER)).ok()?;
     let v: serde_json::Value = serde_json::from_str(&text).ok()?;
     let list = v.get("written")?.as_array()?;
     Some(
@@ -510,17 +548,43 @@ pub struct ScratchDir {
 impl ScratchDir {
     /// A scratch folder of `kind` (letters, digits and `-`) under `$TMPDIR`.
     pub fn new(kind: &str) -> std::io::Result<Self> {
-        Self::new_in(&std::env::temp_dir(), kind)
+        // The system's temporary folder must exist: it is not the program's to
+        // create (and a mistyped TMPDIR would be made and left behind).
+        let parent = std::env::temp_dir();
+        let why = match std::fs::metadata(&parent) {
+            Ok(m) if m.is_dir() => None,
+            Ok(_) => Some("it is not a folder".to_string()),
+            Err(e) => Some(e.to_string()),
+        };
+        if let Some(why) = why {
+            let var = if std::env::var_os("TMPDIR").is_some() {
+                "TMPDIR="
+            } else {
+                "the temporary folder "
+            };
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                format!(
+                    "{var}{}: {why}; point TMPDIR at an existing folder for scratch files",
+                    parent.display()
+                ),
+            ));
+        }
+        Self::make(&parent, kind)
     }
 
-    /// A scratch folder of `kind` under `parent`.
+    /// A scratch folder of `kind` under `parent` (created if missing).
     pub fn new_in(parent: &Path, kind: &str) -> std::io::Result<Self> {
+        std::fs::create_dir_all(parent).map_err(|e| named(parent, e))?;
+        Self::make(parent, kind)
+    }
+
+    fn make(parent: &Path, kind: &str) -> std::io::Result<Self> {
         static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
         assert!(
             !kind.is_empty() && kind.chars().all(|c| c.is_ascii_alphanumeric() || c == '-'),
             "scratch kind {kind:?}"
         );
-        std::fs::create_dir_all(parent).map_err(|e| named(parent, e))?;
         remove_stale_scratch(parent, kind);
         let pid = std::process::id();
         // A folder of this name can only be left by an earlier process that had

@@ -35,11 +35,21 @@ impl Motion {
 /// The largest input file read whole (the largest Human3.6M file is about 5 MB).
 pub const MAX_INPUT_BYTES: u64 = 512 * 1024 * 1024;
 
+/// Most bytes of a text file the program reads whole besides motion data: a
+/// configuration, anchor CSV, manifest, template or certificate.
+pub const MAX_TEXT_BYTES: u64 = 64 * 1024 * 1024;
+
 /// Read the input file `path` whole: only a regular file (links followed) of at
 /// most [`MAX_INPUT_BYTES`], so that a device, a pipe or an endless file is an
 /// error rather than a hang or exhausted memory.
 pub fn read_input(path: &Path) -> std::io::Result<Vec<u8>> {
+    read_bounded(path, MAX_INPUT_BYTES)
+}
+
+/// [`read_input`] with its own bound.
+pub fn read_bounded(path: &Path, limit: u64) -> std::io::Result<Vec<u8>> {
     use std::io::Read;
+    // Checked before opening: opening a pipe with no writer blocks.
     let meta = std::fs::metadata(path)?;
     if !meta.is_file() {
         return Err(std::io::Error::new(
@@ -48,25 +58,41 @@ pub fn read_input(path: &Path) -> std::io::Result<Vec<u8>> {
         ));
     }
     let too_big = || {
+        let size = if limit >= 1 << 20 {
+            format!("{} MiB", limit >> 20)
+        } else {
+            format!("{limit} bytes")
+        };
         std::io::Error::new(
             std::io::ErrorKind::InvalidData,
-            format!(
-                "larger than {} MiB, the most read as one input",
-                MAX_INPUT_BYTES >> 20
-            ),
+            format!("larger than {size}, the most read as this kind of input"),
         )
     };
-    if meta.len() > MAX_INPUT_BYTES {
+    if meta.len() > limit {
         return Err(too_big());
     }
     let mut bytes = Vec::with_capacity(meta.len() as usize);
     std::fs::File::open(path)?
-        .take(MAX_INPUT_BYTES + 1)
+        .take(limit + 1)
         .read_to_end(&mut bytes)?;
-    if bytes.len() as u64 > MAX_INPUT_BYTES {
+    if bytes.len() as u64 > limit {
         return Err(too_big());
     }
     Ok(bytes)
+}
+
+/// A text file from outside, read whole: a regular file of at most
+/// [`MAX_TEXT_BYTES`], in UTF-8 (the error names the line that is not).
+pub fn read_text(path: &Path) -> std::io::Result<String> {
+    let bytes = read_bounded(path, MAX_TEXT_BYTES)?;
+    String::from_utf8(bytes).map_err(|e| {
+        let valid = &e.as_bytes()[..e.utf8_error().valid_up_to()];
+        let line = valid.iter().filter(|&&b| b == b'\n').count() + 1;
+        std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("line {line}: not valid UTF-8 text"),
+        )
+    })
 }
 
 /// Read a file in the expmap format.

@@ -10,6 +10,7 @@ pub mod error;
 pub mod fk;
 pub mod format;
 pub mod hash;
+pub mod lock;
 pub mod manifest;
 pub mod names;
 pub mod rotation;

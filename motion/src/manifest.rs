@@ -20,7 +20,7 @@ pub fn sha256_file(path: &Path) -> std::io::Result<String> {
 /// The `stage` named by `DIR/manifest.json`, if the folder has a readable one
 /// (a retimed folder says `retime`, a synthetic dataset `synth`).
 pub fn stage_of(dir: &Path) -> Option<String> {
-    let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).ok()?;
+    let text = crate::format::read_text(&dir.join(MANIFEST_FILE)).ok()?;
     let v: serde_json::Value = serde_json::from_str(&text).ok()?;
     v.get("stage")?.as_str().map(str::to_string)
 }

@@ -90,3 +90,33 @@ mod tests {
         assert!(e.contains("leads outside"), "{e}");
     }
 }
+
+/// Text from outside, fit to print in a message: control characters (ESC, CR,
+/// BEL…) escaped so that they cannot drive the terminal, and cut after 40
+/// characters.
+pub fn shown(text: &str) -> String {
+    const MAX: usize = 40;
+    let mut out = String::new();
+    for (i, c) in text.chars().enumerate() {
+        if i == MAX {
+            out.push('…');
+            break;
+        }
+        if c.is_control() {
+            out.extend(c.escape_default());
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod shown_tests {
+    #[test]
+    fn control_characters_are_escaped_and_long_text_cut() {
+        assert_eq!(super::shown("a\u{1b}[2Jb\r\u{7}"), "a\\u{1b}[2Jb\\r\\u{7}");
+        let long = "x".repeat(100);
+        assert_eq!(super::shown(&long).chars().count(), 41);
+    }
+}

@@ -1,8 +1,9 @@
 //! `neft all`: the pipeline end to end, with caching.
 //!
 //! Stages run in order into `<runs>/<name>/<stage>/`. Each stage's cache key is the
-//! SHA-256 of its name, the program version, its full argument list and the content
-//! of its inputs (the upstream stage's `manifest.json`, or every file of a raw data
+//! SHA-256 of its name, the build that runs it (the executable's own hash, and the
+//! product units or render engine it resolves to here), its full argument list and
+//! the content of its inputs (the upstream stage's `manifest.json`, or every file of a raw data
 //! folder). A stage whose key matches the one recorded after its last successful run,
 //! and whose output still has the manifest recorded then, is skipped; anything else
 //! reruns it, and since its manifest then changes, every stage after it.
@@ -41,11 +42,67 @@ pub struct AllArgs {
     pub until: Option<String>,
 }
 
+/// What made a stage's output besides its arguments and inputs: the program
+/// itself and the hardware paths it takes, which change numbers.
+#[derive(Serialize, Deserialize, PartialEq, Debug, Clone)]
+struct Build {
+    /// SHA-256 of the running `neft` executable: any change to the code is a new build.
+    executable_sha256: String,
+    /// The units the model's matrix products run on here, per precision
+    /// (train, eval and export only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    product_units: Option<String>,
+    /// The renderer `--engine` resolves to, with bpy's version (render only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    render_engine: Option<String>,
+}
+
+/// SHA-256 of the running executable, read once.
+fn executable_sha256() -> Result<&'static str> {
+    static HASH: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    if let Some(h) = HASH.get() {
+        return Ok(h);
+    }
+    let exe = std::env::current_exe().context("finding the running neft executable")?;
+    let mut f = std::fs::File::open(&exe)
+        .with_context(|| format!("{}: cannot read the running executable", exe.display()))?;
+    let mut h = Sha256::new();
+    std::io::copy(&mut f, &mut h)
+        .with_context(|| format!("{}: cannot read the running executable", exe.display()))?;
+    Ok(HASH.get_or_init(|| hex::encode(h.finalize())))
+}
+
+fn build_of(cfg: &Config, stage: Stage) -> Result<Build> {
+    let product_units = matches!(stage, Stage::Train | Stage::Eval | Stage::Export).then(|| {
+        use model::runtime::product_unit;
+        format!(
+            "f32:{} bf16:{}",
+            product_unit(model::Precision::F32).name(),
+            product_unit(model::Precision::Bf16).name()
+        )
+    });
+    let render_engine = (stage == Stage::Render).then(|| {
+        let asked = cfg.flag(stage, "engine").unwrap_or("auto");
+        match (asked, export::blender::find_bpy()) {
+            ("builtin", _) => "builtin".to_string(),
+            (_, Ok((_, version))) => format!("blender (bpy {version})"),
+            // `blender` without bpy fails in the stage itself, with its message.
+            (_, Err(_)) => "builtin".to_string(),
+        }
+    });
+    Ok(Build {
+        executable_sha256: executable_sha256()?.to_string(),
+        product_units,
+        render_engine,
+    })
+}
+
 /// What the orchestrator records after a stage succeeded.
 #[derive(Serialize, Deserialize, PartialEq, Debug)]
 struct StageRecord {
     stage: String,
     key: String,
+    build: Build,
     argv: Vec<String>,
     output_manifest_sha256: String,
     seconds: f64,
@@ -212,11 +269,11 @@ pub(crate) fn plan(cfg: &Config, root: &Path) -> Result<Vec<Plan>> {
     Ok(plans)
 }
 
-fn key_of(p: &Plan) -> Result<String> {
+fn key_of(p: &Plan, build: &Build) -> Result<String> {
     let mut h = Sha256::new();
     h.update(p.stage.name().as_bytes());
     h.update([0]);
-    h.update(env!("CARGO_PKG_VERSION").as_bytes());
+    h.update(serde_json::to_string(build)?.as_bytes());
     for a in &p.argv {
         h.update([0]);
         h.update(a.as_bytes());
@@ -283,7 +340,7 @@ pub fn run(a: &AllArgs) -> Result<()> {
         inputs.push(PathBuf::from(&cfg.run.anchors));
     }
     let inputs: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
-    motion::atomic::claim_in_place(&root, "all", &inputs)?;
+    let _claim = motion::atomic::claim_in_place(&root, "all", &inputs)?;
     let state = root.join(".state");
     std::fs::create_dir_all(&state)
         .with_context(|| format!("cannot create {}", state.display()))?;
@@ -293,7 +350,8 @@ pub fn run(a: &AllArgs) -> Result<()> {
     let mut summary: Vec<(Stage, &'static str, f64)> = Vec::new();
     let mut upstream_ran = false;
     for (p, args) in &plans {
-        let key = key_of(p)?;
+        let build = build_of(&cfg, p.stage)?;
+        let key = key_of(p, &build)?;
         let record_path = state.join(format!("{}.json", p.stage));
         let previous: Option<StageRecord> = std::fs::read(&record_path)
             .ok()
@@ -330,6 +388,7 @@ pub fn run(a: &AllArgs) -> Result<()> {
             let rec = StageRecord {
                 stage: p.stage.name().into(),
                 key,
+                build,
                 argv: p.argv.clone(),
                 output_manifest_sha256: mh,
                 seconds: secs,

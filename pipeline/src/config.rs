@@ -146,7 +146,7 @@ impl Config {
             None => (Path::new(DEFAULT_FILE), false),
         };
         if path.exists() || required {
-            let text = std::fs::read_to_string(path)
+            let text = motion::format::read_text(path)
                 .with_context(|| format!("--config {}: cannot read", path.display()))?;
             Config::parse(&text, &path.display().to_string())
         } else {
@@ -200,36 +200,52 @@ impl Config {
         Ok(())
     }
 
-    /// Override one value: `section.key=value`.
+    /// Override one value: `section.key=value`. The assignment is read as one
+    /// line of TOML under its section, and what TOML parsed (not the raw text) is
+    /// merged, so spaces around the names are TOML's business.
     pub fn set(&mut self, assignment: &str) -> Result<()> {
-        let (key, value) = assignment
-            .split_once('=')
-            .with_context(|| format!("--set {assignment:?}: expected section.key=value"))?;
-        let (section, k) = key
-            .split_once('.')
-            .with_context(|| format!("--set {assignment:?}: expected section.key=value"))?;
-        let mut doc = String::new();
-        let quoted = toml::Value::String(value.to_string()).to_string();
-        doc.push_str(&format!("[{section}]\n{k} = {quoted}\n"));
-        let one = Config::parse(&doc, &format!("--set {assignment}"))?;
+        let shape = || format!("--set {assignment:?}: expected section.key=value");
+        let (key, value) = assignment.split_once('=').with_context(shape)?;
+        let (section, k) = key.split_once('.').with_context(shape)?;
+        // A value's surrounding spaces (`--set "run.data = synth"`) are not part of it.
+        let quoted = toml::Value::String(value.trim().to_string()).to_string();
+        let doc = format!("[{section}]\n{k} = {quoted}\n");
+        let origin = format!("--set {assignment}");
+        let one = Config::parse(&doc, &origin)?;
+        // Exactly one section holding exactly one key: anything else means the
+        // names smuggled in more TOML than one assignment.
+        let table: toml::Table = doc.parse().map_err(|_| anyhow::anyhow!(shape()))?;
+        let mut sections = table.iter();
+        let (Some((section, toml::Value::Table(keys))), None) = (sections.next(), sections.next())
+        else {
+            bail!(shape());
+        };
+        let mut names = keys.keys();
+        let (Some(k), None) = (names.next(), names.next()) else {
+            bail!(shape());
+        };
         if section == "run" {
-            match k {
+            match k.as_str() {
                 "runs" => self.run.runs = one.run.runs,
                 "name" => self.run.name = one.run.name,
                 "seed" => self.run.seed = one.run.seed,
                 "data" => self.run.data = one.run.data,
                 "anchors" => self.run.anchors = one.run.anchors,
-                _ => unreachable!("checked by parse"),
+                // `parse` refuses any other key of [run].
+                _ => bail!("{origin}: [run] {k}: unknown key"),
             }
-        } else {
-            // `parse` accepted the section, so it names a stage.
-            if let Some(stage) = Stage::from_section(section) {
-                self.stages
-                    .entry(stage)
-                    .or_default()
-                    .insert(k.to_string(), value.to_string());
-            }
+            return Ok(());
         }
+        let stage = Stage::from_section(section)
+            .with_context(|| format!("{origin}: [{section}]: unknown stage"))?;
+        let parsed = one
+            .flag(stage, k)
+            .with_context(|| format!("{origin}: [{section}] {k}: not read"))?
+            .to_string();
+        self.stages
+            .entry(stage)
+            .or_default()
+            .insert(k.clone(), parsed);
         Ok(())
     }
 
@@ -314,4 +330,50 @@ pub fn run(c: &ConfigCommand) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn builtin() -> Config {
+        Config::parse(DEFAULT_CONFIG, "built-in").unwrap()
+    }
+
+    #[test]
+    fn set_merges_what_toml_parsed() {
+        let mut c = builtin();
+        c.set("run.data = /some/where").unwrap();
+        assert_eq!(c.run.data, "/some/where");
+        c.set(" run . seed=7").unwrap();
+        assert_eq!(c.run.seed, 7);
+        c.set("train .epochs=3").unwrap();
+        assert_eq!(c.flag(Stage::Train, "epochs"), Some("3"));
+        c.set("train.epochs =4").unwrap();
+        assert_eq!(c.flag(Stage::Train, "epochs"), Some("4"));
+        // Nothing else in the section was touched.
+        let mut before = builtin().stages.remove(&Stage::Train).unwrap_or_default();
+        let mut after = c.stages.remove(&Stage::Train).unwrap();
+        before.remove("epochs");
+        after.remove("epochs");
+        assert_eq!(before, after);
+    }
+
+    #[test]
+    fn set_refuses_what_is_not_one_assignment() {
+        let mut c = builtin();
+        for bad in [
+            "run.colour=red",
+            "trian.epochs=3",
+            "train.epochs",
+            "epochs=3",
+            "train.no_such_flag=1",
+            "train]\n[run.seed=1",
+            "train.epochs=0",
+            "train.a.b=1",
+        ] {
+            let e = c.set(bad).expect_err(bad).to_string();
+            assert!(e.contains("--set"), "{bad}: {e}");
+        }
+    }
 }

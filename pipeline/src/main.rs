@@ -89,6 +89,7 @@ enum BenchCommand {
 /// Settings read from the environment, checked before any work.
 fn check_environment() -> anyhow::Result<()> {
     check_amx()?;
+    check_rayon_threads()?;
     let var = model::runtime::UNIT_VAR;
     match std::env::var(var) {
         Err(std::env::VarError::NotPresent) => Ok(()),
@@ -104,6 +105,25 @@ fn check_environment() -> anyhow::Result<()> {
             );
             Ok(())
         }
+    }
+}
+
+/// Most threads `RAYON_NUM_THREADS` may ask for: thread pools are started from
+/// it, and a huge value takes minutes of thread creation before any work.
+const MAX_RAYON_THREADS: usize = 256;
+
+fn check_rayon_threads() -> anyhow::Result<()> {
+    let var = "RAYON_NUM_THREADS";
+    match std::env::var(var) {
+        Err(std::env::VarError::NotPresent) => Ok(()),
+        Ok(v) if v.parse::<usize>().is_ok_and(|n| n <= MAX_RAYON_THREADS) => Ok(()),
+        Ok(v) => anyhow::bail!(
+            "{var}={}: must be a whole number from 0 (one thread per core) to {MAX_RAYON_THREADS}",
+            motion::names::shown(&v)
+        ),
+        Err(std::env::VarError::NotUnicode(v)) => anyhow::bail!(
+            "{var}={v:?}: must be a whole number from 0 (one thread per core) to {MAX_RAYON_THREADS}"
+        ),
     }
 }
 

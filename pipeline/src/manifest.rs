@@ -65,15 +65,15 @@ pub fn to_pretty<T: Serialize>(value: &T) -> Result<String> {
 
 /// A stage folder's manifest, if it has one that reads as `T`.
 pub fn read_in<T: for<'de> Deserialize<'de>>(dir: &Path) -> Option<T> {
-    let text = std::fs::read_to_string(dir.join(MANIFEST_FILE)).ok()?;
+    let text = motion::format::read_text(&dir.join(MANIFEST_FILE)).ok()?;
     serde_json::from_str(&text).ok()
 }
 
 /// A stage folder's manifest; `missing` says what to do without one.
 pub fn read<T: for<'de> Deserialize<'de>>(dir: &Path, missing: &str) -> Result<(PathBuf, T)> {
     let path = dir.join(MANIFEST_FILE);
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("{}: {missing}", path.display()))?;
+    let text = motion::format::read_text(&path)
+        .with_context(|| format!("{}: {missing}", path.display()))?;
     let value = serde_json::from_str(&text)
         .map_err(|e| anyhow::anyhow!("{}:{}: not valid JSON: {e}", path.display(), e.line()))?;
     Ok((path, value))

@@ -169,7 +169,7 @@ const MAX_OVERLAY_SIDE: u32 = 8192;
 fn read_skeleton(dir: &Path) -> Result<SkeletonFile> {
     let path = dir.join(SKELETON_FILE);
     let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        motion::format::read_text(&path).with_context(|| format!("reading {}", path.display()))?;
     let v: SkeletonFile = serde_json::from_str(&text).map_err(|e| {
         anyhow::anyhow!("{}:{}: not a skeleton file: {e}", path.display(), e.line())
     })?;

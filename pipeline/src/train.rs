@@ -157,6 +157,8 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
     let mut inputs = vec![a.data.as_path()];
     inputs.extend(a.anchors.as_deref());
     motion::atomic::check_output(&a.out, "train", &inputs)?;
+    // One training writes this checkpoint at a time, from the first epoch to the last.
+    let _hold = motion::atomic::hold_output(&a.out)?;
     let periods = data::PeriodSource::for_folder(&a.data, a.anchors.as_deref())?;
     if cfg.windows > 1 {
         anyhow::ensure!(

@@ -72,7 +72,7 @@ impl RetimeManifest {
     /// Read `DIR/manifest.json` of a retimed folder.
     pub fn read(dir: &Path) -> Result<Self, motion::DataError> {
         let path = dir.join(MANIFEST_FILE);
-        let text = std::fs::read_to_string(&path).map_err(|e| motion::DataError::io(&path, e))?;
+        let text = motion::format::read_text(&path).map_err(|e| motion::DataError::io(&path, e))?;
         let m: RetimeManifest =
             serde_json::from_str(&text).map_err(|e| motion::DataError::Field {
                 path: path.clone(),
@@ -199,7 +199,7 @@ impl RetimeManifest {
 /// `"id"` (the manifest is read again for it: errors only; 0 when it cannot be).
 fn entry_error(dir: &Path, i: usize, field: String, message: String) -> motion::DataError {
     let path = dir.join(MANIFEST_FILE);
-    let line = std::fs::read_to_string(&path).map_or(0, |text| entry_line(&text, i, "id"));
+    let line = motion::format::read_text(&path).map_or(0, |text| entry_line(&text, i, "id"));
     motion::DataError::Field {
         path,
         line,

@@ -59,12 +59,12 @@ pub(crate) unsafe fn gemm_raw(
     a: RawMat,
     b: RawMat,
 ) {
-    assert_eq!(a.cols, b.rows, "matmul inner dimensions");
-    if a.rows == 0 || b.cols == 0 {
+    assert_eq!(a.cols(), b.rows(), "matmul inner dimensions");
+    if a.rows() == 0 || b.cols() == 0 {
         return;
     }
-    if unit == Unit::F32 || a.cols == 0 || !unit.usable() {
-        assert!(dst_rs >= b.cols);
+    if unit == Unit::F32 || a.cols() == 0 || !unit.usable() {
+        assert!(dst_rs >= b.cols());
         return matrix::gemm_raw(dst, dst_rs, accumulate, a, b);
     }
     gemm_ops_raw(unit, dst, dst_rs, accumulate, Lhs::Mat(a), Rhs::Mat(b))
@@ -88,7 +88,7 @@ pub(crate) enum Rhs<'a> {
 impl Lhs<'_> {
     fn dims(&self) -> (usize, usize) {
         match self {
-            Lhs::Mat(a) => (a.rows, a.cols),
+            Lhs::Mat(a) => (a.rows(), a.cols()),
             Lhs::Packed(p) => p.dims(),
         }
     }
@@ -97,7 +97,7 @@ impl Lhs<'_> {
 impl Rhs<'_> {
     fn dims(&self) -> (usize, usize) {
         match self {
-            Rhs::Mat(b) => (b.rows, b.cols),
+            Rhs::Mat(b) => (b.rows(), b.cols()),
             Rhs::Packed(p) => p.dims(),
         }
     }
@@ -251,9 +251,9 @@ pub(crate) fn gemm_into(
     a: RawMat,
     b: RawMat,
 ) {
-    if a.rows > 0 && b.cols > 0 {
+    if a.rows() > 0 && b.cols() > 0 {
         assert!(
-            (a.rows - 1) * dst_rs + b.cols <= dst.len(),
+            (a.rows() - 1) * dst_rs + b.cols() <= dst.len(),
             "matmul output out of bounds"
         );
     }
@@ -564,13 +564,13 @@ mod tests {
             (3, 200, 1),
             (100, 31, 97),
         ];
-        let mut ran = 0;
+        let mut ran = Vec::new();
         for unit in UNITS {
             if !unit.usable() {
                 eprintln!("{}: not on this CPU, not exercised", unit.name());
                 continue;
             }
-            ran += 1;
+            ran.push(unit);
             for &(m, k, n) in &shapes {
                 for (ta, tb, acc) in [
                     (false, false, false),
@@ -625,7 +625,34 @@ mod tests {
                 }
             }
         }
-        assert!(ran >= 1);
+        // Every unit the CPU itself reports was exercised (detection must not
+        // leave one out); the vector-unit instructions are read straight from
+        // CPUID here, apart from the detection under test.
+        #[cfg(target_arch = "x86_64")]
+        {
+            // (Safe in newer Rust; unsafe before it.)
+            #[allow(unused_unsafe)]
+            // SAFETY: CPUID exists on every x86_64 CPU.
+            let (leaf7, leaf7_1) = unsafe {
+                (
+                    std::arch::x86_64::__cpuid_count(7, 0),
+                    std::arch::x86_64::__cpuid_count(7, 1),
+                )
+            };
+            let (f, bw) = (leaf7.ebx >> 16 & 1 == 1, leaf7.ebx >> 30 & 1 == 1);
+            let bf16 = leaf7_1.eax >> 5 & 1 == 1;
+            // The OS must also save the 512-bit state (XCR0 bits 5–7), which
+            // is_x86_feature_detected checks; a CPU that has it but an OS that
+            // does not is not expected to run it.
+            let os_saves = std::arch::is_x86_feature_detected!("avx512f");
+            if f && bw && bf16 && os_saves {
+                assert!(
+                    ran.contains(&Unit::Avx512Bf16),
+                    "AVX512-BF16 not exercised: {ran:?}"
+                );
+            }
+        }
+        assert!(ran.contains(&Unit::F32), "{ran:?}");
     }
 
     /// bf16 products are exact on bf16-representable operands whose products

@@ -1,18 +1,44 @@
 //! Strided matrix views and f32 products on them (gemm's kernels, one thread).
 
 /// A strided matrix view (element (r, c) at `ptr + r·rs + c·cs`), borrowing the
-/// memory it points into for `'a`.
+/// memory it points into for `'a`. Its fields are private so that a view's
+/// bounds, checked where it is made ([`RawMat::of`]) or promised by the caller
+/// ([`RawMat::raw`]), cannot be changed afterwards: read them through the
+/// accessors.
 #[derive(Clone, Copy)]
 pub(crate) struct RawMat<'a> {
-    pub(crate) ptr: *const f32,
-    pub(crate) rows: usize,
-    pub(crate) cols: usize,
-    pub(crate) rs: usize,
-    pub(crate) cs: usize,
+    ptr: *const f32,
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
     _borrow: std::marker::PhantomData<&'a [f32]>,
 }
 
 impl<'a> RawMat<'a> {
+    #[inline(always)]
+    pub(crate) fn ptr(&self) -> *const f32 {
+        self.ptr
+    }
+    #[inline(always)]
+    pub(crate) fn rows(&self) -> usize {
+        self.rows
+    }
+    #[inline(always)]
+    pub(crate) fn cols(&self) -> usize {
+        self.cols
+    }
+    /// Row stride.
+    #[inline(always)]
+    pub(crate) fn rs(&self) -> usize {
+        self.rs
+    }
+    /// Column stride.
+    #[inline(always)]
+    pub(crate) fn cs(&self) -> usize {
+        self.cs
+    }
+
     /// Row-major view of `rows × cols` with row stride `rs`, starting at `s[offset]`.
     pub(crate) fn of(
         s: &'a [f32],

@@ -13,13 +13,21 @@
 //! kernel; `amx` uses `convert`; `pack` uses `convert` and `matrix`; `bf16`
 //! uses `amx`, `pack`, `matrix` and `unit`; `gcn` uses them all.
 
-/// 2 = AVX-512, 1 = AVX2+FMA, 0 = baseline (detected once).
+/// 2 = AVX-512 (F, DQ, BW and VL: every feature the wide versions are compiled
+/// with, since a virtual CPU may offer F without the others), 1 = AVX2+FMA,
+/// 0 = baseline (detected once).
 #[cfg(target_arch = "x86_64")]
 #[inline]
 pub(crate) fn simd_level() -> u8 {
     static LEVEL: std::sync::OnceLock<u8> = std::sync::OnceLock::new();
     *LEVEL.get_or_init(|| {
-        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512dq") {
+        if is_x86_feature_detected!("avx512f")
+            && is_x86_feature_detected!("avx512dq")
+            && is_x86_feature_detected!("avx512bw")
+            && is_x86_feature_detected!("avx512vl")
+            && is_x86_feature_detected!("avx2")
+            && is_x86_feature_detected!("fma")
+        {
             2
         } else if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
             1

@@ -30,12 +30,13 @@ pub(crate) fn right_at(pairs_p: usize, p: usize, c: usize) -> usize {
 /// (rows ≥ m; rows m.. of the padding are zeroed too).
 ///
 /// # Safety
-/// `a` readable over its span; `dst` holds `rows_p · kp` u16.
+/// `a` readable over its span; `dst` holds `rows_p · kp` u16 (`kp` even); `dst`
+/// need only be aligned for u16: pairs are written as unaligned u32.
 pub(crate) unsafe fn pack_left(a: RawMat, dst: *mut u16, rows_p: usize, kp: usize) {
-    let (m, k) = (a.rows, a.cols);
-    if a.cs == 1 {
+    let (m, k) = (a.rows(), a.cols());
+    if a.cs() == 1 {
         for i in 0..m {
-            let src = std::slice::from_raw_parts(a.ptr.add(i * a.rs), k);
+            let src = std::slice::from_raw_parts(a.ptr().add(i * a.rs()), k);
             let d = std::slice::from_raw_parts_mut(dst.add(i * kp), kp);
             convert::bf16_row(src, &mut d[..k]);
             d[k..].fill(0);
@@ -45,7 +46,7 @@ pub(crate) unsafe fn pack_left(a: RawMat, dst: *mut u16, rows_p: usize, kp: usiz
             std::slice::from_raw_parts_mut(dst.add(i * kp + k), kp - k).fill(0);
         }
         let d32 = dst.cast::<u32>();
-        let (qv, iv) = if a.rs == 1 && wide() {
+        let (qv, iv) = if a.rs() == 1 && wide() {
             // Blocks of 16 pairs × 16 rows; the scalar loop takes the rest.
             let (qv, iv) = (k / 2 / 16 * 16, m / 16 * 16);
             #[cfg(target_arch = "x86_64")]
@@ -61,9 +62,9 @@ pub(crate) unsafe fn pack_left(a: RawMat, dst: *mut u16, rows_p: usize, kp: usiz
         left_pairs(a, d32, kp / 2, 0..qv, iv..m);
         left_pairs(a, d32, kp / 2, qv..k / 2, 0..m);
         if k % 2 == 1 {
-            let col = a.ptr.add((k - 1) * a.cs);
+            let col = a.ptr().add((k - 1) * a.cs());
             for i in 0..m {
-                *dst.add(i * kp + k - 1) = (round(*col.add(i * a.rs)) >> 16) as u16;
+                *dst.add(i * kp + k - 1) = (round(*col.add(i * a.rs())) >> 16) as u16;
             }
         }
     }
@@ -81,10 +82,15 @@ unsafe fn left_pairs(
 ) {
     // Pairs outer: the source is read along its contiguous direction.
     for q in qs {
-        let (c0, c1) = (a.ptr.add(2 * q * a.cs), a.ptr.add((2 * q + 1) * a.cs));
+        let (c0, c1) = (
+            a.ptr().add(2 * q * a.cs()),
+            a.ptr().add((2 * q + 1) * a.cs()),
+        );
         for i in is.clone() {
-            let (e, o) = (*c0.add(i * a.rs), *c1.add(i * a.rs));
-            *d32.add(i * pairs_per_row + q) = (round(e) >> 16) | round(o);
+            let (e, o) = (*c0.add(i * a.rs()), *c1.add(i * a.rs()));
+            // `d32` is only as aligned as the u16 rows it views (2 bytes).
+            d32.add(i * pairs_per_row + q)
+                .write_unaligned((round(e) >> 16) | round(o));
         }
     }
 }
@@ -96,12 +102,12 @@ unsafe fn left_pairs(
 /// # Safety
 /// `b` readable over its span; `dst` holds `kp / 2 · np` u32.
 pub(crate) unsafe fn pack_right(b: RawMat, dst: *mut u32, kp: usize, np: usize) {
-    let (k, n) = (b.rows, b.cols);
+    let (k, n) = (b.rows(), b.cols());
     let pairs = k.div_ceil(2);
     let pairs_p = kp / 2;
     debug_assert!(np.is_multiple_of(PANEL) && np >= n && pairs_p >= pairs);
     right_padding_columns(dst, pairs_p, n, np);
-    if b.cs == 1 {
+    if b.cs() == 1 {
         // The odd row of the last pair when k is odd (not allocated otherwise:
         // this runs on every product).
         let zeros = if k % 2 == 1 {
@@ -111,16 +117,16 @@ pub(crate) unsafe fn pack_right(b: RawMat, dst: *mut u32, kp: usize, np: usize) 
         };
         let panels = std::slice::from_raw_parts_mut(dst, np * pairs_p);
         for p in 0..pairs {
-            let even = std::slice::from_raw_parts(b.ptr.add(2 * p * b.rs), n);
+            let even = std::slice::from_raw_parts(b.ptr().add(2 * p * b.rs()), n);
             let odd = if 2 * p + 1 < k {
-                std::slice::from_raw_parts(b.ptr.add((2 * p + 1) * b.rs), n)
+                std::slice::from_raw_parts(b.ptr().add((2 * p + 1) * b.rs()), n)
             } else {
                 &zeros[..]
             };
             convert::bf16_pair_row_panels(even, odd, &mut panels[p * PANEL..], pairs_p * PANEL);
         }
     } else {
-        let (pv, cv) = if b.rs == 1 && wide() {
+        let (pv, cv) = if b.rs() == 1 && wide() {
             // Blocks of 16 pair rows × 16 columns; the scalar loop takes the rest.
             let (pv, cv) = (k / 2 / 16 * 16, n / 16 * 16);
             #[cfg(target_arch = "x86_64")]
@@ -185,9 +191,9 @@ impl PackedLeft {
 
     /// `a` packed into `buf` (of [`Self::words`] values, any contents).
     pub(crate) fn pack(a: RawMat, buf: AlignedF32) -> PackedLeft {
-        let mut p = PackedLeft::room(a.rows, a.cols, buf);
+        let mut p = PackedLeft::room(a.rows(), a.cols(), buf);
         // SAFETY: a is a live view; the buffer holds pad(m) · pad(k) u16.
-        unsafe { pack_left(a, p.as_mut_ptr(), pad(a.rows), pad(a.cols)) };
+        unsafe { pack_left(a, p.as_mut_ptr(), pad(a.rows()), pad(a.cols())) };
         p
     }
 
@@ -254,8 +260,8 @@ pub(crate) fn pack_both(
     left: AlignedF32,
     right: AlignedF32,
 ) -> (PackedLeft, PackedRight) {
-    assert_eq!(m.cs, 1, "pack_both reads rows");
-    let (r, c) = (m.rows, m.cols);
+    assert_eq!(m.cs(), 1, "pack_both reads rows");
+    let (r, c) = (m.rows(), m.cols());
     let mut l = PackedLeft::room(r, c, left);
     let mut rt = PackedRight::room(r, c, right);
     let zeros = if r % 2 == 1 {
@@ -264,7 +270,7 @@ pub(crate) fn pack_both(
         Vec::new()
     };
     // SAFETY: `m` is a live view (`RawMat::of` checked its span).
-    let row = |i: usize| unsafe { std::slice::from_raw_parts(m.ptr.add(i * m.rs), c) };
+    let row = |i: usize| unsafe { std::slice::from_raw_parts(m.ptr().add(i * m.rs()), c) };
     for p in 0..r.div_ceil(2) {
         let even = row(2 * p);
         convert::bf16_row(even, l.row_mut(2 * p));
@@ -299,9 +305,9 @@ impl PackedRight {
 
     /// `b` packed into `buf` (of [`Self::words`] values, any contents).
     pub(crate) fn pack(b: RawMat, buf: AlignedF32) -> PackedRight {
-        let mut p = PackedRight::room(b.rows, b.cols, buf);
+        let mut p = PackedRight::room(b.rows(), b.cols(), buf);
         // SAFETY: b is a live view; the buffer holds pad(k) / 2 · pad(n) u32.
-        unsafe { pack_right(b, p.as_mut_ptr(), pad(b.rows), pad(b.cols)) };
+        unsafe { pack_right(b, p.as_mut_ptr(), pad(b.rows()), pad(b.cols())) };
         p
     }
 
@@ -369,16 +375,16 @@ unsafe fn right_pairs(
     ps: std::ops::Range<usize>,
     cs: std::ops::Range<usize>,
 ) {
-    let k = b.rows;
+    let k = b.rows();
     // Pair rows outer: the source lines being read stay in L1 from one pair
     // row to the next.
     for p in ps {
         let odd = 2 * p + 1 < k;
         for c in cs.clone() {
-            let col = b.ptr.add(c * b.cs);
-            let e = round(*col.add(2 * p * b.rs)) >> 16;
+            let col = b.ptr().add(c * b.cs());
+            let e = round(*col.add(2 * p * b.rs())) >> 16;
             let o = if odd {
-                round(*col.add((2 * p + 1) * b.rs))
+                round(*col.add((2 * p + 1) * b.rs()))
             } else {
                 0
             };
@@ -457,8 +463,8 @@ unsafe fn left_block(a: RawMat, d32: *mut u32, pairs_per_row: usize, q0: usize, 
     let mut r = [_mm512_setzero_si512(); 16];
     for (qq, r) in r.iter_mut().enumerate() {
         let q = q0 + qq;
-        let e = round16(a.ptr.add(2 * q * a.cs + i0));
-        let o = round16(a.ptr.add((2 * q + 1) * a.cs + i0));
+        let e = round16(a.ptr().add(2 * q * a.cs() + i0));
+        let o = round16(a.ptr().add((2 * q + 1) * a.cs() + i0));
         *r = _mm512_or_si512(_mm512_srli_epi32::<16>(e), o);
     }
     // r[qq][ii] belongs at row i0 + ii, pair q0 + qq.
@@ -477,7 +483,7 @@ unsafe fn right_block(b: RawMat, dst: *mut u32, p0: usize, c0: usize) {
     let idx = _mm512_loadu_si512(high.as_ptr().cast());
     let mut r = [_mm512_setzero_si512(); 16];
     for (cc, r) in r.iter_mut().enumerate() {
-        let src = b.ptr.add((c0 + cc) * b.cs + 2 * p0);
+        let src = b.ptr().add((c0 + cc) * b.cs() + 2 * p0);
         *r = _mm512_permutex2var_epi16(round16(src), idx, round16(src.add(16)));
     }
     // r[cc][pp] belongs at pair row p0 + pp, column c0 + cc.

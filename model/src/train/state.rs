@@ -89,7 +89,7 @@ pub fn read_state(dir: &Path) -> anyhow::Result<Option<TrainState>> {
     if !spath.is_file() {
         return Ok(None);
     }
-    let text = std::fs::read_to_string(&spath)
+    let text = motion::format::read_text(&spath)
         .with_context(|| format!("checkpoint {}: cannot read {STATE_FILE}", dir.display()))?;
     let state: TrainState = serde_json::from_str(&text)
         .map_err(|e| anyhow::anyhow!("{}:{}: field state: {e}", spath.display(), e.line()))?;
@@ -100,7 +100,7 @@ pub fn read_state(dir: &Path) -> anyhow::Result<Option<TrainState>> {
 pub(crate) fn load_training(dir: &Path) -> anyhow::Result<(Net, Adam, TrainState)> {
     let net = checkpoint::load_model(dir)?;
     let spath = dir.join(STATE_FILE);
-    let text = std::fs::read_to_string(&spath).with_context(|| {
+    let text = motion::format::read_text(&spath).with_context(|| {
         format!(
             "checkpoint {}: cannot read {STATE_FILE} (nothing to resume)",
             dir.display()
@@ -109,7 +109,9 @@ pub(crate) fn load_training(dir: &Path) -> anyhow::Result<(Net, Adam, TrainState
     let state: TrainState = serde_json::from_str(&text)
         .map_err(|e| anyhow::anyhow!("{}:{}: field state: {e}", spath.display(), e.line()))?;
     let opath = dir.join(OPTIMIZER_FILE);
-    let t = checkpoint::read_tensors(&opath)?;
+    // Adam's two moments per parameter, the step, and a header.
+    let max_bytes = 2 * 4 * net.parameter_count() as u64 + (2 << 20);
+    let t = checkpoint::read_tensors_bounded(&opath, max_bytes)?;
     let mut adam = Adam::new(&net);
     for (k, (name, var)) in net.vars.iter().enumerate() {
         for (which, dst) in [("m", &mut adam.m[k]), ("v", &mut adam.v[k])] {

@@ -546,7 +546,8 @@ pub fn run(a: &RenderArgs) -> Result<()> {
         .chain(&a.data)
         .map(PathBuf::as_path)
         .collect();
-    motion::atomic::claim_in_place(&a.out, "render", &inputs)?;
+    // Held to the end: one render writes this folder at a time.
+    let _claim = motion::atomic::claim_in_place(&a.out, "render", &inputs)?;
 
     let mut inputs = Vec::new();
     let mut seq_entries = Vec::new();

@@ -40,7 +40,7 @@ pub const MAX_FRAME: usize = 100_000_000;
 
 /// Read the authors' CSV.
 pub fn read_csv(path: &Path) -> Result<AnchorTable, DataError> {
-    let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
+    let text = motion::format::read_text(path).map_err(|e| DataError::io(path, e))?;
     parse_csv(&text, path)
 }
 

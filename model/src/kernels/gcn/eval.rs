@@ -6,7 +6,7 @@ use crate::kernels::amx;
 use crate::kernels::matrix::RawMat;
 use crate::kernels::ops;
 use crate::kernels::unit::{self, Unit};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 /// One layer's W `[fin, fout]` and A `[nodes, nodes]` for the tile unit.
 pub(crate) struct TileLayer {
@@ -114,6 +114,7 @@ impl GcnWeights {
             slabs,
             next: AtomicUsize::new(0),
             done: AtomicUsize::new(0),
+            failed: AtomicBool::new(false),
             tiles: tile_plan,
             unit,
         };
@@ -197,6 +198,16 @@ impl GcnWeights {
     /// # Safety
     /// `p`'s buffers as allocated by `eval_forward`; all workers share `p`.
     unsafe fn eval_worker(&self, p: &EvalPlan) {
+        /// Marks the plan failed when this worker unwinds.
+        struct OnPanic<'a>(&'a AtomicBool);
+        impl Drop for OnPanic<'_> {
+            fn drop(&mut self) {
+                if std::thread::panicking() {
+                    self.0.store(true, Ordering::Release);
+                }
+            }
+        }
+        let _guard = OnPanic(&p.failed);
         let total = self.layers.len() * p.slabs;
         loop {
             let claim = p.next.fetch_add(1, Ordering::AcqRel);
@@ -207,6 +218,9 @@ impl GcnWeights {
             // Wait until every slab of the previous step is written.
             let mut spins = 0u32;
             while p.done.load(Ordering::Acquire) < k * p.slabs {
+                if p.failed.load(Ordering::Acquire) {
+                    return;
+                }
                 if spins < 1 << 12 {
                     std::hint::spin_loop();
                     spins += 1;
@@ -230,6 +244,10 @@ impl GcnWeights {
     /// # Safety
     /// As [`GcnWeights::eval_worker`].
     unsafe fn eval_slab(&self, p: &EvalPlan, k: usize, slab: usize) {
+        #[cfg(test)]
+        if slab == 0 && k == self.panic_at_step.load(Ordering::Relaxed) {
+            panic!("a failing slab (test)");
+        }
         let (n, batch) = (self.nodes, p.batch);
         let rows = n * batch;
         let last = k + 1 == self.layers.len();
@@ -466,6 +484,9 @@ struct EvalPlan<'a> {
     next: AtomicUsize,
     /// Slabs finished.
     done: AtomicUsize,
+    /// Set when a worker panicked: the other stops waiting for slabs that will
+    /// never be finished (the panic then reaches the caller, not a hang).
+    failed: AtomicBool,
     /// Products on the tile unit, with their buffers.
     tiles: Option<TilePlan<'a>>,
     /// The unit of bf16 products (`Unit::F32`: f32 products).
@@ -483,3 +504,71 @@ struct TilePlan<'a> {
 
 // SAFETY: workers only touch disjoint slabs between step boundaries (see eval_worker).
 unsafe impl Sync for EvalPlan<'_> {}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{BnParams, GcnWeights, Layer};
+    use super::Unit;
+
+    fn layer(name: &str, n: usize, fin: usize, fout: usize, bn: bool) -> Layer {
+        let fill = |len: usize, seed: usize| -> Vec<f32> {
+            (0..len)
+                .map(|i| (((i * 7919 + seed * 104729) % 1000) as f32 / 1000.0 - 0.5) * 0.1)
+                .collect()
+        };
+        Layer {
+            name: name.into(),
+            fin,
+            fout,
+            w: fill(fin * fout, 1),
+            a: fill(n * n, 2),
+            b: fill(fout, 3),
+            bn: bn.then(|| BnParams {
+                gamma: vec![1.0; n * fout],
+                beta: vec![0.0; n * fout],
+                scale: vec![1.0; n * fout],
+                shift: vec![0.0; n * fout],
+            }),
+        }
+    }
+
+    fn weights(n: usize, f: usize, hidden: usize) -> GcnWeights {
+        let layers = vec![
+            layer("in", n, f, hidden, true),
+            layer("b0a", n, hidden, hidden, true),
+            layer("b0b", n, hidden, hidden, true),
+            layer("out", n, hidden, f, false),
+        ];
+        GcnWeights::new(n, 1, layers)
+    }
+
+    /// A worker that panics in the middle of a two-thread forward: the other one
+    /// stops waiting for its slabs, and the panic reaches the caller (before the
+    /// fix the survivor spun for ever).
+    #[test]
+    fn a_panicking_worker_is_an_error_not_a_hang() {
+        let (n, f, hidden, batch) = (6, 40, 256, 3);
+        let x: Vec<f32> = (0..n * batch * f).map(|i| (i % 13) as f32 * 0.01).collect();
+        let good = weights(n, f, hidden).eval_forward(&x, batch, 2, false, Unit::F32);
+        assert!(good.iter().all(|v| v.is_finite()));
+        for step in 0..4 {
+            let w = weights(n, f, hidden);
+            w.panic_at_step
+                .store(step, std::sync::atomic::Ordering::Relaxed);
+            let x = x.clone();
+            let (tx, rx) = std::sync::mpsc::channel();
+            std::thread::spawn(move || {
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    w.eval_forward(&x, batch, 2, false, Unit::F32)
+                }));
+                let _ = tx.send(r.is_err());
+            });
+            let panicked = rx
+                .recv_timeout(std::time::Duration::from_secs(120))
+                .unwrap_or_else(|_| {
+                    panic!("step {step}: the forward hung after a worker panicked")
+                });
+            assert!(panicked, "step {step}: the panic did not reach the caller");
+        }
+    }
+}

@@ -59,6 +59,9 @@ pub(crate) struct GcnWeights {
     pub(crate) tiles: std::sync::OnceLock<Vec<TileLayer>>,
     /// Evaluation buffers, kept between calls.
     pub(crate) eval_scratch: Mutex<Vec<EvalScratch>>,
+    /// A step whose first slab panics, for the test of a worker that fails.
+    #[cfg(test)]
+    pub(crate) panic_at_step: std::sync::atomic::AtomicUsize,
 }
 
 impl GcnWeights {
@@ -69,6 +72,8 @@ impl GcnWeights {
             layers,
             tiles: Default::default(),
             eval_scratch: Default::default(),
+            #[cfg(test)]
+            panic_at_step: std::sync::atomic::AtomicUsize::new(usize::MAX),
         }
     }
 
