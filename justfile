@@ -72,6 +72,7 @@ bench: build
     fi
     {{neft}} bench model
     {{neft}} bench render
+    {{neft}} bench parse
 
 # Check formatting and lints.
 lint:

@@ -135,6 +135,26 @@ impl Sandbox {
         assert!(before == after, "{args:?} changed a file's contents");
         o
     }
+    /// [`Sandbox::refused`] with extra environment variables.
+    fn refused_with_env(&self, args: &[&str], env: &[(&str, &str)], code: i32, wants: &[&str]) {
+        let before = snapshot(self.dir.path());
+        let o = neft()
+            .args(args)
+            .envs(env.iter().copied())
+            .current_dir(self.dir.path())
+            .stdin(Stdio::null())
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(code), "{args:?}: {e}");
+        for w in wants {
+            assert!(e.contains(w), "{args:?}: error {e:?} lacks {w:?}");
+        }
+        assert!(
+            before == snapshot(self.dir.path()),
+            "{args:?} changed the files"
+        );
+    }
     fn ok(&self, args: &[&str]) -> Output {
         let o = neft()
             .args(args)
@@ -1101,19 +1121,29 @@ fn one_writer_per_run_folder() {
     sb.ok(&args);
     let lock = sb.p("runs/r/.state/lock");
     assert!(!lock.exists(), "the lock outlived the run");
-    // A live holder: refused with its pid.
-    let mut holder = Command::new("sleep").arg("60").spawn().unwrap();
-    std::fs::write(&lock, format!("{}\n", holder.id())).unwrap();
+    // A live holder (an operating-system lock on the file, as another `neft all`
+    // holds it): refused with its pid.
+    std::fs::write(&lock, format!("{}\n", std::process::id())).unwrap();
+    let held = std::fs::OpenOptions::new().write(true).open(&lock).unwrap();
+    held.try_lock().unwrap();
     sb.refused(
         &args,
         1,
         &[
-            &format!("pid {}", holder.id()),
+            &format!("pid {}", std::process::id()),
             "in use by another `neft all`",
         ],
     );
+    drop(held);
+    // A file naming a live process that holds no lock (a pid since reused by
+    // another program) blocks nobody.
+    let mut holder = Command::new("sleep").arg("60").spawn().unwrap();
+    std::fs::write(&lock, format!("{}\n", holder.id())).unwrap();
     // The holder killed: its stale lock is taken over, and the stage record it had
     // half written is removed.
+    sb.ok(&args);
+    assert!(!lock.exists());
+    // A killed run: the stage record it had half written is removed.
     let half = sb.p(&format!("runs/r/.state/.synth.json.tmp-{}", holder.id()));
     std::fs::write(&half, "{").unwrap();
     holder.kill().unwrap();
@@ -1190,4 +1220,244 @@ fn os_errors_name_their_path() {
     sb.refused(&["synth", "--out", "/proc/neft-out"], 1, &["/proc"]);
     // `--out .` names the folder it resolved to.
     sb.refused(&strs(&retime(&sb, "data", ".")), 1, &[". ("]);
+}
+
+/// One writer per output folder, for every stage: while another process holds a
+/// stage's output (its `.NAME.neft-lock` beside it), a second writer is refused
+/// at once, naming the holder, and nothing changes.
+#[test]
+fn one_writer_per_output_folder() {
+    let sb = Sandbox::new();
+    let hold = |name: &str| {
+        let lock = sb.p(&format!(".{name}.neft-lock"));
+        std::fs::write(&lock, format!("{}\n", std::process::id())).unwrap();
+        let f = std::fs::OpenOptions::new().write(true).open(&lock).unwrap();
+        f.try_lock().unwrap();
+        f
+    };
+    let pid = format!("pid {}", std::process::id());
+    let busy = "another neft is writing this output folder";
+    let _r = hold("R");
+    sb.refused(
+        &[
+            "render",
+            "--data",
+            &sb.s("data"),
+            "--sequence",
+            "S5/walking_1",
+            "--out",
+            "R",
+            "--engine",
+            "builtin",
+            "--size",
+            "32",
+            "--frames",
+            "0..2",
+        ],
+        1,
+        &["R", busy, &pid],
+    );
+    let _s = hold("S");
+    sb.refused(&["synth", "--out", "S"], 1, &["S", busy, &pid]);
+    let _t = hold("T");
+    let mut train = vec![
+        "train",
+        "--data",
+        synth().to_str().unwrap(),
+        "--out",
+        "T",
+        "--epochs",
+        "1",
+    ];
+    train.extend(TINY_TRAINING);
+    sb.refused(&train, 1, &["T", busy, &pid]);
+    // Released: the stage runs and leaves no lock file behind.
+    drop(_s);
+    std::fs::remove_file(sb.p(".S.neft-lock")).unwrap();
+    sb.ok(&["synth", "--out", "S"]);
+    assert!(!sb.p(".S.neft-lock").exists());
+    assert!(sb.p("S/manifest.json").is_file());
+}
+
+/// Settings, the environment and special files: `--set` is read as TOML (spaces
+/// around names), environment variables are bounded, a pipe or a device as a
+/// configuration or anchor file is refused without blocking or filling memory,
+/// and a missing temporary folder is named, never created.
+#[test]
+fn settings_environment_and_special_files() {
+    let sb = Sandbox::new();
+    let o = sb.ok(&[
+        "config",
+        "show",
+        "--set",
+        "run.data = /x/y",
+        "--set",
+        "train .epochs=3",
+    ]);
+    let shown = String::from_utf8_lossy(&o.stdout);
+    assert!(shown.contains("data = \"/x/y\""), "{shown}");
+    let train = shown
+        .split("[train]")
+        .nth(1)
+        .unwrap()
+        .split("\n[")
+        .next()
+        .unwrap();
+    assert!(train.contains("epochs = \"3\""), "{train}");
+    sb.refused(
+        &["config", "show", "--set", "run.colour=red"],
+        1,
+        &["[run] colour"],
+    );
+    sb.refused(
+        &["config", "show", "--set", "trian.epochs=3"],
+        1,
+        &["[trian]", "unknown stage"],
+    );
+    // RAYON_NUM_THREADS beyond the bound: named, before any work.
+    let o = neft()
+        .args(["synth", "--out", &sb.s("rayon")])
+        .env("RAYON_NUM_THREADS", "100000")
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("RAYON_NUM_THREADS=100000: must be a whole number"),
+        "{e}"
+    );
+    assert!(!sb.p("rayon").exists());
+    // A pipe with no writer and /dev/zero as --config and --anchors.
+    let fifo = sb.p("fifo");
+    assert!(Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    for special in [fifo.display().to_string(), "/dev/zero".to_string()] {
+        sb.refused(
+            &["config", "show", "--config", &special],
+            1,
+            &[&special, "not a regular file"],
+        );
+        sb.refused(
+            &[
+                "retime",
+                "--data",
+                &sb.s("data"),
+                "--anchors",
+                &special,
+                "--out",
+                "rt",
+            ],
+            1,
+            &[&special, "not a regular file"],
+        );
+        sb.refused(
+            &["all", "--config", &special],
+            1,
+            &[&special, "not a regular file"],
+        );
+    }
+    // TMPDIR naming a folder that does not exist, or a file.
+    for (tmp, why) in [
+        (sb.s("missing/tmp"), "No such file"),
+        (sb.s("data/NOTES.md"), "not a folder"),
+    ] {
+        sb.refused_with_env(
+            &[
+                "render",
+                "--data",
+                &sb.s("data"),
+                "--sequence",
+                "S5/walking_1",
+                "--out",
+                "R2",
+                "--engine",
+                "builtin",
+                "--size",
+                "32",
+                "--frames",
+                "0..2",
+            ],
+            &[("TMPDIR", &tmp)],
+            1,
+            &[&format!("TMPDIR={tmp}"), why],
+        );
+    }
+    assert!(!sb.p("missing").exists(), "TMPDIR was created");
+}
+
+/// A checkpoint is checked against its configuration before its weights are
+/// read: an unknown configuration field, a tensor stored in another type (same
+/// bytes), and a file larger than the configuration's weights are refused.
+#[test]
+fn checkpoints_are_checked_before_loading() {
+    let sb = Sandbox::new();
+    let copy = |name: &str| {
+        let d = sb.p(name);
+        std::fs::create_dir_all(&d).unwrap();
+        for f in ["config.json", "model.safetensors"] {
+            std::fs::copy(checkpoint().join(f), d.join(f)).unwrap();
+        }
+        d
+    };
+    let eval = |ck: &Path| -> Vec<String> {
+        [
+            "eval",
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--data",
+            synth().to_str().unwrap(),
+            "--out",
+            "ev",
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let extra = copy("extra-field");
+    let text = std::fs::read_to_string(extra.join("config.json")).unwrap();
+    std::fs::write(
+        extra.join("config.json"),
+        text.replacen('{', "{\"windowz\": 3,", 1),
+    )
+    .unwrap();
+    sb.refused(
+        &strs(&eval(&extra)),
+        1,
+        &["config.json", "unknown field `windowz`"],
+    );
+
+    let retyped = copy("retyped");
+    let mut bytes = std::fs::read(retyped.join("model.safetensors")).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header = String::from_utf8(bytes[8..8 + n].to_vec()).unwrap();
+    let at = header.find("\"F32\"").unwrap();
+    bytes[8 + at + 1] = b'I';
+    std::fs::write(retyped.join("model.safetensors"), &bytes).unwrap();
+    sb.refused(
+        &strs(&eval(&retyped)),
+        1,
+        &["model.safetensors", "is stored as I32"],
+    );
+
+    // Outside the sandbox, whose snapshot would read the gigabyte.
+    let elsewhere = tempfile::tempdir().unwrap();
+    let grown = elsewhere.path().join("grown");
+    std::fs::create_dir_all(&grown).unwrap();
+    for f in ["config.json", "model.safetensors"] {
+        std::fs::copy(checkpoint().join(f), grown.join(f)).unwrap();
+    }
+    let f = std::fs::OpenOptions::new()
+        .append(true)
+        .open(grown.join("model.safetensors"))
+        .unwrap();
+    // A gigabyte more (sparse: nothing is written).
+    f.set_len(f.metadata().unwrap().len() + (1 << 30)).unwrap();
+    drop(f);
+    sb.refused(
+        &strs(&eval(&grown)),
+        1,
+        &["model.safetensors", "bytes of weights the config needs"],
+    );
 }

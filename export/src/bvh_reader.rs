@@ -21,6 +21,8 @@ use std::path::{Path, PathBuf};
 pub const MAX_FRAMES: usize = 20_000_000;
 /// Most joints in a hierarchy (End Sites, at most one per joint, come on top).
 pub const MAX_JOINTS: usize = 10_000;
+/// Longest joint name, in characters.
+pub const MAX_NAME_CHARS: usize = 1024;
 /// Deepest nesting of joints.
 pub const MAX_DEPTH: usize = 256;
 /// Allowed Frame Time, seconds (100 kHz … one frame a minute).
@@ -642,11 +644,20 @@ fn parse_joint(
     // The name is the rest of the keyword's line.
     let mut name_parts = Vec::new();
     let mut first_tok = None;
+    let mut name_chars = 0;
     while let Some(t) = tk.peek() {
         if t.0 != line {
             break;
         }
         first_tok.get_or_insert(t);
+        name_chars += t.2.chars().count() + 1;
+        if name_chars > MAX_NAME_CHARS + 1 {
+            let first = first_tok.unwrap_or(t);
+            return Err(tk.syntax(
+                (first.0, first.1, ""),
+                format!("a joint name longer than {MAX_NAME_CHARS} characters"),
+            ));
+        }
         name_parts.push(t.2);
         tk.bump();
     }

@@ -217,7 +217,7 @@ fn seeded_mutations_never_panic() {
     let path = dir.path().join("m.bvh");
     let mut rng = Rng(motion::hash::SplitMix64::new(0x5EED_B7F1));
     let (mut accepted, mut rejected, mut unlocated) = (0, 0, 0);
-    let total = 2400;
+    let total = 10_000;
     for k in 0..total {
         let base = bases[k % bases.len()].as_bytes();
         let input = mutate(base, &mut rng);
@@ -255,4 +255,89 @@ fn seeded_mutations_never_panic() {
     eprintln!("{total} mutated BVH files: {accepted} accepted, {rejected} rejected ({unlocated} without a line)");
     assert_eq!(accepted + rejected, total);
     assert!(rejected > total / 2, "most mutations break the file");
+}
+
+/// Lines of any length cost time and memory in proportion to their length: an
+/// 8 MB frame line is refused by its count without being held as tokens, an 8 MB
+/// joint name at the name bound, and columns are counted in one pass.
+#[test]
+fn long_lines_are_bounded_errors() {
+    let t = small();
+    let frames_at = t.find("Frame Time:").unwrap();
+    let body_at = frames_at + t[frames_at..].find('\n').unwrap() + 1;
+    let mut long = t[..body_at].to_string();
+    long.push_str(&"0 ".repeat(4_000_000));
+    long.push('\n');
+    let e = parse(&long).unwrap_err().to_string();
+    assert!(e.contains("found 4000000"), "{e}");
+    let name = t.replacen("ROOT ", &format!("ROOT {}", "a ".repeat(4_000_000)), 1);
+    let e = parse(&name).unwrap_err().to_string();
+    assert!(
+        e.contains("a joint name longer than 1024 characters"),
+        "{e}"
+    );
+    // A long value late on a line is located by its character column.
+    let line = t[body_at..].lines().next().unwrap();
+    let n = line.split_whitespace().count();
+    let mut cols: Vec<String> = line.split_whitespace().map(str::to_string).collect();
+    cols[n - 1] = "é".repeat(100);
+    let bad = format!("{}{}\n", &t[..body_at], cols.join(" "));
+    let e = parse(&bad).unwrap_err().to_string();
+    let col = cols[..n - 1]
+        .iter()
+        .map(|c| c.chars().count() + 1)
+        .sum::<usize>()
+        + 1;
+    assert!(e.contains(&format!(":{col}: ")), "column {col}: {e}");
+}
+
+/// A byte-order mark and old-Mac (CR only) or Windows (CRLF) line ends read the
+/// same as plain LF.
+#[test]
+fn byte_order_mark_and_line_ends() {
+    let t = small();
+    let plain = parse(&t).unwrap();
+    for variant in [
+        format!("\u{feff}{t}"),
+        t.replace('\n', "\r"),
+        t.replace('\n', "\r\n"),
+    ] {
+        let b = parse(&variant).unwrap();
+        assert_eq!(b.joints, plain.joints);
+        assert_eq!(b.frames, plain.frames);
+    }
+}
+
+/// A straight chain of 200 joints (deep but within the bounds) reads, with finite
+/// positions; End Sites do not count towards the joint limit.
+#[test]
+fn a_long_chain_reads() {
+    let mut text = String::from("HIERARCHY\nROOT j0\n{\n  OFFSET 0 0 0\n  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n");
+    for i in 1..200 {
+        text.push_str(&format!(
+            "JOINT j{i}\n{{\n  OFFSET 0 1 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n"
+        ));
+    }
+    text.push_str("End Site\n{\n  OFFSET 0 1 0\n}\n");
+    text.push_str(&"}\n".repeat(200));
+    let values = 6 + 3 * 199;
+    text.push_str("MOTION\nFrames: 2\nFrame Time: 0.04\n");
+    for f in 0..2 {
+        let row: Vec<String> = (0..values)
+            .map(|k| {
+                if k >= 6 {
+                    format!("{}", f + 1)
+                } else {
+                    "0".into()
+                }
+            })
+            .collect();
+        text.push_str(&row.join(" "));
+        text.push('\n');
+    }
+    let b = parse(&text).unwrap();
+    assert_eq!(b.joints.len(), 201);
+    for f in 0..2 {
+        assert!(b.positions(f).iter().all(|p| p.is_finite()));
+    }
 }

@@ -18,7 +18,7 @@ fn mutated_checkpoint_configs_never_panic() {
     let base = serde_json::to_string_pretty(&cfg).unwrap();
     let path = Path::new("ckpt/config.json");
     let (mut accepted, mut rejected) = (0, 0);
-    for (k, m) in testkit::mutations(base.as_bytes(), 2000, 3)
+    for (k, m) in testkit::mutations(base.as_bytes(), 10_000, 3)
         .into_iter()
         .enumerate()
     {

@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 mod all;
 mod anchors_cmd;
 mod bench_data;
+mod bench_parse;
 mod check_bvh;
 mod comfy;
 mod config;
@@ -84,6 +85,8 @@ enum BenchCommand {
     Model(model_cmds::BenchModelArgs),
     /// Rendering speed (built-in and Blender).
     Render(render::BenchRenderArgs),
+    /// That every reader parses in linear time (inputs of size S and 2S).
+    Parse(bench_parse::BenchParseArgs),
 }
 
 /// Settings read from the environment, checked before any work.
@@ -209,6 +212,7 @@ fn main() {
         Command::Bench(BenchCommand::Data(a)) => bench_data::run(&a),
         Command::Bench(BenchCommand::Model(a)) => model_cmds::bench(&a),
         Command::Bench(BenchCommand::Render(a)) => render::bench(&a),
+        Command::Bench(BenchCommand::Parse(a)) => bench_parse::run(&a),
         Command::Results(c) => results::run(&c),
         Command::All(a) => all::run(&a),
         Command::Config(c) => config::run(&c),

@@ -8,7 +8,7 @@ use crate::config::Config;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use testkit::mutations;
 
-const CASES: usize = 2000;
+const CASES: usize = 10_000;
 
 #[test]
 fn mutated_configurations_never_panic_and_accepted_ones_parse_as_flags() {

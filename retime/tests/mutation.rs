@@ -13,7 +13,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
 use testkit::mutations;
 
-const CASES: usize = 2000;
+const CASES: usize = 10_000;
 
 /// A short walking-like motion: every joint swinging, the root moving forward.
 fn motion(frames: usize) -> Motion {
