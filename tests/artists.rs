@@ -518,3 +518,39 @@ fn blender_renders_a_bvh_through_the_cli() {
         assert!(iou >= 0.95, "{name}: IoU {iou}");
     }
 }
+
+/// A clip with more joint positions than a render takes (here 1000 joints ×
+/// 10,001 frames from a 120 kB file) is refused after reading, before the render
+/// multiplies it in memory; nothing is written.
+#[test]
+fn a_clip_beyond_the_render_bound_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut t = String::from(
+        "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 0\n  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n",
+    );
+    for i in 1..1000 {
+        t.push_str(&format!(
+            "JOINT j{i}\n{{\n  OFFSET 0 1 0\n  CHANNELS 0\n}}\n"
+        ));
+    }
+    t.push_str("}\n");
+    t.push_str("MOTION\nFrames: 10001\nFrame Time: 0.0333333\n");
+    t.push_str(&"0 90 0 0 0 0\n".repeat(10001));
+    let bvh = tmp.path().join("long.bvh");
+    std::fs::write(&bvh, t).unwrap();
+    let out = tmp.path().join("R");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_neft"))
+        .args(["render", "--engine", "builtin", "--size", "32", "--bvh"])
+        .arg(&bvh)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("10001 frames × 1000 joints is more than the 10000000 joint positions"),
+        "{e}"
+    );
+    assert!(!out.exists());
+}

@@ -183,12 +183,22 @@ fn load_bvh_clips(a: &RenderArgs) -> Result<Vec<Clip>> {
         }
         names.insert(name.clone(), f.clone());
         let bvh = Bvh::read(f)?;
+        // A render keeps every pose (for the framing and the gait cycle) several
+        // times over: bounded by what a clip to render needs, not by the file.
+        let positions = bvh.frames.len().saturating_mul(bvh.joints.len());
+        anyhow::ensure!(
+            positions <= MAX_RENDER_POSITIONS,
+            "{}: {} frames × {} joints is more than the {MAX_RENDER_POSITIONS} joint positions a render takes; cut the clip (to its walking stretch, say)",
+            f.display(),
+            bvh.frames.len(),
+            bvh.joints.len()
+        );
         let rig = Rig::from_bvh(&bvh, units, a.keep_root)?;
         eprintln!(
-            "{}: {} joints, {:.0} fps, {} frames, units {} ({}), figure {:.2} m tall, {}",
+            "{}: {} joints, {} fps, {} frames, units {} ({}), figure {:.2} m tall, {}",
             f.display(),
             rig.joints.len(),
-            1.0 / rig.frame_time,
+            fps_text(1.0 / rig.frame_time),
             rig.poses.len(),
             rig.units.name(),
             if rig.units_detected {
@@ -380,5 +390,32 @@ mod tests {
             classify(Path::new("S5/walking_1.bvh")),
             ("S5/walking_1".into(), Kind::GroundTruth)
         );
+    }
+}
+
+/// Most joint positions (frames × joints, End Sites included) of one `--bvh` clip:
+/// about a gigabyte of the render's copies at most (a 100-joint rig for 28
+/// minutes at 60 fps).
+pub const MAX_RENDER_POSITIONS: usize = 10_000_000;
+
+/// A frame rate as people write it: whole where it is (30, 120), else with the
+/// digits that matter (29.97, 0.0167 for one frame a minute).
+fn fps_text(fps: f64) -> String {
+    if (fps - fps.round()).abs() < 1e-3 && fps >= 1.0 {
+        format!("{:.0}", fps.round())
+    } else {
+        let digits = (3 - fps.abs().log10().floor() as i32).clamp(2, 6) as usize;
+        format!("{fps:.digits$}")
+    }
+}
+
+#[cfg(test)]
+mod fps_tests {
+    #[test]
+    fn rates_print_with_their_digits() {
+        assert_eq!(super::fps_text(30.0), "30");
+        assert_eq!(super::fps_text(1.0 / 0.008333), "120.00");
+        assert_eq!(super::fps_text(29.97), "29.97");
+        assert_eq!(super::fps_text(1.0 / 60.0), "0.01667");
     }
 }
