@@ -28,18 +28,22 @@ run() { # name skip precision flags...
   if [ -n "${ONLY:-}" ] && [[ " $ONLY " != *" $name "* ]]; then return; fi
   if [ -f "docs/results/$name/mpjpe.json" ]; then echo "$name: collected"; return; fi
   local ck="$RUNS/train/$name" ev="$RUNS/eval/$name" cmds="$RUNS/cmds/$name.txt"
-  local train=(train --data "$RUNS/retimed" --preset paper --epochs 50 --skip "$skip" --val-skip 25
+  # RUN_DATA: train and evaluate on another folder (the original, not re-timed
+  # data, whose periods then come from the anchor CSV).
+  local data=${RUN_DATA:-$RUNS/retimed} periods=()
+  [ -n "${RUN_DATA:-}" ] && periods=(--anchors "$ANCHORS")
+  local train=(train --data "$data" "${periods[@]}" --preset paper --epochs 50 --skip "$skip" --val-skip 25
     --workers 2 --precision "$precision" --quiet "$@" --out "$ck")
   {
-    echo "neft retime --data $H36M --anchors $ANCHORS --out $RUNS/retimed"
+    [ -z "${RUN_DATA:-}" ] && echo "neft retime --data $H36M --anchors $ANCHORS --out $RUNS/retimed"
     echo "RAYON_NUM_THREADS=1 neft ${train[*]}"
-    echo "neft eval --checkpoint $ck --data $RUNS/retimed --out $ev"
+    echo "neft eval --checkpoint $ck --data $data ${periods[*]} --out $ev"
   } > "$cmds"
   local resume=()
   [ -f "$ck/state.json" ] && resume=(--resume)
   echo "$(date -u +%FT%TZ) $name: training ${resume[*]}"
   "$NEFT" "${train[@]}" "${resume[@]}" || { echo "$name: training failed"; return 1; }
-  "$NEFT" eval --checkpoint "$ck" --data "$RUNS/retimed" --out "$ev" || return 1
+  "$NEFT" eval --checkpoint "$ck" --data "$data" "${periods[@]}" --out "$ev" || return 1
   "$NEFT" results collect --checkpoint "$ck" --eval "$ev" --commands "$cmds" --out "docs/results/$name" || return 1
   "$REPORT" results report || return 1
   echo "$(date -u +%FT%TZ) $name: finished"
@@ -66,3 +70,8 @@ run 3w-stack-tau50-e50s4 4 f32 --windows 3 --fusion stack --tau 50
 run 3w-stack-tau1000-e50s4 4 f32 --windows 3 --fusion stack --tau 1000
 run 3w-attend-offm2-e50s4 4 f32 --windows 3 --fusion attend --offset=-2
 run 3w-attend-offp2-e50s4 4 f32 --windows 3 --fusion attend --offset 2
+# Re-timing: the same budget on the original data (periods from the anchor CSV).
+RUN_DATA=$H36M run orig-1w-e50s4 4 f32 --windows 1
+RUN_DATA=$H36M run orig-3w-attend-e50s4 4 f32 --windows 3 --fusion attend
+# The DCT: the identity in its place.
+run 1w-nodct-e50s4 4 f32 --windows 1 --no-dct

@@ -63,6 +63,19 @@ pub struct ModelConfig {
     pub dropout: f64,
     /// Joints predicted (22) × 3.
     pub features: usize,
+    /// Values and output through the DCT (the paper). `false` replaces it by the
+    /// identity: frames in, frames out, the same network otherwise (`dct_n` =
+    /// M + future). Written only when `false`, so earlier checkpoints read as DCT.
+    #[serde(default = "dct_default", skip_serializing_if = "is_dct_default")]
+    pub dct: bool,
+}
+
+fn dct_default() -> bool {
+    true
+}
+
+fn is_dct_default(dct: &bool) -> bool {
+    *dct
 }
 
 impl Default for ModelConfig {
@@ -82,6 +95,7 @@ impl Default for ModelConfig {
             stages: 12,
             dropout: 0.3,
             features: 66,
+            dct: true,
         }
     }
 }
@@ -149,6 +163,12 @@ impl ModelConfig {
             self.offset.abs() <= 1000,
             "config: offset {} is out of range: from -1000 to 1000",
             self.offset
+        );
+        anyhow::ensure!(
+            self.dct || self.dct_n == self.kernel + self.future,
+            "config: without the DCT the network sees frames: dct_n {} must be M + future = {}",
+            self.dct_n,
+            self.kernel + self.future
         );
         anyhow::ensure!(
             self.tau.is_finite(),
@@ -258,12 +278,17 @@ impl ModelConfig {
     }
     /// A short name: `1w`, `3w-stack`, `3w-attend`, `3w-stack-zeroed`.
     pub fn name(&self) -> String {
-        if self.windows == 1 {
+        let base = if self.windows == 1 {
             "1w".into()
         } else if self.zero_older && self.fusion == Fusion::Stack {
             format!("{}w-stack-zeroed", self.windows)
         } else {
             format!("{}w-{}", self.windows, self.fusion)
+        };
+        if self.dct {
+            base
+        } else {
+            base + "-nodct"
         }
     }
 }

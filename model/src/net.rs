@@ -172,7 +172,15 @@ impl Net {
     ) -> anyhow::Result<Net> {
         let dev = Device::Cpu;
         let t = cfg.subseq();
-        let full = dct_matrix(t);
+        // Without the DCT (an ablation) its matrix is the identity: the values,
+        // the last frames and the output are frames.
+        let full = if cfg.dct {
+            dct_matrix(t)
+        } else {
+            (0..t * t)
+                .map(|i| if i / t == i % t { 1.0 } else { 0.0 })
+                .collect()
+        };
         let dct: Vec<f32> = full[..cfg.dct_n * t].iter().map(|&x| x as f32).collect();
         // Inverse of the orthonormal DCT = its transpose; keep the first dct_n columns.
         let mut idct = vec![0f32; t * cfg.dct_n];
@@ -635,5 +643,45 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// `dct: false` (the `--no-dct` ablation): the values and the padded last
+    /// frames are the frames themselves; with the DCT they are not.
+    #[test]
+    fn without_the_dct_the_network_sees_frames() {
+        let small = ModelConfig {
+            hidden: 8,
+            stages: 1,
+            conv_channels: 8,
+            ..Default::default()
+        };
+        let nodct = ModelConfig {
+            dct: false,
+            ..small.clone()
+        };
+        nodct.validate().unwrap();
+        assert_eq!(nodct.name(), "1w-nodct");
+        let t = small.subseq();
+        let x = Tensor::randn(0f32, 1.0, (2, t, 66), &Device::Cpu).unwrap();
+        let same = |net: &Net| {
+            let y = net.dct_frames(&x).unwrap();
+            (y - &x)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        assert_eq!(same(&Net::new(&nodct, 1).unwrap()), 0.0);
+        assert!(same(&Net::new(&small, 1).unwrap()) > 0.1);
+        // dct_n must then be M + future.
+        let bad = ModelConfig { dct_n: 10, ..nodct };
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("without the DCT"));
     }
 }

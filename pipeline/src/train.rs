@@ -33,6 +33,10 @@ pub struct TrainArgs {
     /// Stack control: older windows replaced by zeros.
     #[arg(long)]
     pub zero_older: bool,
+    /// Ablation: the identity instead of the DCT (frames in, frames out; the same
+    /// network otherwise).
+    #[arg(long)]
+    pub no_dct: bool,
     /// GCN hidden features (256 in the paper; 1 to 4096).
     #[arg(long, value_parser = crate::limits::count(1, model::config::MAX_WIDTH))]
     pub hidden: Option<usize>,
@@ -91,6 +95,7 @@ impl TrainArgs {
             offset: self.offset,
             tau: self.tau,
             zero_older: self.zero_older,
+            dct: !self.no_dct,
             hidden: self.hidden.unwrap_or(d.hidden),
             stages: self.stages.unwrap_or(d.stages),
             conv_channels: self.conv_channels.unwrap_or(d.conv_channels),
