@@ -248,7 +248,26 @@ fn lock_output(target: &Path, resolved: &Path) -> std::io::Result<crate::lock::L
 #[derive(Debug)]
 pub struct InPlace {
     pub path: PathBuf,
+    /// Whether this claim made the folder: then a run that wrote nothing into it
+    /// (it failed first) leaves no folder holding only the marker.
+    created: bool,
     _lock: crate::lock::Lock,
+}
+
+impl Drop for InPlace {
+    fn drop(&mut self) {
+        if !self.created {
+            return;
+        }
+        let only_marker = std::fs::read_dir(&self.path).is_ok_and(|entries| {
+            let names: Vec<_> = entries.flatten().map(|e| e.file_name()).collect();
+            names.len() == 1 && names[0] == OUTPUT_MARKER
+        });
+        if only_marker {
+            let _ = std::fs::remove_file(self.path.join(OUTPUT_MARKER));
+            let _ = std::fs::remove_dir(&self.path);
+        }
+    }
 }
 
 /// For stages that write into their folder in place (caching frames between runs):
@@ -259,12 +278,18 @@ pub fn claim_in_place(target: &Path, stage: &str, inputs: &[&Path]) -> std::io::
     let lock = lock_output(target, &resolved)?;
     // Checked again under the lock: another writer may have finished meanwhile.
     let resolved = check_output(target, stage, inputs)?;
+    let created = !resolved.exists();
     std::fs::create_dir_all(&resolved).map_err(|e| named(target, e))?;
-    write_file(&resolved.join(OUTPUT_MARKER), marker_text(stage).as_bytes())?;
-    Ok(InPlace {
+    let claim = InPlace {
         path: resolved,
+        created,
         _lock: lock,
-    })
+    };
+    write_file(
+        &claim.path.join(OUTPUT_MARKER),
+        marker_text(stage).as_bytes(),
+    )?;
+    Ok(claim)
 }
 
 /// Hold the output folder `target` of a stage for this whole process's run (a
@@ -959,5 +984,22 @@ mod tests {
         for p in kept.iter().chain([&dead_dir]) {
             assert!(p.exists(), "{} was removed", p.display());
         }
+    }
+
+    #[test]
+    fn a_claim_that_wrote_nothing_leaves_no_folder() {
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path().join("render");
+        drop(claim_in_place(&out, "render", &[]).unwrap());
+        assert!(!out.exists(), "a folder holding only the marker was left");
+        let c = claim_in_place(&out, "render", &[]).unwrap();
+        std::fs::write(out.join("frame_0000.png"), "x").unwrap();
+        drop(c);
+        assert!(out.join("frame_0000.png").is_file());
+        // A folder that existed before the claim stays, marker and all.
+        let kept = d.path().join("kept");
+        std::fs::create_dir(&kept).unwrap();
+        drop(claim_in_place(&kept, "render", &[]).unwrap());
+        assert!(kept.join(OUTPUT_MARKER).is_file());
     }
 }
