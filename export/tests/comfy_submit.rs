@@ -3,7 +3,7 @@
 #[path = "support/comfy_standin.rs"]
 mod standin;
 
-use export::comfy::client::{Client, ClientOptions, Outcome};
+use export::comfy::client::{Client, ClientOptions, Outcome, MAX_IMAGES_PER_PROMPT};
 use serde_json::{json, Value};
 use standin::{Mode, StandIn};
 use std::time::{Duration, Instant};
@@ -71,7 +71,7 @@ fn upload_queue_wait_view() {
         Some(Outcome::Failed {
             node: "8".into(),
             node_type: "KSampler".into(),
-            message: "torch.OutOfMemoryError: Allocation on device \nThis error means you ran out of memory on your GPU.".into()
+            message: "torch.OutOfMemoryError: Allocation on device \\nThis error means you ran out of memory on your GPU.".into()
         })
     );
     let m = c.models().unwrap();
@@ -213,4 +213,112 @@ fn upload_names_are_one_file_name() {
         assert!(e.to_string().contains("one file name"), "{e}");
     }
     assert!(srv.state.lock().unwrap().inputs.is_empty());
+}
+
+#[test]
+fn server_text_is_printed_with_control_characters_escaped() {
+    let srv = StandIn::start(Mode::Http);
+    {
+        let mut s = srv.state.lock().unwrap();
+        s.fail_seeds = vec![9];
+        s.error_text = Some("\u{1b}[2J\u{1b}]0;owned\u{7}bad\rS5 done".into());
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let c = client(&srv.url);
+    c.upload_image(&png(dir.path()), "S5_walking_1_sheet_0000.png")
+        .unwrap();
+    let id = c
+        .queue_prompt(&workflow("S5_walking_1_sheet_0000.png", 9), "t")
+        .unwrap();
+    let _ = c.history(&id).unwrap();
+    let Some(Outcome::Failed { message, .. }) = c.history(&id).unwrap() else {
+        panic!()
+    };
+    assert!(!message.chars().any(char::is_control), "{message:?}");
+    assert!(
+        message.contains("\\u{1b}[2J\\u{1b}]0;owned\\u{7}bad\\rS5 done"),
+        "{message}"
+    );
+    // A refusal quoting a name with control characters.
+    let e = c
+        .queue_prompt(&workflow("\u{1b}[31mred\u{7}.png", 1), "t")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        !e.chars().any(char::is_control) && e.contains("\\u{1b}[31mred"),
+        "{e:?}"
+    );
+}
+
+#[test]
+fn thousands_of_outputs_and_undecodable_images_are_refused() {
+    let srv = StandIn::start(Mode::Http);
+    let dir = tempfile::tempdir().unwrap();
+    let c = client(&srv.url);
+    // A real PNG, so that the genuine output decodes.
+    let sheet = dir.path().join("s.png");
+    image::RgbImage::new(4, 4).save(&sheet).unwrap();
+    c.upload_image(&sheet, "s.png").unwrap();
+    srv.state.lock().unwrap().images_per_prompt = 3000;
+    let id = c.queue_prompt(&workflow("s.png", 1), "t").unwrap();
+    let _ = c.history(&id);
+    let e = format!("{:#}", c.history(&id).unwrap_err());
+    assert!(
+        e.contains(&format!("more than {MAX_IMAGES_PER_PROMPT} output images")),
+        "{e}"
+    );
+    srv.state.lock().unwrap().images_per_prompt = 1;
+    let id = c.queue_prompt(&workflow("s.png", 2), "t").unwrap();
+    let _ = c.history(&id);
+    let Some(Outcome::Success(images)) = c.history(&id).unwrap() else {
+        panic!()
+    };
+    let bytes = c.view(&images[0]).unwrap();
+    export::comfy::client::check_png(&bytes, &images[0]).unwrap();
+    // Only the signature, or a cut file: not an image.
+    for body in [b"\x89PNG\r\n\x1a\n".to_vec(), bytes[..bytes.len() - 8].to_vec()] {
+        srv.state.lock().unwrap().view_body = Some(body);
+        let b = c.view(&images[0]).unwrap();
+        let e = export::comfy::client::check_png(&b, &images[0])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("do not decode as a PNG image"), "{e}");
+    }
+}
+
+#[cfg(unix)]
+#[test]
+fn special_and_huge_ca_cert_files_are_refused_before_reading() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("ca.fifo");
+    assert!(std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    let big = dir.path().join("big.pem");
+    std::fs::File::create(&big)
+        .unwrap()
+        .set_len(export::comfy::MAX_CA_CERT_BYTES + 1)
+        .unwrap();
+    for (p, want) in [
+        (std::path::PathBuf::from("/dev/zero"), "not a regular file"),
+        (fifo, "not a regular file"),
+        (big.clone(), "more than the 4096 KiB accepted"),
+    ] {
+        let e = Client::new(
+            "http://127.0.0.1:9",
+            &ClientOptions {
+                ca_cert: Some(p.clone()),
+                ..Default::default()
+            },
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(
+            e.contains(&p.display().to_string()) && e.contains(want),
+            "{e}"
+        );
+    }
 }

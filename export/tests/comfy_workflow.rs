@@ -1,9 +1,27 @@
-//! The ComfyUI template: placeholders, filling, and the structure of the result.
+//! The ComfyUI template: placeholders, filling, the structure of the result, and
+//! its check against a server's own `/object_info` (the stand-in's, shaped as
+//! ComfyUI's).
 
-use export::comfy::{output_types, validate_workflow, Template, PLACEHOLDERS};
+#[path = "support/comfy_standin.rs"]
+mod standin;
+
+use export::comfy::{
+    check_against_server, validate_workflow, Client, ClientOptions, Template, PLACEHOLDERS,
+};
 use serde_json::{json, Value};
+use standin::{Mode, StandIn};
 use std::collections::BTreeMap;
 use std::path::Path;
+
+/// A stand-in's `/object_info`, and the stand-in (kept alive).
+fn server_info() -> (StandIn, Value) {
+    let srv = StandIn::start(Mode::Http);
+    let info = Client::new(&srv.url, &ClientOptions::default())
+        .unwrap()
+        .object_info()
+        .unwrap();
+    (srv, info)
+}
 
 fn template_path() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../comfy_workflows/depth_sheet.json")
@@ -44,6 +62,8 @@ fn template_fills_into_a_well_formed_workflow() {
         assert!(classes.contains(&need), "no {need} node");
     }
     // Every link [node_id, slot] names an existing node and one of its outputs.
+    let (_srv, info) = server_info();
+    check_against_server(&filled.workflow, &info).unwrap();
     let mut links = 0;
     for (id, node) in wf {
         for (name, v) in node["inputs"].as_object().unwrap() {
@@ -58,7 +78,7 @@ fn template_fills_into_a_well_formed_workflow() {
                     .as_str()
                     .unwrap();
                 assert!(
-                    slot < output_types(src_class).unwrap().len(),
+                    slot < info[src_class]["output"].as_array().unwrap().len(),
                     "node {id} input {name}: slot {slot} of {src_class}"
                 );
                 links += 1;
@@ -118,21 +138,148 @@ fn missing_value_and_broken_links_are_errors() {
     bad["9"]["inputs"]["samples"] = json!(["99", 0]);
     let e = validate_workflow(&bad).unwrap_err().to_string();
     assert!(e.contains("99") && e.contains("does not exist"), "{e}");
+    // Slots, link types and required inputs are the server's to say.
+    let (_srv, info) = server_info();
     let mut bad = good.clone();
     bad["4"]["inputs"]["clip"] = json!(["1", 3]);
-    let e = validate_workflow(&bad).unwrap_err().to_string();
+    validate_workflow(&bad).unwrap();
+    let e = check_against_server(&bad, &info).unwrap_err().to_string();
     assert!(e.contains("3 output"), "{e}");
     let mut bad = good.clone();
     bad["8"]["inputs"]["model"] = json!(["1", 1]);
-    let e = validate_workflow(&bad).unwrap_err().to_string();
+    let e = check_against_server(&bad, &info).unwrap_err().to_string();
     assert!(e.contains("expects MODEL"), "{e}");
     let mut bad = good;
     bad["8"]["inputs"]
         .as_object_mut()
         .unwrap()
         .remove("latent_image");
-    assert!(validate_workflow(&bad)
+    assert!(check_against_server(&bad, &info)
         .unwrap_err()
         .to_string()
         .contains("latent_image"));
+}
+
+/// The shipped template with an upscaler (a node type of ComfyUI's) and a custom
+/// node between the decoder and the saver.
+fn with_extra_nodes(dir: &Path, custom: &str) -> std::path::PathBuf {
+    let mut v: Value =
+        serde_json::from_str(&std::fs::read_to_string(template_path()).unwrap()).unwrap();
+    v["20"] = json!({"class_type": "ImageScaleBy", "inputs": {"image": ["9", 0], "upscale_method": "bilinear", "scale_by": 2.0}});
+    v["21"] = json!({"class_type": custom, "inputs": {"image": ["20", 0], "upscale_method": "bilinear",
+        "scale_by": 1.0, "weight": 0.8}});
+    v["10"]["inputs"]["images"] = json!(["21", 0]);
+    let p = dir.join("mine.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+    p
+}
+
+#[test]
+fn any_node_type_passes_offline_and_the_server_names_what_it_lacks() {
+    let dir = tempfile::tempdir().unwrap();
+    let t = Template::load(&with_extra_nodes(dir.path(), "IPAdapterAdvanced")).unwrap();
+    let wf = t.fill(&values()).unwrap().workflow;
+    let (srv, info) = server_info();
+    let e = check_against_server(&wf, &info).unwrap_err().to_string();
+    assert!(
+        e.contains("no node type \"IPAdapterAdvanced\"") && !e.contains("ImageScaleBy"),
+        "{e}"
+    );
+    // With a node type the server has, it passes; without the upscaler, it is named.
+    let t = Template::load(&with_extra_nodes(dir.path(), "ImageScaleBy")).unwrap();
+    let wf = t.fill(&values()).unwrap().workflow;
+    check_against_server(&wf, &info).unwrap();
+    srv.state.lock().unwrap().missing_classes = vec!["ImageScaleBy".into()];
+    let info = Client::new(&srv.url, &ClientOptions::default())
+        .unwrap()
+        .object_info()
+        .unwrap();
+    let e = check_against_server(&wf, &info).unwrap_err().to_string();
+    assert!(e.contains("no node type \"ImageScaleBy\""), "{e}");
+}
+
+#[test]
+fn seed_or_sheet_only_inside_a_string_is_refused_where_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(template_path()).unwrap();
+    for (from, to, name, at) in [
+        (
+            "\"seed\": \"{{seed}}\"",
+            "\"seed\": \"seed {{seed}}\"",
+            "seed",
+            "8.inputs.seed",
+        ),
+        (
+            "\"image\": \"{{sheet}}\"",
+            "\"image\": \"sheets/{{sheet}}\"",
+            "sheet",
+            "3.inputs.image",
+        ),
+    ] {
+        assert!(text.contains(from));
+        let bad = text.replace(from, to);
+        let line = bad.lines().position(|l| l.contains(to)).unwrap() + 1;
+        let p = dir.path().join("inside.json");
+        std::fs::write(&p, &bad).unwrap();
+        let e = Template::load(&p).unwrap_err().to_string();
+        assert!(
+            e.contains(&format!("inside.json:{line}:"))
+                && e.contains(&format!("{{{{{name}}}}} appears only inside a longer string"))
+                && e.contains(at),
+            "{e}"
+        );
+    }
+}
+
+#[test]
+fn user_text_is_substituted_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(template_path())
+        .unwrap()
+        .replace("\"{{positive}}\"", "\"masterpiece, {{positive}} | {{negative}}\"");
+    let p = dir.path().join("t.json");
+    std::fs::write(&p, text).unwrap();
+    let t = Template::load(&p).unwrap();
+    let mut v = values();
+    v.insert("positive".into(), json!("walk {{negative}} {{seed}}"));
+    v.insert("negative".into(), json!("blurry"));
+    let wf = t.fill(&v).unwrap().workflow;
+    assert_eq!(
+        wf["4"]["inputs"]["text"],
+        "masterpiece, walk {{negative}} {{seed}} | blurry"
+    );
+    // As a whole value too.
+    let t = Template::load(&template_path()).unwrap();
+    let wf = t.fill(&v).unwrap().workflow;
+    assert_eq!(wf["4"]["inputs"]["text"], "walk {{negative}} {{seed}}");
+}
+
+#[cfg(unix)]
+#[test]
+fn special_and_huge_template_files_are_refused_before_reading() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("fifo.json");
+    assert!(std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    let big = dir.path().join("big.json");
+    std::fs::File::create(&big)
+        .unwrap()
+        .set_len(export::comfy::MAX_WORKFLOW_BYTES + 1)
+        .unwrap();
+    let t = std::time::Instant::now();
+    for (p, want) in [
+        (Path::new("/dev/zero"), "not a regular file"),
+        (fifo.as_path(), "not a regular file"),
+        (big.as_path(), "more than the 16384 KiB accepted"),
+    ] {
+        let e = Template::load(p).unwrap_err().to_string();
+        assert!(
+            e.contains(&p.display().to_string()) && e.contains(want),
+            "{e}"
+        );
+    }
+    assert!(t.elapsed() < std::time::Duration::from_secs(5));
 }

@@ -195,8 +195,10 @@ pub(crate) fn plan(cfg: &Config, root: &Path) -> Result<Vec<Plan>> {
                     continue;
                 };
                 // Checked now, not after the stages before it have run.
-                export::comfy::client::check_url(server)
-                    .with_context(|| format!("{}: [comfy] server", cfg.source))?;
+                for server in server.split(',') {
+                    export::comfy::client::check_url(server.trim())
+                        .with_context(|| format!("{}: [comfy] server", cfg.source))?;
+                }
                 argv.extend(["--dir".into(), s(&dir(Stage::Sheets))]);
                 argv.extend(out);
             }

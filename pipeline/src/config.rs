@@ -241,9 +241,11 @@ impl Config {
             .map(String::as_str)
     }
 
-    /// The ComfyUI server of the diffusion stage, if one is configured.
+    /// The ComfyUI server(s) of the diffusion stage, if any is configured
+    /// (`server`, or `servers`: comma-separated once read).
     pub fn comfy_server(&self) -> Option<&str> {
         self.flag(Stage::Diffuse, "server")
+            .or_else(|| self.flag(Stage::Diffuse, "servers"))
             .filter(|s| !s.is_empty())
     }
 

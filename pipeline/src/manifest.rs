@@ -390,7 +390,10 @@ pub struct OverlayStrip {
 pub struct DiffuseManifest {
     pub stage: String,
     pub version: String,
+    /// The first server given (the only one, usually).
     pub server: String,
+    /// Every server given; each prompt names the one that ran it.
+    pub servers: Vec<String>,
     pub inputs: Vec<InputFile>,
     pub prompts: Vec<PromptRecord>,
 }
@@ -411,6 +414,11 @@ pub struct PromptRecord {
     pub images: Vec<PromptImage>,
     pub checkpoints: Vec<String>,
     pub controlnets: Vec<String>,
+    /// The server that ran the prompt (after a failover, the last one).
+    pub comfy_server: Option<String>,
+    /// SHA-256 of the workflow queued (seed set, before the upload name): a rerun
+    /// keeps an image only if its prompt is the same.
+    pub workflow_sha256: String,
 }
 
 impl PromptRecord {
@@ -421,7 +429,7 @@ impl PromptRecord {
 }
 
 /// An image a prompt made: the file written and where the server kept it.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct PromptImage {
     pub file: String,
     pub sha256: String,

@@ -1,13 +1,17 @@
 //! A blocking client for a ComfyUI server over http or https (`ureq` with rustls):
-//! `POST /upload/image`, `POST /prompt`, `GET /history/<id>`, `GET /view`,
-//! `GET /object_info/<class>`. Every request has a deadline, every reply a size cap,
-//! and a whole submit can carry its own deadline on top ([`Client::set_deadline`]).
+//! `POST /upload/image`, `POST /prompt`, `GET /prompt` (the queue's length),
+//! `GET /history/<id>`, `GET /view`, `GET /object_info`. Every request has a
+//! deadline, every reply a size cap, and a whole submit can carry its own deadline
+//! on top ([`Client::set_deadline`]). Text from the server is made printable
+//! ([`super::printable`]) where it is read.
 
 use anyhow::{bail, Context};
 use serde_json::{json, Value};
 use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+
+use super::printable;
 
 /// Limits and trust of a client.
 #[derive(Clone, Debug)]
@@ -32,6 +36,45 @@ impl Default for ClientOptions {
             ca_cert: None,
         }
     }
+}
+
+/// The most output images one prompt may list in `/history` (a batch of 64 is far
+/// beyond a sheet's use; a server listing thousands would fill the disk).
+pub const MAX_IMAGES_PER_PROMPT: usize = 64;
+
+/// A request that got no answer from the server (refused, reset, timed out, cut
+/// off): the server is gone or unwell, unlike an answer that refuses something.
+#[derive(Debug)]
+pub struct TransportError(pub String);
+
+impl std::fmt::Display for TransportError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for TransportError {}
+
+/// The whole submit's deadline passed ([`Client::set_deadline`]).
+#[derive(Debug)]
+pub struct DeadlineError(pub String);
+
+impl std::fmt::Display for DeadlineError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for DeadlineError {}
+
+/// Whether an error (anywhere in its chain) is a [`DeadlineError`].
+pub fn is_deadline(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| c.is::<DeadlineError>())
+}
+
+/// Whether an error (anywhere in its chain) is a [`TransportError`].
+pub fn is_transport(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| c.is::<TransportError>())
 }
 
 /// One output image as ComfyUI names it in `/history`.
@@ -129,8 +172,7 @@ impl Client {
         let mut tls =
             ureq::tls::TlsConfig::builder().unversioned_rustls_crypto_provider(Arc::new(provider));
         if let Some(ca) = &opts.ca_cert {
-            let pem = std::fs::read(ca)
-                .with_context(|| format!("{}: cannot read the CA certificate", ca.display()))?;
+            let pem = super::read_small_file(ca, super::MAX_CA_CERT_BYTES, "the CA certificate")?;
             let certs: Vec<ureq::tls::Certificate<'static>> = ureq::tls::parse_pem(&pem)
                 .filter_map(|item| match item {
                     Ok(ureq::tls::PemItem::Certificate(c)) => Some(Ok(c)),
@@ -175,11 +217,12 @@ impl Client {
             None => Ok(None),
             Some((at, total)) => {
                 let left = at.saturating_duration_since(Instant::now());
-                anyhow::ensure!(
-                    !left.is_zero(),
-                    "the submit deadline of {} s passed (--deadline-s)",
-                    total.as_secs_f64()
-                );
+                if left.is_zero() {
+                    return Err(anyhow::Error::new(DeadlineError(format!(
+                        "the submit deadline of {} s passed (--deadline-s)",
+                        total.as_secs_f64()
+                    ))));
+                }
                 Ok(Some(left))
             }
         }
@@ -187,7 +230,7 @@ impl Client {
 
     fn describe(&self, path: &str, e: ureq::Error, timeout: Duration) -> anyhow::Error {
         let at = format!("{}{path}", self.url);
-        match e {
+        let msg = match e {
             ureq::Error::Timeout(_) => anyhow::anyhow!(
                 "{at}: no complete reply within {:.1} s (the deadline of one request, --request-timeout-s, or what was left of --deadline-s)",
                 timeout.as_secs_f64()
@@ -213,7 +256,8 @@ impl Client {
                 self.url
             ),
             other => anyhow::anyhow!("{at}: {other}"),
-        }
+        };
+        anyhow::Error::new(TransportError(printable(&msg.to_string())))
     }
 
     /// One request; returns (status, body). A reply above the cap is an error, not
@@ -284,7 +328,8 @@ impl Client {
             !name.is_empty() && !name.contains(['/', '\\', '"', '\r', '\n']) && name != "..",
             "{name:?}: an upload name is one file name"
         );
-        let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
+        let bytes = motion::format::read_input(file)
+            .with_context(|| format!("reading {}", file.display()))?;
         let boundary = format!("neft-boundary-{:016x}", motion::hash::fnv1a(&bytes));
         let mut body = Vec::with_capacity(bytes.len() + 512);
         body.extend_from_slice(
@@ -349,14 +394,49 @@ impl Client {
                 );
             }
         }
-        v.get("prompt_id")
+        let id = v
+            .get("prompt_id")
             .and_then(Value::as_str)
-            .map(str::to_string)
-            .with_context(|| format!("ComfyUI's reply has no prompt_id: {}", excerpt(&text)))
+            .with_context(|| format!("ComfyUI's reply has no prompt_id: {}", excerpt(&text)))?;
+        check_prompt_id(id)?;
+        Ok(id.to_string())
+    }
+
+    /// How many prompts wait or run on the server (`GET /prompt`:
+    /// `{"exec_info": {"queue_remaining": N}}`); a reply that is no whole number
+    /// from 0 to 10^6 is an error, not a queue length.
+    pub fn queue_remaining(&self) -> anyhow::Result<u64> {
+        let path = "/prompt";
+        let (status, reply) = self.exchange("GET", path, None)?;
+        let v = self.json_of(path, status, &reply)?;
+        let n = v.pointer("/exec_info/queue_remaining");
+        n.and_then(Value::as_u64)
+            .filter(|n| *n <= 1_000_000)
+            .with_context(|| {
+                format!(
+                    "{}{path}: exec_info.queue_remaining is {}, not a queue length (0 to 1000000)",
+                    self.url,
+                    excerpt(&n.map(Value::to_string).unwrap_or_else(|| "missing".into()))
+                )
+            })
+    }
+
+    /// The server's node types (`GET /object_info`): what each takes and gives.
+    pub fn object_info(&self) -> anyhow::Result<Value> {
+        let path = "/object_info";
+        let (status, reply) = self.exchange("GET", path, None)?;
+        let v = self.json_of(path, status, &reply)?;
+        anyhow::ensure!(
+            v.is_object(),
+            "{}{path}: the reply is not an object of node types",
+            self.url
+        );
+        Ok(v)
     }
 
     /// The outcome of a prompt, or `None` while it is queued or running.
     pub fn history(&self, prompt_id: &str) -> anyhow::Result<Option<Outcome>> {
+        check_prompt_id(prompt_id)?;
         let path = format!("/history/{}", encode_query(prompt_id));
         let (status, reply) = self.exchange("GET", &path, None)?;
         let v = self.json_of(&path, status, &reply)?;
@@ -387,19 +467,61 @@ impl Client {
 
     /// The checkpoints and ControlNets the server can load.
     pub fn models(&self) -> anyhow::Result<Models> {
-        let mut out = Models::default();
-        for (class, input, list) in [
-            ("CheckpointLoaderSimple", "ckpt_name", &mut out.checkpoints),
-            ("ControlNetLoader", "control_net_name", &mut out.controlnets),
-        ] {
-            let path = format!("/object_info/{class}");
-            let (status, reply) = self.exchange("GET", &path, None)?;
-            let v = self.json_of(&path, status, &reply)?;
-            *list =
-                combo_options(&v, class, input).with_context(|| format!("{}{path}", self.url))?;
-        }
-        Ok(out)
+        let info = self.object_info()?;
+        models_of(&info).with_context(|| format!("{}/object_info", self.url))
     }
+}
+
+/// The checkpoints and ControlNets in an `/object_info` reply (an empty list
+/// where the server lacks the loader).
+pub fn models_of(info: &Value) -> anyhow::Result<Models> {
+    let mut out = Models::default();
+    for (class, input, list) in [
+        ("CheckpointLoaderSimple", "ckpt_name", &mut out.checkpoints),
+        ("ControlNetLoader", "control_net_name", &mut out.controlnets),
+    ] {
+        if info.get(class).is_some() {
+            *list = combo_options(info, class, input)?;
+        }
+    }
+    Ok(out)
+}
+
+/// A prompt id as ComfyUI makes them (a UUID): letters, digits, `-` and `_`,
+/// 1 to 100 of them; anything else from a server is refused before it is used in
+/// a path or printed.
+pub fn check_prompt_id(id: &str) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        !id.is_empty()
+            && id.len() <= 100
+            && id
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_'),
+        "the server gave the prompt id {:?}: not a prompt id (1 to 100 letters, digits, - or _)",
+        printable(&id.chars().take(120).collect::<String>())
+    );
+    Ok(())
+}
+
+/// A downloaded output image that must be whole: its name claims PNG (the only
+/// format saved) and its bytes decode as one.
+pub fn check_png(bytes: &[u8], image: &ImageRef) -> anyhow::Result<()> {
+    let lower = image.filename.to_ascii_lowercase();
+    anyhow::ensure!(
+        lower.ends_with(".png"),
+        "output {:?} (subfolder {:?}) is not a PNG file; only PNG output is saved (use SaveImage)",
+        image.filename,
+        image.subfolder
+    );
+    image::load_from_memory_with_format(bytes, image::ImageFormat::Png).map_err(|e| {
+        anyhow::anyhow!(
+            "output {:?} (subfolder {:?}): {} bytes that do not decode as a PNG image: {e}",
+            image.filename,
+            image.subfolder,
+            bytes.len()
+        )
+    })?;
+    Ok(())
 }
 
 /// The choices of a combo input in an `/object_info` reply:
@@ -422,7 +544,7 @@ pub(crate) fn combo_options(info: &Value, class: &str, input: &str) -> anyhow::R
     list.iter()
         .map(|x| {
             x.as_str()
-                .map(str::to_string)
+                .map(printable)
                 .with_context(|| format!("{class}.{input}: a choice that is not a name: {x}"))
         })
         .collect()
@@ -443,18 +565,15 @@ pub(crate) fn parse_history_entry(entry: &Value) -> anyhow::Result<Option<Outcom
     let failure = messages.iter().find_map(|m| {
         let kind = m.get(0)?.as_str()?;
         let data = m.get(1)?;
-        let text = |k: &str| {
-            data.get(k)
-                .and_then(Value::as_str)
-                .unwrap_or("")
-                .to_string()
-        };
+        let text = |k: &str| printable(data.get(k).and_then(Value::as_str).unwrap_or("").trim());
         match kind {
             "execution_error" => Some(Outcome::Failed {
-                node: data
-                    .get("node_id")
-                    .map(|v| v.as_str().map(str::to_string).unwrap_or(v.to_string()))
-                    .unwrap_or_default(),
+                node: printable(
+                    &data
+                        .get("node_id")
+                        .map(|v| v.as_str().map(str::to_string).unwrap_or(v.to_string()))
+                        .unwrap_or_default(),
+                ),
                 node_type: text("node_type"),
                 message: {
                     let m = text("exception_message");
@@ -487,7 +606,7 @@ pub(crate) fn parse_history_entry(entry: &Value) -> anyhow::Result<Option<Outcom
             }))
         }
         Some("success") | None => {}
-        Some(other) => bail!("unknown status_str {other:?}"),
+        Some(other) => bail!("unknown status_str {:?}", printable(other)),
     }
     let completed = status
         .and_then(|s| s.get("completed"))
@@ -503,11 +622,18 @@ pub(crate) fn parse_history_entry(entry: &Value) -> anyhow::Result<Option<Outcom
                 continue;
             };
             for img in list {
+                anyhow::ensure!(
+                    images.len() < MAX_IMAGES_PER_PROMPT,
+                    "the prompt lists more than {MAX_IMAGES_PER_PROMPT} output images, the most \
+                     downloaded for one prompt"
+                );
                 let field = |k: &str| -> anyhow::Result<String> {
                     img.get(k)
                         .and_then(Value::as_str)
                         .map(str::to_string)
-                        .with_context(|| format!("outputs.{node}.images: an image without {k:?}"))
+                        .with_context(|| {
+                            format!("outputs.{}.images: an image without {k:?}", printable(node))
+                        })
                 };
                 images.push(ImageRef {
                     node: node.clone(),
@@ -570,16 +696,21 @@ pub(crate) fn describe_error(v: Option<&Value>, raw: &str) -> String {
     if parts.is_empty() {
         excerpt(raw)
     } else {
-        parts.join("; ")
+        clip(&parts.join("; "), 2000)
     }
 }
 
-/// At most 300 characters of a reply, for an error message.
+/// At most 300 characters of a reply, printable, for an error message.
 fn excerpt(s: &str) -> String {
+    clip(s, 300)
+}
+
+/// At most `n` characters of `s`, trimmed and printable.
+fn clip(s: &str, n: usize) -> String {
     let t = s.trim();
-    match t.char_indices().nth(300) {
-        Some((i, _)) => format!("{}…", &t[..i]),
-        None => t.to_string(),
+    match t.char_indices().nth(n) {
+        Some((i, _)) => format!("{}…", printable(&t[..i])),
+        None => printable(t),
     }
 }
 

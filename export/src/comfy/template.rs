@@ -87,8 +87,9 @@ fn scan_placeholders(s: &str) -> (Vec<(usize, &str)>, Option<usize>) {
 
 impl Template {
     pub fn load(path: &Path) -> anyhow::Result<Template> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("{}: cannot read the workflow template", path.display()))?;
+        let bytes = super::read_small_file(path, super::MAX_WORKFLOW_BYTES, "the workflow template")?;
+        let text = String::from_utf8(bytes)
+            .with_context(|| format!("{}: the workflow template is not UTF-8 text", path.display()))?;
         let value: Value = serde_json::from_str(&text).map_err(|e| {
             anyhow::anyhow!(
                 "{}:{}:{}: not valid JSON: {e}",
@@ -118,10 +119,22 @@ impl Template {
     pub fn check_placeholders(&self) -> anyhow::Result<()> {
         let mut bad = Vec::new();
         let mut used = BTreeSet::new();
+        // Placeholders that are the whole value of a node's input, and where each
+        // placeholder sits inside a longer string.
+        let mut whole = BTreeSet::new();
+        let mut inside = BTreeMap::new();
         let mut unclosed = None;
         walk_strings(&self.value, &mut Vec::new(), &mut |path, s| {
             let (found, open) = scan_placeholders(s);
+            if let Some(name) = whole_placeholder(s) {
+                if path.len() == 3 && path[1] == "inputs" {
+                    whole.insert(name.to_string());
+                }
+            }
             for (_, name) in &found {
+                inside
+                    .entry(name.to_string())
+                    .or_insert_with(|| path.join("."));
                 used.insert(name.to_string());
                 if !PLACEHOLDERS.contains(name) {
                     bad.push((path.join("."), name.to_string()));
@@ -153,6 +166,22 @@ impl Template {
                     "the depth sheet would not reach the ControlNet"
                 } else {
                     "every seed would make the same image"
+                }
+            );
+            // The seed and the sheet name replace a node's input value at every
+            // prompt, so each must be one input's whole value, not text in a string.
+            anyhow::ensure!(
+                whole.contains(needed),
+                "{}:{}: {{{{{needed}}}}} appears only inside a longer string (in {}); it must be the whole \
+                 value of a node input, e.g. \"{}\": \"{{{{{needed}}}}}\", so that {}",
+                self.path.display(),
+                self.line_of(&format!("{{{{{needed}")),
+                inside.get(needed).map(String::as_str).unwrap_or("?"),
+                if needed == "sheet" { "image" } else { "seed" },
+                if needed == "sheet" {
+                    "each prompt loads its own uploaded sheet"
+                } else {
+                    "each prompt gets its own seed"
                 }
             );
         }
@@ -197,6 +226,13 @@ impl Template {
     }
 }
 
+/// The placeholder `s` consists of, if it is exactly one (`"{{seed}}"`).
+fn whole_placeholder(s: &str) -> Option<&str> {
+    let found = placeholders_in(s);
+    let t = s.trim();
+    (found.len() == 1 && t.starts_with("{{") && t.ends_with("}}")).then(|| found[0].1)
+}
+
 fn walk_strings(v: &Value, path: &mut Vec<String>, f: &mut impl FnMut(&[String], &str)) {
     match v {
         Value::String(s) => f(path, s),
@@ -231,9 +267,7 @@ fn fill_value(
             if found.is_empty() {
                 return v.clone();
             }
-            let whole = found.len() == 1 && s.trim().starts_with("{{") && s.trim().ends_with("}}");
-            if whole {
-                let name = found[0].1;
+            if let Some(name) = whole_placeholder(s) {
                 let Some(val) = values.get(name) else {
                     missing.insert(name.to_string());
                     return v.clone();
@@ -248,18 +282,25 @@ fn fill_value(
                 }
                 return val.clone();
             }
-            let mut out = s.clone();
-            for (_, name) in found {
+            // One pass over the template's own text: a value is written once and
+            // never read again as placeholders (`--positive 'walk {{negative}}'`
+            // stays as given).
+            let mut out = String::with_capacity(s.len());
+            let mut rest = 0;
+            for (start, name) in found {
+                out.push_str(&s[rest..start]);
+                let end = start + 2 + s[start + 2..].find("}}").expect("scanned") + 2;
                 match values.get(name) {
-                    Some(Value::String(t)) => out = out.replace(&format!("{{{{{name}}}}}"), t),
-                    Some(other) => {
-                        out = out.replace(&format!("{{{{{name}}}}}"), &other.to_string())
-                    }
+                    Some(Value::String(t)) => out.push_str(t),
+                    Some(other) => out.push_str(&other.to_string()),
                     None => {
                         missing.insert(name.to_string());
+                        out.push_str(&s[start..end]);
                     }
                 }
+                rest = end;
             }
+            out.push_str(&s[rest..]);
             Value::String(out)
         }
         Value::Array(a) => Value::Array(

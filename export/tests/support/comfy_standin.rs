@@ -10,18 +10,30 @@
 //!   {node: {"images": [{filename, subfolder, type}]}}, "status": {"status_str",
 //!   "completed", "messages": [["execution_start", …], ["execution_error", {node_id,
 //!   node_type, exception_message, exception_type, …}]]}, "meta"}}`;
-//! - `GET /view?filename=&subfolder=&type=`, `GET /object_info[/<class>]`.
+//! - `GET /view?filename=&subfolder=&type=`, `GET /object_info[/<class>]` (the node
+//!   types of the shipped templates and `ImageScaleBy`, with ComfyUI's input and
+//!   output specs);
+//! - `GET /prompt` → `{"exec_info": {"queue_remaining": N}}`;
+//! - `GET /ws?clientId=` → a WebSocket (tungstenite's framing) carrying ComfyUI's
+//!   `status`, `execution_start`, `executing`, `progress`, `executed`,
+//!   `execution_success` / `execution_error` messages to the client that queued
+//!   the prompt.
 //!
-//! A prompt whose KSampler seed is in `fail_seeds` fails in execution at the
-//! KSampler; the "generated" image of the others is the loaded sheet itself (a PNG).
-//! Optional https with a certificate made for 127.0.0.1 by rcgen.
+//! With `work_ms` 0 a prompt is finished as it is queued; otherwise one worker runs
+//! the queue in order, `work_ms` per prompt (like one GPU). A prompt whose KSampler
+//! seed is in `fail_seeds` fails in execution at the KSampler; the "generated"
+//! image of the others is the loaded sheet itself (a PNG). `down` makes it stop
+//! answering (every connection closed at once, the queue stopped), as a server
+//! that went away. Optional https with a certificate made for 127.0.0.1 by rcgen.
 #![allow(dead_code)]
 
 use serde_json::{json, Value};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpListener, TcpStream};
+use std::sync::mpsc::{channel, Receiver, Sender};
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 /// What the stand-in holds and saw.
 #[derive(Default)]
@@ -42,7 +54,46 @@ pub struct State {
     pub fake_output_name: Option<(String, String)>,
     /// Every request line.
     pub requests: Vec<String>,
+    /// Time one prompt takes (0: finished as it is queued) and its progress steps.
+    pub work_ms: u64,
+    pub steps: u64,
+    /// Whether the first `/history` question about a prompt finds it running.
+    pub first_poll_empty: bool,
+    /// Stop answering: a server that went away.
+    pub down: bool,
+    /// What `GET /prompt` says the queue is (a lying server), instead of the truth.
+    pub queue_lie: Option<Value>,
+    /// Send progress and end messages for prompts it never had, and a progress
+    /// beyond its max, before each real event.
+    pub bogus_events: bool,
+    /// Close each WebSocket after this many messages; refuse the WebSocket.
+    pub ws_close_after: Option<usize>,
+    pub ws_refuse: bool,
+    /// Node types left out of `/object_info`.
+    pub missing_classes: Vec<String>,
+    /// Prompts that ran to the end: (prompt id, seed, loaded image).
+    pub executed: Vec<(String, u64, String)>,
+    /// Output images listed per prompt (the same file each time).
+    pub images_per_prompt: usize,
+    /// The `/view` body instead of the file (a broken image).
+    pub view_body: Option<Vec<u8>>,
+    /// The exception message of a failing prompt instead of the usual one.
+    pub error_text: Option<String>,
+    ws_clients: Vec<(String, Sender<String>)>,
+    queue: VecDeque<Queued>,
+    running: usize,
     counter: u64,
+}
+
+/// A prompt waiting for the worker.
+struct Queued {
+    id: String,
+    number: u64,
+    wf: Value,
+    client_id: Value,
+    seed: Option<u64>,
+    image: Option<String>,
+    prefix: String,
 }
 
 pub struct StandIn {
@@ -71,8 +122,15 @@ impl StandIn {
                 "ckpt.safetensors".into(),
             ],
             controlnets: vec!["depth.pth".into(), "control_v11f1p_sd15_depth.pth".into()],
+            steps: 4,
+            first_poll_empty: true,
+            images_per_prompt: 1,
             ..Default::default()
         }));
+        {
+            let st = state.clone();
+            std::thread::spawn(move || worker(&st));
+        }
         let mut cert_pem = None;
         let tls = match mode {
             Mode::Https => {
@@ -110,6 +168,10 @@ impl StandIn {
         std::thread::spawn(move || {
             for conn in listener.incoming() {
                 let Ok(tcp) = conn else { continue };
+                if st.lock().unwrap().down {
+                    drop(tcp);
+                    continue;
+                }
                 let st = st.clone();
                 let tls = tls.clone();
                 std::thread::spawn(move || {
@@ -200,10 +262,31 @@ fn read_request<R: BufRead>(r: &mut R) -> Option<Request> {
 fn serve_conn<S: Read + Write>(stream: S, st: &Mutex<State>, huge: Option<usize>) {
     let mut r = BufReader::new(stream);
     while let Some((method, target, headers, body)) = read_request(&mut r) {
-        st.lock()
-            .unwrap()
-            .requests
-            .push(format!("{method} {target}"));
+        {
+            let mut s = st.lock().unwrap();
+            if s.down {
+                return;
+            }
+            s.requests.push(format!("{method} {target}"));
+        }
+        let path = target.split('?').next().unwrap_or("");
+        if path.ends_with("/ws")
+            && headers
+                .get("upgrade")
+                .is_some_and(|u| u.eq_ignore_ascii_case("websocket"))
+            && !st.lock().unwrap().ws_refuse
+        {
+            let key = headers.get("sec-websocket-key").cloned().unwrap_or_default();
+            let head = format!(
+                "HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {}\r\n\r\n",
+                tungstenite::handshake::derive_accept_key(key.as_bytes())
+            );
+            if r.get_mut().write_all(head.as_bytes()).is_err() {
+                return;
+            }
+            let client_id = query(&target).get("clientId").cloned().unwrap_or_default();
+            return serve_ws(r.into_inner(), st, client_id);
+        }
         let (status, ctype, reply) = match huge {
             Some(n) => (200, "application/json", vec![b' '; n]),
             None => handle(st, &method, &target, &headers, &body),
@@ -219,6 +302,175 @@ fn serve_conn<S: Read + Write>(stream: S, st: &Mutex<State>, huge: Option<usize>
         }
         let _ = w.flush();
     }
+}
+
+/// One WebSocket: ComfyUI's messages for `client_id`, as they come.
+fn serve_ws<S: Read + Write>(stream: S, st: &Mutex<State>, client_id: String) {
+    let mut ws = tungstenite::WebSocket::from_raw_socket(
+        stream,
+        tungstenite::protocol::Role::Server,
+        None,
+    );
+    let (tx, rx): (Sender<String>, Receiver<String>) = channel();
+    let close_after = {
+        let mut s = st.lock().unwrap();
+        let n = s.queue.len() + s.running;
+        let _ = tx.send(
+            json!({"type": "status", "data": {"status": {"exec_info": {"queue_remaining": n}}, "sid": client_id}})
+                .to_string(),
+        );
+        s.ws_clients.push((client_id, tx));
+        s.ws_close_after
+    };
+    let mut sent = 0;
+    loop {
+        if st.lock().unwrap().down {
+            return;
+        }
+        match rx.recv_timeout(Duration::from_millis(20)) {
+            Ok(text) => {
+                if close_after.is_some_and(|n| sent >= n) {
+                    let _ = ws.close(None);
+                    let _ = ws.flush();
+                    return;
+                }
+                if ws.send(tungstenite::Message::text(text)).is_err() {
+                    return;
+                }
+                sent += 1;
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            Err(_) => return,
+        }
+    }
+}
+
+/// Send a message to every WebSocket of `client_id`.
+fn ws_send(s: &mut State, client_id: &Value, msg: Value) {
+    let Some(cid) = client_id.as_str() else {
+        return;
+    };
+    if s.bogus_events {
+        let fake = "deadbeef-0000-4000-8000-000000000000";
+        for m in [
+            json!({"type": "progress", "data": {"value": 3, "max": 4, "prompt_id": fake, "node": "8"}}),
+            json!({"type": "execution_success", "data": {"prompt_id": fake}}),
+            json!({"type": "progress", "data": {"value": 99, "max": 4, "prompt_id": msg["data"]["prompt_id"], "node": "8"}}),
+            json!({"type": "progress", "data": {"value": 1, "max": 4, "prompt_id": "\u{1b}[2J../x", "node": "8"}}),
+        ] {
+            let text = m.to_string();
+            s.ws_clients
+                .retain(|(c, tx)| c != cid || tx.send(text.clone()).is_ok());
+        }
+    }
+    let text = msg.to_string();
+    s.ws_clients
+        .retain(|(c, tx)| c != cid || tx.send(text.clone()).is_ok());
+}
+
+/// The worker: runs queued prompts one after another, `work_ms` each.
+fn worker(st: &Mutex<State>) {
+    loop {
+        let job = {
+            let mut s = st.lock().unwrap();
+            if s.down {
+                return;
+            }
+            match s.queue.pop_front() {
+                Some(j) => {
+                    s.running = 1;
+                    Some(j)
+                }
+                None => None,
+            }
+        };
+        let Some(job) = job else {
+            std::thread::sleep(Duration::from_millis(2));
+            continue;
+        };
+        let (ms, steps) = {
+            let mut s = st.lock().unwrap();
+            let ts = 1_700_000_000_000u64 + job.number;
+            ws_send(&mut s, &job.client_id, json!({"type": "execution_start", "data": {"prompt_id": job.id, "timestamp": ts}}));
+            ws_send(&mut s, &job.client_id, json!({"type": "executing", "data": {"node": "8", "display_node": "8", "prompt_id": job.id}}));
+            (s.work_ms, s.steps.max(1))
+        };
+        for i in 1..=steps {
+            std::thread::sleep(Duration::from_millis(ms / steps));
+            let mut s = st.lock().unwrap();
+            if s.down {
+                return;
+            }
+            ws_send(&mut s, &job.client_id, json!({"type": "progress", "data": {"value": i, "max": steps, "prompt_id": job.id, "node": "8"}}));
+        }
+        let mut s = st.lock().unwrap();
+        if s.down {
+            return;
+        }
+        complete(&mut s, job);
+        s.running = 0;
+    }
+}
+
+/// A prompt's end: its history entry, its output file, its last messages.
+fn complete(s: &mut State, q: Queued) {
+    let Queued {
+        id,
+        number,
+        wf,
+        client_id,
+        seed,
+        image,
+        prefix,
+    } = q;
+    let ts = 1_700_000_000_000u64 + number;
+    let entry = if seed.is_some_and(|x| s.fail_seeds.contains(&x)) {
+        let message = s.error_text.clone().unwrap_or_else(|| {
+            "Allocation on device \nThis error means you ran out of memory on your GPU.".into()
+        });
+        let err = json!({"prompt_id": id, "node_id": "8", "node_type": "KSampler",
+            "executed": ["1", "2", "3"], "exception_message": message,
+            "exception_type": "torch.OutOfMemoryError", "traceback": ["  File \"execution.py\", line 1\n"],
+            "current_inputs": {}, "current_outputs": {}, "timestamp": ts});
+        ws_send(s, &client_id, json!({"type": "execution_error", "data": err}));
+        json!({"prompt": [number, id, wf, {"client_id": client_id}, ["10"]], "outputs": {},
+            "status": {"status_str": "error", "completed": false, "messages": [
+                ["execution_start", {"prompt_id": id, "timestamp": ts}],
+                ["execution_cached", {"nodes": [], "prompt_id": id, "timestamp": ts}],
+                ["execution_error", err]]},
+            "meta": {}})
+    } else {
+        let (sub, stem) = match prefix.rsplit_once('/') {
+            Some((a, b)) => (a.to_string(), b.to_string()),
+            None => (String::new(), prefix.clone()),
+        };
+        let filename = format!("{stem}_{number:05}_.png");
+        let bytes = image
+            .as_ref()
+            .and_then(|n| s.inputs.get(n).cloned())
+            .unwrap_or_default();
+        s.outputs.insert((sub.clone(), filename.clone()), bytes);
+        let (fsub, fname) = s.fake_output_name.clone().unwrap_or((sub, filename));
+        let images: Vec<Value> = (0..s.images_per_prompt)
+            .map(|_| json!({"filename": fname, "subfolder": fsub, "type": "output"}))
+            .collect();
+        s.executed
+            .push((id.clone(), seed.unwrap_or(0), image.clone().unwrap_or_default()));
+        ws_send(s, &client_id, json!({"type": "executed", "data": {"node": "10", "display_node": "10",
+            "output": {"images": images}, "prompt_id": id}}));
+        ws_send(s, &client_id, json!({"type": "execution_success", "data": {"prompt_id": id, "timestamp": ts}}));
+        json!({"prompt": [number, id, wf, {"client_id": client_id}, ["10"]],
+            "outputs": {"10": {"images": images}},
+            "status": {"status_str": "success", "completed": true, "messages": [
+                ["execution_start", {"prompt_id": id, "timestamp": ts}],
+                ["execution_cached", {"nodes": [], "prompt_id": id, "timestamp": ts}],
+                ["execution_success", {"prompt_id": id, "timestamp": ts}]]},
+            "meta": {"10": {"node_id": "10", "display_node": "10", "parent_node": null, "real_node_id": "10"}}})
+    };
+    s.history.insert(id.clone(), entry);
+    ws_send(s, &client_id, json!({"type": "executing", "data": {"node": null, "prompt_id": id}}));
+    let n = s.queue.len();
+    ws_send(s, &client_id, json!({"type": "status", "data": {"status": {"exec_info": {"queue_remaining": n}}}}));
 }
 
 fn json_reply(status: u16, v: Value) -> (u16, &'static str, Vec<u8>) {
@@ -304,14 +556,36 @@ fn find(h: &[u8], n: &[u8]) -> Option<usize> {
 }
 
 fn object_info(s: &State) -> Value {
-    json!({
+    let t = |name: &str| json!([name, {}]);
+    let mut all = json!({
         "CheckpointLoaderSimple": {"input": {"required": {"ckpt_name": [s.checkpoints, {"tooltip": "The name of the checkpoint (model) to load."}]}},
             "output": ["MODEL", "CLIP", "VAE"], "name": "CheckpointLoaderSimple", "category": "loaders"},
         "ControlNetLoader": {"input": {"required": {"control_net_name": [s.controlnets]}},
             "output": ["CONTROL_NET"], "name": "ControlNetLoader", "category": "loaders"},
         "LoadImage": {"input": {"required": {"image": [s.inputs.keys().collect::<Vec<_>>(), {"image_upload": true}]}},
             "output": ["IMAGE", "MASK"], "name": "LoadImage", "category": "image"},
-    })
+        "CLIPTextEncode": {"input": {"required": {"text": ["STRING", {"multiline": true}], "clip": t("CLIP")}},
+            "output": ["CONDITIONING"], "name": "CLIPTextEncode"},
+        "ControlNetApplyAdvanced": {"input": {"required": {"positive": t("CONDITIONING"), "negative": t("CONDITIONING"),
+            "control_net": t("CONTROL_NET"), "image": t("IMAGE"), "strength": t("FLOAT"), "start_percent": t("FLOAT"),
+            "end_percent": t("FLOAT")}, "optional": {"vae": t("VAE")}},
+            "output": ["CONDITIONING", "CONDITIONING"], "name": "ControlNetApplyAdvanced"},
+        "EmptyLatentImage": {"input": {"required": {"width": t("INT"), "height": t("INT"), "batch_size": t("INT")}},
+            "output": ["LATENT"], "name": "EmptyLatentImage"},
+        "KSampler": {"input": {"required": {"model": t("MODEL"), "seed": t("INT"), "steps": t("INT"), "cfg": t("FLOAT"),
+            "sampler_name": [["euler", "dpmpp_2m"], {}], "scheduler": [["normal", "karras"], {}],
+            "positive": t("CONDITIONING"), "negative": t("CONDITIONING"), "latent_image": t("LATENT"), "denoise": t("FLOAT")}},
+            "output": ["LATENT"], "name": "KSampler"},
+        "VAEDecode": {"input": {"required": {"samples": t("LATENT"), "vae": t("VAE")}}, "output": ["IMAGE"], "name": "VAEDecode"},
+        "SaveImage": {"input": {"required": {"images": t("IMAGE"), "filename_prefix": ["STRING", {"default": "ComfyUI"}]},
+            "hidden": {"prompt": "PROMPT"}}, "output": [], "output_node": true, "name": "SaveImage"},
+        "ImageScaleBy": {"input": {"required": {"image": t("IMAGE"), "upscale_method": [["nearest-exact", "bilinear"], {}],
+            "scale_by": t("FLOAT")}}, "output": ["IMAGE"], "name": "ImageScaleBy"},
+    });
+    for c in &s.missing_classes {
+        all.as_object_mut().unwrap().remove(c);
+    }
+    all
 }
 
 fn validation_error(node: &str, class: &str, input: &str, value: &str, list: &[String]) -> Value {
@@ -422,37 +696,20 @@ fn handle(
                 number
             );
             s.prompts.push((id.clone(), wf.clone()));
-            let ts = 1_700_000_000_000u64 + number;
-            let entry = if seed.is_some_and(|x| s.fail_seeds.contains(&x)) {
-                json!({"prompt": [number, id, wf, {"client_id": v["client_id"]}, ["10"]], "outputs": {},
-                    "status": {"status_str": "error", "completed": false, "messages": [
-                        ["execution_start", {"prompt_id": id, "timestamp": ts}],
-                        ["execution_cached", {"nodes": [], "prompt_id": id, "timestamp": ts}],
-                        ["execution_error", {"prompt_id": id, "node_id": "8", "node_type": "KSampler",
-                            "executed": ["1", "2", "3"], "exception_message": "Allocation on device \nThis error means you ran out of memory on your GPU.",
-                            "exception_type": "torch.OutOfMemoryError", "traceback": ["  File \"execution.py\", line 1\n"],
-                            "current_inputs": {}, "current_outputs": {}, "timestamp": ts}]]},
-                    "meta": {}})
-            } else {
-                let (sub, stem) = match prefix.rsplit_once('/') {
-                    Some((a, b)) => (a.to_string(), b.to_string()),
-                    None => (String::new(), prefix.clone()),
-                };
-                let filename = format!("{stem}_{number:05}_.png");
-                let bytes = image
-                    .and_then(|n| s.inputs.get(&n).cloned())
-                    .unwrap_or_default();
-                s.outputs.insert((sub.clone(), filename.clone()), bytes);
-                let (fsub, fname) = s.fake_output_name.clone().unwrap_or((sub, filename));
-                json!({"prompt": [number, id, wf, {"client_id": v["client_id"]}, ["10"]],
-                    "outputs": {"10": {"images": [{"filename": fname, "subfolder": fsub, "type": "output"}]}},
-                    "status": {"status_str": "success", "completed": true, "messages": [
-                        ["execution_start", {"prompt_id": id, "timestamp": ts}],
-                        ["execution_cached", {"nodes": [], "prompt_id": id, "timestamp": ts}],
-                        ["execution_success", {"prompt_id": id, "timestamp": ts}]]},
-                    "meta": {"10": {"node_id": "10", "display_node": "10", "parent_node": null, "real_node_id": "10"}}})
+            let q = Queued {
+                id: id.clone(),
+                number,
+                wf: wf.clone(),
+                client_id: v["client_id"].clone(),
+                seed,
+                image,
+                prefix,
             };
-            s.history.insert(id.clone(), entry);
+            if s.work_ms == 0 {
+                complete(&mut s, q);
+            } else {
+                s.queue.push_back(q);
+            }
             json_reply(
                 200,
                 json!({"prompt_id": id, "number": number, "node_errors": {}}),
@@ -463,7 +720,7 @@ fn handle(
             let polls = s.polls.entry(id.clone()).or_default();
             *polls += 1;
             // The first question finds the prompt still running.
-            if *polls == 1 {
+            if *polls == 1 && s.first_poll_empty {
                 return json_reply(200, json!({}));
             }
             match s.history.get(&id) {
@@ -478,11 +735,22 @@ fn handle(
                 q.get("filename").cloned().unwrap_or_default(),
             );
             match (q.get("type").map(String::as_str), s.outputs.get(&key)) {
-                (Some("output"), Some(b)) => (200, "image/png", b.clone()),
+                (Some("output"), Some(b)) => (
+                    200,
+                    "image/png",
+                    s.view_body.clone().unwrap_or_else(|| b.clone()),
+                ),
                 _ => (404, "text/plain", b"404: Not Found".to_vec()),
             }
         }
         ("GET", "/object_info") => json_reply(200, object_info(&s)),
+        ("GET", "/prompt") => {
+            let n = json!(s.queue.len() + s.running);
+            json_reply(
+                200,
+                json!({"exec_info": {"queue_remaining": s.queue_lie.clone().unwrap_or(n)}}),
+            )
+        }
         ("GET", p) if p.starts_with("/object_info/") => {
             let class = &p["/object_info/".len()..];
             let all = object_info(&s);

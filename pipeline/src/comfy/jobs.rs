@@ -92,9 +92,8 @@ fn str_field<'a>(v: &'a Value, key: &str, file: &Path) -> Result<&'a str> {
 }
 
 fn read_json(path: &Path) -> Result<Value> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    serde_json::from_str(&text).map_err(|e| {
+    let bytes = export::comfy::read_small_file(path, export::comfy::MAX_WORKFLOW_BYTES, "the file")?;
+    serde_json::from_slice(&bytes).map_err(|e| {
         anyhow::anyhow!(
             "{}:{}:{}: not valid JSON: {e}",
             path.display(),
