@@ -73,6 +73,21 @@ bench: build
     {{neft}} bench model
     {{neft}} bench render
 
+# ComfyUI submits over 1, 2 and 3 local stand-in servers (100 ms a prompt each):
+# prompts/s, the speed-up and the client's own time per prompt.
+bench-comfy: build
+    #!/usr/bin/env bash
+    set -euo pipefail
+    tmp=$(mktemp -d)
+    {{neft}} synth --out "$tmp/data" --seed 3 >/dev/null
+    {{neft}} render --data "$tmp/data" --sequence S5/walking_1 --out "$tmp/render" --engine builtin --size 64 --frames 0..24 --threads 1 >/dev/null
+    {{neft}} sheets --render "$tmp/render" --out "$tmp/sheets" --k 4 --seeds 1,2,3,4,5,6 --checkpoint ckpt.safetensors --controlnet depth.pth >/dev/null
+    cargo build --release --locked -p export --example comfy_standin
+    coproc STANDIN { exec "{{justfile_directory()}}/target/release/examples/comfy_standin" 3 100; }
+    urls=(); for i in 1 2 3; do read -r u <&"${STANDIN[0]}"; urls+=(--server "$u"); done
+    {{neft}} comfy bench "${urls[@]}" --dir "$tmp/sheets" --per-server 2 --poll-ms 20
+    kill "$STANDIN_PID"; rm -rf "$tmp"
+
 # Check formatting and lints.
 lint:
     cargo fmt --all -- --check

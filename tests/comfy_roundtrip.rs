@@ -176,6 +176,7 @@ fn submit_waits_reports_and_downloads() {
     assert_eq!(
         files(&generated),
         [
+            ".neft-output.json",
             "S5_walking_1_sheet_0000_seed7.png",
             "S5_walking_1_sheet_0001_seed7.png",
             "manifest.json"
@@ -215,11 +216,18 @@ fn submit_waits_reports_and_downloads() {
     assert!(o.status.success(), "{:?}", text(&o));
     assert_eq!(srv.state.lock().unwrap().inputs.len(), 2);
     let after = files(&generated);
-    assert_eq!(after.len(), 5, "{after:?}");
+    assert_eq!(after.len(), 6, "{after:?}");
+    // Only the two prompts that failed were queued again.
+    assert_eq!(srv.state.lock().unwrap().prompts.len(), 6);
     let o = submit(&srv, &dir, &[]);
     assert!(o.status.success(), "{:?}", text(&o));
     assert_eq!(files(&generated), after, "a rerun added files");
     assert_eq!(srv.state.lock().unwrap().inputs.len(), 2);
+    assert_eq!(
+        srv.state.lock().unwrap().prompts.len(),
+        6,
+        "a rerun queued prompts whose images are there"
+    );
 }
 
 #[test]
@@ -322,7 +330,10 @@ fn names_from_sheets_and_server_stay_inside() {
     assert_eq!(o.status.code(), Some(1));
     assert_eq!(out.matches("not a plain file name").count(), 4, "{out}");
     assert!(!dir.join("evil.png").exists() && !tmp.path().join("evil.png").exists());
-    assert_eq!(files(&dir.join("generated")), ["manifest.json"]);
+    assert_eq!(
+        files(&dir.join("generated")),
+        [".neft-output.json", "manifest.json"]
+    );
 
     // An --out the user owns is refused, untouched.
     let mine = tmp.path().join("mine");
@@ -350,6 +361,7 @@ fn bad_client_limits_are_named() {
             "--deadline-s 1000000000000000000000000000000",
         ),
         ("--poll-ms", "1", "--poll-ms 1"),
+        ("--per-server", "0", "--per-server 0"),
     ] {
         let o = neft(&[
             "comfy",
@@ -365,6 +377,23 @@ fn bad_client_limits_are_named() {
         assert_eq!(o.status.code(), Some(1), "{flag} {value}: {err}");
         assert!(err.contains(msg), "{flag} {value}: {err}");
     }
+    let o = neft(&[
+        "comfy",
+        "submit",
+        "--server",
+        "http://127.0.0.1:9",
+        "--server",
+        "http://127.0.0.1:9/",
+        "--dir",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(
+        text(&o)
+            .1
+            .contains("the server http://127.0.0.1:9 is given twice"),
+        "{:?}",
+        text(&o)
+    );
     let o = neft(&["comfy", "models", "--server", "ftp://x"]);
     assert!(text(&o)
         .1
@@ -441,7 +470,11 @@ fn all_runs_the_diffuse_stage_when_a_server_is_configured() {
     let diffuse = runs.join("c/diffuse");
     let made = files(&diffuse);
     assert!(
-        made == ["S5_walking_1_sheet_0000_seed5.png", "manifest.json"],
+        made == [
+            ".neft-output.json",
+            "S5_walking_1_sheet_0000_seed5.png",
+            "manifest.json"
+        ],
         "{made:?}"
     );
     let queued = srv.state.lock().unwrap().prompts.len();
@@ -508,4 +541,359 @@ fn presets_set_the_cell_size_template_and_models() {
     ]);
     assert!(text(&o).1.contains("--cell 100000: expected 16 to 2048"));
     assert!(!tmp.path().join("x").exists());
+}
+
+/// A copy of the shared sheets whose every sheet has the seeds `seeds`.
+fn sheets_with_seeds(tmp: &Path, seeds: &[u64]) -> PathBuf {
+    let d = sheets(tmp);
+    for i in 0..2 {
+        let p = d.join(format!("S5/walking_1/sheet_{i:04}.json"));
+        let mut v: Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        v["seeds"] = serde_json::json!(seeds);
+        std::fs::write(&p, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+    }
+    d
+}
+
+fn submit_args(servers: &[&StandIn], dir: &Path, extra: &[&str]) -> Vec<String> {
+    let mut args: Vec<String> = [
+        "comfy",
+        "submit",
+        "--dir",
+        dir.to_str().unwrap(),
+        "--poll-ms",
+        "20",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    for s in servers {
+        args.extend(["--server".to_string(), s.url.clone()]);
+    }
+    args.extend(extra.iter().map(|s| s.to_string()));
+    args
+}
+
+fn submit_to(servers: &[&StandIn], dir: &Path, extra: &[&str]) -> Output {
+    let args = submit_args(servers, dir, extra);
+    neft(&args.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+fn spawn_submit(servers: &[&StandIn], dir: &Path, extra: &[&str]) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_neft"))
+        .args(submit_args(servers, dir, extra))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// A stand-in that takes `ms` per prompt, like one GPU, and answers `/history`
+/// as soon as a prompt is done.
+fn gpu(ms: u64) -> StandIn {
+    let s = StandIn::start(Mode::Http);
+    {
+        let mut st = s.state.lock().unwrap();
+        st.work_ms = ms;
+        st.first_poll_empty = false;
+    }
+    s
+}
+
+fn wait_for(what: &str, mut f: impl FnMut() -> bool) {
+    let t = std::time::Instant::now();
+    while !f() {
+        assert!(t.elapsed().as_secs() < 60, "timed out waiting for {what}");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}
+
+/// (loaded image, seed) of every prompt a stand-in ran to the end.
+fn ran(s: &StandIn) -> Vec<(String, u64)> {
+    s.state
+        .lock()
+        .unwrap()
+        .executed
+        .iter()
+        .map(|(_, seed, img)| (img.clone(), *seed))
+        .collect()
+}
+
+fn manifest_of(dir: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap()
+}
+
+/// Every prompt in the manifest succeeded, was made by the server it names (that
+/// server ran its prompt id), and its image is that server's output.
+fn check_made_by(generated: &Path, sheets: &Path, servers: &[&StandIn], n: usize) {
+    let m = manifest_of(generated);
+    let prompts = m["prompts"].as_array().unwrap();
+    assert_eq!(prompts.len(), n);
+    for p in prompts {
+        assert_eq!(p["status"], "success", "{p}");
+        let url = p["comfy_server"].as_str().unwrap();
+        let srv = servers.iter().find(|s| s.url == url).unwrap();
+        let id = p["prompt_id"].as_str().unwrap();
+        assert!(
+            srv.state.lock().unwrap().executed.iter().any(|e| e.0 == id),
+            "{url} did not run {id}"
+        );
+        let stem = p["sheet"].as_str().unwrap();
+        let file = p["images"][0]["file"].as_str().unwrap();
+        let i: usize = stem[stem.len() - 4..].parse().unwrap();
+        assert_eq!(
+            std::fs::read(generated.join(file)).unwrap(),
+            std::fs::read(sheets.join(format!("S5/walking_1/sheet_{i:04}.png"))).unwrap(),
+            "{file}"
+        );
+    }
+}
+
+#[test]
+fn several_servers_share_the_load_and_one_without_the_model_is_left_out() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = sheets_with_seeds(tmp.path(), &[1, 2, 3, 4, 5, 6]);
+    let (a, b, c) = (gpu(60), gpu(60), gpu(60));
+    let lacking = gpu(60);
+    lacking.state.lock().unwrap().checkpoints = vec!["other.safetensors".into()];
+    let o = submit_to(
+        &[&a, &lacking, &b, &c],
+        &dir,
+        &["--per-server", "2", "--progress", "json"],
+    );
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    assert!(
+        err.contains(&format!("server {} left out:", lacking.url))
+            && err.contains("lacks checkpoint \"ckpt.safetensors\""),
+        "{err}"
+    );
+    {
+        let l = lacking.state.lock().unwrap();
+        assert!(l.prompts.is_empty() && l.inputs.is_empty());
+    }
+    // Every prompt ran exactly once, spread over the three.
+    let mut all: Vec<(String, u64)> = [&a, &b, &c].iter().flat_map(|s| ran(s)).collect();
+    assert_eq!(all.len(), 12, "{all:?}");
+    all.sort();
+    all.dedup();
+    assert_eq!(all.len(), 12, "a prompt ran twice");
+    for s in [&a, &b, &c] {
+        let mine = ran(s);
+        assert!(mine.len() >= 2, "{}: only {} prompt(s)", s.url, mine.len());
+        // Sheets went only to the servers that ran their prompts.
+        for name in s.state.lock().unwrap().inputs.keys() {
+            assert!(
+                mine.iter().any(|(img, _)| img == name),
+                "{name} on {}",
+                s.url
+            );
+        }
+    }
+    let generated = dir.join("generated");
+    check_made_by(&generated, &dir, &[&a, &b, &c], 12);
+    assert!(!generated.join("progress.jsonl").exists());
+    // The JSON lines for other tools.
+    let events: Vec<Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{l}: {e}")))
+        .collect();
+    let count = |k: &str| events.iter().filter(|e| e["event"] == k).count();
+    assert_eq!(count("done"), 12, "{out}");
+    assert_eq!(count("queued"), 12, "{out}");
+    assert!(count("progress") >= 12, "{out}");
+    for e in events.iter().filter(|e| e["event"] == "progress") {
+        assert!(e["value"].as_u64() <= e["max"].as_u64(), "{e}");
+    }
+    let last = events.last().unwrap();
+    assert_eq!(last["event"], "summary");
+    assert_eq!(last["success"], 12);
+}
+
+#[test]
+fn a_server_that_goes_away_hands_its_prompts_to_the_others() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = sheets_with_seeds(tmp.path(), &[1, 2, 3, 4, 5, 6]);
+    let (a, b, c) = (gpu(80), gpu(80), gpu(80));
+    let child = spawn_submit(&[&a, &b, &c], &dir, &["--per-server", "2"]);
+    wait_for("b to run a prompt", || {
+        !b.state.lock().unwrap().executed.is_empty()
+    });
+    b.state.lock().unwrap().down = true;
+    let o = child.wait_with_output().unwrap();
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    assert!(
+        err.contains(&format!("server {} stopped answering", b.url)),
+        "{err}"
+    );
+    let generated = dir.join("generated");
+    check_made_by(&generated, &dir, &[&a, &b, &c], 12);
+    // On the servers that stayed, nothing ran twice.
+    let mut stayed: Vec<(String, u64)> = [&a, &c].iter().flat_map(|s| ran(s)).collect();
+    let n = stayed.len();
+    stayed.sort();
+    stayed.dedup();
+    assert_eq!(
+        stayed.len(),
+        n,
+        "a prompt ran twice on the servers that stayed"
+    );
+    let m = manifest_of(&generated);
+    let by_b = m["prompts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|p| p["comfy_server"] == b.url.as_str())
+        .count();
+    assert!(by_b < 12 && n + by_b >= 12, "b made {by_b}, the others {n}");
+
+    // When every server goes away: the run fails naming each one's last error,
+    // and a rerun into the same folder with a server that works finishes it.
+    let dir = sheets_with_seeds(&tmp.path().join("2"), &[1, 2, 3]);
+    let (d, e) = (gpu(150), gpu(150));
+    let child = spawn_submit(&[&d, &e], &dir, &["--per-server", "1"]);
+    wait_for("a prompt done", || {
+        !d.state.lock().unwrap().executed.is_empty()
+    });
+    std::thread::sleep(std::time::Duration::from_millis(60));
+    d.state.lock().unwrap().down = true;
+    e.state.lock().unwrap().down = true;
+    let o = child.wait_with_output().unwrap();
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("no ComfyUI server is left: ")
+            && err.contains(&format!("{}: ", d.url))
+            && err.contains(&format!("{}: ", e.url))
+            && err.contains("a rerun into"),
+        "{err}"
+    );
+    let generated = dir.join("generated");
+    assert!(generated.join("progress.jsonl").exists());
+    assert!(!generated.join("manifest.json").exists());
+    let f = gpu(0);
+    let o = submit_to(&[&f], &dir, &[]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    let m = manifest_of(&generated);
+    assert_eq!(m["prompts"].as_array().unwrap().len(), 6);
+    assert!(
+        f.state.lock().unwrap().prompts.len() < 6,
+        "nothing was kept"
+    );
+}
+
+#[test]
+fn an_interrupted_submit_resumes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = sheets(tmp.path());
+    let srv = gpu(250);
+    let generated = dir.join("generated");
+    let pngs = || {
+        files(&generated)
+            .into_iter()
+            .filter(|f| f.ends_with(".png"))
+            .collect::<Vec<_>>()
+    };
+    let child = spawn_submit(&[&srv], &dir, &["--per-server", "1"]);
+    wait_for("two images", || pngs().len() >= 2);
+    // SAFETY: kill(2) on our own child's pid.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(130), "{:?}", text(&o));
+    let made = pngs();
+    assert!((2..4).contains(&made.len()), "{made:?}");
+    assert!(generated.join("progress.jsonl").exists());
+    assert!(!generated.join("manifest.json").exists());
+    // One of the images damaged: it is made again, the other kept.
+    let cut = generated.join(&made[0]);
+    let bytes = std::fs::read(&cut).unwrap();
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let before = srv.state.lock().unwrap().prompts.len();
+    srv.state.lock().unwrap().work_ms = 0;
+    let o = submit_to(&[&srv], &dir, &[]);
+    let (_, err) = text(&o);
+    assert!(o.status.success(), "{err}");
+    let kept = made.len() - 1;
+    assert!(
+        err.contains(&format!(
+            "{kept} of 4 prompt(s) already downloaded and whole"
+        )),
+        "{err}"
+    );
+    assert_eq!(srv.state.lock().unwrap().prompts.len() - before, 4 - kept);
+    assert_eq!(
+        std::fs::read(&cut).unwrap(),
+        bytes,
+        "the damaged image was not made again"
+    );
+    assert!(!generated.join("progress.jsonl").exists());
+    check_made_by(&generated, &dir, &[&srv], 4);
+
+    // A deadline that passes mid-run: the same.
+    let out2 = tmp.path().join("g2");
+    srv.state.lock().unwrap().work_ms = 200;
+    let o = submit_to(
+        &[&srv],
+        &dir,
+        &[
+            "--out",
+            out2.to_str().unwrap(),
+            "--per-server",
+            "1",
+            "--deadline-s",
+            "0.5",
+        ],
+    );
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("submit deadline"), "{err}");
+    srv.state.lock().unwrap().work_ms = 0;
+    let o = submit_to(&[&srv], &dir, &["--out", out2.to_str().unwrap()]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    check_made_by(&out2, &dir, &[&srv], 4);
+}
+
+#[test]
+fn lying_servers_and_closed_websockets_still_run_every_prompt_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = sheets_with_seeds(tmp.path(), &[1, 2, 3]);
+    let (a, b, c) = (gpu(40), gpu(40), gpu(40));
+    {
+        let mut s = a.state.lock().unwrap();
+        s.queue_lie = Some(serde_json::json!("lots"));
+        s.bogus_events = true;
+    }
+    b.state.lock().unwrap().ws_close_after = Some(3);
+    c.state.lock().unwrap().ws_refuse = true;
+    let o = submit_to(&[&a, &b, &c], &dir, &["--progress", "json"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    assert!(
+        err.contains(&format!("server {} sent what does not fit", a.url))
+            && err.contains(&format!("live events from {} ended", b.url))
+            && err.contains(&format!("no live events from {}", c.url)),
+        "{err}"
+    );
+    let mut all: Vec<(String, u64)> = [&a, &b, &c].iter().flat_map(|s| ran(s)).collect();
+    assert_eq!(all.len(), 6);
+    all.sort();
+    all.dedup();
+    assert_eq!(all.len(), 6);
+    check_made_by(&dir.join("generated"), &dir, &[&a, &b, &c], 6);
+    // Progress only for prompts of this submit, never beyond its max.
+    let m = manifest_of(&dir.join("generated"));
+    let ids: Vec<&str> = m["prompts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["prompt_id"].as_str().unwrap())
+        .collect();
+    for l in out.lines() {
+        let e: Value = serde_json::from_str(l).unwrap();
+        if e["event"] == "progress" {
+            assert!(ids.contains(&e["prompt_id"].as_str().unwrap()), "{e}");
+            assert!(e["value"].as_u64() <= e["max"].as_u64(), "{e}");
+        }
+    }
 }

@@ -276,7 +276,10 @@ fn thousands_of_outputs_and_undecodable_images_are_refused() {
     let bytes = c.view(&images[0]).unwrap();
     export::comfy::client::check_png(&bytes, &images[0]).unwrap();
     // Only the signature, or a cut file: not an image.
-    for body in [b"\x89PNG\r\n\x1a\n".to_vec(), bytes[..bytes.len() - 8].to_vec()] {
+    for body in [
+        b"\x89PNG\r\n\x1a\n".to_vec(),
+        bytes[..bytes.len() - 8].to_vec(),
+    ] {
         srv.state.lock().unwrap().view_body = Some(body);
         let b = c.view(&images[0]).unwrap();
         let e = export::comfy::client::check_png(&b, &images[0])

@@ -224,7 +224,9 @@ fn seed_or_sheet_only_inside_a_string_is_refused_where_written() {
         let e = Template::load(&p).unwrap_err().to_string();
         assert!(
             e.contains(&format!("inside.json:{line}:"))
-                && e.contains(&format!("{{{{{name}}}}} appears only inside a longer string"))
+                && e.contains(&format!(
+                    "{{{{{name}}}}} appears only inside a longer string"
+                ))
                 && e.contains(at),
             "{e}"
         );
@@ -234,9 +236,10 @@ fn seed_or_sheet_only_inside_a_string_is_refused_where_written() {
 #[test]
 fn user_text_is_substituted_once() {
     let dir = tempfile::tempdir().unwrap();
-    let text = std::fs::read_to_string(template_path())
-        .unwrap()
-        .replace("\"{{positive}}\"", "\"masterpiece, {{positive}} | {{negative}}\"");
+    let text = std::fs::read_to_string(template_path()).unwrap().replace(
+        "\"{{positive}}\"",
+        "\"masterpiece, {{positive}} | {{negative}}\"",
+    );
     let p = dir.path().join("t.json");
     std::fs::write(&p, text).unwrap();
     let t = Template::load(&p).unwrap();

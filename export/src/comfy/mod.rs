@@ -25,8 +25,8 @@ pub const MAX_CA_CERT_BYTES: u64 = 4 << 20;
 /// or a device, which could block or never end) of at most `max` bytes, checked
 /// before reading. `what` names it in errors.
 pub fn read_small_file(path: &Path, max: u64, what: &str) -> anyhow::Result<Vec<u8>> {
-    let meta =
-        std::fs::metadata(path).with_context(|| format!("{}: cannot read {what}", path.display()))?;
+    let meta = std::fs::metadata(path)
+        .with_context(|| format!("{}: cannot read {what}", path.display()))?;
     anyhow::ensure!(
         meta.is_file(),
         "{}: {what} is not a regular file (a folder, device or pipe is not read)",

@@ -87,9 +87,14 @@ fn scan_placeholders(s: &str) -> (Vec<(usize, &str)>, Option<usize>) {
 
 impl Template {
     pub fn load(path: &Path) -> anyhow::Result<Template> {
-        let bytes = super::read_small_file(path, super::MAX_WORKFLOW_BYTES, "the workflow template")?;
-        let text = String::from_utf8(bytes)
-            .with_context(|| format!("{}: the workflow template is not UTF-8 text", path.display()))?;
+        let bytes =
+            super::read_small_file(path, super::MAX_WORKFLOW_BYTES, "the workflow template")?;
+        let text = String::from_utf8(bytes).with_context(|| {
+            format!(
+                "{}: the workflow template is not UTF-8 text",
+                path.display()
+            )
+        })?;
         let value: Value = serde_json::from_str(&text).map_err(|e| {
             anyhow::anyhow!(
                 "{}:{}:{}: not valid JSON: {e}",

@@ -83,8 +83,9 @@ pub fn listen(
     tag: usize,
     tx: Sender<(usize, Event)>,
 ) -> anyhow::Result<Listener> {
-    let url = ws_url(server, client_id)
-        .with_context(|| format!("{server}: live events only over http:// (this server is polled)"))?;
+    let url = ws_url(server, client_id).with_context(|| {
+        format!("{server}: live events only over http:// (this server is polled)")
+    })?;
     let hostport = server
         .strip_prefix("http://")
         .and_then(|r| r.split('/').next())
@@ -107,7 +108,12 @@ pub fn listen(
         .max_message_size(Some(MAX_WS_MESSAGE_BYTES))
         .max_frame_size(Some(MAX_WS_MESSAGE_BYTES));
     let (mut socket, _) = tungstenite::client::client_with_config(url.as_str(), tcp, Some(config))
-        .map_err(|e| anyhow::anyhow!("{url}: the WebSocket handshake failed: {}", printable(&e.to_string())))?;
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "{url}: the WebSocket handshake failed: {}",
+                printable(&e.to_string())
+            )
+        })?;
     // Short reads, so that the thread sees a stop request soon.
     socket
         .get_ref()
@@ -194,7 +200,9 @@ pub fn parse_event(text: &str) -> Option<Event> {
             let value = data.get("value").and_then(Value::as_u64);
             let max = data.get("max").and_then(Value::as_u64);
             match (value, max) {
-                (Some(value), Some(max)) if value <= max && max > 0 && max <= MAX_PROGRESS_STEPS => {
+                (Some(value), Some(max))
+                    if value <= max && max > 0 && max <= MAX_PROGRESS_STEPS =>
+                {
                     Ok(Event::Progress {
                         prompt_id,
                         value,
@@ -221,25 +229,47 @@ mod tests {
     fn reads_comfyui_messages_and_refuses_lies() {
         let id = "0a1b2c3d-5b0d-4c1e-9a2f-000000000001";
         assert_eq!(
-            parse_event(r#"{"type": "status", "data": {"status": {"exec_info": {"queue_remaining": 3}}, "sid": "x"}}"#),
+            parse_event(
+                r#"{"type": "status", "data": {"status": {"exec_info": {"queue_remaining": 3}}, "sid": "x"}}"#
+            ),
             Some(Event::Queue(3))
         );
         assert_eq!(
-            parse_event(&format!(r#"{{"type": "progress", "data": {{"value": 4, "max": 20, "prompt_id": "{id}", "node": "8"}}}}"#)),
-            Some(Event::Progress { prompt_id: id.into(), value: 4, max: 20 })
+            parse_event(&format!(
+                r#"{{"type": "progress", "data": {{"value": 4, "max": 20, "prompt_id": "{id}", "node": "8"}}}}"#
+            )),
+            Some(Event::Progress {
+                prompt_id: id.into(),
+                value: 4,
+                max: 20
+            })
         );
         assert_eq!(
-            parse_event(&format!(r#"{{"type": "executing", "data": {{"node": null, "prompt_id": "{id}"}}}}"#)),
-            Some(Event::Finished { prompt_id: id.into() })
+            parse_event(&format!(
+                r#"{{"type": "executing", "data": {{"node": null, "prompt_id": "{id}"}}}}"#
+            )),
+            Some(Event::Finished {
+                prompt_id: id.into()
+            })
         );
-        assert_eq!(parse_event(r#"{"type": "crystools.monitor", "data": {}}"#), None);
+        assert_eq!(
+            parse_event(r#"{"type": "crystools.monitor", "data": {}}"#),
+            None
+        );
         for lie in [
-            r#"{"type": "status", "data": {"status": {"exec_info": {"queue_remaining": -1}}}}"#.to_string(),
-            format!(r#"{{"type": "progress", "data": {{"value": 30, "max": 20, "prompt_id": "{id}"}}}}"#),
-            r#"{"type": "progress", "data": {"value": 1, "max": 2, "prompt_id": "../\u001b[2J"}}"#.to_string(),
+            r#"{"type": "status", "data": {"status": {"exec_info": {"queue_remaining": -1}}}}"#
+                .to_string(),
+            format!(
+                r#"{{"type": "progress", "data": {{"value": 30, "max": 20, "prompt_id": "{id}"}}}}"#
+            ),
+            r#"{"type": "progress", "data": {"value": 1, "max": 2, "prompt_id": "../\u001b[2J"}}"#
+                .to_string(),
             "not json".to_string(),
         ] {
-            assert!(matches!(parse_event(&lie), Some(Event::Ignored(_))), "{lie}");
+            assert!(
+                matches!(parse_event(&lie), Some(Event::Ignored(_))),
+                "{lie}"
+            );
         }
         let Some(Event::Ignored(m)) = parse_event(
             r#"{"type": "progress", "data": {"value": 1, "max": 2, "prompt_id": "\u001b[2J"}}"#,

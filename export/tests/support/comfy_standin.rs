@@ -276,7 +276,10 @@ fn serve_conn<S: Read + Write>(stream: S, st: &Mutex<State>, huge: Option<usize>
                 .is_some_and(|u| u.eq_ignore_ascii_case("websocket"))
             && !st.lock().unwrap().ws_refuse
         {
-            let key = headers.get("sec-websocket-key").cloned().unwrap_or_default();
+            let key = headers
+                .get("sec-websocket-key")
+                .cloned()
+                .unwrap_or_default();
             let head = format!(
                 "HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {}\r\n\r\n",
                 tungstenite::handshake::derive_accept_key(key.as_bytes())
@@ -306,11 +309,8 @@ fn serve_conn<S: Read + Write>(stream: S, st: &Mutex<State>, huge: Option<usize>
 
 /// One WebSocket: ComfyUI's messages for `client_id`, as they come.
 fn serve_ws<S: Read + Write>(stream: S, st: &Mutex<State>, client_id: String) {
-    let mut ws = tungstenite::WebSocket::from_raw_socket(
-        stream,
-        tungstenite::protocol::Role::Server,
-        None,
-    );
+    let mut ws =
+        tungstenite::WebSocket::from_raw_socket(stream, tungstenite::protocol::Role::Server, None);
     let (tx, rx): (Sender<String>, Receiver<String>) = channel();
     let close_after = {
         let mut s = st.lock().unwrap();
@@ -391,8 +391,16 @@ fn worker(st: &Mutex<State>) {
         let (ms, steps) = {
             let mut s = st.lock().unwrap();
             let ts = 1_700_000_000_000u64 + job.number;
-            ws_send(&mut s, &job.client_id, json!({"type": "execution_start", "data": {"prompt_id": job.id, "timestamp": ts}}));
-            ws_send(&mut s, &job.client_id, json!({"type": "executing", "data": {"node": "8", "display_node": "8", "prompt_id": job.id}}));
+            ws_send(
+                &mut s,
+                &job.client_id,
+                json!({"type": "execution_start", "data": {"prompt_id": job.id, "timestamp": ts}}),
+            );
+            ws_send(
+                &mut s,
+                &job.client_id,
+                json!({"type": "executing", "data": {"node": "8", "display_node": "8", "prompt_id": job.id}}),
+            );
             (s.work_ms, s.steps.max(1))
         };
         for i in 1..=steps {
@@ -401,7 +409,11 @@ fn worker(st: &Mutex<State>) {
             if s.down {
                 return;
             }
-            ws_send(&mut s, &job.client_id, json!({"type": "progress", "data": {"value": i, "max": steps, "prompt_id": job.id, "node": "8"}}));
+            ws_send(
+                &mut s,
+                &job.client_id,
+                json!({"type": "progress", "data": {"value": i, "max": steps, "prompt_id": job.id, "node": "8"}}),
+            );
         }
         let mut s = st.lock().unwrap();
         if s.down {
@@ -432,7 +444,11 @@ fn complete(s: &mut State, q: Queued) {
             "executed": ["1", "2", "3"], "exception_message": message,
             "exception_type": "torch.OutOfMemoryError", "traceback": ["  File \"execution.py\", line 1\n"],
             "current_inputs": {}, "current_outputs": {}, "timestamp": ts});
-        ws_send(s, &client_id, json!({"type": "execution_error", "data": err}));
+        ws_send(
+            s,
+            &client_id,
+            json!({"type": "execution_error", "data": err}),
+        );
         json!({"prompt": [number, id, wf, {"client_id": client_id}, ["10"]], "outputs": {},
             "status": {"status_str": "error", "completed": false, "messages": [
                 ["execution_start", {"prompt_id": id, "timestamp": ts}],
@@ -454,11 +470,22 @@ fn complete(s: &mut State, q: Queued) {
         let images: Vec<Value> = (0..s.images_per_prompt)
             .map(|_| json!({"filename": fname, "subfolder": fsub, "type": "output"}))
             .collect();
-        s.executed
-            .push((id.clone(), seed.unwrap_or(0), image.clone().unwrap_or_default()));
-        ws_send(s, &client_id, json!({"type": "executed", "data": {"node": "10", "display_node": "10",
-            "output": {"images": images}, "prompt_id": id}}));
-        ws_send(s, &client_id, json!({"type": "execution_success", "data": {"prompt_id": id, "timestamp": ts}}));
+        s.executed.push((
+            id.clone(),
+            seed.unwrap_or(0),
+            image.clone().unwrap_or_default(),
+        ));
+        ws_send(
+            s,
+            &client_id,
+            json!({"type": "executed", "data": {"node": "10", "display_node": "10",
+            "output": {"images": images}, "prompt_id": id}}),
+        );
+        ws_send(
+            s,
+            &client_id,
+            json!({"type": "execution_success", "data": {"prompt_id": id, "timestamp": ts}}),
+        );
         json!({"prompt": [number, id, wf, {"client_id": client_id}, ["10"]],
             "outputs": {"10": {"images": images}},
             "status": {"status_str": "success", "completed": true, "messages": [
@@ -468,9 +495,17 @@ fn complete(s: &mut State, q: Queued) {
             "meta": {"10": {"node_id": "10", "display_node": "10", "parent_node": null, "real_node_id": "10"}}})
     };
     s.history.insert(id.clone(), entry);
-    ws_send(s, &client_id, json!({"type": "executing", "data": {"node": null, "prompt_id": id}}));
+    ws_send(
+        s,
+        &client_id,
+        json!({"type": "executing", "data": {"node": null, "prompt_id": id}}),
+    );
     let n = s.queue.len();
-    ws_send(s, &client_id, json!({"type": "status", "data": {"status": {"exec_info": {"queue_remaining": n}}}}));
+    ws_send(
+        s,
+        &client_id,
+        json!({"type": "status", "data": {"status": {"exec_info": {"queue_remaining": n}}}}),
+    );
 }
 
 fn json_reply(status: u16, v: Value) -> (u16, &'static str, Vec<u8>) {

@@ -92,7 +92,8 @@ fn str_field<'a>(v: &'a Value, key: &str, file: &Path) -> Result<&'a str> {
 }
 
 fn read_json(path: &Path) -> Result<Value> {
-    let bytes = export::comfy::read_small_file(path, export::comfy::MAX_WORKFLOW_BYTES, "the file")?;
+    let bytes =
+        export::comfy::read_small_file(path, export::comfy::MAX_WORKFLOW_BYTES, "the file")?;
     serde_json::from_slice(&bytes).map_err(|e| {
         anyhow::anyhow!(
             "{}:{}:{}: not valid JSON: {e}",

@@ -157,10 +157,7 @@ impl ServerArgs {
     /// A client for each server.
     pub fn clients(&self) -> Result<Vec<Client>> {
         let opts = self.options()?;
-        self.urls()?
-            .iter()
-            .map(|u| Client::new(u, &opts))
-            .collect()
+        self.urls()?.iter().map(|u| Client::new(u, &opts)).collect()
     }
 
     fn options(&self) -> Result<ClientOptions> {

@@ -270,9 +270,7 @@ fn check_args(a: &SubmitArgs) -> Result<()> {
 
 /// Whether `server` (its `/object_info`) can run every job; the reason if not.
 fn server_fits(jobs: &[SheetJob], client: &Client) -> Result<(), String> {
-    let info = client
-        .object_info()
-        .map_err(|e| format!("{e:#}"))?;
+    let info = client.object_info().map_err(|e| format!("{e:#}"))?;
     for job in jobs {
         check_against_server(&job.workflow, &info).map_err(|e| {
             format!(
@@ -344,7 +342,10 @@ pub fn submit(a: &SubmitArgs) -> Result<(Vec<PromptRecord>, Stats)> {
     for (url, why) in &reasons {
         eprintln!("server {url} left out: {why}");
         if report_mode == ProgressMode::Json {
-            println!("{}", json!({"event": "server_left_out", "server": url, "reason": why}));
+            println!(
+                "{}",
+                json!({"event": "server_left_out", "server": url, "reason": why})
+            );
         }
     }
 
@@ -428,7 +429,10 @@ pub fn submit(a: &SubmitArgs) -> Result<(Vec<PromptRecord>, Stats)> {
     }
     if a.no_wait {
         run.queue_all()?;
-        return Ok((run.tasks.into_iter().map(|t| t.record).collect(), Stats::default()));
+        return Ok((
+            run.tasks.into_iter().map(|t| t.record).collect(),
+            Stats::default(),
+        ));
     }
     motion::atomic::claim_in_place(&out, "diffuse", &[])
         .with_context(|| format!("--out {}", out.display()))?;
@@ -470,7 +474,11 @@ pub fn submit(a: &SubmitArgs) -> Result<(Vec<PromptRecord>, Stats)> {
             .map(|s| (s.client.url.clone(), s.made))
             .collect(),
     };
-    let done = run.tasks.iter().filter(|t| t.record.status == "success").count();
+    let done = run
+        .tasks
+        .iter()
+        .filter(|t| t.record.status == "success")
+        .count();
     run.report.event(json!({"event": "summary", "prompts": run.tasks.len(), "success": done,
         "failed": run.tasks.len() - done, "kept": kept, "seconds": started.elapsed().as_secs_f64()}));
     Ok((run.tasks.into_iter().map(|t| t.record).collect(), stats))
@@ -508,9 +516,7 @@ impl Run<'_> {
             .servers
             .iter()
             .enumerate()
-            .filter(|(s, srv)| {
-                srv.alive && !tried.contains(s) && (!capped || srv.in_flight < cap)
-            })
+            .filter(|(s, srv)| srv.alive && !tried.contains(s) && (!capped || srv.in_flight < cap))
             .min_by_key(|(s, srv)| {
                 let reported = srv.reported.map(|r| r.0).unwrap_or(0);
                 (reported.max(srv.in_flight as u64), srv.in_flight, *s)
@@ -606,7 +612,8 @@ impl Run<'_> {
                 task.record.comfy_server = Some(url.clone());
                 self.servers[s].in_flight += 1;
                 self.by_id.insert((s, id.clone()), t);
-                self.report.event(json!({"event": "queued", "sheet": task.record.stem,
+                self.report
+                    .event(json!({"event": "queued", "sheet": task.record.stem,
                     "seed": task.record.seed, "server": url, "prompt_id": id}));
             }
             Err(e) => {
@@ -617,7 +624,10 @@ impl Run<'_> {
                     task.record.status = "refused";
                     task.record.message = Some(msg.clone());
                     task.record.comfy_server = Some(url.clone());
-                    self.finished(t, format!("{} on {url}: FAILED: {msg}", who(&self.tasks[t].record)))?;
+                    self.finished(
+                        t,
+                        format!("{} on {url}: FAILED: {msg}", who(&self.tasks[t].record)),
+                    )?;
                 } else if !Self::fatal(&e) {
                     self.server_down(s, &e);
                 } else {
@@ -831,7 +841,10 @@ impl Run<'_> {
                     let r = &mut self.tasks[t].record;
                     r.status = "failed";
                     r.message = Some("every server that could run it went away".into());
-                    let line = format!("{}: FAILED: every server that could run it went away", who(r));
+                    let line = format!(
+                        "{}: FAILED: every server that could run it went away",
+                        who(r)
+                    );
                     self.finished(t, line)?;
                     continue;
                 }
@@ -903,18 +916,12 @@ impl Run<'_> {
         }
     }
 
-    fn event(
-        &mut self,
-        s: usize,
-        ev: Event,
-        step: &mut BTreeMap<usize, (u64, u64)>,
-    ) -> Result<()> {
+    fn event(&mut self, s: usize, ev: Event, step: &mut BTreeMap<usize, (u64, u64)>) -> Result<()> {
         if !self.servers[s].alive {
             return Ok(());
         }
-        let task_of = |id: &str, by: &HashMap<(usize, String), usize>| {
-            by.get(&(s, id.to_string())).copied()
-        };
+        let task_of =
+            |id: &str, by: &HashMap<(usize, String), usize>| by.get(&(s, id.to_string())).copied();
         match ev {
             Event::Queue(n) => self.servers[s].reported = Some((n, Instant::now())),
             // Events of prompts this submit did not queue (another client's, or
@@ -1006,7 +1013,13 @@ pub fn bench(b: &BenchArgs) -> Result<()> {
     let mut base = None;
     println!(
         "{:>7} {:>8} {:>9} {:>10} {:>8} {:>16} {:>15}  images per server",
-        "servers", "prompts", "seconds", "prompts/s", "speed-up", "client ms/prompt", "pick µs/prompt"
+        "servers",
+        "prompts",
+        "seconds",
+        "prompts/s",
+        "speed-up",
+        "client ms/prompt",
+        "pick µs/prompt"
     );
     for k in 1..=urls.len() {
         let out = std::env::temp_dir().join(format!("neft-comfy-bench-{}-{k}", std::process::id()));
