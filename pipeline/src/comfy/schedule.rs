@@ -904,10 +904,7 @@ impl Run<'_> {
                 .saturating_duration_since(Instant::now())
                 .min(left)
                 .max(Duration::from_millis(1));
-            let mut first = match rx.recv_timeout(wait) {
-                Ok(ev) => Some(ev),
-                Err(_) => None,
-            };
+            let mut first = rx.recv_timeout(wait).ok();
             let busy = Instant::now();
             while let Some((s, ev)) = first.take().or_else(|| rx.try_recv().ok()) {
                 self.event(s, ev, &mut step)?;

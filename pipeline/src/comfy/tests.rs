@@ -1,10 +1,10 @@
 //! The render → sheets chain on a small generated sequence, and the sheet-JSON reader.
-use super::jobs::read_sheet;
+use super::jobs::{read_sheet, read_sheets};
 use super::*;
 use crate::render::{self, Engine, RenderArgs};
 use crate::sheets::{self, SheetsArgs};
 use motion::dataset::SequenceId;
-use serde_json::Value;
+use serde_json::{json, Value};
 use std::path::Path;
 
 fn data_dir(dir: &Path, frames: usize) -> PathBuf {
