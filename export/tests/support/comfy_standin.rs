@@ -172,6 +172,7 @@ impl StandIn {
                     drop(tcp);
                     continue;
                 }
+                let _ = tcp.set_nodelay(true);
                 let st = st.clone();
                 let tls = tls.clone();
                 std::thread::spawn(move || {
@@ -295,12 +296,16 @@ fn serve_conn<S: Read + Write>(stream: S, st: &Mutex<State>, huge: Option<usize>
             None => handle(st, &method, &target, &headers, &body),
         };
         let w = r.get_mut();
-        let head = format!(
+        // Head and body in one write: two small writes meet Nagle's algorithm and
+        // the peer's delayed ACK, 40 ms a reply.
+        let mut msg = format!(
             "HTTP/1.1 {status} {}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\n\r\n",
             if status == 200 { "OK" } else { "Error" },
             reply.len()
-        );
-        if w.write_all(head.as_bytes()).is_err() || w.write_all(&reply).is_err() {
+        )
+        .into_bytes();
+        msg.extend_from_slice(&reply);
+        if w.write_all(&msg).is_err() {
             return;
         }
         let _ = w.flush();

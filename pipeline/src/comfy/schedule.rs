@@ -209,6 +209,8 @@ impl Journal {
 struct Report {
     mode: ProgressMode,
     bar: ProgressBar,
+    /// No line per prompt (the benchmark).
+    quiet: bool,
 }
 
 impl Report {
@@ -226,12 +228,16 @@ impl Report {
         } else {
             ProgressBar::hidden()
         };
-        Report { mode, bar }
+        Report {
+            mode,
+            bar,
+            quiet: false,
+        }
     }
 
     /// A line for the user (stdout) unless JSON is asked for.
     fn line(&self, text: &str) {
-        if self.mode != ProgressMode::Json {
+        if self.mode != ProgressMode::Json && !self.quiet {
             self.bar.suspend(|| println!("{text}"));
         }
     }
@@ -287,6 +293,11 @@ fn server_fits(jobs: &[SheetJob], client: &Client) -> Result<(), String> {
 
 /// Submit every sheet of `a.dir` over the servers given; one record per prompt.
 pub fn submit(a: &SubmitArgs) -> Result<(Vec<PromptRecord>, Stats)> {
+    submit_with(a, false)
+}
+
+/// [`submit`], without the line per prompt when `quiet`.
+fn submit_with(a: &SubmitArgs, quiet: bool) -> Result<(Vec<PromptRecord>, Stats)> {
     check_args(a)?;
     let started = Instant::now();
     let mut clients = a.conn.clients()?;
@@ -439,6 +450,7 @@ pub fn submit(a: &SubmitArgs) -> Result<(Vec<PromptRecord>, Stats)> {
     run.journal = Some(Journal::open(&out)?);
     let pending = run.tasks.iter().filter(|t| !t.done).count();
     run.report = Report::new(report_mode, pending as u64);
+    run.report.quiet = quiet;
     let ran = pending;
     let wait_started = Instant::now();
     run.follow()?;
@@ -1042,7 +1054,7 @@ pub fn bench(b: &BenchArgs) -> Result<()> {
             progress: ProgressMode::None,
             no_ws: false,
         };
-        let r = submit(&a);
+        let r = submit_with(&a, true);
         // The folder is this benchmark's own.
         let _ = std::fs::remove_dir_all(&out);
         let (records, stats) = r?;
