@@ -897,3 +897,28 @@ fn lying_servers_and_closed_websockets_still_run_every_prompt_once() {
         }
     }
 }
+
+/// `[comfy] servers = [...]` in a configuration: every URL is checked before the
+/// first stage runs.
+#[test]
+fn configured_servers_are_checked_before_any_stage() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("neft.toml");
+    std::fs::write(
+        &cfg,
+        "[run]\nruns = \"runs\"\n[comfy]\nservers = [\"http://127.0.0.1:1\", \"ftp://gpu2\"]\n",
+    )
+    .unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_neft"))
+        .args(["all", "--config", cfg.to_str().unwrap()])
+        .current_dir(tmp.path())
+        .output()
+        .unwrap();
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("neft.toml: [comfy] server: ComfyUI server URL \"ftp://gpu2\""),
+        "{err}"
+    );
+    assert!(!tmp.path().join("runs").exists());
+}
