@@ -619,6 +619,16 @@ fn ran(s: &StandIn) -> Vec<(String, u64)> {
         .collect()
 }
 
+/// The prompts a submit's journal records as made.
+fn journal_records(journal: &Path) -> Vec<Value> {
+    std::fs::read_to_string(journal)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|v| v["status"] == "success")
+        .collect()
+}
+
 fn manifest_of(dir: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap()
 }
@@ -753,10 +763,10 @@ fn a_server_that_goes_away_hands_its_prompts_to_the_others() {
     let dir = sheets_with_seeds(&tmp.path().join("2"), &[1, 2, 3]);
     let (d, e) = (gpu(150), gpu(150));
     let child = spawn_submit(&[&d, &e], &dir, &["--per-server", "1"]);
-    wait_for("a prompt done", || {
-        !d.state.lock().unwrap().executed.is_empty()
+    let journal = dir.join("generated/progress.jsonl");
+    wait_for("a prompt recorded", || {
+        !journal_records(&journal).is_empty()
     });
-    std::thread::sleep(std::time::Duration::from_millis(60));
     d.state.lock().unwrap().down = true;
     e.state.lock().unwrap().down = true;
     let o = child.wait_with_output().unwrap();
@@ -795,17 +805,23 @@ fn an_interrupted_submit_resumes() {
             .filter(|f| f.ends_with(".png"))
             .collect::<Vec<_>>()
     };
+    let journal = generated.join("progress.jsonl");
     let child = spawn_submit(&[&srv], &dir, &["--per-server", "1"]);
-    wait_for("two images", || pngs().len() >= 2);
+    wait_for("two prompts recorded", || {
+        journal_records(&journal).len() >= 2
+    });
     // SAFETY: kill(2) on our own child's pid.
     assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
     let o = child.wait_with_output().unwrap();
     assert_eq!(o.status.code(), Some(130), "{:?}", text(&o));
-    let made = pngs();
+    let made: Vec<String> = journal_records(&journal)
+        .iter()
+        .map(|r| r["images"][0]["file"].as_str().unwrap().to_string())
+        .collect();
     assert!((2..4).contains(&made.len()), "{made:?}");
-    assert!(generated.join("progress.jsonl").exists());
+    assert!(pngs().len() >= made.len());
     assert!(!generated.join("manifest.json").exists());
-    // One of the images damaged: it is made again, the other kept.
+    // One of the images damaged: it is made again, the others kept.
     let cut = generated.join(&made[0]);
     let bytes = std::fs::read(&cut).unwrap();
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();

@@ -190,6 +190,9 @@ impl Journal {
         if new {
             writeln!(file, "{}", json!({"stage": "diffuse", "journal": 1}))
                 .with_context(|| format!("writing {}", path.display()))?;
+        } else if !std::fs::read(&path).is_ok_and(|b| b.ends_with(b"\n")) {
+            // A line cut off by a kill: end it, so the next record reads alone.
+            writeln!(file).with_context(|| format!("writing {}", path.display()))?;
         }
         Ok(Journal { file, path })
     }
