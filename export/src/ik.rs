@@ -91,11 +91,7 @@ fn offset_dir(child: usize) -> DVec3 {
 }
 
 /// Solve one frame. `frame` and `source_name` only name the input in errors.
-pub(crate) fn solve_frame(
-    pose: &Pose,
-    source_name: &str,
-    frame: usize,
-) -> Result<SkeletalFrame, IkError> {
+pub fn solve_frame(pose: &Pose, source_name: &str, frame: usize) -> Result<SkeletalFrame, IkError> {
     for (j, p) in pose.iter().enumerate() {
         for (k, axis) in ['x', 'y', 'z'].into_iter().enumerate() {
             if !p[k].is_finite() {
@@ -187,7 +183,7 @@ pub(crate) fn solve_frame(
 }
 
 /// Solve every frame of a sequence of joint positions.
-pub(crate) fn solve(
+pub fn solve(
     poses: &[Pose],
     frame_time: f64,
     source_name: &str,

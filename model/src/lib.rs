@@ -84,56 +84,91 @@ impl Predictor {
     /// history: 32-joint poses (mm, root zeroed, 25 Hz), oldest first, len >= history_frames(period).
     /// Returns the next future_frames() 32-joint poses (22 predicted, JOINTS_COPIED filled, others as in the last observed frame).
     pub fn predict(&self, history: &[Pose], period_25hz: f64) -> anyhow::Result<Vec<Pose>> {
+        Ok(self
+            .predict_batch(&[history], period_25hz)?
+            .pop()
+            .expect("one history gives one prediction"))
+    }
+
+    /// [`Predictor::predict`] for several histories in one forward pass (one
+    /// batch): each history as `predict` takes it, one prediction per history.
+    pub fn predict_batch(
+        &self,
+        histories: &[&[Pose]],
+        period_25hz: f64,
+    ) -> anyhow::Result<Vec<Vec<Pose>>> {
         let cfg = &self.net.cfg;
         let need = self.history_frames(period_25hz);
-        anyhow::ensure!(
-            history.len() >= need,
-            "history has {} frames, the {} model needs {need} (period {period_25hz} frames at 25 Hz)",
-            history.len(),
-            cfg.name()
-        );
+        if histories.is_empty() {
+            return Ok(Vec::new());
+        }
         if cfg.windows > 1 {
             config::check_period(period_25hz)?;
         }
-        if let Some((t, j)) = history.iter().enumerate().find_map(|(t, p)| {
-            p.iter()
-                .position(|q| !q.is_finite() || q.abs().max_element() > 1e7)
-                .map(|j| (t, j))
-        }) {
-            anyhow::bail!(
-                "history frame {}: joint {j}: position is not finite or beyond ±1e7 mm",
-                t + 1
+        for (b, history) in histories.iter().enumerate() {
+            let which = if histories.len() > 1 {
+                format!("history {}: ", b + 1)
+            } else {
+                String::new()
+            };
+            anyhow::ensure!(
+                history.len() >= need,
+                "{which}history has {} frames, the {} model needs {need} (period {period_25hz} frames at 25 Hz)",
+                history.len(),
+                cfg.name()
             );
+            if let Some((t, j)) = history.iter().enumerate().find_map(|(t, p)| {
+                p.iter()
+                    .position(|q| !q.is_finite() || q.abs().max_element() > 1e7)
+                    .map(|j| (t, j))
+            }) {
+                anyhow::bail!(
+                    "{which}history frame {}: joint {j}: position is not finite or beyond ±1e7 mm",
+                    t + 1
+                );
+            }
         }
         let shift = if cfg.windows > 1 {
             cfg.shift(period_25hz)
         } else {
             0
         };
-        let end = history.len();
+        let batch = histories.len();
         let mut windows = Vec::with_capacity(cfg.windows);
         for i in 0..cfg.windows {
-            let first = end - cfg.history - i * shift;
-            let mut buf = Vec::with_capacity(cfg.history * 66);
-            for p in &history[first..first + cfg.history] {
-                buf.extend_from_slice(&data::used_values(p));
+            let mut buf = Vec::with_capacity(batch * cfg.history * 66);
+            for history in histories {
+                let first = history.len() - cfg.history - i * shift;
+                for p in &history[first..first + cfg.history] {
+                    buf.extend_from_slice(&data::used_values(p));
+                }
             }
             windows.push(Tensor::from_vec(
                 buf,
-                (1, cfg.history, 66),
+                (batch, cfg.history, 66),
                 self.net.device(),
             )?);
         }
         let fwd = self.net.forward(&windows, Mode::Eval, true)?;
         let v = fwd.frames.flatten_all()?.to_vec1::<f32>()?;
-        let poses = eval::fill_poses(&v, cfg.kernel, cfg.future, &history[end - 1]);
-        // A prediction that overflowed is an error, never an output.
-        anyhow::ensure!(
-            poses.iter().all(|p| p.iter().all(|q| q.is_finite())),
-            "the {} model predicted a non-finite position (weights or input out of range)",
-            cfg.name()
-        );
-        Ok(poses)
+        let per = v.len() / batch;
+        let mut out = Vec::with_capacity(batch);
+        for (b, history) in histories.iter().enumerate() {
+            let poses = eval::fill_poses(
+                &v[b * per..(b + 1) * per],
+                cfg.kernel,
+                cfg.future,
+                &history[history.len() - 1],
+            );
+            // A prediction that overflowed is an error, never an output.
+            anyhow::ensure!(
+                poses.iter().all(|p| p.iter().all(|q| q.is_finite())),
+                "the {} model predicted a non-finite position (weights or input out of range)",
+                cfg.name()
+            );
+            out.push(poses);
+        }
+        Ok(out)
     }
 }
 
