@@ -43,6 +43,24 @@ pub fn positive(max: f64) -> impl Fn(&str) -> Result<f64, String> + Clone + Send
     }
 }
 
+/// A finite number in `[0, max]`.
+pub fn non_negative(
+    max: f64,
+) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync + 'static {
+    move |s: &str| {
+        let v: f64 = s
+            .trim()
+            .parse()
+            .map_err(|_| format!("expected a number from 0 to {max}, found {s:?}"))?;
+        if !(v.is_finite() && (0.0..=max).contains(&v)) {
+            return Err(format!(
+                "{s} is out of range: a finite number from 0 to {max}"
+            ));
+        }
+        Ok(v)
+    }
+}
+
 /// A whole number in `min..=max` (signed).
 pub fn signed(
     min: i64,
@@ -63,6 +81,11 @@ mod tests {
         assert_eq!(p("0.5"), Ok(0.5));
         for bad in ["0", "-1", "NaN", "inf", "11", "1e30"] {
             assert!(p(bad).is_err(), "{bad}");
+        }
+        let n = super::non_negative(1.0);
+        assert_eq!(n("0"), Ok(0.0));
+        for bad in ["-0.1", "NaN", "inf", "1.5"] {
+            assert!(n(bad).is_err(), "{bad}");
         }
         let s = super::signed(-5, 5);
         assert_eq!(s("-5"), Ok(-5));

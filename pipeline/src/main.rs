@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 mod all;
 mod anchors_cmd;
 mod bench_data;
+mod bench_serve;
 mod check_bvh;
 mod comfy;
 mod config;
@@ -19,8 +20,10 @@ mod model_cmds;
 mod mutation_tests;
 mod render;
 mod results;
+mod serve;
 mod sheets;
 mod stage;
+mod stream;
 mod torch_ref;
 mod train;
 
@@ -52,6 +55,10 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Streaming prediction: read frames on stdin, write the next 10 frames for each.
     Predict(model_cmds::PredictArgs),
+    /// Predict live VMC performers ahead of the network delay (VMC in and out over UDP).
+    Serve(serve::ServeArgs),
+    /// Play a sequence as a VMC performer over UDP, through an emulated network link.
+    Stream(stream::StreamArgs),
     /// Export ground truth and predictions as BVH and glTF.
     Export(export_cmd::ExportArgs),
     /// Compare a BVH, through its own forward kinematics, with ground truth.
@@ -84,6 +91,8 @@ enum BenchCommand {
     Model(model_cmds::BenchModelArgs),
     /// Rendering speed (built-in and Blender).
     Render(render::BenchRenderArgs),
+    /// Live prediction over a delayed link: the viewer's error and the server's cost.
+    Serve(bench_serve::BenchServeArgs),
 }
 
 /// Settings read from the environment, checked before any work.
@@ -181,6 +190,8 @@ fn main() {
         Command::Train(a) => train::run(&a),
         Command::Eval(a) => eval::run(&a),
         Command::Predict(a) => model_cmds::predict(&a),
+        Command::Serve(a) => serve::run(&a),
+        Command::Stream(a) => stream::run(&a),
         Command::Export(a) => export_cmd::run(&a),
         Command::CheckBvh(a) => check_bvh::run(&a),
         Command::Render(a) => render::run(&a),
@@ -189,6 +200,7 @@ fn main() {
         Command::Bench(BenchCommand::Data(a)) => bench_data::run(&a),
         Command::Bench(BenchCommand::Model(a)) => model_cmds::bench(&a),
         Command::Bench(BenchCommand::Render(a)) => render::bench(&a),
+        Command::Bench(BenchCommand::Serve(a)) => bench_serve::run(&a),
         Command::Results(c) => results::run(&c),
         Command::All(a) => all::run(&a),
         Command::Config(c) => config::run(&c),

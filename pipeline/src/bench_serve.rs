@@ -1,0 +1,392 @@
+//! `neft bench serve`: what predicting ahead buys a viewer behind a delayed link,
+//! and what it costs the server.
+//!
+//! Each S5 sequence is sent as `neft stream` sends it (50 Hz VMC bundles, the
+//! root kept) through the emulated link (one-way delay, ±jitter, loss; seeded)
+//! into `live::server` on a virtual clock. A viewer beside the server shows, at
+//! every 20 ms display tick, the latest answer that has arrived; its error is
+//! against the sender's true pose at the tick (MPJPE over the 32 joints, mm):
+//! root-relative (the pose) and in the world (root included, what the viewer
+//! sees). Methods: the latest received pose as it is, constant-velocity
+//! extrapolation of every joint (dead reckoning) and the model, both of the
+//! latter through the same server (same resampling, root extrapolation and IK),
+//! with `ahead` the link's nominal delay.
+
+use crate::serve::{load_predictor, percentile};
+use anyhow::Context;
+use live::forecast::{DeadReckoning, Forecaster, ModelForecaster};
+use live::link::{schedule, Link, LinkConfig};
+use live::server::{Ahead, Sample, Server, ServerConfig};
+use live::vmc::{self, BoneState, Bones, Transform};
+use motion::dataset::SequenceId;
+use motion::fk::Pose;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(clap::Args, Clone, Debug)]
+pub struct BenchServeArgs {
+    /// Checkpoint folders to measure (comma-separated; the first also gives the timings).
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub checkpoint: Vec<PathBuf>,
+    /// Data folder with the S5 sequences (raw Human3.6M: a live stream is not retimed).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Sequences sent (comma-separated).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "S5/walking_1,S5/walking_2,S5/walkingtogether_1,S5/walkingtogether_2"
+    )]
+    pub sequences: Vec<SequenceId>,
+    /// One-way delays (ms, comma-separated, each 0 to 400).
+    #[arg(long, value_delimiter = ',', default_value = "50,100,200,300,400")]
+    pub delays: Vec<f64>,
+    /// Jitter (± ms, uniform; 0 to 1000).
+    #[arg(long, default_value_t = 20.0, value_parser = crate::limits::non_negative(1000.0))]
+    pub jitter: f64,
+    /// Loss probability (0 to 1).
+    #[arg(long, default_value_t = 0.02, value_parser = crate::limits::non_negative(1.0))]
+    pub loss: f64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Cycle period for multi-window checkpoints (25 Hz frames).
+    #[arg(long, value_parser = crate::limits::positive(model::config::MAX_PERIOD_25HZ))]
+    pub period: Option<f64>,
+    /// Threads of one prediction (1 to 1024).
+    #[arg(long, default_value_t = 1, value_parser = crate::limits::count(1, 1024))]
+    pub threads: usize,
+    /// Batch-1 predictions timed alone (1 to 100000).
+    #[arg(long, default_value_t = 200, value_parser = crate::limits::count(1, 100_000))]
+    pub predictions: usize,
+}
+
+/// Display ticks start here (s): the model's 2 s history, the largest delay and margin.
+const FIRST_TICK_S: f64 = 3.0;
+const TICK_S: f64 = 0.02;
+
+struct Run {
+    rel: f64,
+    world: f64,
+    ticks: usize,
+    costs_ms: Vec<f64>,
+}
+
+fn mpjpe(a: &Pose, b: &Pose) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (*x - *y).length())
+        .sum::<f64>()
+        / a.len() as f64
+}
+
+/// The sequence's 50 Hz truth: the frames as sent, and their samples.
+struct Truth {
+    bytes: Vec<Vec<u8>>,
+    samples: Vec<Sample>,
+}
+
+fn truth(data: &std::path::Path, seq: &SequenceId) -> anyhow::Result<Truth> {
+    let m = motion::format::read_motion(&seq.path_in(data))?;
+    let skel = export::skeletal::from_motion(&m, 1, true);
+    let mut bytes = Vec::with_capacity(skel.len());
+    let mut samples = Vec::with_capacity(skel.len());
+    for (i, f) in skel.frames.iter().enumerate() {
+        let t = i as f64 * skel.frame_time;
+        let b = vmc::encode_frame(
+            "root",
+            &Transform::IDENTITY,
+            &Bones::from_skeletal(f),
+            t,
+            None,
+        );
+        let mut state = BoneState::default();
+        state.merge(&vmc::decode(&b).map_err(|(_, e)| anyhow::anyhow!(e))?);
+        samples.push(Sample::of(t, &state));
+        bytes.push(b);
+    }
+    Ok(Truth { bytes, samples })
+}
+
+/// What the viewer shows from a time on.
+#[derive(Clone, Copy)]
+struct Shown {
+    from: f64,
+    rel: Pose,
+    world: Pose,
+}
+
+/// The viewer's error over the display ticks, given what it shows when.
+fn score(truth: &Truth, mut shown: Vec<Shown>) -> (f64, f64, usize) {
+    shown.sort_by(|a, b| a.from.total_cmp(&b.from));
+    let end = (truth.samples.len() - 1) as f64 * 0.02;
+    let (mut rel, mut world, mut n) = (0.0, 0.0, 0usize);
+    let mut k = 0usize;
+    let mut cur: Option<&Shown> = None;
+    let mut t = FIRST_TICK_S;
+    while t <= end {
+        while k < shown.len() && shown[k].from <= t {
+            cur = Some(&shown[k]);
+            k += 1;
+        }
+        if let Some(s) = cur {
+            let i = (t / 0.02).round() as usize;
+            let tr = &truth.samples[i];
+            rel += mpjpe(&s.rel, &tr.rel);
+            world += mpjpe(&s.world, &tr.world());
+            n += 1;
+        }
+        t += TICK_S;
+    }
+    (rel / n.max(1) as f64, world / n.max(1) as f64, n)
+}
+
+fn link(a: &BenchServeArgs, delay_ms: f64, seq_index: usize) -> Link {
+    Link::new(LinkConfig {
+        delay_s: delay_ms / 1e3,
+        jitter_s: a.jitter / 1e3,
+        loss: a.loss,
+        reorder: 0.0,
+        seed: a.seed.wrapping_mul(1000).wrapping_add(seq_index as u64),
+    })
+}
+
+/// The latest pose received, shown as it is.
+fn latest(truth: &Truth, arrivals: &[(f64, usize)]) -> Run {
+    let mut newest: Option<usize> = None;
+    let mut shown = Vec::new();
+    for &(a, i) in arrivals {
+        if newest.is_some_and(|n| n >= i) {
+            continue;
+        }
+        newest = Some(i);
+        let s = &truth.samples[i];
+        shown.push(Shown {
+            from: a,
+            rel: s.rel,
+            world: s.world(),
+        });
+    }
+    let (rel, world, ticks) = score(truth, shown);
+    Run {
+        rel,
+        world,
+        ticks,
+        costs_ms: vec![],
+    }
+}
+
+/// Through the server with `forecaster`.
+fn served(
+    truth: &Truth,
+    arrivals: &[(f64, usize)],
+    forecaster: &dyn Forecaster,
+    ahead_s: f64,
+    predict_every: usize,
+) -> Run {
+    let mut server = Server::new(ServerConfig {
+        ahead: Ahead::Fixed(ahead_s),
+        max_performers: 1,
+        silence_s: 1e9,
+        max_rate_hz: 1e6,
+        predict_every,
+    });
+    let from: SocketAddr = "127.0.0.1:1".parse().expect("an address");
+    let mut shown = Vec::new();
+    let mut costs = Vec::new();
+    for &(a, i) in arrivals {
+        let t0 = Instant::now();
+        let out = server.receive(from, &truth.bytes[i], a, forecaster);
+        let cost = t0.elapsed().as_secs_f64() * 1e3;
+        if let (Some(o), Some(ans)) = (out, &server.last_answer) {
+            if o.predicted {
+                costs.push(cost);
+                shown.push(Shown {
+                    from: a,
+                    rel: ans.rel,
+                    world: ans.rel.map(|p| ans.hips.apply(p)),
+                });
+            }
+        }
+    }
+    let (rel, world, ticks) = score(truth, shown);
+    Run {
+        rel,
+        world,
+        ticks,
+        costs_ms: costs,
+    }
+}
+
+pub fn run(a: &BenchServeArgs) -> anyhow::Result<()> {
+    for &d in &a.delays {
+        anyhow::ensure!(
+            d.is_finite() && (0.0..=400.0).contains(&d),
+            "--delays: {d} is not a delay from 0 to 400 ms"
+        );
+    }
+    let truths: Vec<(SequenceId, Truth)> = a
+        .sequences
+        .iter()
+        .map(|s| Ok((s.clone(), truth(&a.data, s).with_context(|| s.to_string())?)))
+        .collect::<anyhow::Result<_>>()?;
+    let models: Vec<(String, model::Predictor, f64)> = a
+        .checkpoint
+        .iter()
+        .map(|c| {
+            let (p, period) = load_predictor(c, a.threads, None, a.period)?;
+            Ok((
+                format!("{} ({})", p.config().name(), c.display()),
+                p,
+                period,
+            ))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let need = models[0].1.history_frames(models[0].2);
+    let dr = DeadReckoning {
+        history: need,
+        future: models[0].1.future_frames(),
+    };
+    println!(
+        "{} sequences ({}), 50 Hz, jitter ±{} ms, loss {} %, seed {}; display ticks every 20 ms from {FIRST_TICK_S} s; MPJPE over 32 joints (mm)",
+        truths.len(),
+        a.sequences.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", "),
+        a.jitter,
+        a.loss * 100.0,
+        a.seed
+    );
+    println!();
+    let mut header =
+        "| delay (ms) | latest pose: pose / world | dead reckoning: pose / world |".to_string();
+    for (name, _, _) in &models {
+        header += &format!(" {name}: pose / world |");
+    }
+    println!("{header}");
+    println!("|---|---|---|{}", "---|".repeat(models.len()));
+    let mut first_costs = Vec::new();
+    for &d in &a.delays {
+        let mut sums = vec![(0.0, 0.0, 0usize); 2 + models.len()];
+        for (k, (_, tr)) in truths.iter().enumerate() {
+            let sent: Vec<f64> = (0..tr.samples.len()).map(|i| i as f64 * 0.02).collect();
+            let arrivals = schedule(&mut link(a, d, k), &sent, 0.02);
+            let mut runs = vec![
+                latest(tr, &arrivals),
+                served(tr, &arrivals, &dr, d / 1e3, 1),
+            ];
+            for (_, p, period) in &models {
+                let f = ModelForecaster {
+                    predictor: p,
+                    period_25hz: *period,
+                };
+                runs.push(served(tr, &arrivals, &f, d / 1e3, 1));
+            }
+            if first_costs.is_empty() || (d - 200.0).abs() < 1e-9 {
+                first_costs = runs[2].costs_ms.clone();
+            }
+            for (s, r) in sums.iter_mut().zip(&runs) {
+                // Weighted by ticks: every displayed frame counts once.
+                s.0 += r.rel * r.ticks as f64;
+                s.1 += r.world * r.ticks as f64;
+                s.2 += r.ticks;
+            }
+        }
+        let mut row = format!("| {d:.0} |");
+        for (rel, world, n) in &sums {
+            let n = (*n).max(1) as f64;
+            row += &format!(" {:.1} / {:.1} |", rel / n, world / n);
+        }
+        println!("{row}");
+    }
+    println!();
+    // Predicting every 2nd or 4th 25 Hz frame, interpolating in the last prediction.
+    let (name0, p0, period0) = &models[0];
+    let f0 = ModelForecaster {
+        predictor: p0,
+        period_25hz: *period0,
+    };
+    println!("{name0}, 200 ms delay, predicting every n-th 25 Hz frame:");
+    println!();
+    println!("| every | pose / world (mm) | processing per frame p50 / p99 / max (ms) |");
+    println!("|---|---|---|");
+    for every in [1usize, 2, 4] {
+        let (mut rel, mut world, mut n) = (0.0, 0.0, 0usize);
+        let mut costs = Vec::new();
+        for (k, (_, tr)) in truths.iter().enumerate() {
+            let sent: Vec<f64> = (0..tr.samples.len()).map(|i| i as f64 * 0.02).collect();
+            let arrivals = schedule(&mut link(a, 200.0, k), &sent, 0.02);
+            let r = served(tr, &arrivals, &f0, 0.2, every);
+            rel += r.rel * r.ticks as f64;
+            world += r.world * r.ticks as f64;
+            n += r.ticks;
+            costs.extend(r.costs_ms);
+        }
+        costs.sort_by(f64::total_cmp);
+        let n = n.max(1) as f64;
+        println!(
+            "| {every} | {:.1} / {:.1} | {:.3} / {:.3} / {:.3} |",
+            rel / n,
+            world / n,
+            percentile(&costs, 0.5),
+            percentile(&costs, 0.99),
+            costs.last().copied().unwrap_or(f64::NAN)
+        );
+    }
+    println!();
+    // The server's cost per frame against the batch-1 prediction alone.
+    first_costs.sort_by(f64::total_cmp);
+    let history: Vec<Pose> = truths[0].1.samples[..2 * need]
+        .iter()
+        .step_by(2)
+        .map(|s| s.rel)
+        .collect();
+    let mut alone = Vec::new();
+    for i in 0..a.predictions + 5 {
+        let t0 = Instant::now();
+        std::hint::black_box(p0.predict(&history, *period0)?);
+        if i >= 5 {
+            alone.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    alone.sort_by(f64::total_cmp);
+    println!("{name0}, {} thread(s), 200 ms delay: processing per answered frame (decode, resample, predict on each new 25 Hz frame, IK, encode) against the batch-1 prediction alone", a.threads);
+    println!();
+    println!("| | p50 (ms) | p99 (ms) | max (ms) |");
+    println!("|---|---|---|---|");
+    println!(
+        "| server, per frame ({} frames) | {:.3} | {:.3} | {:.3} |",
+        first_costs.len(),
+        percentile(&first_costs, 0.5),
+        percentile(&first_costs, 0.99),
+        first_costs.last().copied().unwrap_or(f64::NAN)
+    );
+    println!(
+        "| batch-1 prediction alone ({} runs) | {:.3} | {:.3} | {:.3} |",
+        alone.len(),
+        percentile(&alone, 0.5),
+        percentile(&alone, 0.99),
+        alone.last().copied().unwrap_or(f64::NAN)
+    );
+    println!();
+    // Batched forward passes: predictions per second, and performers at 25 Hz.
+    println!("{name0}, {} thread(s): batched predictions", a.threads);
+    println!();
+    println!("| batch | median per batch (ms) | predictions/s | performers at 25 Hz (÷ 25) |");
+    println!("|---|---|---|---|");
+    for b in [1usize, 2, 4, 8, 16, 32] {
+        let hs: Vec<&[Pose]> = (0..b).map(|_| history.as_slice()).collect();
+        let mut times = Vec::new();
+        let reps = (200 / b).max(10);
+        for i in 0..reps + 2 {
+            let t0 = Instant::now();
+            std::hint::black_box(p0.predict_batch(&hs, *period0)?);
+            if i >= 2 {
+                times.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        times.sort_by(f64::total_cmp);
+        let med = percentile(&times, 0.5);
+        let per_s = b as f64 / (med / 1e3);
+        println!("| {b} | {med:.3} | {per_s:.0} | {:.0} |", per_s / 25.0);
+    }
+    Ok(())
+}
