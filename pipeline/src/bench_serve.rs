@@ -264,6 +264,11 @@ pub fn run(a: &BenchServeArgs) -> anyhow::Result<()> {
     println!("{header}");
     println!("|---|---|---|{}", "---|".repeat(models.len()));
     let mut first_costs = Vec::new();
+    let timed_delay = if a.delays.contains(&200.0) {
+        200.0
+    } else {
+        a.delays[0]
+    };
     for &d in &a.delays {
         let mut sums = vec![(0.0, 0.0, 0usize); 2 + models.len()];
         for (k, (_, tr)) in truths.iter().enumerate() {
@@ -280,8 +285,9 @@ pub fn run(a: &BenchServeArgs) -> anyhow::Result<()> {
                 };
                 runs.push(served(tr, &arrivals, &f, d / 1e3, 1));
             }
-            if first_costs.is_empty() || (d - 200.0).abs() < 1e-9 {
-                first_costs = runs[2].costs_ms.clone();
+            // The costs at 200 ms (else at the first delay), over every sequence.
+            if d == timed_delay {
+                first_costs.extend_from_slice(&runs[2].costs_ms);
             }
             for (s, r) in sums.iter_mut().zip(&runs) {
                 // Weighted by ticks: every displayed frame counts once.
@@ -348,7 +354,7 @@ pub fn run(a: &BenchServeArgs) -> anyhow::Result<()> {
         }
     }
     alone.sort_by(f64::total_cmp);
-    println!("{name0}, {} thread(s), 200 ms delay: processing per answered frame (decode, resample, predict on each new 25 Hz frame, IK, encode) against the batch-1 prediction alone", a.threads);
+    println!("{name0}, {} thread(s), {} ms delay: processing per answered frame (decode, resample, predict on each new 25 Hz frame, IK, encode) against the batch-1 prediction alone", a.threads, timed_delay);
     println!();
     println!("| | p50 (ms) | p99 (ms) | max (ms) |");
     println!("|---|---|---|---|");
