@@ -223,3 +223,48 @@ fn mutated_datagrams_never_panic() {
     }
     assert!(accepted > 100, "{accepted} of 3000 decoded");
 }
+
+#[test]
+fn ahead_auto_follows_the_measured_delay_of_stamped_bundles() {
+    let fs = frames(130);
+    let mut s = Server::new(ServerConfig {
+        ahead: Ahead::Auto { fallback: 0.1 },
+        ..ServerConfig::default()
+    });
+    let clock0 = 1.7e9;
+    let mut last = None;
+    for (i, f) in fs.iter().enumerate() {
+        let t = i as f64 * 0.02;
+        // Stamped with the sender's wall clock; each arrives 150 ms later.
+        let bytes = vmc::encode_frame(
+            "root",
+            &Transform::IDENTITY,
+            &Bones::from_skeletal(f),
+            t,
+            Some(clock0 + t),
+        );
+        last = s
+            .receive(addr(1), &bytes, clock0 + t + 0.15, &DR)
+            .map(|o| (t, o));
+    }
+    let p = s.performer(&addr(1)).unwrap();
+    assert!((p.delay_s.unwrap() - 0.15).abs() < 1e-3, "{:?}", p.delay_s);
+    let (t, out) = last.unwrap();
+    assert!(out.predicted);
+    let d = vmc::decode(&out.bytes).unwrap();
+    assert!((d.time.unwrap() - (t + 0.15)).abs() < 1e-3, "{:?}", d.time);
+    // Unstamped bundles fall back to the configured ahead.
+    let mut s = Server::new(ServerConfig {
+        ahead: Ahead::Auto { fallback: 0.1 },
+        ..ServerConfig::default()
+    });
+    let mut last = None;
+    for (i, f) in fs.iter().enumerate() {
+        let t = i as f64 * 0.02;
+        last = s
+            .receive(addr(1), &packet(f, t), t + 0.15, &DR)
+            .map(|o| (t, o));
+    }
+    let (t, out) = last.unwrap();
+    assert!((vmc::decode(&out.bytes).unwrap().time.unwrap() - (t + 0.1)).abs() < 1e-3);
+}
