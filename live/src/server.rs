@@ -472,7 +472,8 @@ impl Server {
         if new_grid {
             p.velocity = root_velocity(&p.history);
             let every = self.cfg.predict_every.max(1) as u64;
-            if p.prediction.is_none() || p.grid_frames % every == 0 {
+            // (`checked_rem`: `is_multiple_of` is newer than the workspace's Rust 1.85.)
+            if p.prediction.is_none() || p.grid_frames.checked_rem(every) == Some(0) {
                 let history = p.history();
                 match forecaster.forecast(&[&history]) {
                     Ok(mut f) => {

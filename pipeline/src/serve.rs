@@ -149,11 +149,14 @@ pub fn run(a: &ServeArgs) -> anyhow::Result<()> {
                 let t0 = Instant::now();
                 let out = server.receive(from, &buf[..n], unix_now(), &forecaster);
                 if let Some(out) = out {
-                    if !outs.contains_key(&out.performer) {
-                        outs.insert(out.performer, sender_socket(&send, None)?);
-                    }
+                    let sock = match outs.entry(out.performer) {
+                        std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                        std::collections::hash_map::Entry::Vacant(e) => {
+                            e.insert(sender_socket(&send, None)?)
+                        }
+                    };
                     // A receiver that is not there is not the performer's fault.
-                    if let Err(e) = outs[&out.performer].send_to(&out.bytes, send) {
+                    if let Err(e) = sock.send_to(&out.bytes, send) {
                         tracing::debug!("sending to {send}: {e}");
                     }
                     if out.predicted {

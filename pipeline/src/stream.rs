@@ -216,7 +216,7 @@ pub fn run(a: &StreamArgs) -> anyhow::Result<()> {
             }
         }
         let frame = frame_at(&motion, t);
-        let stamp = (!virtual_clock).then(|| start_unix + t);
+        let stamp = (!virtual_clock).then_some(start_unix + t);
         let bytes = vmc::encode_frame(
             "root",
             &Transform::IDENTITY,
