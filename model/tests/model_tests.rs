@@ -529,6 +529,21 @@ fn save_load_gives_identical_outputs() {
         };
         let direct = model::eval::predict_samples(&loaded, &seqs, &[s]).unwrap();
         assert_eq!(out, direct[0]);
+        // One batch of three histories gives each its own prediction.
+        let hists: Vec<&[motion::fk::Pose]> = (0..3)
+            .map(|k| &seqs[0].poses[7 * k..7 * k + need])
+            .collect();
+        let batch = pred.predict_batch(&hists, 40.0).unwrap();
+        assert_eq!(batch.len(), 3);
+        for (h, b) in hists.iter().zip(&batch) {
+            let one = pred.predict(h, 40.0).unwrap();
+            for (p, q) in one.iter().zip(b) {
+                for j in 0..p.len() {
+                    assert!((p[j] - q[j]).length() < 1e-3, "{:?} vs {:?}", p[j], q[j]);
+                }
+            }
+        }
+        assert_ne!(batch[0], batch[1]);
         let short = pred.predict(&hist[1..], 40.0).err().unwrap();
         assert!(format!("{short}").contains("needs"), "{short}");
     }
