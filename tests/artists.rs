@@ -290,8 +290,10 @@ fn bad_artist_input_is_a_clear_error_and_writes_nothing() {
         .chain(std::iter::repeat_n(lines[ft + 1], lines.len() - ft - 1))
         .collect();
     let still_path = write("still.bvh", &(still.join("\n") + "\n"));
+    // No cycle: `--frames cycle` renders evenly spaced frames, says so, exits 0,
+    // and sheets compose those frames.
     let out = dir.path().join("still_cycle");
-    let err = run_err(
+    let err = run_ok(
         neft()
             .args([
                 "render", "--engine", "builtin", "--size", "32", "--frames", "cycle", "--bvh",
@@ -301,10 +303,34 @@ fn bad_artist_input_is_a_clear_error_and_writes_nothing() {
             .arg(&out),
     );
     assert!(
-        err.contains("no gait cycle found in sequence still"),
+        err.contains("no gait cycle found in sequence still")
+            && err.contains("rendering 4 evenly spaced frames instead"),
         "{err}"
     );
-    assert!(!out.exists());
+    let m = json(&out.join("manifest.json"));
+    let listed = m["sequences"][0]["kinds"]["gt"]["frame_list"]
+        .as_array()
+        .unwrap()
+        .len();
+    assert_eq!(listed, 4);
+    let sheets = dir.path().join("still_cycle_sheets");
+    let log = run_ok(
+        neft()
+            .args(["sheets", "--render"])
+            .arg(&out)
+            .arg("--out")
+            .arg(&sheets),
+    );
+    assert!(
+        log.contains(
+            "no 4 consecutive rendered frames; 1 sheet(s) of the 4 rendered frames in order"
+        ),
+        "{log}"
+    );
+    assert_eq!(
+        json(&sheets.join("manifest.json"))["selection"][0]["frames"],
+        "rendered"
+    );
     let out = dir.path().join("still_all");
     run_ok(
         neft()

@@ -147,7 +147,7 @@ impl RigJob {
                 .iter()
                 .map(|j| (j.name.clone(), j.parent.map(|p| names[p].clone())))
                 .collect(),
-            scale: rig.units.mm(),
+            scale: rig.mm_per_unit,
             shifts: rig.shifts.clone(),
             check: check_frames
                 .iter()

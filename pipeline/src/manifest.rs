@@ -258,7 +258,19 @@ pub struct GaitCycle {
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 #[serde(default)]
 pub struct RigInfo {
+    /// `mm`, `cm`, `m`, `in`, or `fitted` (no unit gave a human height: scaled to 1.75 m).
     pub units: String,
+    /// How the unit was found, in words.
+    #[serde(default)]
+    pub units_note: String,
+    #[serde(default)]
+    pub mm_per_unit: f64,
+    /// The joint that carries the body (below any dummy root).
+    #[serde(default)]
+    pub body_root: String,
+    /// Where the up axis came from (`--up`, the motion, the rest pose).
+    #[serde(default)]
+    pub up_source: String,
     pub units_detected: bool,
     pub height_mm: f64,
     pub up: glam::DVec3,

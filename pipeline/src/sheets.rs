@@ -419,12 +419,30 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
             }
         }
         let by_cycle = !wins.is_empty();
+        let mut kind = if by_cycle { "cycle" } else { "consecutive" };
         if !by_cycle {
             wins = windows(&frames, a.k);
+            if wins.is_empty() && frames.len() >= a.k {
+                // Frames rendered apart (`--frames every=N`, a cycle's frames):
+                // sheets of the rendered frames in order, K to a sheet.
+                wins = frames
+                    .chunks(a.k)
+                    .filter(|w| w.len() == a.k)
+                    .map(<[usize]>::to_vec)
+                    .collect();
+                kind = "rendered";
+                eprintln!(
+                    "sequence {name}: no {} consecutive rendered frames; {} sheet(s) of the {} rendered frames in order, {} to a sheet",
+                    a.k,
+                    wins.len(),
+                    frames.len(),
+                    a.k
+                );
+            }
         }
         selections.push(SheetSelection {
             sequence: name.clone(),
-            frames: if by_cycle { "cycle" } else { "consecutive" },
+            frames: kind,
             cycle: cycle.map(|(start, period)| GaitCycle {
                 start,
                 period,
@@ -433,8 +451,10 @@ pub fn run(a: &SheetsArgs) -> Result<()> {
         });
         anyhow::ensure!(
             !wins.is_empty(),
-            "sequence {name}: {} rendered frame(s) in common, fewer than one window of --k {}{}",
+            "sequence {name}: {} rendered frame(s) in common, fewer than the {} a sheet shows (--k {}): render at least {} frames (K consecutive ones, or a whole cycle's){}",
             frames.len(),
+            a.k,
+            a.k,
             a.k,
             if copied > 0 {
                 format!(

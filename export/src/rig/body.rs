@@ -45,6 +45,7 @@ pub(crate) fn build_body(
     pose: &[DVec3],
     height_mm: f64,
     up: DVec3,
+    body_root: usize,
 ) -> BodySpec {
     let (_, h_torso) = h36m_measures();
     // The Human3.6M body is an adult of average build, about 1.7 m tall.
@@ -120,6 +121,30 @@ pub(crate) fn build_body(
                 head_done = true;
             }
         }
+        // A head with no end beyond it (or one at the head joint itself): the
+        // head sits on the neck, centred a head's half-height above the joint.
+        if !head_done {
+            let below = joints[h]
+                .parent
+                .filter(|&p| (pose[h] - pose[p]).length() > 0.02 * height_mm);
+            if let (Some(n), Some(l), Some(r)) = (below, arm(Side::Left), arm(Side::Right)) {
+                let len = (pose[h] - pose[n]).length();
+                parts.push(PartSpec::Ellipsoid {
+                    name: "head".into(),
+                    center: JointPoint {
+                        a: name(n),
+                        b: name(h),
+                        t: 1.0 + 100.0 * s / len,
+                    },
+                    up_from: name(n),
+                    up_to: name(h),
+                    side_from: name(r),
+                    side_to: name(l),
+                    radii: [78.0 * s, 112.0 * s, 98.0 * s],
+                });
+                head_done = true;
+            }
+        }
     }
     if let (Some(l), Some(r)) = (thigh(Side::Left), thigh(Side::Right)) {
         parts.push(PartSpec::Capsule {
@@ -131,7 +156,8 @@ pub(crate) fn build_body(
     }
     for (c, j) in joints.iter().enumerate() {
         let Some(p) = j.parent else { continue };
-        if !usable(c) {
+        // Dummy roots above the body carry no solid (a capsule from the origin).
+        if !usable(c) || !super::in_subtree(joints, body_root, p) {
             continue;
         }
         let len = (pose[c] - pose[p]).length();

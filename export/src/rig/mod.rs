@@ -23,6 +23,7 @@ use std::collections::BTreeMap;
 
 mod body;
 mod naming;
+mod topology;
 
 use body::build_body;
 use naming::role_of_name;
@@ -38,6 +39,12 @@ pub enum Units {
     M,
     Inch,
 }
+
+/// Heights (m) a standing adult's figure may have: a unit that puts the figure
+/// outside them is not the file's unit.
+pub const HUMAN_HEIGHT_M: std::ops::RangeInclusive<f64> = 1.2..=2.2;
+/// The height (mm) a figure no unit fits is scaled to.
+pub const FITTED_HEIGHT_MM: f64 = 1750.0;
 
 impl Units {
     /// Millimetres per file unit.
@@ -82,6 +89,40 @@ impl Units {
             })
             .unwrap_or(Units::Mm)
     }
+
+    /// [`Units::detect`], where that unit gives a human height ([`HUMAN_HEIGHT_M`]).
+    pub fn fitting(height: f64) -> Option<Units> {
+        let u = Units::detect(height);
+        HUMAN_HEIGHT_M
+            .contains(&(height * u.mm() / 1000.0))
+            .then_some(u)
+    }
+}
+
+/// A signed world axis: `x`, `y`, `z`, `-x`, `-y`, `-z` (`+` allowed).
+pub fn parse_up(s: &str) -> Result<DVec3> {
+    Ok(match s.trim().trim_start_matches('+') {
+        "x" | "X" => DVec3::X,
+        "y" | "Y" => DVec3::Y,
+        "z" | "Z" => DVec3::Z,
+        "-x" | "-X" => -DVec3::X,
+        "-y" | "-Y" => -DVec3::Y,
+        "-z" | "-Z" => -DVec3::Z,
+        _ => bail!("--up {s:?}: expected x, y, z, -x, -y or -z (or auto)"),
+    })
+}
+
+/// The name of a signed world axis (`+y`, `-z` …).
+pub fn axis_name(v: DVec3) -> String {
+    let a = snap_to_axis(v);
+    let (sign, name) = if a.x != 0.0 {
+        (a.x, "x")
+    } else if a.y != 0.0 {
+        (a.y, "y")
+    } else {
+        (a.z, "z")
+    };
+    format!("{}{name}", if sign < 0.0 { "-" } else { "+" })
 }
 
 /// One joint (or End Site) of a rig.
@@ -95,23 +136,45 @@ pub struct RigJoint {
     pub end_site: bool,
 }
 
+/// How a rig is to be read: each `None` is detected.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct RigOptions {
+    pub units: Option<Units>,
+    /// The world axis pointing from the feet to the head.
+    pub up: Option<DVec3>,
+    /// Keep the body root's horizontal travel.
+    pub keep_root: bool,
+}
+
 /// A BVH file ready to render: joints, poses in mm, and how they were obtained.
 #[derive(Clone, Debug)]
 pub struct Rig {
     pub joints: Vec<RigJoint>,
+    /// The unit the file was read in; where none gives a human height, the nearest
+    /// one, and `units_fitted` says the figure was scaled to [`FITTED_HEIGHT_MM`].
     pub units: Units,
     /// Whether the unit was detected (not given).
     pub units_detected: bool,
+    /// Whether no unit gave a human height, so the figure was scaled to 1.75 m.
+    pub units_fitted: bool,
+    /// Millimetres per file unit, as applied.
+    pub mm_per_unit: f64,
+    /// The figure's height in file units (rest pose, along its own up axis).
+    pub height_units: f64,
     /// Figure height in the rest pose (mm).
     pub height_mm: f64,
-    /// The file's up axis (a unit axis).
+    /// The joint that carries the body (the hips), below any dummy roots.
+    pub body_root: usize,
+    /// The up axis (a signed unit axis).
     pub up: DVec3,
+    /// Where the up axis came from.
+    pub up_source: &'static str,
     /// Horizontal walking direction over the clip, or the character's facing when it
     /// does not travel (unit vector).
     pub forward: DVec3,
     /// Whether `forward` is the travel direction (else the facing).
     pub travels: bool,
-    /// Joint positions per frame (mm), root travel removed unless kept.
+    /// Joint positions per frame (mm), the body root's travel removed unless kept.
     pub poses: Vec<Vec<DVec3>>,
     /// Per frame, the shift (mm) subtracted after scaling the file's positions.
     pub shifts: Vec<DVec3>,
@@ -127,29 +190,147 @@ pub(super) fn find(joints: &[RigJoint], role: Role, side: Side) -> Option<usize>
         .position(|j| j.role == role && j.side == side && !j.end_site)
 }
 
+fn has_position(j: &crate::bvh::BvhJoint) -> bool {
+    j.channels.iter().any(|c| {
+        matches!(
+            c,
+            Channel::Xposition | Channel::Yposition | Channel::Zposition
+        )
+    })
+}
+
+/// The joint that carries the body: from the file's root down, a joint with one
+/// child joint is a dummy root (not the body) when that child moves on its own
+/// (position channels) or is the named pelvis under an unnamed parent — a
+/// `joint_Root` at the origin over the `Hips`, an `Armature` over `pelvis`.
+fn find_body_root(bvh: &Bvh, joints: &[RigJoint]) -> usize {
+    let mut r = 0;
+    loop {
+        let kids: Vec<usize> = (0..joints.len())
+            .filter(|&c| joints[c].parent == Some(r) && !joints[c].end_site)
+            .collect();
+        let [c] = kids[..] else { return r };
+        let named_pelvis_below = joints[c].role == Role::Pelvis && joints[r].role != Role::Pelvis;
+        if has_position(&bvh.joints[c]) || named_pelvis_below {
+            r = c;
+        } else {
+            return r;
+        }
+    }
+}
+
+/// Whether joint `j` is `root` or below it.
+fn in_subtree(joints: &[RigJoint], root: usize, mut j: usize) -> bool {
+    loop {
+        if j == root {
+            return true;
+        }
+        match joints[j].parent {
+            Some(p) => j = p,
+            None => return false,
+        }
+    }
+}
+
+/// The leaves below `root` grouped by the root's child they hang from, each
+/// group's leaf farthest from the root (rest pose).
+fn limb_ends(joints: &[RigJoint], rest: &[DVec3], root: usize, body: &[usize]) -> Vec<usize> {
+    let is_leaf = |j: usize| !joints.iter().any(|c| c.parent == Some(j));
+    let branch = |mut j: usize| -> usize {
+        while let Some(p) = joints[j].parent {
+            if p == root {
+                return j;
+            }
+            j = p;
+        }
+        j
+    };
+    let mut best: BTreeMap<usize, usize> = BTreeMap::new();
+    for &j in body {
+        if j == root || !is_leaf(j) {
+            continue;
+        }
+        let d = (rest[j] - rest[root]).length();
+        let e = best.entry(branch(j)).or_insert(j);
+        if d > (rest[*e] - rest[root]).length() {
+            *e = j;
+        }
+    }
+    best.into_values().collect()
+}
+
+/// The rest pose's up axis: pelvis → head where the names say them; else the
+/// opposite of the legs, the two limbs hanging from the body root whose
+/// directions agree best; else Y (BVH's convention).
+fn rest_up_axis(joints: &[RigJoint], rest: &[DVec3], root: usize, body: &[usize]) -> DVec3 {
+    if let Some(h) = find(joints, Role::Head, Side::Centre) {
+        let v = rest[h] - rest[root];
+        if v.length_squared() > 0.0 {
+            return snap_to_axis(v);
+        }
+    }
+    let ends = limb_ends(joints, rest, root, body);
+    let dir = |j: usize| (rest[j] - rest[root]).normalize_or_zero();
+    let mut legs: Option<(f64, DVec3)> = None;
+    for (i, &a) in ends.iter().enumerate() {
+        for &b in &ends[i + 1..] {
+            let c = dir(a).dot(dir(b));
+            if c > 0.5 && legs.is_none_or(|(best, _)| c > best) {
+                legs = Some((c, dir(a) + dir(b)));
+            }
+        }
+    }
+    match legs {
+        Some((_, v)) if v.length_squared() > 0.0 => snap_to_axis(-v),
+        _ => DVec3::Y,
+    }
+}
+
+/// The up axis of the motion: the world axis nearest the mean direction from
+/// the feet to the head (or neck) over the clip; None without those roles.
+fn motion_up_axis(joints: &[RigJoint], raw: &[Vec<DVec3>], root: usize) -> Option<DVec3> {
+    let top = find(joints, Role::Head, Side::Centre).or(find(joints, Role::Neck, Side::Centre))?;
+    let feet: Vec<usize> = (0..joints.len())
+        .filter(|&j| {
+            !joints[j].end_site
+                && joints[j].side != Side::Centre
+                && matches!(joints[j].role, Role::Foot | Role::Toe)
+                && in_subtree(joints, root, j)
+        })
+        .collect();
+    if feet.is_empty() {
+        return None;
+    }
+    let step = (raw.len() / 200).max(1);
+    let mut sum = DVec3::ZERO;
+    for p in raw.iter().step_by(step) {
+        let base = feet.iter().map(|&j| p[j]).sum::<DVec3>() / feet.len() as f64;
+        sum += (p[top] - base).normalize_or_zero();
+    }
+    (sum.length_squared() > 1e-6).then(|| snap_to_axis(sum))
+}
+
 impl Rig {
     /// Read a parsed BVH as a rig. `units` None: detected from the figure's height.
-    /// `keep_root` false: the root's horizontal travel is removed (the figure walks
-    /// in place), its height and rotation kept.
+    /// `keep_root` false: the body root's horizontal travel is removed (the figure
+    /// walks in place), its height and rotation kept.
     pub fn from_bvh(bvh: &Bvh, units: Option<Units>, keep_root: bool) -> Result<Rig> {
+        Rig::from_bvh_with(
+            bvh,
+            &RigOptions {
+                units,
+                up: None,
+                keep_root,
+            },
+        )
+    }
+
+    /// Read a parsed BVH as a rig (see [`RigOptions`]).
+    pub fn from_bvh_with(bvh: &Bvh, opts: &RigOptions) -> Result<Rig> {
         let path = bvh.path.display();
         anyhow::ensure!(
             !bvh.frames.is_empty(),
             "{path}: the file has no frames (Frames: 0): nothing to render"
-        );
-        let root = bvh.root();
-        let has_pos = root.channels.iter().any(|c| {
-            matches!(
-                c,
-                Channel::Xposition | Channel::Yposition | Channel::Zposition
-            )
-        });
-        anyhow::ensure!(
-            has_pos,
-            "{path}:{}: the root joint {:?} has no position channels (Xposition Yposition Zposition): \
-             the figure's place in the world is unknown",
-            root.line,
-            root.name
         );
         let h36m_map = bvh.h36m_joints().ok();
         let mut joints: Vec<RigJoint> = bvh
@@ -189,6 +370,23 @@ impl Rig {
             }
             seen.insert(&j.name, i);
         }
+        let body_root = find_body_root(bvh, &joints);
+        let moving = (0..=body_root)
+            .any(|j| in_subtree(&joints, j, body_root) && has_position(&bvh.joints[j]));
+        anyhow::ensure!(
+            moving,
+            "{path}:{}: neither the root joint {:?} nor a joint above the body has position channels (Xposition Yposition Zposition): \
+             the figure's place in the world is unknown",
+            bvh.root().line,
+            bvh.root().name
+        );
+        // Dummy roots are no part of the body.
+        for j in 0..joints.len() {
+            if !in_subtree(&joints, body_root, j) {
+                joints[j].role = Role::Other;
+                joints[j].side = Side::Centre;
+            }
+        }
         // Structural corrections of roles.
         for side in [Side::Left, Side::Right] {
             let has_collar = bvh.joints.iter().zip(&joints).any(|(b, j)| {
@@ -204,42 +402,71 @@ impl Rig {
                 }
             }
         }
-        if joints[0].role == Role::Other {
-            joints[0].role = Role::Pelvis;
+        if joints[body_root].role == Role::Other {
+            joints[body_root].role = Role::Pelvis;
         }
-
         let rest = bvh.rest_positions();
-        let pelvis = find(&joints, Role::Pelvis, Side::Centre).unwrap_or(0);
-        let head = find(&joints, Role::Head, Side::Centre);
-        // Up: the world axis closest to pelvis → head in the rest pose; else BVH's Y.
-        let up = head
-            .map(|h| snap_to_axis(rest[h] - rest[pelvis]))
-            .filter(|v| v.length_squared() > 0.5)
-            .unwrap_or(DVec3::Y);
-        let (lo, hi) = rest.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| {
-            (lo.min(p.dot(up)), hi.max(p.dot(up)))
-        });
-        let height = hi - lo;
-        anyhow::ensure!(
-            height.is_finite() && height > 0.0,
-            "{path}: the rest pose has no height along the up axis: cannot size the figure"
-        );
-        let units_detected = units.is_none();
-        let units = units.unwrap_or_else(|| Units::detect(height));
-        let scale = units.mm();
-
-        let raw: Vec<Vec<DVec3>> = (0..bvh.frames.len())
-            .map(|f| bvh.positions(f).into_iter().map(|p| p * scale).collect())
+        let body: Vec<usize> = (0..joints.len())
+            .filter(|&j| in_subtree(&joints, body_root, j))
             .collect();
-        for (f, p) in raw.iter().enumerate() {
+        // The rest pose's own up: the world axis nearest the body root → its
+        // highest-reaching end (the head end), which does not need the names.
+        let rest_up = rest_up_axis(&joints, &rest, body_root, &body);
+        topology::fill_roles(&mut joints, &rest, body_root, &body, rest_up);
+        let file: Vec<Vec<DVec3>> = (0..bvh.frames.len()).map(|f| bvh.positions(f)).collect();
+        for (f, p) in file.iter().enumerate() {
             anyhow::ensure!(
                 p.iter()
-                    .all(|v| v.is_finite() && v.abs().max_element() < 1e12),
+                    .all(|v| v.is_finite() && v.abs().max_element() < 1e9),
                 "{path}: frame {f}: the joint positions overflow (values too large)"
             );
         }
+        let (up, up_source) = match opts.up {
+            Some(u) => (u, "--up"),
+            None => match motion_up_axis(&joints, &file, body_root) {
+                Some(u) => (u, "feet to head over the clip"),
+                None => (rest_up, "rest pose"),
+            },
+        };
+        // The figure's height: the body's extent along up, the median over the
+        // clip (a rest pose may lie flat or hold its bones on one line).
+        let step = (file.len() / 200).max(1);
+        let mut extents: Vec<f64> = file
+            .iter()
+            .step_by(step)
+            .map(|p| {
+                let (lo, hi) = body.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &j| {
+                    (lo.min(p[j].dot(up)), hi.max(p[j].dot(up)))
+                });
+                hi - lo
+            })
+            .collect();
+        extents.sort_by(f64::total_cmp);
+        let height = extents[extents.len() / 2];
+        anyhow::ensure!(
+            height.is_finite() && height > 0.0,
+            "{path}: the figure has no height along its up axis {}: cannot size it",
+            axis_name(up)
+        );
+        let units_detected = opts.units.is_none();
+        let fitting = Units::fitting(height);
+        let units = opts
+            .units
+            .or(fitting)
+            .unwrap_or_else(|| Units::detect(height));
+        let units_fitted = opts.units.is_none() && fitting.is_none();
+        let scale = if units_fitted {
+            FITTED_HEIGHT_MM / height
+        } else {
+            units.mm()
+        };
+        let raw: Vec<Vec<DVec3>> = file
+            .into_iter()
+            .map(|p| p.into_iter().map(|v| v * scale).collect())
+            .collect();
         let flat = |v: DVec3| v - up * v.dot(up);
-        let travel = flat(raw[raw.len() - 1][0] - raw[0][0]);
+        let r = body_root;
+        let travel = flat(raw[raw.len() - 1][r] - raw[0][r]);
         let travels = travel.length() > 0.25 * height * scale;
         let forward = if travels {
             travel.normalize()
@@ -248,7 +475,13 @@ impl Rig {
         };
         let shifts: Vec<DVec3> = raw
             .iter()
-            .map(|p| if keep_root { DVec3::ZERO } else { flat(p[0]) })
+            .map(|p| {
+                if opts.keep_root {
+                    DVec3::ZERO
+                } else {
+                    flat(p[r])
+                }
+            })
             .collect();
         let poses = raw
             .iter()
@@ -259,8 +492,13 @@ impl Rig {
             joints,
             units,
             units_detected,
+            units_fitted,
+            mm_per_unit: scale,
+            height_units: height,
             height_mm: height * scale,
+            body_root,
             up,
+            up_source,
             forward,
             travels,
             poses,
@@ -268,6 +506,31 @@ impl Rig {
             frame_time: bvh.frame_time,
             h36m: h36m_map.is_some(),
         })
+    }
+
+    /// How the unit was found, for people: `cm (from its height)`, `m (--units)`,
+    /// `none fits (figure 25.3 units tall); scaled to 1.75 m`.
+    pub fn units_note(&self) -> String {
+        if self.units_fitted {
+            format!(
+                "none fits (figure {:.1} units tall); scaled to {:.2} m",
+                self.height_units,
+                FITTED_HEIGHT_MM / 1000.0
+            )
+        } else if self.units_detected {
+            format!("{} (from its height)", self.units.name())
+        } else {
+            format!("{} (--units)", self.units.name())
+        }
+    }
+
+    /// The unit's name in manifests: `fitted` where the figure was scaled.
+    pub fn units_name(&self) -> &'static str {
+        if self.units_fitted {
+            "fitted"
+        } else {
+            self.units.name()
+        }
     }
 
     pub fn names(&self) -> Vec<String> {
@@ -280,7 +543,13 @@ impl Rig {
         if self.h36m {
             return BodySpec::h36m_default();
         }
-        build_body(&self.joints, &self.poses[0], self.height_mm, self.up)
+        build_body(
+            &self.joints,
+            &self.poses[0],
+            self.height_mm,
+            self.up,
+            self.body_root,
+        )
     }
 
     /// The two lowest foot joints (left, right) whose contacts give the gait cycle:
@@ -310,32 +579,215 @@ impl Rig {
         Some((pick(Side::Left)?, pick(Side::Right)?))
     }
 
-    /// The gait cycle (first right-foot contact, period in frames) from foot
-    /// contacts: the right foot's height is the lowest of its foot and toe joints
-    /// (and their End Sites), so heel strike to toe-off is one contact.
-    pub fn cycle(&self) -> Option<(usize, f64)> {
-        let (_, right) = self.feet()?;
+    /// Per frame, the height (mm, along up) of one side's foot: the lowest of its
+    /// foot and toe joints and their End Sites.
+    fn foot_height(&self, side: Side) -> Option<Vec<f64>> {
+        let (l, r) = self.feet()?;
         let is_foot = |j: usize| {
-            let r = |k: usize| matches!(self.joints[k].role, Role::Foot | Role::Toe);
-            self.joints[j].side == Side::Right
-                && (r(j) || (self.joints[j].end_site && self.joints[j].parent.is_some_and(r)))
+            let f = |k: usize| matches!(self.joints[k].role, Role::Foot | Role::Toe);
+            self.joints[j].side == side
+                && (f(j) || (self.joints[j].end_site && self.joints[j].parent.is_some_and(f)))
         };
         let mut parts: Vec<usize> = (0..self.joints.len()).filter(|&j| is_foot(j)).collect();
         if parts.is_empty() {
-            parts.push(right);
+            parts.push(if side == Side::Left { l } else { r });
         }
-        let h: Vec<f64> = self
-            .poses
-            .iter()
-            .map(|p| {
-                parts
-                    .iter()
-                    .map(|&j| p[j].dot(self.up))
-                    .fold(f64::INFINITY, f64::min)
-            })
-            .collect();
-        contact_cycle(&h)
+        Some(
+            self.poses
+                .iter()
+                .map(|p| {
+                    parts
+                        .iter()
+                        .map(|&j| p[j].dot(self.up))
+                        .fold(f64::INFINITY, f64::min)
+                })
+                .collect(),
+        )
     }
+
+    /// The gait cycle (first right-foot contact, period in frames); see
+    /// [`Rig::gait_cycle`].
+    pub fn cycle(&self) -> Option<(usize, f64)> {
+        self.gait_cycle().map(|c| (c.start, c.period))
+    }
+
+    /// The gait cycle of the steadiest walking stretch, from the right foot's
+    /// contacts with the local floor (see [`steady_cycle`]).
+    pub fn gait_cycle(&self) -> Option<GaitCycle> {
+        let fps = 1.0 / self.frame_time;
+        let (l, r) = self.feet()?;
+        let of_foot = |side: Side, fallback: usize| -> Option<GaitCycle> {
+            let height = self.foot_height(side)?;
+            // The foot's horizontal speed over the ground (travel included), where
+            // the figure travels: a planted foot stands still, whatever the floor.
+            let speed = self.travels.then(|| {
+                let j = find(&self.joints, Role::Foot, side).unwrap_or(fallback);
+                let up = self.up;
+                let world = |f: usize| self.poses[f][j] + self.shifts[f];
+                let n = self.poses.len();
+                (0..n)
+                    .map(|f| {
+                        let (a, b) = (f.saturating_sub(1), (f + 1).min(n - 1));
+                        let d = world(b) - world(a);
+                        (d - up * d.dot(up)).length() * fps / (b - a).max(1) as f64
+                    })
+                    .collect::<Vec<f64>>()
+            });
+            steady_cycle(&height, speed.as_deref(), fps, self.height_mm)
+        };
+        // The right foot's cycle, unless the left one shows more of the walk (a
+        // short clip may hold two contacts of one foot only).
+        match (of_foot(Side::Right, r), of_foot(Side::Left, l)) {
+            (Some(a), Some(b)) if b.cycles > a.cycles => Some(b),
+            (None, b) => b,
+            (a, _) => a,
+        }
+    }
+}
+
+/// A gait cycle found in a clip: the first contact of one foot (the right, unless
+/// the left shows more cycles) in its steadiest walking stretch, the period
+/// (frames) and the stretch `[start, end)`.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct GaitCycle {
+    pub start: usize,
+    pub period: f64,
+    pub stretch: [usize; 2],
+    /// Whole cycles in the stretch.
+    pub cycles: usize,
+}
+
+/// Human gait cycles last 0.6 to 3 s (a brisk walk ~1 s, a slow old walk ~2 s; a
+/// run is shorter, down to ~0.6 s).
+const CYCLE_SECONDS: std::ops::RangeInclusive<f64> = 0.5..=3.0;
+
+/// The gait cycle from one foot's height per frame and, where the figure travels,
+/// its horizontal speed over the ground. With speeds, the foot is planted below
+/// 20 % of its swing speed (the 90th percentile) and in the air above 50 %: the
+/// floor's height does not matter at all. Without (a walk in place), heights are
+/// taken above the foot's own local floor (its lowest point within a second either
+/// side), so a sloping or drifting floor does not matter: planted within 15 % of
+/// its swing height, in the air above 35 %. A contact starts where the foot is
+/// planted after being in the air. Of the intervals between
+/// contacts, the longest run of steady ones (a human cycle length, the longest at
+/// most 1.3 times the shortest) is the walking stretch; its median is the period.
+pub fn steady_cycle(
+    height: &[f64],
+    speed: Option<&[f64]>,
+    fps: f64,
+    height_mm: f64,
+) -> Option<GaitCycle> {
+    let n = height.len();
+    if n < 4 || !fps.is_finite() || fps <= 0.0 || speed.is_some_and(|s| s.len() != n) {
+        return None;
+    }
+    let w = (fps.round() as usize).max(1);
+    let floor = running_min(height, w);
+    let rel: Vec<f64> = (0..n).map(|i| height[i] - floor[i]).collect();
+    if rel
+        .iter()
+        .chain(speed.unwrap_or(&[]))
+        .any(|v| !v.is_finite())
+    {
+        return None;
+    }
+    let p90 = |v: &[f64]| {
+        let mut s = v.to_vec();
+        s.sort_by(f64::total_cmp);
+        s[(0.9 * (s.len() - 1) as f64) as usize]
+    };
+    let swing = p90(&rel);
+    // Feet that never leave the floor by 1.5 % of the figure's height do not walk.
+    if swing <= 0.015 * height_mm.max(1.0) {
+        return None;
+    }
+    let swing_speed = speed.map(p90).unwrap_or(0.0);
+    let planted = |i: usize| match speed {
+        Some(s) => s[i] <= 0.2 * swing_speed,
+        None => rel[i] <= 0.15 * swing,
+    };
+    let in_air = |i: usize| match speed {
+        Some(s) => s[i] > 0.5 * swing_speed,
+        None => rel[i] > 0.35 * swing,
+    };
+    let mut onsets = Vec::new();
+    let mut airborne = false;
+    for i in 0..n {
+        if in_air(i) {
+            airborne = true;
+        } else if airborne && planted(i) {
+            onsets.push(i);
+            airborne = false;
+        }
+    }
+    let d: Vec<f64> = onsets.windows(2).map(|w| (w[1] - w[0]) as f64).collect();
+    let ok = |x: f64| CYCLE_SECONDS.contains(&(x / fps));
+    let median = |v: &[f64]| {
+        let mut s = v.to_vec();
+        s.sort_by(f64::total_cmp);
+        let m = s.len();
+        if m % 2 == 1 {
+            s[m / 2]
+        } else {
+            0.5 * (s[m / 2 - 1] + s[m / 2])
+        }
+    };
+    // (first interval, intervals, spread)
+    let mut best: Option<(usize, usize, f64)> = None;
+    for i in 0..d.len() {
+        for j in i..d.len() {
+            let run = &d[i..=j];
+            if !run.iter().all(|&x| ok(x)) {
+                break;
+            }
+            let (lo, hi) = run
+                .iter()
+                .fold((f64::MAX, f64::MIN), |(l, h), &x| (l.min(x), h.max(x)));
+            let spread = hi / lo;
+            if spread > 1.3 {
+                break;
+            }
+            let better = best
+                .is_none_or(|(_, len, sp)| run.len() > len || (run.len() == len && spread < sp));
+            if better {
+                best = Some((i, run.len(), spread));
+            }
+        }
+    }
+    let (i, len, _) = best?;
+    let period = median(&d[i..i + len]);
+    Some(GaitCycle {
+        start: onsets[i],
+        period,
+        stretch: [onsets[i], onsets[i + len]],
+        cycles: len,
+    })
+}
+
+/// The minimum of `v` over `[i − w, i + w]` for every `i`.
+fn running_min(v: &[f64], w: usize) -> Vec<f64> {
+    // Block-wise prefix/suffix minima: linear in the length whatever `w`.
+    let n = v.len();
+    let b = 2 * w + 1;
+    let mut pre = v.to_vec();
+    let mut suf = v.to_vec();
+    for i in 1..n {
+        if i % b != 0 {
+            pre[i] = pre[i].min(pre[i - 1]);
+        }
+    }
+    for i in (0..n.saturating_sub(1)).rev() {
+        if (i + 1) % b != 0 {
+            suf[i] = suf[i].min(suf[i + 1]);
+        }
+    }
+    (0..n)
+        .map(|i| {
+            let lo = i.saturating_sub(w);
+            let hi = (i + w).min(n - 1);
+            suf[lo].min(pre[hi])
+        })
+        .collect()
 }
 
 /// The first contact onset and the median onset interval of a foot-height signal:

@@ -31,6 +31,12 @@ pub enum Side {
     Centre,
 }
 
+/// The sided bones of CMU's ASF skeleton, without their side letter.
+const ASF_BONES: [&str; 12] = [
+    "hipjoint", "femur", "tibia", "foot", "toes", "clavicle", "humerus", "radius", "wrist", "hand",
+    "fingers", "thumb",
+];
+
 /// The side marker of a name and the name without it (lower case, no separators).
 pub(crate) fn split_side(raw: &str) -> (Side, String) {
     // Drop namespace prefixes (`mixamorig:`, `Armature|`) and Rigify layer prefixes.
@@ -75,6 +81,15 @@ pub(crate) fn split_side(raw: &str) -> (Side, String) {
             return (side, rest.to_string());
         }
     }
+    // CMU's ASF names: a lower-case side letter before a bone word (`lfemur`,
+    // `rhumerus`, `lhipjoint`); `lowerback` and `lowerneck` are no side.
+    for (letter, side) in [('l', Side::Left), ('r', Side::Right)] {
+        if let Some(rest) = flat.strip_prefix(letter) {
+            if ASF_BONES.contains(&rest) {
+                return (side, rest.to_string());
+            }
+        }
+    }
     // CMU style: `lShldr`, `LHipJoint`, `rThigh` (a side letter, then an upper-case letter).
     let b = base.as_bytes();
     if b.len() >= 2 && b[1].is_ascii_uppercase() {
@@ -104,7 +119,7 @@ pub(super) fn role_of_name(s: &str, side: Side) -> Role {
     if has(&["hand", "wrist", "palm"]) {
         return Role::Hand;
     }
-    if has(&["forearm", "lowerarm", "lowarm", "elbow"]) {
+    if has(&["forearm", "lowerarm", "lowarm", "elbow", "radius"]) {
         return Role::Forearm;
     }
     if has(&["collar", "clavicle"]) {
@@ -114,16 +129,16 @@ pub(super) fn role_of_name(s: &str, side: Side) -> Role {
         // Corrected to the upper arm when the rig also has a collar bone.
         return Role::Clavicle;
     }
-    if has(&["upperarm", "uparm", "shldr", "arm"]) {
+    if has(&["upperarm", "uparm", "shldr", "humerus", "arm"]) {
         return Role::UpperArm;
     }
-    if has(&["upleg", "upperleg", "thigh"]) {
+    if has(&["upleg", "upperleg", "thigh", "femur"]) {
         return Role::Thigh;
     }
     if side != Side::Centre && has(&["hip"]) {
         return Role::Thigh;
     }
-    if has(&["shin", "calf", "knee", "lowerleg", "lowleg", "leg"]) {
+    if has(&["shin", "calf", "knee", "lowerleg", "lowleg", "tibia", "leg"]) {
         return Role::Shin;
     }
     if has(&["foot", "ankle"]) {
@@ -141,7 +156,9 @@ pub(super) fn role_of_name(s: &str, side: Side) -> Role {
     if has(&["hips", "hip", "pelvis"]) {
         return Role::Pelvis;
     }
-    if has(&["spine", "chest", "abdomen", "back", "torso", "waist"]) {
+    if has(&[
+        "spine", "chest", "abdomen", "back", "torso", "waist", "thorax",
+    ]) {
         return Role::Spine;
     }
     Role::Other

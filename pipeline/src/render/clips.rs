@@ -5,7 +5,7 @@ use super::RenderArgs;
 use crate::manifest::{self, ExportManifest, Kind};
 use anyhow::{bail, Context, Result};
 use export::bvh::Bvh;
-use export::rig::{Rig, Units};
+use export::rig::{axis_name, parse_up, Rig, RigOptions, Units};
 use export::scene::side_view_axes;
 use glam::DVec3;
 use motion::dataset::SequenceId;
@@ -170,6 +170,10 @@ fn bvh_sequence_name(path: &Path) -> String {
 /// The clips of --bvh files of any rig.
 fn load_bvh_clips(a: &RenderArgs) -> Result<Vec<Clip>> {
     let units = Units::parse(&a.artist.units)?;
+    let up = match a.artist.up.trim() {
+        "auto" => None,
+        u => Some(parse_up(u)?),
+    };
     let mut clips: Vec<Clip> = Vec::new();
     let mut names: BTreeMap<String, PathBuf> = BTreeMap::new();
     for f in &a.artist.bvh {
@@ -183,29 +187,48 @@ fn load_bvh_clips(a: &RenderArgs) -> Result<Vec<Clip>> {
         }
         names.insert(name.clone(), f.clone());
         let bvh = Bvh::read(f)?;
-        let rig = Rig::from_bvh(&bvh, units, a.keep_root)?;
+        let opts = RigOptions {
+            units,
+            up,
+            keep_root: a.keep_root,
+        };
+        let rig = Rig::from_bvh_with(&bvh, &opts)?;
+        let gait = rig.gait_cycle();
+        let fps = 1.0 / rig.frame_time;
         eprintln!(
-            "{}: {} joints, {:.0} fps, {} frames, units {} ({}), figure {:.2} m tall, {}",
+            "{}: {} joints, {} frames at {:.0} fps; body root {:?}{}; up {} ({}); units {}; figure {:.2} m tall; {}; cycle {}",
             f.display(),
             rig.joints.len(),
-            1.0 / rig.frame_time,
             rig.poses.len(),
-            rig.units.name(),
-            if rig.units_detected {
-                "from its height"
+            fps,
+            rig.joints[rig.body_root].name,
+            if rig.body_root == 0 {
+                String::new()
             } else {
-                "--units"
+                format!(" (below the dummy root {:?})", rig.joints[0].name)
             },
+            axis_name(rig.up),
+            rig.up_source,
+            rig.units_note(),
             rig.height_mm / 1000.0,
             if rig.h36m {
                 "Human3.6M body"
             } else {
                 "body from its hierarchy"
+            },
+            match &gait {
+                Some(g) => format!(
+                    "{:.0} frames ({:.2} s) from frame {}, steadiest walking in frames {}..{}",
+                    g.period,
+                    g.period / fps,
+                    g.start,
+                    g.stretch[0],
+                    g.stretch[1]
+                ),
+                None => "none found (no regular foot contacts)".to_string(),
             }
         );
-        let cycle = rig
-            .cycle()
-            .map(|(s, p)| (s, p, "foot contacts".to_string()));
+        let cycle = gait.map(|g| (g.start, g.period, "foot contacts".to_string()));
         clips.push(Clip {
             name,
             sources: vec![Source {

@@ -62,15 +62,28 @@ impl FrameSelection {
                 r.clone().collect()
             }
             FrameSelection::Cycle(k) => {
-                let (start, period) = cycle.with_context(|| {
-                    format!("--frames cycle: no gait cycle found in {what} (no retiming period and no regular foot contacts); use --frames every=N or a range")
-                })?;
-                let f = cycle_frames(start, period, *k, n);
-                anyhow::ensure!(
-                    !f.is_empty(),
-                    "--frames cycle: {what} ({n} frames) holds no whole gait cycle of {period} frames from frame {start}"
-                );
-                f
+                let whole = cycle
+                    .map(|(start, period)| cycle_frames(start, period, *k, n))
+                    .unwrap_or_default();
+                if whole.is_empty() {
+                    let f = evenly_spaced(*k, n);
+                    eprintln!(
+                        "--frames cycle: {}; rendering {} evenly spaced frames instead ({})",
+                        match cycle {
+                            Some((start, period)) => format!(
+                                "{what} ({n} frames) holds no whole gait cycle of {period} frames from frame {start}"
+                            ),
+                            None => format!(
+                                "no gait cycle found in {what} (no retiming period and no regular foot contacts)"
+                            ),
+                        },
+                        f.len(),
+                        f.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(", ")
+                    );
+                    f
+                } else {
+                    whole
+                }
             }
         })
     }
@@ -93,6 +106,22 @@ impl FrameSelection {
         }
         Ok(chosen)
     }
+}
+
+/// `k` frames spread evenly over `0..n` (first and last included), fewer where
+/// the clip is shorter.
+pub fn evenly_spaced(k: usize, n: usize) -> Vec<usize> {
+    if n == 0 || k == 0 {
+        return Vec::new();
+    }
+    if k == 1 || n == 1 {
+        return vec![0];
+    }
+    let mut f: Vec<usize> = (0..k)
+        .map(|j| ((j * (n - 1)) as f64 / (k - 1) as f64).round() as usize)
+        .collect();
+    f.dedup();
+    f
 }
 
 /// K frames spread evenly over each whole cycle of `period` frames from `start`.
@@ -145,5 +174,22 @@ mod tests {
         }
         assert!(parse_frames("5..5").is_err());
         assert!(parse_frames("a..b").is_err());
+    }
+
+    #[test]
+    fn cycle_without_a_cycle_falls_back_to_evenly_spaced_frames() {
+        assert_eq!(evenly_spaced(4, 100), vec![0, 33, 66, 99]);
+        assert_eq!(evenly_spaced(4, 2), vec![0, 1]);
+        let f = FrameSelection::Cycle(4).frames(100, None, "clip").unwrap();
+        assert_eq!(f, vec![0, 33, 66, 99]);
+        // A cycle longer than the clip: the same fallback.
+        let f = FrameSelection::Cycle(4)
+            .frames(100, Some((10, 200.0)), "clip")
+            .unwrap();
+        assert_eq!(f, vec![0, 33, 66, 99]);
+        let f = FrameSelection::Cycle(4)
+            .frames(100, Some((10, 40.0)), "clip")
+            .unwrap();
+        assert_eq!(f, vec![10, 20, 30, 40, 50, 60, 70, 80]);
     }
 }

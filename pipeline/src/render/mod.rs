@@ -104,6 +104,10 @@ pub struct ArtistArgs {
     /// front towards the figure's right; 90 = side).
     #[arg(long, default_value = "side")]
     pub view: String,
+    /// The --bvh files' up axis (from the feet to the head): auto (from the motion,
+    /// else the rest pose), x, y, z, -x, -y or -z.
+    #[arg(long, default_value = "auto")]
+    pub up: String,
 }
 
 impl Default for ArtistArgs {
@@ -112,6 +116,7 @@ impl Default for ArtistArgs {
             bvh: Vec::new(),
             units: "auto".into(),
             view: "side".into(),
+            up: "auto".into(),
         }
     }
 }
@@ -355,7 +360,11 @@ fn write_skeleton(
 /// What a --bvh file's rig was taken to be, for the manifest.
 fn rig_info(r: &export::rig::Rig) -> RigInfo {
     RigInfo {
-        units: r.units.name().to_string(),
+        units: r.units_name().to_string(),
+        units_note: r.units_note(),
+        mm_per_unit: r.mm_per_unit,
+        body_root: r.joints[r.body_root].name.clone(),
+        up_source: r.up_source.to_string(),
         units_detected: r.units_detected,
         height_mm: r.height_mm,
         up: r.up,
@@ -408,7 +417,7 @@ fn render_clip(
         scene: &scene,
         inputs: hashes,
         keep_root: a.keep_root,
-        units: clip.rig.as_ref().map(|r| r.units.name()),
+        units: clip.rig.as_ref().map(|r| r.units_name()),
         script_sha256: (engine == Engine::Blender).then(|| sha256_hex(blender::SCRIPT.as_bytes())),
     };
     let scene_text = manifest::to_pretty(&scene_doc)?;
