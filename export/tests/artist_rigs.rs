@@ -488,3 +488,82 @@ fn example_walk_in_docs_is_the_generated_one() {
     let rig = Rig::from_bvh(&Bvh::read(&path).unwrap(), None, false).unwrap();
     assert_eq!(rig.units, Units::Cm);
 }
+
+/// Blender's own BVH importer and our reader agree on every real file of the
+/// corpus (`tests/fixtures/rigs/`): every bone head within 1 % of the figure's
+/// height of our joint, at the first, a middle and the last frame.
+#[test]
+fn blender_importer_agrees_on_the_real_corpus() {
+    let Some(python) = blender_python() else {
+        return;
+    };
+    let corpus = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/rigs");
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&corpus)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "bvh"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 20, "{} corpus files", files.len());
+    let dir = tempfile::tempdir().unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../blender_scripts/import_check.py");
+    let mut failures = Vec::new();
+    for path in &files {
+        let bvh = Bvh::read(path).unwrap();
+        let rig = Rig::from_bvh(&bvh, None, true).unwrap();
+        let n = bvh.frames.len();
+        let frames = [0, n / 2, n - 1];
+        let out = dir.path().join("blender.json");
+        // Scale 1: Blender's metres are the file's units.
+        let res = Command::new(&python)
+            .arg(&script)
+            .arg("--bvh")
+            .arg(path)
+            .arg("--frames")
+            .arg(frames.map(|f| f.to_string()).join(","))
+            .arg("--bvh-scale")
+            .arg("1")
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(
+            res.status.success(),
+            "{}: {}",
+            path.display(),
+            String::from_utf8_lossy(&res.stderr)
+        );
+        let v: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        let mut worst = 0.0f64;
+        for f in frames {
+            let ours = bvh.positions(f);
+            let theirs = &v["bvh"]["frames"][f.to_string()];
+            for (j, joint) in bvh.joints.iter().enumerate() {
+                if joint.end_site {
+                    continue;
+                }
+                let Some(b) = theirs[&joint.name].as_array() else {
+                    failures.push(format!(
+                        "{}: Blender has no bone {}",
+                        path.display(),
+                        joint.name
+                    ));
+                    continue;
+                };
+                let b: Vec<f64> = b.iter().map(|x| x.as_f64().unwrap()).collect();
+                // Blender (x, y, z), Z up = ours (x, −z, y).
+                let d = (DVec3::new(b[0], b[2], -b[1]) - ours[j]).length();
+                worst = worst.max(d);
+            }
+        }
+        let rel = worst / rig.height_units;
+        eprintln!(
+            "{}: Blender's importer vs ours: max {worst:.4} units = {rel:.5} of the figure's height",
+            path.file_name().unwrap().to_string_lossy()
+        );
+        if rel > 0.01 {
+            failures.push(format!("{}: {rel:.4} of the height", path.display()));
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}

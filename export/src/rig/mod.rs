@@ -428,8 +428,8 @@ impl Rig {
                 None => (rest_up, "rest pose"),
             },
         };
-        // The figure's height: the body's extent along up, the median over the
-        // clip (a rest pose may lie flat or hold its bones on one line).
+        // The figure's height: the body's extent along up over the clip (a rest
+        // pose may lie flat or hold its bones on one line).
         let step = (file.len() / 200).max(1);
         let mut extents: Vec<f64> = file
             .iter()
@@ -442,7 +442,9 @@ impl Rig {
             })
             .collect();
         extents.sort_by(f64::total_cmp);
-        let height = extents[extents.len() / 2];
+        // The upper tenth: the most upright poses (a run's flight and a walk's
+        // bent knees make the body shorter, never taller).
+        let height = extents[(0.9 * (extents.len() - 1) as f64) as usize];
         anyhow::ensure!(
             height.is_finite() && height > 0.0,
             "{path}: the figure has no height along its up axis {}: cannot size it",
@@ -633,7 +635,21 @@ impl Rig {
                     })
                     .collect::<Vec<f64>>()
             });
-            steady_cycle(&height, speed.as_deref(), fps, self.height_mm)
+            let mut c = steady_cycle(&height, speed.as_deref(), fps, self.height_mm)?;
+            if self.travels {
+                // Of a travelling clip, only strides that carry the body forward
+                // (by a quarter of its height; a walking stride is ~0.8) are the
+                // walk: dance steps and turns on the spot are not.
+                let root = |f: usize| {
+                    let p = self.poses[f][self.body_root] + self.shifts[f];
+                    p - self.up * p.dot(self.up)
+                };
+                c = steady_cycle_where(&height, speed.as_deref(), fps, self.height_mm, |a, b| {
+                    (root(b) - root(a)).length() >= 0.25 * self.height_mm
+                })
+                .unwrap_or(c);
+            }
+            Some(c)
         };
         // The right foot's cycle, unless the left one shows more of the walk (a
         // short clip may hold two contacts of one foot only).
@@ -676,6 +692,17 @@ pub fn steady_cycle(
     speed: Option<&[f64]>,
     fps: f64,
     height_mm: f64,
+) -> Option<GaitCycle> {
+    steady_cycle_where(height, speed, fps, height_mm, |_, _| true)
+}
+
+/// [`steady_cycle`] over the contact intervals `(a, b)` that `keep` accepts.
+pub fn steady_cycle_where(
+    height: &[f64],
+    speed: Option<&[f64]>,
+    fps: f64,
+    height_mm: f64,
+    keep: impl Fn(usize, usize) -> bool,
 ) -> Option<GaitCycle> {
     let n = height.len();
     if n < 4 || !fps.is_finite() || fps <= 0.0 || speed.is_some_and(|s| s.len() != n) {
@@ -737,7 +764,7 @@ pub fn steady_cycle(
     for i in 0..d.len() {
         for j in i..d.len() {
             let run = &d[i..=j];
-            if !run.iter().all(|&x| ok(x)) {
+            if !ok(d[j]) || !keep(onsets[j], onsets[j + 1]) {
                 break;
             }
             let (lo, hi) = run
