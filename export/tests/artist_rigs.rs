@@ -147,7 +147,14 @@ fn units_are_detected_from_height_or_given() {
         let w = rigs::mixamo_in(1.0, per_mm, fps);
         let rig = Rig::from_bvh(&parse("u", &w.text), None, false).unwrap();
         assert_eq!(rig.units, units);
-        assert!((rig.height_mm - cm.height_mm).abs() < 1.0, "{units:?}");
+        // The height is measured over the motion: within the values' rounding
+        // in each unit (0.2 %).
+        assert!(
+            (rig.height_mm - cm.height_mm).abs() < 0.002 * cm.height_mm,
+            "{units:?}: {} mm, in cm {} mm",
+            rig.height_mm,
+            cm.height_mm
+        );
         assert!((rig.frame_time - 1.0 / fps).abs() < 1e-6);
     }
     // An override wins over the detection.

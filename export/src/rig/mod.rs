@@ -375,10 +375,11 @@ impl Rig {
             .any(|j| in_subtree(&joints, j, body_root) && has_position(&bvh.joints[j]));
         anyhow::ensure!(
             moving,
-            "{path}:{}: neither the root joint {:?} nor a joint above the body has position channels (Xposition Yposition Zposition): \
+            "{path}:{}: the root joint {:?} has no position channels (Xposition Yposition Zposition), nor has any joint down to the body's root {:?}: \
              the figure's place in the world is unknown",
             bvh.root().line,
-            bvh.root().name
+            bvh.root().name,
+            bvh.joints[body_root].name
         );
         // Dummy roots are no part of the body.
         for j in 0..joints.len() {
@@ -910,6 +911,30 @@ mod tests {
             ("abdomen", Side::Centre, Role::Spine),
             ("Bip01 L Calf", Side::Left, Role::Shin),
             ("Bip01 R UpperArm", Side::Right, Role::UpperArm),
+            // CMU's ASF names
+            ("lfemur", Side::Left, Role::Thigh),
+            ("rtibia", Side::Right, Role::Shin),
+            ("lfoot", Side::Left, Role::Foot),
+            ("rtoes", Side::Right, Role::Toe),
+            ("lhumerus", Side::Left, Role::UpperArm),
+            ("rradius", Side::Right, Role::Forearm),
+            ("lwrist", Side::Left, Role::Hand),
+            ("lclavicle", Side::Left, Role::Clavicle),
+            ("rhipjoint", Side::Right, Role::HipBone),
+            ("lowerback", Side::Centre, Role::Spine),
+            ("thorax", Side::Centre, Role::Spine),
+            ("upperneck", Side::Centre, Role::Neck),
+            ("lowerneck", Side::Centre, Role::Neck),
+            // The game-studio scheme
+            ("UpperLeg_L", Side::Left, Role::Thigh),
+            ("LowerLeg_R", Side::Right, Role::Shin),
+            ("LowerArm_L", Side::Left, Role::Forearm),
+            ("Toes_R", Side::Right, Role::Toe),
+            // Poser/DAZ (`Shoulder` is corrected to the upper arm by the collar)
+            ("Abdomen", Side::Centre, Role::Spine),
+            ("RightHip", Side::Right, Role::Thigh),
+            ("RightAnkle", Side::Right, Role::Foot),
+            ("RightWrist", Side::Right, Role::Hand),
         ];
         for (n, side, role) in cases {
             let (s, rest) = split_side(n);
@@ -923,6 +948,68 @@ mod tests {
         assert_eq!(Units::detect(68.0), Units::Inch);
         assert_eq!(Units::detect(172.0), Units::Cm);
         assert_eq!(Units::detect(1650.0), Units::Mm);
+    }
+
+    #[test]
+    fn no_unit_fits_a_cmu_figure() {
+        assert_eq!(Units::fitting(172.0), Some(Units::Cm));
+        assert_eq!(Units::fitting(68.0), Some(Units::Inch));
+        // CMU's own units: 25 in would be 0.64 m, 25 cm 0.25 m.
+        assert_eq!(Units::fitting(25.0), None);
+        assert_eq!(Units::fitting(30.1), None);
+    }
+
+    #[test]
+    fn up_axis_names() {
+        assert_eq!(parse_up("z").unwrap(), DVec3::Z);
+        assert_eq!(parse_up("-y").unwrap(), -DVec3::Y);
+        assert_eq!(parse_up("+x").unwrap(), DVec3::X);
+        assert!(parse_up("up")
+            .unwrap_err()
+            .to_string()
+            .contains("--up \"up\""));
+        assert_eq!(axis_name(-DVec3::Z), "-z");
+    }
+
+    /// A foot stepping every `period` frames, on a floor rising by `drift` (mm)
+    /// over the clip.
+    fn stepping(n: usize, period: f64, drift: f64) -> Vec<f64> {
+        (0..n)
+            .map(|i| {
+                let ph = (i as f64 / period).fract();
+                let swing = if ph > 0.6 {
+                    ((ph - 0.6) / 0.4 * std::f64::consts::PI).sin()
+                } else {
+                    0.0
+                };
+                swing * 120.0 + drift * i as f64 / n as f64
+            })
+            .collect()
+    }
+
+    #[test]
+    fn cycle_holds_on_a_rising_floor_at_120_fps() {
+        // 130 mm of floor rise, 120 fps, a 1.1 s cycle.
+        let h = stepping(700, 132.0, 130.0);
+        let c = steady_cycle(&h, None, 120.0, 1700.0).unwrap();
+        assert!((c.period - 132.0).abs() <= 2.0, "{c:?}");
+        assert!(c.cycles >= 3, "{c:?}");
+    }
+
+    #[test]
+    fn cycle_of_the_steadiest_stretch() {
+        // Quick shuffling steps, then a steady walk, then standing still.
+        let mut h = stepping(200, 45.0, 0.0);
+        h.extend(stepping(600, 140.0, 0.0));
+        h.extend(vec![0.0; 500]);
+        let c = steady_cycle(&h, None, 120.0, 1700.0).unwrap();
+        assert!((c.period - 140.0).abs() <= 2.0, "{c:?}");
+        // It starts at the walk's first contact (the last shuffle's, at 180, is
+        // one long step before the walk's second) and ends before the stillness.
+        assert!(
+            (170..=340).contains(&c.start) && c.stretch[1] <= 800,
+            "{c:?}"
+        );
     }
 
     #[test]
