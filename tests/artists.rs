@@ -358,6 +358,29 @@ fn bad_artist_input_is_a_clear_error_and_writes_nothing() {
         "consecutive"
     );
 
+    // Fewer rendered frames than a sheet shows: the error says what is missing.
+    let out = dir.path().join("still_three");
+    run_ok(
+        neft()
+            .args([
+                "render", "--engine", "builtin", "--size", "32", "--frames", "0..3", "--bvh",
+            ])
+            .arg(&still_path)
+            .arg("--out")
+            .arg(&out),
+    );
+    let err = run_err(
+        neft()
+            .args(["sheets", "--render"])
+            .arg(&out)
+            .arg("--out")
+            .arg(dir.path().join("still_three_sheets")),
+    );
+    assert!(
+        err.contains("3 rendered frame(s) in common, fewer than the 4 a sheet shows (--k 4): render at least 4 frames"),
+        "{err}"
+    );
+
     // An image size beyond the bound, before anything is written.
     let out = dir.path().join("huge_size");
     let err = run_err(

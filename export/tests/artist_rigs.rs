@@ -574,3 +574,43 @@ fn blender_importer_agrees_on_the_real_corpus() {
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
+
+/// A rig whose names say nothing (every joint renamed `j0`, `j1` …) still gets a
+/// torso and a head from its shape, and its gait cycle: the real Bandai Namco walk.
+#[test]
+fn unknown_names_get_roles_from_the_topology() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../tests/fixtures/rigs/bandai1_walk_normal.bvh");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let mut k = 0;
+    let renamed: String = text
+        .lines()
+        .map(|l| {
+            let t = l.trim_start();
+            if t.starts_with("ROOT ") || t.starts_with("JOINT ") {
+                let kw = t.split(' ').next().unwrap();
+                k += 1;
+                format!("{}{kw} j{k}", &l[..l.len() - t.len()])
+            } else {
+                l.to_string()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    let named = Rig::from_bvh(&Bvh::read(&path).unwrap(), None, false).unwrap();
+    let rig = Rig::from_bvh(&parse("anon", &renamed), None, false).unwrap();
+    let parts: Vec<String> = rig
+        .body()
+        .parts
+        .iter()
+        .map(|p| p.name().to_string())
+        .collect();
+    assert!(
+        parts.iter().any(|p| p == "torso") && parts.iter().any(|p| p == "head"),
+        "{parts:?}"
+    );
+    assert_eq!(rig.joints[rig.body_root].name, "j2");
+    assert_eq!(rig.up, DVec3::Y);
+    let (p, q) = (rig.cycle().unwrap().1, named.cycle().unwrap().1);
+    assert!((p - q).abs() <= 1.0, "{p} vs {q}");
+}

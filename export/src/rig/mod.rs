@@ -159,9 +159,9 @@ pub struct Rig {
     pub units_fitted: bool,
     /// Millimetres per file unit, as applied.
     pub mm_per_unit: f64,
-    /// The figure's height in file units (rest pose, along its own up axis).
+    /// The figure's height in file units (its upright poses, along up).
     pub height_units: f64,
-    /// Figure height in the rest pose (mm).
+    /// The figure's height (mm).
     pub height_mm: f64,
     /// The joint that carries the body (the hips), below any dummy roots.
     pub body_root: usize,
@@ -233,7 +233,7 @@ fn in_subtree(joints: &[RigJoint], root: usize, mut j: usize) -> bool {
 }
 
 /// The leaves below `root` grouped by the root's child they hang from, each
-/// group's leaf farthest from the root (rest pose).
+/// group's leaf farthest from the root (in pose `rest`).
 fn limb_ends(joints: &[RigJoint], rest: &[DVec3], root: usize, body: &[usize]) -> Vec<usize> {
     let is_leaf = |j: usize| !joints.iter().any(|c| c.parent == Some(j));
     let branch = |mut j: usize| -> usize {
@@ -259,10 +259,10 @@ fn limb_ends(joints: &[RigJoint], rest: &[DVec3], root: usize, body: &[usize]) -
     best.into_values().collect()
 }
 
-/// The rest pose's up axis: pelvis → head where the names say them; else the
-/// opposite of the legs, the two limbs hanging from the body root whose
-/// directions agree best; else Y (BVH's convention).
-fn rest_up_axis(joints: &[RigJoint], rest: &[DVec3], root: usize, body: &[usize]) -> DVec3 {
+/// A pose's up axis: pelvis → head where the names say them; else the opposite
+/// of the legs, the two limbs hanging from the body root whose directions agree
+/// best; else Y (BVH's convention).
+fn pose_up_axis(joints: &[RigJoint], rest: &[DVec3], root: usize, body: &[usize]) -> DVec3 {
     if let Some(h) = find(joints, Role::Head, Side::Centre) {
         let v = rest[h] - rest[root];
         if v.length_squared() > 0.0 {
@@ -406,14 +406,9 @@ impl Rig {
         if joints[body_root].role == Role::Other {
             joints[body_root].role = Role::Pelvis;
         }
-        let rest = bvh.rest_positions();
         let body: Vec<usize> = (0..joints.len())
             .filter(|&j| in_subtree(&joints, body_root, j))
             .collect();
-        // The rest pose's own up: the world axis nearest the body root → its
-        // highest-reaching end (the head end), which does not need the names.
-        let rest_up = rest_up_axis(&joints, &rest, body_root, &body);
-        topology::fill_roles(&mut joints, &rest, body_root, &body, rest_up);
         let file: Vec<Vec<DVec3>> = (0..bvh.frames.len()).map(|f| bvh.positions(f)).collect();
         for (f, p) in file.iter().enumerate() {
             anyhow::ensure!(
@@ -422,11 +417,16 @@ impl Rig {
                 "{path}: frame {f}: the joint positions overflow (values too large)"
             );
         }
+        // The figure's shape is read in its first frame, not the rest pose, which
+        // may lie flat or hold every bone on one line (bone-local X rests).
+        let shape = &file[0];
+        let shape_up = pose_up_axis(&joints, shape, body_root, &body);
+        topology::fill_roles(&mut joints, shape, body_root, &body, shape_up);
         let (up, up_source) = match opts.up {
             Some(u) => (u, "--up"),
             None => match motion_up_axis(&joints, &file, body_root) {
                 Some(u) => (u, "feet to head over the clip"),
-                None => (rest_up, "rest pose"),
+                None => (shape_up, "the first frame's shape"),
             },
         };
         // The figure's height: the body's extent along up over the clip (a rest
