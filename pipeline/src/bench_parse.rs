@@ -86,7 +86,8 @@ pub fn run(a: &BenchParseArgs) -> anyhow::Result<()> {
     let path = Path::new("bench.input");
     // What the reader made of the input: accepted, or its error (as expected).
     type Parse = Box<dyn Fn(&str) -> bool>;
-    let cases: Vec<(&str, Box<dyn Fn(usize) -> String>, Parse)> = vec![
+    type Generate = Box<dyn Fn(usize) -> String>;
+    let cases: Vec<(&str, Generate, Parse)> = vec![
         (
             "BVH, many frame lines",
             Box::new(bvh_frames),
