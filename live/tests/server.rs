@@ -207,7 +207,7 @@ fn mutated_datagrams_never_panic() {
         s.receive(addr(1), &packet(f, i as f64 * 0.02), i as f64 * 0.02, &DR);
     }
     let mut accepted = 0;
-    for (k, m) in testkit::mutations(&base, 3000, 11).iter().enumerate() {
+    for (k, m) in testkit::mutations(&base, 10_000, 11).iter().enumerate() {
         if let Ok(d) = vmc::decode(m) {
             accepted += 1;
             // Whatever was accepted is finite and normalised.
@@ -221,7 +221,7 @@ fn mutated_datagrams_never_panic() {
             assert!(vmc::decode(&out.bytes).is_ok() || !out.predicted);
         }
     }
-    assert!(accepted > 100, "{accepted} of 3000 decoded");
+    assert!(accepted > 100, "{accepted} of 10000 decoded");
 }
 
 #[test]

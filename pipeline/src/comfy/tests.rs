@@ -163,7 +163,7 @@ fn listing(dir: &Path) -> Vec<(PathBuf, u64)> {
     out
 }
 
-/// The sheet-JSON reader on 2,500 seeded mutations of a real sheet JSON
+/// The sheet-JSON reader on 10,000 seeded mutations of a real sheet JSON
 /// (flipped, inserted and deleted bytes, truncation, huge and non-finite
 /// numbers, names leading out of the folder): it never panics, never writes,
 /// and every refusal names the file it read.
@@ -199,7 +199,7 @@ fn mutated_sheet_json_never_panics_nor_writes() {
     let before = listing(tmp.path());
     let mut rng = XorShift(0x5eed_c0ff_ee15_0012);
     let (mut accepted, mut refused) = (0, 0);
-    for case in 0..2500 {
+    for case in 0..10_000 {
         let mut bytes = original.clone();
         let edits = 1 + rng.below(4);
         for _ in 0..edits {
