@@ -128,7 +128,7 @@ pub(crate) fn read_tensors(
         let shown = motion::names::shown(name);
         let Some(dims) = wanted.get(name) else {
             anyhow::bail!(
-                "{}: weights hold tensor `{shown}` that the config does not use",
+                "{}: weights do not match the config: they hold tensor `{shown}` that the config does not use",
                 path.display()
             );
         };
@@ -138,7 +138,7 @@ pub(crate) fn read_tensors(
             .unwrap_or("none");
         anyhow::ensure!(
             dtype == "F32",
-            "{}: tensor `{shown}` is stored as {}, but checkpoints hold F32 weights",
+            "{}: weights do not match the config: tensor `{shown}` is stored as {}, but checkpoints hold F32 weights",
             path.display(),
             motion::names::shown(dtype)
         );
@@ -150,7 +150,7 @@ pub(crate) fn read_tensors(
         });
         anyhow::ensure!(
             shape.as_ref() == Some(dims),
-            "{}: tensor `{shown}` has shape {shape:?} but the config needs {dims:?}",
+            "{}: weights do not match the config: tensor `{shown}` has shape {shape:?} but the config needs {dims:?}",
             path.display()
         );
     }
