@@ -375,6 +375,10 @@ fn interrupted_retime_removes_its_staging_folder() {
                 stderr(&o)
             );
             assert!(!staging(), "an interrupted run left its staging folder");
+            assert!(
+                !d.path().join(".retimed.neft-lock").exists(),
+                "an interrupted run left its lock file"
+            );
             assert_eq!(std::fs::read(out.join("manifest.json")).unwrap(), manifest);
             interrupted = true;
             break;

@@ -68,9 +68,28 @@ pub fn clean_up_on_interrupt() {
         }
         // Held to the end: a commit in progress finishes first, and none starts.
         let open = unfinished();
+        // The other threads go on writing meanwhile: a folder that gained a file
+        // while it was being removed (not empty), or was made again, is removed
+        // again until it stays gone.
         for p in open.iter() {
-            let _ = std::fs::remove_dir_all(p);
+            let mut gone_since = 0;
+            for _ in 0..200 {
+                match std::fs::symlink_metadata(p) {
+                    Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                        gone_since += 1;
+                        if gone_since >= 3 {
+                            break;
+                        }
+                    }
+                    _ => {
+                        gone_since = 0;
+                        let _ = std::fs::remove_dir_all(p);
+                    }
+                }
+                std::thread::sleep(std::time::Duration::from_millis(1));
+            }
         }
+        crate::lock::remove_held_lock_files();
         eprintln!(
             "\ninterrupted (signal {sig}); {} unfinished folder(s) removed, earlier outputs kept",
             open.len()
@@ -368,8 +387,13 @@ impl StagingDir {
         if tmp.exists() {
             std::fs::remove_dir_all(&tmp).map_err(|e| named(&tmp, e))?;
         }
-        std::fs::create_dir_all(&tmp).map_err(|e| named(&tmp, e))?;
-        unfinished().push(tmp.clone());
+        {
+            // Made and registered under the lock the interrupt handler takes, so
+            // that an interrupt never falls between the two.
+            let mut open = unfinished();
+            std::fs::create_dir_all(&tmp).map_err(|e| named(&tmp, e))?;
+            open.push(tmp.clone());
+        }
         Ok(StagingDir {
             target: target.to_path_buf(),
             tmp,
@@ -617,9 +641,11 @@ impl ScratchDir {
         for _ in 0..1000 {
             let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             let path = parent.join(format!("neft-{kind}-{pid}-{n}"));
+            let mut open = unfinished();
             match std::fs::create_dir(&path) {
                 Ok(()) => {
-                    unfinished().push(path.clone());
+                    open.push(path.clone());
+                    drop(open);
                     let s = ScratchDir { path };
                     write_file(&s.path.join(SCRATCH_MARKER), kind.as_bytes())?;
                     return Ok(s);

@@ -127,6 +127,21 @@ fn same_file(_: &File, path: &Path) -> bool {
     path.is_file()
 }
 
+/// Remove the lock files this process holds, for an interrupted run that ends
+/// without running destructors (the kernel releases the locks themselves).
+pub fn remove_held_lock_files() {
+    // Not waiting: a thread that holds the table while the process is
+    // interrupted leaves its lock files, which block no one.
+    let Ok(map) = HELD.try_lock() else {
+        return;
+    };
+    if let Some(map) = map.as_ref() {
+        for path in map.keys() {
+            let _ = std::fs::remove_file(path);
+        }
+    }
+}
+
 impl Drop for Lock {
     fn drop(&mut self) {
         let mut map = held();
