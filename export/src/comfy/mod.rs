@@ -39,14 +39,9 @@ pub fn read_small_file(path: &Path, max: u64, what: &str) -> anyhow::Result<Vec<
         meta.len(),
         max >> 10
     );
-    let bytes = motion::format::read_input(path)
+    // Bounded while it is read too (it may grow meanwhile).
+    let bytes = motion::format::read_bounded(path, max)
         .with_context(|| format!("{}: cannot read {what}", path.display()))?;
-    anyhow::ensure!(
-        bytes.len() as u64 <= max,
-        "{}: {what} grew past {} KiB while it was read",
-        path.display(),
-        max >> 10
-    );
     Ok(bytes)
 }
 

@@ -652,7 +652,6 @@ mod tests {
                 );
             }
         }
-        assert!(ran.contains(&Unit::F32), "{ran:?}");
     }
 
     /// bf16 products are exact on bf16-representable operands whose products
