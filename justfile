@@ -70,7 +70,12 @@ bench: build
     else
       tmp=$(mktemp -d); {{neft}} synth --out "$tmp/synth"; {{neft}} bench data --data "$tmp/synth" --anchors "$tmp/synth/anchors.csv"; rm -rf "$tmp"
     fi
-    {{neft}} bench model
+    # The PyTorch reference first (when a Python with torch is there), then ours,
+    # so that the two never share the cores; ours prints both with the ratios.
+    torch="$(mktemp -d)"
+    cargo xtask torch-ref --out "$torch/torch.json"
+    {{neft}} bench model $( [ -f "$torch/torch.json" ] && echo --torch-ref "$torch/torch.json" )
+    rm -rf "$torch"
     {{neft}} bench render
     {{neft}} bench parse
 
@@ -88,6 +93,15 @@ bench-comfy: build
     urls=(); for i in 1 2 3; do read -r u <&"${STANDIN[0]}"; urls+=(--server "$u"); done
     {{neft}} comfy bench "${urls[@]}" --dir "$tmp/sheets" --per-server 2 --poll-ms 20
     kill "$STANDIN_PID"; rm -rf "$tmp"
+
+# Maintainer: collect a finished training run into docs/results/<run>/
+# (`just results-collect ck=… ev=… cmds=… name=…`).
+results-collect ck ev cmds name:
+    cargo xtask results collect --checkpoint {{ck}} --eval {{ev}} --commands {{cmds}} --out docs/results/{{name}}
+
+# Maintainer: regenerate docs/results.md's tables and Fig. 4 / Fig. 5 from docs/results/.
+results-report:
+    cargo xtask results report
 
 # Check formatting and lints.
 lint:

@@ -4,16 +4,16 @@
 # authors' anchors. Resumable: rerun it and every unfinished run continues from its
 # last epoch (`neft train --resume`); finished runs are collected into
 # docs/results/<run>/ and the tables and figures regenerated.
-#   NEFT   the neft binary that trains, evaluates and collects (default target/release/neft)
-#   REPORT the neft binary that regenerates docs/results.md and the figures (default $NEFT);
-#          a run resumed with an older NEFT still gets its report from the current build
+#   NEFT   the neft binary that trains and evaluates (default target/release/neft)
+#   XTASK  the maintainer tool that collects runs and regenerates docs/results.md and
+#          the figures (default target/release/xtask, built by `cargo build --release -p xtask`)
 #   RUNS   work folder for data, checkpoints and evaluations (default ../runs-ablation)
 #   H36M   the Human3.6M folder (default ../shared/data/h36m)
 #   ONLY   run only these names (space-separated), e.g. ONLY="1w-e50s4-seed2"
 set -uo pipefail
 cd "$(dirname "$0")/.."
 NEFT=${NEFT:-target/release/neft}
-REPORT=${REPORT:-$NEFT}
+XTASK=${XTASK:-target/release/xtask}
 RUNS=${RUNS:-../runs-ablation}
 H36M=${H36M:-../shared/data/h36m}
 ANCHORS=${ANCHORS:-$H36M/../annotations/human3.6_retimed_interpolation_NeFT_net.csv}
@@ -44,8 +44,8 @@ run() { # name skip precision flags...
   echo "$(date -u +%FT%TZ) $name: training ${resume[*]}"
   "$NEFT" "${train[@]}" "${resume[@]}" || { echo "$name: training failed"; return 1; }
   "$NEFT" eval --checkpoint "$ck" --data "$data" "${periods[@]}" --out "$ev" || return 1
-  "$NEFT" results collect --checkpoint "$ck" --eval "$ev" --commands "$cmds" --out "docs/results/$name" || return 1
-  "$REPORT" results report || return 1
+  "$XTASK" results collect --checkpoint "$ck" --eval "$ev" --commands "$cmds" --out "docs/results/$name" || return 1
+  "$XTASK" results report || return 1
   echo "$(date -u +%FT%TZ) $name: finished"
 }
 

@@ -358,6 +358,67 @@ fn bad_artist_input_is_a_clear_error_and_writes_nothing() {
         "consecutive"
     );
 
+    // A file of the user's named like a frame is never replaced, reused or
+    // removed: a rerun with more frames, or with a changed scene, stops before
+    // anything changes and names it; once it is moved away the rerun completes.
+    let out = dir.path().join("own_frame");
+    let render = |frames: &str, size: &str| {
+        let mut c = neft();
+        c.args([
+            "render", "--engine", "builtin", "--size", size, "--frames", frames, "--bvh",
+        ])
+        .arg(&still_path)
+        .arg("--out")
+        .arg(&out);
+        c
+    };
+    run_ok(&mut render("0..4", "32"));
+    let frames_dir = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.is_dir())
+        .unwrap()
+        .join("gt");
+    assert!(frames_dir.join("frame_0003.png").is_file());
+    let mine = frames_dir.join("frame_0006.png");
+    std::fs::copy(frames_dir.join("frame_0003.png"), &mine).unwrap();
+    let before = std::fs::read(&mine).unwrap();
+    let listing = |d: &Path| {
+        let mut v: Vec<String> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+    let files_before = listing(&frames_dir);
+    let err = run_err(&mut render("0..8", "32"));
+    assert!(
+        err.contains("frame_0006.png: is named like a rendered frame but was not written by neft render; nothing was changed"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(&mine).unwrap(),
+        before,
+        "the user's file is kept"
+    );
+    assert_eq!(listing(&frames_dir), files_before);
+    // A changed scene removes the frames it wrote, not the user's file.
+    run_ok(&mut render("0..2", "48"));
+    assert_eq!(
+        std::fs::read(&mine).unwrap(),
+        before,
+        "the user's file is kept"
+    );
+    assert!(!frames_dir.join("frame_0003.png").exists());
+    std::fs::rename(&mine, dir.path().join("moved.png")).unwrap();
+    run_ok(&mut render("0..8", "32"));
+    assert!(frames_dir.join("frame_0006.png").is_file());
+    // Now ours: a changed scene removes it with the others.
+    run_ok(&mut render("0..2", "48"));
+    assert!(!frames_dir.join("frame_0006.png").exists());
+    assert!(frames_dir.join("frame_0001.png").is_file());
+
     // Fewer rendered frames than a sheet shows: the error says what is missing.
     let out = dir.path().join("still_three");
     run_ok(

@@ -462,7 +462,11 @@ pub fn predictions_csv(ev: &Evaluation) -> String {
 }
 
 /// Write an evaluation folder atomically: mpjpe.json, mpjpe.csv, mpjpe.md, predictions.csv.
-pub fn write_evaluation(out: &Path, ev: &Evaluation) -> anyhow::Result<()> {
+pub fn write_evaluation(
+    out: &Path,
+    ev: &Evaluation,
+    figures: &dyn crate::Figures,
+) -> anyhow::Result<()> {
     let staging = motion::atomic::StagingDir::for_stage(out, "eval", &[])?;
     let p = staging.path();
     // Errors name the file (the standard library's do not).
@@ -477,7 +481,7 @@ pub fn write_evaluation(out: &Path, ev: &Evaluation) -> anyhow::Result<()> {
         write("phase.json", serde_json::to_string_pretty(ph)?)?;
     }
     let series = vec![(ev.report.model.clone(), ev.report.average.clone())];
-    crate::plot::mpjpe_per_frame(
+    figures.evaluation(
         &p.join("mpjpe.png"),
         "MPJPE per future frame (S5)",
         &ev.report.frames_ms,

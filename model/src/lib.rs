@@ -1,11 +1,11 @@
 //! The NeFT-Net predictor: the History Repeats Itself baseline (attention over
 //! sliding sub-sequences + a residual GCN in the DCT domain) and its N-window
-//! fusions (`stack`, `attend`), with the protocol's dataset, training,
-//! evaluation and plots.
+//! fusions (`stack`, `attend`), with the protocol's dataset, training and
+//! evaluation.
 //!
 //! Public: the network ([`Net`], [`Mode`]) and its configurations ([`config`]),
 //! [`Predictor`], [`train`], [`eval`], model folders ([`checkpoint`]), the
-//! dataset ([`data`]), the plots ([`plot`]) and [`runtime`], where callers
+//! dataset ([`data`]), the [`Figures`] a caller draws and [`runtime`], where callers
 //! choose threads and learn which units the products run on. `Net`'s fast/plain
 //! switch (`forward(.., fast)`), [`Net::gradients`], [`Net::force_unit`] and
 //! [`Net::set_eval_tiles`] are there so that tests and benchmarks can compare
@@ -14,22 +14,23 @@
 //! Internal: `kernels` (matrix products, fused rows, the GCN engine) and `mt`
 //! (the protocol's numpy-equal draws). Dependencies point one way:
 //! `config`, `rng` ← `kernels` ← `net` ← `checkpoint` ← `train`; `data`, `mt`,
-//! `plot` ← `eval` ← `train`.
+//! `figures` ← `eval` ← `train`.
 
 pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod eval;
+mod figures;
 mod kernels;
 mod mt;
 pub mod net;
-pub mod plot;
 pub mod rng;
 pub mod runtime;
 pub mod train;
 
 pub use candle_core::Device;
 pub use config::{Fusion, ModelConfig, Precision, ProductCount};
+pub use figures::{Figures, NoFigures};
 pub use glam;
 pub use net::{Mode, Net};
 pub use train::TrainConfig;

@@ -27,25 +27,23 @@ pub fn configure_threads() {
     tune_allocator();
 }
 
-/// Keep freed activation buffers (up to 32 MiB each) in the heap instead of
-/// unmapping them: otherwise every training step pays for fresh zeroed pages
-/// (~12 % of a step in a profile). glibc only; elsewhere a no-op.
+/// The process's one allocator setting: freed memory stays with the process
+/// for reuse. A training step frees and allocates the same tens of megabytes
+/// every time; with glibc's defaults, blocks above its mmap threshold go back to
+/// the kernel on free, worker threads' arenas are unmapped when empty and the top
+/// of the heap is trimmed, so each step faulted its pages in again (about a
+/// tenth of a step in a profile on an Intel Xeon with AMX).
+/// glibc only; elsewhere a no-op.
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    {
-        extern "C" {
-            fn mallopt(param: i32, value: i32) -> i32;
-        }
-        const M_TRIM_THRESHOLD: i32 = -1;
-        const M_MMAP_THRESHOLD: i32 = -3;
-        const M_ARENA_MAX: i32 = -8;
-        // SAFETY: mallopt only changes allocator tuning parameters.
-        unsafe {
-            // One arena: worker threads' arenas are separate mmap'd heaps that
-            // are unmapped when empty, which the trim threshold does not prevent.
-            mallopt(M_ARENA_MAX, 1);
-            mallopt(M_MMAP_THRESHOLD, 32 << 20);
-            mallopt(M_TRIM_THRESHOLD, 1 << 30);
-        }
+    // SAFETY: mallopt only changes allocator tuning parameters.
+    unsafe {
+        // One arena: the trim threshold does not stop empty thread arenas from
+        // being unmapped.
+        libc::mallopt(libc::M_ARENA_MAX, 1);
+        // 32 MiB is glibc's largest mmap threshold; setting it also stops the
+        // threshold from moving.
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
     }
 }

@@ -328,6 +328,7 @@ pub fn train(
     out: &Path,
     resume: bool,
     progress: bool,
+    figures: &dyn crate::Figures,
 ) -> anyhow::Result<TrainState> {
     let (net, mut adam, mut state) = if resume {
         let (net, adam, state) = state::load_training(out)?;
@@ -460,7 +461,7 @@ pub fn train(
                 lr
             );
         }
-        state::save_training(out, &net, &adam, &state)?;
+        state::save_training(out, &net, &adam, &state, figures)?;
     }
     Ok(state)
 }

@@ -27,7 +27,7 @@ fn evaluation_is_deterministic_and_complete() {
         .any(|p| p.sample.start < cfg.history_frames(40.0) - cfg.history));
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("eval");
-    eval::write_evaluation(&out, &a).unwrap();
+    eval::write_evaluation(&out, &a, &Recorder).unwrap();
     let r = eval::read_report(&out).unwrap();
     // JSON keeps ~16 significant digits.
     for (x, y) in r.average.iter().zip(&a.report.average) {
@@ -40,6 +40,12 @@ fn evaluation_is_deterministic_and_complete() {
         out.join("mpjpe.csv").is_file()
             && out.join("mpjpe.md").is_file()
             && out.join("mpjpe.png").is_file()
+    );
+    // The figure is drawn into the staging folder and appears with the rest,
+    // from the report's own series.
+    assert_eq!(
+        std::fs::read_to_string(out.join("mpjpe.png")).unwrap(),
+        format!("{} {:?}", a.report.model, a.report.average)
     );
     let table = eval::compare_table(&[("x".into(), r.clone()), ("y".into(), r)]);
     assert_eq!(table.lines().count(), 4);

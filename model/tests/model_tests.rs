@@ -417,12 +417,28 @@ fn training_lowers_the_loss() {
         device: candle_core::Device::Cpu,
     };
     // 8 sequences × ~170 starts / 2 / 16 ≈ 43 steps per epoch, ~500 steps.
-    let state = model::train::train(&inputs, &dir.path().join("run"), false, false).unwrap();
+    let state = model::train::train(
+        &inputs,
+        &dir.path().join("run"),
+        false,
+        false,
+        &common::Recorder,
+    )
+    .unwrap();
     let first = state.train_loss[0];
     let last = *state.train_loss.last().unwrap();
     assert!(last < 0.5 * first, "train loss {first} -> {last}");
     assert!(state.val_mpjpe.last().unwrap() < &state.val_mpjpe[0]);
-    assert!(dir.path().join("run").join("training.png").is_file());
+    // The curves are redrawn into the checkpoint with every epoch's numbers.
+    assert_eq!(
+        std::fs::read_to_string(dir.path().join("run").join("training.png")).unwrap(),
+        format!(
+            "{} {:?} {:?}",
+            inputs.model.name(),
+            state.train_loss,
+            state.val_mpjpe
+        )
+    );
 }
 
 /// Stopping after one epoch and resuming equals the uninterrupted run, bit for bit.
@@ -443,10 +459,10 @@ fn resume_equals_uninterrupted() {
     };
     let a = dir.path().join("a");
     let b = dir.path().join("b");
-    let sa = model::train::train(&mk(None), &a, false, false).unwrap();
-    let s1 = model::train::train(&mk(Some(1)), &b, false, false).unwrap();
+    let sa = model::train::train(&mk(None), &a, false, false, &model::NoFigures).unwrap();
+    let s1 = model::train::train(&mk(Some(1)), &b, false, false, &model::NoFigures).unwrap();
     assert_eq!(s1.epoch, 1);
-    let sb = model::train::train(&mk(None), &b, true, false).unwrap();
+    let sb = model::train::train(&mk(None), &b, true, false, &model::NoFigures).unwrap();
     assert_eq!(sa.epoch, 3);
     assert_eq!(sa.train_loss, sb.train_loss);
     assert_eq!(sa.val_mpjpe, sb.val_mpjpe);
@@ -467,7 +483,9 @@ fn resume_equals_uninterrupted() {
     // A different training config refuses to resume.
     let mut other = mk(None);
     other.train.lr = 1e-3;
-    let err = model::train::train(&other, &b, true, false).err().unwrap();
+    let err = model::train::train(&other, &b, true, false, &model::NoFigures)
+        .err()
+        .unwrap();
     assert!(
         format!("{err:#}").contains("training config differs"),
         "{err:#}"

@@ -19,8 +19,8 @@ pub fn splitmix64(state: u64) -> u64 {
 }
 
 /// The SplitMix64 generator: one u64 of state, so a run can store and restore it
-/// exactly.
-#[derive(Clone, Debug, PartialEq, Eq)]
+/// exactly (it serialises as `{"state": N}`).
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct SplitMix64 {
     pub state: u64,
 }
@@ -34,6 +34,24 @@ impl SplitMix64 {
         let out = splitmix64(self.state);
         self.state = self.state.wrapping_add(GOLDEN);
         out
+    }
+
+    /// Uniform in [0, 1): the top 53 bits of the next output.
+    pub fn next_f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// Uniform in 0..n (0 for n = 0).
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_f64() * n as f64) as usize % n.max(1)
+    }
+
+    /// Fisher–Yates, from the last element down.
+    pub fn shuffle<T>(&mut self, v: &mut [T]) {
+        for i in (1..v.len()).rev() {
+            let j = self.below(i + 1);
+            v.swap(i, j);
+        }
     }
 }
 

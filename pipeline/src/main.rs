@@ -2,31 +2,18 @@
 
 use clap::{Parser, Subcommand};
 
-mod all;
-mod anchors_cmd;
-mod bench_data;
-mod bench_parse;
-mod bench_serve;
-mod check_bvh;
-mod comfy;
+mod cmd;
 mod config;
-mod data_cmds;
-mod eval;
-mod export_cmd;
+mod figures;
 mod limits;
 mod lock;
 mod manifest;
-mod model_cmds;
 #[cfg(test)]
 mod mutation_tests;
-mod render;
-mod results;
-mod serve;
-mod sheets;
 mod stage;
-mod stream;
-mod torch_ref;
-mod train;
+mod stats;
+
+use cmd::*;
 
 #[derive(Parser)]
 #[command(
@@ -42,26 +29,26 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Write a synthetic walking dataset in the Human3.6M layout, with its anchor CSV.
-    Synth(data_cmds::SynthArgs),
+    Synth(synth::SynthArgs),
     /// Retime every sequence so that each right-foot cycle lasts exactly one period.
-    Retime(data_cmds::RetimeArgs),
+    Retime(retime::RetimeArgs),
     /// Right-foot anchors: detect them, or compare detection with an annotated CSV.
     #[command(subcommand)]
-    Anchors(anchors_cmd::AnchorsCommand),
+    Anchors(anchors::AnchorsCommand),
     /// Forward kinematics of one file: one CSV row of 96 values (32 joints × xyz, mm) per frame.
-    Fk(data_cmds::FkArgs),
+    Fk(fk::FkArgs),
     /// Train a predictor.
     Train(train::TrainArgs),
     /// Evaluate a checkpoint (MPJPE per future frame), or compare evaluated runs.
     Eval(eval::EvalArgs),
     /// Streaming prediction: read frames on stdin, write the next 10 frames for each.
-    Predict(model_cmds::PredictArgs),
+    Predict(predict::PredictArgs),
     /// Predict live VMC performers ahead of the network delay (VMC in and out over UDP).
     Serve(serve::ServeArgs),
     /// Play a sequence as a VMC performer over UDP, through an emulated network link.
     Stream(stream::StreamArgs),
     /// Export ground truth and predictions as BVH and glTF.
-    Export(export_cmd::ExportArgs),
+    Export(export::ExportArgs),
     /// Compare a BVH, through its own forward kinematics, with ground truth.
     CheckBvh(check_bvh::CheckBvhArgs),
     /// Render depth maps (Blender, or the built-in renderer).
@@ -73,29 +60,12 @@ enum Command {
     Comfy(comfy::ComfyCommand),
     /// Benchmarks (throughput and latency; not tests).
     #[command(subcommand)]
-    Bench(BenchCommand),
-    /// Committed results: collect a finished run, regenerate docs/results.md's tables and figures.
-    #[command(subcommand)]
-    Results(results::ResultsCommand),
+    Bench(bench::BenchCommand),
     /// Run the whole pipeline with caching.
     All(all::AllArgs),
     /// The pipeline configuration.
     #[command(subcommand)]
-    Config(config::ConfigCommand),
-}
-
-#[derive(Subcommand)]
-enum BenchCommand {
-    /// Reading and retiming speed of a data folder.
-    Data(bench_data::BenchDataArgs),
-    /// Training throughput and prediction latency of the models.
-    Model(model_cmds::BenchModelArgs),
-    /// Rendering speed (built-in and Blender).
-    Render(render::BenchRenderArgs),
-    /// That every reader parses in linear time (inputs of size S and 2S).
-    Parse(bench_parse::BenchParseArgs),
-    /// Live prediction over a delayed link: the viewer's error and the server's cost.
-    Serve(bench_serve::BenchServeArgs),
+    Config(cmd::config::ConfigCommand),
 }
 
 /// Settings read from the environment, checked before any work.
@@ -152,22 +122,6 @@ fn check_amx() -> anyhow::Result<()> {
     }
 }
 
-/// Freed memory stays with the process for reuse. A training step frees and
-/// allocates the same tens of megabytes every time; with glibc's defaults,
-/// blocks above its mmap threshold go back to the kernel on free and the top of
-/// the heap is trimmed, so each step faulted its pages in again (measured on an
-/// Intel Xeon with AMX: about a tenth of a 1-window bf16 step, in page faults).
-fn keep_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only sets allocator parameters; called before any thread starts.
-    unsafe {
-        // 32 MiB is glibc's largest mmap threshold; setting it also stops the
-        // threshold from moving. Trimming: never.
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
-    }
-}
-
 fn main() {
     // Rust ignores SIGPIPE, so printing into a closed pipe would panic; the
     // default action ends the process quietly, as `head` expects.
@@ -176,7 +130,6 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
-    keep_freed_memory();
     // Before any other thread starts: interrupted runs remove their unfinished
     // folders.
     motion::atomic::clean_up_on_interrupt();
@@ -206,31 +159,53 @@ fn main() {
         std::process::exit(1);
     }
     let result = match cli.command {
-        Command::Synth(a) => data_cmds::synth(&a),
-        Command::Retime(a) => data_cmds::retime(&a),
-        Command::Anchors(c) => anchors_cmd::run(&c),
-        Command::Fk(a) => data_cmds::fk(&a),
+        Command::Synth(a) => synth::run(&a),
+        Command::Retime(a) => retime::run(&a),
+        Command::Anchors(c) => anchors::run(&c),
+        Command::Fk(a) => fk::run(&a),
         Command::Train(a) => train::run(&a),
         Command::Eval(a) => eval::run(&a),
-        Command::Predict(a) => model_cmds::predict(&a),
+        Command::Predict(a) => predict::run(&a),
         Command::Serve(a) => serve::run(&a),
         Command::Stream(a) => stream::run(&a),
-        Command::Export(a) => export_cmd::run(&a),
+        Command::Export(a) => export::run(&a),
         Command::CheckBvh(a) => check_bvh::run(&a),
         Command::Render(a) => render::run(&a),
         Command::Sheets(a) => sheets::run(&a),
         Command::Comfy(c) => comfy::run(&c),
-        Command::Bench(BenchCommand::Data(a)) => bench_data::run(&a),
-        Command::Bench(BenchCommand::Model(a)) => model_cmds::bench(&a),
-        Command::Bench(BenchCommand::Render(a)) => render::bench(&a),
-        Command::Bench(BenchCommand::Parse(a)) => bench_parse::run(&a),
-        Command::Bench(BenchCommand::Serve(a)) => bench_serve::run(&a),
-        Command::Results(c) => results::run(&c),
+        Command::Bench(c) => bench::run(&c),
         Command::All(a) => all::run(&a),
-        Command::Config(c) => config::run(&c),
+        Command::Config(c) => cmd::config::run(&c),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
         std::process::exit(1);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// `neft <subcommand>` lives in `cmd/<subcommand>.rs` (dashes as
+    /// underscores), and `cmd/` holds nothing else: the layout the
+    /// architecture document promises.
+    #[test]
+    fn every_subcommand_lives_in_its_own_file() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/cmd");
+        let mut want: Vec<String> = super::Cli::command()
+            .get_subcommands()
+            .map(|c| format!("{}.rs", c.get_name().replace('-', "_")))
+            .collect();
+        want.push("mod.rs".into());
+        want.sort();
+        let mut have: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap())
+            .filter(|e| e.file_type().unwrap().is_file())
+            .map(|e| e.file_name().into_string().unwrap())
+            .collect();
+        have.sort();
+        assert_eq!(have, want);
     }
 }

@@ -343,7 +343,7 @@ pub struct SheetsParams {
 }
 
 /// One sheet's JSON (`sheet_NNNN.json`), which `neft comfy submit` reads field by
-/// field, checking every name it gives ([`crate::comfy`]).
+/// field, checking every name it gives ([`crate::cmd::comfy`]).
 #[derive(Clone, Debug, Serialize)]
 pub struct SheetInfo {
     pub sequence: String,

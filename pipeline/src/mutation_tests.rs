@@ -27,7 +27,7 @@ fn mutated_configurations_never_panic_and_accepted_ones_parse_as_flags() {
                 motion::names::safe_component(&cfg.run.name, "name").unwrap();
                 // Every stage's full argument list, as `neft all` would run it.
                 cfg.run.data = "synth".into();
-                let plans = crate::all::plan(&cfg, std::path::Path::new("runs/x")).unwrap();
+                let plans = crate::cmd::all::plan(&cfg, std::path::Path::new("runs/x")).unwrap();
                 for p in &plans {
                     // A required flag left out (a deleted `sequence` line) is
                     // reported by `neft all` before any stage runs; anything else
@@ -76,8 +76,8 @@ fn mutated_predict_frames_never_panic() {
         {
             let text = String::from_utf8_lossy(&m).into_owned();
             let line = text.lines().next().unwrap_or("");
-            let r = catch_unwind(AssertUnwindSafe(|| {
-                match crate::model_cmds::parse_frame(line, 7) {
+            let r = catch_unwind(AssertUnwindSafe(
+                || match crate::cmd::predict::parse_frame(line, 7) {
                     Ok(p) => {
                         assert!(p.iter().all(|q| q.is_finite()));
                         true
@@ -86,8 +86,8 @@ fn mutated_predict_frames_never_panic() {
                         assert!(e.to_string().starts_with("stdin:7:"), "{e}");
                         false
                     }
-                }
-            }));
+                },
+            ));
             match r {
                 Ok(true) => accepted += 1,
                 Ok(false) => rejected += 1,

@@ -5,13 +5,14 @@
 //! turns it, with the paths between stages, into an argument list that the
 //! stage's own parser reads into its typed arguments ([`StageArgs`]).
 
-use crate::comfy::SubmitArgs;
-use crate::data_cmds::{RetimeArgs, SynthArgs};
-use crate::eval::EvalArgs;
-use crate::export_cmd::ExportArgs;
-use crate::render::RenderArgs;
-use crate::sheets::SheetsArgs;
-use crate::train::TrainArgs;
+use crate::cmd::comfy::SubmitArgs;
+use crate::cmd::eval::EvalArgs;
+use crate::cmd::export::ExportArgs;
+use crate::cmd::render::RenderArgs;
+use crate::cmd::retime::RetimeArgs;
+use crate::cmd::sheets::SheetsArgs;
+use crate::cmd::synth::SynthArgs;
+use crate::cmd::train::TrainArgs;
 use anyhow::Result;
 use clap::{Args, FromArgMatches};
 
@@ -187,23 +188,23 @@ impl StageArgs {
     /// may not exist yet): `neft all` checks every stage's first.
     pub fn check(&self) -> Result<()> {
         match self {
-            StageArgs::Export(a) => crate::export_cmd::check_args(a).map(drop),
-            StageArgs::Render(a) => crate::render::check_args(a).map(drop),
-            StageArgs::Sheets(a) => crate::sheets::check_args(a),
+            StageArgs::Export(a) => crate::cmd::export::check_args(a).map(drop),
+            StageArgs::Render(a) => crate::cmd::render::check_args(a).map(drop),
+            StageArgs::Sheets(a) => crate::cmd::sheets::check_args(a),
             _ => Ok(()),
         }
     }
 
     pub fn run(&self) -> Result<()> {
         match self {
-            StageArgs::Synth(a) => crate::data_cmds::synth(a),
-            StageArgs::Retime(a) => crate::data_cmds::retime(a),
-            StageArgs::Train(a) => crate::train::run(a),
-            StageArgs::Eval(a) => crate::eval::run(a),
-            StageArgs::Export(a) => crate::export_cmd::run(a),
-            StageArgs::Render(a) => crate::render::run(a),
-            StageArgs::Sheets(a) => crate::sheets::run(a),
-            StageArgs::Diffuse(a) => crate::comfy::submit_cmd(a),
+            StageArgs::Synth(a) => crate::cmd::synth::run(a),
+            StageArgs::Retime(a) => crate::cmd::retime::run(a),
+            StageArgs::Train(a) => crate::cmd::train::run(a),
+            StageArgs::Eval(a) => crate::cmd::eval::run(a),
+            StageArgs::Export(a) => crate::cmd::export::run(a),
+            StageArgs::Render(a) => crate::cmd::render::run(a),
+            StageArgs::Sheets(a) => crate::cmd::sheets::run(a),
+            StageArgs::Diffuse(a) => crate::cmd::comfy::diffuse(a),
         }
     }
 }

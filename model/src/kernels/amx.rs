@@ -37,7 +37,7 @@ pub(crate) fn pad(n: usize) -> usize {
 /// straddles two lines costs two loads.
 #[repr(C, align(64))]
 #[derive(Clone, Copy)]
-struct Line([u32; 16]);
+pub(crate) struct Line(pub(crate) [u32; 16]);
 
 /// Zeroed f32 values starting on a cache line. Two threads that write
 /// neighbouring column ranges of a row-major buffer must not share a line at
@@ -373,6 +373,17 @@ const CONFIG: TileConfig = TileConfig {
     rows: [16, 16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0],
 };
 
+/// Load the tile configuration on this thread (every tile product of this crate
+/// uses this one).
+///
+/// # Safety
+/// [`super::unit::amx_available`] must be true.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+pub(crate) unsafe fn load_tile_config() {
+    std::arch::asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+}
+
 /// C blocks = A · B over output row blocks `row_blocks` and column blocks
 /// `col_blocks` (in units of [`BLOCK`]), written to `c`: row-major, row stride
 /// `c_rs` floats, block (i, j) at rows 32·i.. and columns 32·(j − first
@@ -402,7 +413,7 @@ pub(crate) unsafe fn matmul(
     let sb = b.stride * 4; // bytes per right pair row
     let sc = c_rs * 4;
     let (ah, al, bh, bl) = (a.hi, a.lo, b.hi, b.lo);
-    asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+    load_tile_config();
     for i in row_blocks {
         for j in col_blocks.clone() {
             asm!(

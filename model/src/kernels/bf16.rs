@@ -16,16 +16,11 @@
 //! scratch block. Operands may be strided views (transposes cost a slower
 //! packing loop, see `pack.rs`).
 
-use super::amx::{self, BLOCK};
+use super::amx::{self, Line, BLOCK};
 use super::matrix::{self, RawMat};
 use super::pack::{pack_left, pack_right, PackedLeft, PackedRight};
 use super::unit::Unit;
 use std::cell::RefCell;
-
-/// One cache line of packed values.
-#[repr(C, align(64))]
-#[derive(Clone, Copy)]
-struct Line([u32; 16]);
 
 /// Packed operands, recycled per thread (fresh ones would be page faults on
 /// every product).
@@ -198,7 +193,7 @@ unsafe fn run_blocks(
     let mut edge = [0f32; BLOCK * BLOCK];
     #[cfg(target_arch = "x86_64")]
     if unit == Unit::Amx {
-        tile_config();
+        super::amx::load_tile_config();
     }
     for bj in 0..np / BLOCK {
         let c0 = bj * BLOCK;
@@ -335,33 +330,6 @@ unsafe fn vector_block(p: &Packed, r0: usize, bj: usize, c: *mut f32, c_rs: usiz
         _mm512_storeu_ps(c.add(r * c_rs), a[0]);
         _mm512_storeu_ps(c.add(r * c_rs + 16), a[1]);
     }
-}
-
-/// Tile configuration: palette 1, all eight tiles 16 rows × 64 bytes.
-#[repr(C, align(64))]
-struct TileConfig {
-    palette: u8,
-    start_row: u8,
-    reserved: [u8; 14],
-    colsb: [u16; 16],
-    rows: [u8; 16],
-}
-
-const CONFIG: TileConfig = TileConfig {
-    palette: 1,
-    start_row: 0,
-    reserved: [0; 14],
-    colsb: [64, 64, 64, 64, 64, 64, 64, 64, 0, 0, 0, 0, 0, 0, 0, 0],
-    rows: [16, 16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0],
-};
-
-/// Load the tile configuration on this thread.
-///
-/// # Safety
-/// [`super::unit::amx_available`] must be true.
-#[cfg(target_arch = "x86_64")]
-unsafe fn tile_config() {
-    std::arch::asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
 }
 
 /// Block (bi, bj) on the tile unit: 2 × 2 accumulator tiles (tmm0..3), A's two

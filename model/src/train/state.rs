@@ -40,6 +40,7 @@ pub(crate) fn save_training(
     net: &Net,
     adam: &Adam,
     state: &TrainState,
+    figures: &dyn crate::Figures,
 ) -> anyhow::Result<()> {
     let staging = motion::atomic::StagingDir::for_stage(dir, "train", &[])
         .with_context(|| format!("creating {}", dir.display()))?;
@@ -69,7 +70,7 @@ pub(crate) fn save_training(
         serde_json::to_string_pretty(state)?.as_bytes(),
     )?;
     if !state.train_loss.is_empty() {
-        crate::plot::training_curves(
+        figures.training(
             &p.join(PLOT_FILE),
             &net.cfg.name(),
             &state.train_loss,

@@ -6,7 +6,7 @@ use model::{Fusion, ModelConfig};
 use motion::dataset::SequenceId;
 use motion::fk::Pose;
 use motion::skeleton::{JOINTS_COPIED, JOINTS_USED_22};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// A tiny network of the same structure (so tests stay fast).
 pub fn tiny(windows: usize, fusion: Fusion) -> ModelConfig {
@@ -93,4 +93,34 @@ pub fn grads_close(a: &[f32], b: &[f32], global: f64) -> bool {
         .zip(b)
         .fold(0f64, |m, (x, y)| m.max((x - y).abs() as f64));
     d <= 1e-4 * scale
+}
+
+/// Figures written as the text of what they would show.
+pub struct Recorder;
+
+impl model::Figures for Recorder {
+    fn training(
+        &self,
+        path: &Path,
+        model: &str,
+        train_loss: &[f64],
+        val_mpjpe: &[f64],
+    ) -> anyhow::Result<()> {
+        std::fs::write(path, format!("{model} {train_loss:?} {val_mpjpe:?}"))?;
+        Ok(())
+    }
+
+    fn evaluation(
+        &self,
+        path: &Path,
+        _: &str,
+        _: &[f64],
+        series: &[(String, Vec<f64>)],
+    ) -> anyhow::Result<()> {
+        let [(name, values)] = series else {
+            anyhow::bail!("one series expected, got {}", series.len())
+        };
+        std::fs::write(path, format!("{name} {values:?}"))?;
+        Ok(())
+    }
 }

@@ -199,7 +199,7 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
         tc.precision,
         model::runtime::product_unit(tc.precision).name()
     );
-    let state = model::train::train(&inputs, &a.out, a.resume, !a.quiet)?;
+    let state = model::train::train(&inputs, &a.out, a.resume, !a.quiet, &crate::figures::Plots)?;
     eprintln!(
         "done: {} epochs, last train loss {:.2} mm, val MPJPE {:.2} mm -> {}",
         state.epoch,

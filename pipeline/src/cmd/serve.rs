@@ -4,7 +4,8 @@
 //! Each performer's output leaves from a socket of its own, so that a receiver
 //! tells performers apart by source address exactly as this server does.
 
-use crate::stream::{resolve, sender_socket};
+use crate::cmd::stream::{resolve, sender_socket};
+use crate::stats::percentile;
 use anyhow::Context;
 use live::forecast::ModelForecaster;
 use live::server::{Ahead, Server, ServerConfig};
@@ -72,13 +73,6 @@ fn unix_now() -> f64 {
         .unwrap_or(0.0)
 }
 
-pub fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
-}
-
 /// The model with the checkpoint's settings, as `neft predict` loads it.
 pub fn load_predictor(
     checkpoint: &std::path::Path,
@@ -90,7 +84,7 @@ pub fn load_predictor(
     let pred = model::Predictor::load(checkpoint)?;
     pred.net().set_eval_threads(threads);
     pred.net()
-        .set_precision(crate::model_cmds::checkpoint_precision(
+        .set_precision(crate::cmd::predict::checkpoint_precision(
             checkpoint, precision,
         )?);
     let period = match period {

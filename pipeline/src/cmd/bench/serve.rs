@@ -12,7 +12,8 @@
 //! latter through the same server (same resampling, root extrapolation and IK),
 //! with `ahead` the link's nominal delay.
 
-use crate::serve::{load_predictor, percentile};
+use crate::cmd::serve::load_predictor;
+use crate::stats::percentile;
 use anyhow::Context;
 use live::forecast::{DeadReckoning, Forecaster, ModelForecaster};
 use live::link::{schedule, Link, LinkConfig};

@@ -67,7 +67,7 @@ pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
                 .iter()
                 .map(|(n, r)| (n.clone(), r.average.clone()))
                 .collect();
-            model::plot::mpjpe_per_frame(
+            plots::mpjpe_per_frame(
                 p,
                 "MPJPE per future frame (S5, average)",
                 &runs[0].1.frames_ms,
@@ -115,7 +115,7 @@ pub fn run(a: &EvalArgs) -> anyhow::Result<()> {
     }
     ev.report.checkpoint = ckpt.display().to_string();
     ev.report.data = data_dir.display().to_string();
-    eval::write_evaluation(out, &ev)?;
+    eval::write_evaluation(out, &ev, &crate::figures::Plots)?;
     print!("{}", eval::markdown_table(&ev.report));
     Ok(())
 }

@@ -1,8 +1,8 @@
 //! The render → sheets chain on a small generated sequence, and the sheet-JSON reader.
 use super::jobs::{read_sheet, read_sheets};
 use super::*;
-use crate::render::{self, Engine, RenderArgs};
-use crate::sheets::{self, SheetsArgs};
+use crate::cmd::render::{self, Engine, RenderArgs};
+use crate::cmd::sheets::{self, SheetsArgs};
 use motion::dataset::SequenceId;
 use serde_json::{json, Value};
 use std::path::Path;

@@ -1,13 +1,15 @@
-//! The PyTorch reference of `neft bench model`: runs `bench/torch_bench.py` (the
-//! same networks and workloads in PyTorch) with a Python that has torch.
+//! `cargo xtask torch-ref`: the PyTorch reference of `neft bench model`. Runs
+//! `bench/torch_bench.py` (the same networks and workloads in PyTorch) with a
+//! Python that has torch and writes its figures as JSON, which
+//! `neft bench model --torch-ref FILE` prints beside its own.
 
 use anyhow::Context;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 /// Figures of one model, as the script prints them.
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 pub struct TorchRow {
     pub name: String,
     /// eager, eager-bf16 (bf16 autocast), compile (torch.compile) or compile-bf16.
@@ -23,10 +25,10 @@ fn eager() -> String {
     "eager".into()
 }
 
-/// The PyTorch configurations `neft bench model` times by default.
+/// The PyTorch configurations timed by default.
 pub const CONFIGS: &str = "eager,eager-bf16,compile,compile-bf16";
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 pub struct TorchReport {
     pub torch_version: String,
     pub threads: usize,
@@ -85,17 +87,11 @@ fn find_script() -> Option<PathBuf> {
     .find(|p| p.is_file())
 }
 
-/// Fails early when `$NEFT_TORCH_PYTHON` names a Python without torch, so a
-/// benchmark run does not find out only after its own half.
-pub fn check_requested_python() -> anyhow::Result<()> {
-    find_python().map(|_| ())
-}
-
 /// Runs the PyTorch reference on `models` (names as in `neft bench model`) in
 /// each of `configs` (comma-separated, see [`CONFIGS`]).
 /// Ok(None): no Python with torch, or the script is not where this build or
 /// the current directory has it.
-pub fn run_reference(
+fn run_reference(
     models: &[&str],
     steps: usize,
     warmup: usize,
@@ -153,4 +149,96 @@ pub fn run_reference(
     })?;
     report.python = python;
     Ok(Some(report))
+}
+
+#[derive(clap::Args, Clone, Debug)]
+pub struct TorchRefArgs {
+    /// Models to time (comma-separated subset of 1w,3w-stack,3w-attend).
+    #[arg(long, default_value = "1w,3w-stack,3w-attend")]
+    pub models: String,
+    /// Timed training steps per model (after warm-up), as `neft bench model --steps`.
+    #[arg(long, default_value_t = 10)]
+    pub steps: usize,
+    /// Warm-up steps per model.
+    #[arg(long, default_value_t = 2)]
+    pub warmup: usize,
+    /// Batch-1 predictions timed per model.
+    #[arg(long, default_value_t = 50)]
+    pub predictions: usize,
+    /// Samples per training batch.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// Threads PyTorch may use (as many as our training workers).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// PyTorch configurations (comma-separated subset of eager,eager-bf16,compile,compile-bf16).
+    #[arg(long, default_value = CONFIGS)]
+    pub configs: String,
+    /// Where the figures go (JSON for `neft bench model --torch-ref`); written
+    /// only when a Python with torch ran the reference.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn run(a: &TorchRefArgs) -> anyhow::Result<()> {
+    let known: Vec<&str> = CONFIGS.split(',').collect();
+    for c in a.configs.split(',').map(str::trim) {
+        anyhow::ensure!(
+            known.contains(&c),
+            "--configs: unknown configuration `{c}` (expected a subset of {CONFIGS})"
+        );
+    }
+    let models: Vec<&str> = a.models.split(',').map(str::trim).collect();
+    for m in &models {
+        anyhow::ensure!(
+            ["1w", "3w-stack", "3w-attend"].contains(m),
+            "--models: unknown model `{m}` (expected 1w, 3w-stack, 3w-attend)"
+        );
+    }
+    for (name, v) in [
+        ("--steps", a.steps),
+        ("--predictions", a.predictions),
+        ("--batch", a.batch),
+        ("--threads", a.threads),
+    ] {
+        anyhow::ensure!(
+            (1..=100_000).contains(&v),
+            "{name} {v}: must be 1 to 100000"
+        );
+    }
+    // Never over a file of someone else's: only an earlier report is replaced.
+    if std::fs::symlink_metadata(&a.out).is_ok() {
+        let earlier = motion::format::read_text(&a.out)
+            .ok()
+            .and_then(|t| serde_json::from_str::<TorchReport>(&t).ok());
+        anyhow::ensure!(
+            earlier.is_some(),
+            "--out {}: exists and is not a report of `cargo xtask torch-ref`; nothing was changed",
+            a.out.display()
+        );
+    }
+    match run_reference(
+        &models,
+        a.steps,
+        a.warmup,
+        a.predictions,
+        a.batch,
+        a.threads,
+        &a.configs,
+    )? {
+        Some(report) => {
+            motion::atomic::write_file(&a.out, serde_json::to_string_pretty(&report)?.as_bytes())?;
+            eprintln!(
+                "PyTorch {} reference ({}): {} rows in {}",
+                report.torch_version,
+                report.python.display(),
+                report.models.len(),
+                a.out.display()
+            );
+        }
+        None => eprintln!(
+            "no Python with torch (set {PYTHON_VAR}=/path/to/python): no reference figures written"
+        ),
+    }
+    Ok(())
 }

@@ -1,14 +1,30 @@
-//! PNG plots (plotters): training loss and validation MPJPE per epoch, and MPJPE
-//! per future frame for compared models.
+//! PNG plots (plotters): training loss and validation MPJPE per epoch, MPJPE per
+//! future frame for compared models, and the paper's Fig. 4 and Fig. 5.
+//!
+//! Text is drawn with DejaVu Sans embedded in the binary (`fonts/`, under the
+//! Bitstream Vera licence), so a figure needs no system font and looks the same
+//! on every machine.
 
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 use std::path::Path;
 
-/// Text smaller than about 17 px loses glyphs with a negative left bearing (j, J:
-/// "MPJPE") in plotters' TrueType rasteriser, so labels are drawn at 18 px.
+/// Labels are drawn at 18 px.
 const LABEL_FONT: (&str, u32) = ("sans-serif", 18);
+
+/// DejaVu Sans (Bitstream Vera licence, `fonts/DejaVuSans-LICENSE.txt`).
+const FONT: &[u8] = include_bytes!("../fonts/DejaVuSans.ttf");
+
+/// Makes the embedded font plotters' "sans-serif", once per process.
+fn register_font() -> anyhow::Result<()> {
+    static REGISTERED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| {
+        plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).is_ok()
+    });
+    anyhow::ensure!(ok, "the embedded font cannot be read");
+    Ok(())
+}
 
 const COLORS: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
@@ -65,6 +81,7 @@ fn draw_png(
     (width, height): (u32, u32),
     draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
+    register_font()?;
     let mut pixels = vec![0u8; width as usize * height as usize * 3];
     {
         let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
@@ -352,4 +369,50 @@ pub fn mpjpe_by_phase(
         draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dark_pixels(path: &Path) -> usize {
+        let decoder =
+            png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
+        let mut reader = decoder.read_info().unwrap();
+        let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut buf).unwrap();
+        buf[..info.buffer_size()]
+            .chunks(3)
+            .filter(|p| p.iter().all(|&c| c < 64))
+            .count()
+    }
+
+    /// The embedded font draws text (no system font is looked up): a longer
+    /// title darkens more pixels. The figure is marked as ours, replaced by a
+    /// rerun, and a file of someone else's at its path is refused and kept.
+    #[test]
+    fn figures_draw_text_with_the_embedded_font_and_keep_foreign_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let (short, long) = (dir.path().join("short.png"), dir.path().join("long.png"));
+        let series = [("1w".to_string(), vec![10.0, 20.0, 30.0])];
+        mpjpe_per_frame(&short, "M", &[40.0, 80.0, 120.0], &series).unwrap();
+        mpjpe_per_frame(
+            &long,
+            "MPJPE per future frame, MPJPE",
+            &[40.0, 80.0, 120.0],
+            &series,
+        )
+        .unwrap();
+        assert!(is_own_png(&short) && is_own_png(&long));
+        assert!(dark_pixels(&long) > dark_pixels(&short) + 200);
+        training_curves(&short, "1w", &[3.0, 2.0], &[4.0, 3.0]).unwrap();
+        let theirs = dir.path().join("theirs.png");
+        std::fs::write(&theirs, "my picture").unwrap();
+        let err = training_curves(&theirs, "1w", &[3.0, 2.0], &[4.0, 3.0]).unwrap_err();
+        assert!(
+            err.to_string().contains("is not a plot written by neft"),
+            "{err}"
+        );
+        assert_eq!(std::fs::read_to_string(&theirs).unwrap(), "my picture");
+    }
 }

@@ -25,9 +25,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// The template shipped with the project, used unless --template names another.
-pub const DEFAULT_TEMPLATE: &str = include_str!("../../comfy_workflows/depth_sheet.json");
+pub const DEFAULT_TEMPLATE: &str = include_str!("../../../comfy_workflows/depth_sheet.json");
 /// The SDXL depth-ControlNet template (`--preset sdxl`).
-pub const SDXL_TEMPLATE: &str = include_str!("../../comfy_workflows/depth_sheet_sdxl.json");
+pub const SDXL_TEMPLATE: &str = include_str!("../../../comfy_workflows/depth_sheet_sdxl.json");
 
 /// A model family: its template and the defaults that suit it.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]

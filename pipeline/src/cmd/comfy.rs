@@ -184,7 +184,7 @@ impl ServerArgs {
 
 pub fn run(c: &ComfyCommand) -> Result<()> {
     match c {
-        ComfyCommand::Submit(a) => submit_cmd(a),
+        ComfyCommand::Submit(a) => diffuse(a),
         ComfyCommand::Bench(a) => schedule::bench(a),
         ComfyCommand::Models(a) => {
             let clients = a.conn.clients()?;
@@ -212,7 +212,7 @@ pub fn run(c: &ComfyCommand) -> Result<()> {
 }
 
 /// `neft comfy submit` and the `diffuse` stage of `neft all`.
-pub fn submit_cmd(a: &SubmitArgs) -> Result<()> {
+pub fn diffuse(a: &SubmitArgs) -> Result<()> {
     let results = submit(a)?;
     let failed: Vec<&PromptRecord> = results.iter().filter(|r| !r.ok()).collect();
     if a.no_wait {

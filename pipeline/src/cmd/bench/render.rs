@@ -1,6 +1,5 @@
 //! `neft bench render`: frames per second of the built-in renderer and Blender.
 
-use super::BenchRenderArgs;
 use anyhow::Result;
 use export::blender;
 use export::body::BodySpec;
@@ -9,9 +8,28 @@ use export::scene::Scene;
 use motion::dataset::SequenceId;
 use rayon::prelude::*;
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 use std::time::Instant;
 
-pub fn bench(a: &BenchRenderArgs) -> Result<()> {
+#[derive(clap::Args, Clone, Debug)]
+pub struct BenchRenderArgs {
+    /// Data folder (default: a generated synthetic sequence).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    #[arg(long, default_value = "S5/walking_1")]
+    pub sequence: String,
+    /// Image side in pixels, 16 to 4096.
+    #[arg(long, default_value_t = 512, value_parser = clap::value_parser!(u32).range(16..=4096))]
+    pub size: u32,
+    /// Frames rendered per engine (1 to 100000).
+    #[arg(long, default_value_t = 48, value_parser = crate::limits::count(1, 100_000))]
+    pub frames: usize,
+    /// Skip Blender even if it is installed.
+    #[arg(long)]
+    pub no_blender: bool,
+}
+
+pub fn run(a: &BenchRenderArgs) -> Result<()> {
     let id: SequenceId = a
         .sequence
         .parse()

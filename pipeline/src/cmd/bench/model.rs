@@ -1,34 +1,14 @@
-//! `neft predict` (streaming prediction from stdin) and `neft bench model`
-//! (training throughput and batch-1 latency).
+//! `neft bench model`: training throughput and batch-1 prediction latency of the
+//! models, beside the PyTorch reference's figures where `cargo xtask torch-ref`
+//! measured them.
 
+use crate::stats::percentile;
 use anyhow::Context;
 use model::data::{Sample, Sequence};
 use model::{Fusion, ModelConfig, Predictor};
 use motion::fk::Pose;
-use std::io::{BufRead, Read, Write};
 use std::path::PathBuf;
 use std::time::Instant;
-
-#[derive(clap::Args, Clone, Debug)]
-pub struct PredictArgs {
-    /// Checkpoint folder (config.json + model.safetensors).
-    #[arg(long)]
-    pub checkpoint: PathBuf,
-    /// Cycle period in 25 Hz frames (needed by multi-window models; above 0, at most 1000).
-    #[arg(long, value_parser = crate::limits::positive(model::config::MAX_PERIOD_25HZ))]
-    pub period: Option<f64>,
-    /// Compute device: cpu, or cuda[:N] in builds with the `cuda` feature.
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
-    /// Threads of one CPU prediction (1 or 2; at most 1024).
-    #[arg(long, default_value_t = 2, value_parser = crate::limits::count(1, 1024))]
-    pub threads: usize,
-    /// Precision of the matrix products: f32, or bf16 (f32 accumulation).
-    /// Default: the precision the checkpoint was trained in (f32 without a
-    /// training state).
-    #[arg(long)]
-    pub precision: Option<model::Precision>,
-}
 
 #[derive(clap::Args, Clone, Debug)]
 pub struct BenchModelArgs {
@@ -61,194 +41,11 @@ pub struct BenchModelArgs {
     /// (comma-separated subset of f32,bf16).
     #[arg(long, default_value = "f32,bf16")]
     pub precision: String,
-    /// PyTorch configurations to time (comma-separated subset of
-    /// eager,eager-bf16,compile,compile-bf16).
-    #[arg(long, default_value = crate::torch_ref::CONFIGS)]
-    pub torch_configs: String,
-}
-
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
-    sorted[i]
-}
-
-/// Largest joint position accepted on stdin (mm).
-pub const MAX_POSITION_MM: f64 = 1e7;
-
-/// A field as an error shows it: at most 40 characters, control characters escaped.
-fn shown(field: &str) -> String {
-    let mut out: String = field
-        .chars()
-        .take(40)
-        .flat_map(char::escape_debug)
-        .collect();
-    if field.chars().nth(40).is_some() {
-        out.push_str("… (cut)");
-    }
-    out
-}
-
-/// The longest line `neft predict` reads (99 numbers need far fewer bytes).
-const MAX_LINE: usize = 64 * 1024;
-
-/// One stdin line: 99 expmap values (converted by forward kinematics, root
-/// zeroed) or 96 joint positions (mm). Values must be finite and within
-/// ±[`motion::format::MAX_ABS_VALUE`] (expmap) or ±[`MAX_POSITION_MM`].
-pub fn parse_frame(line: &str, lineno: usize) -> anyhow::Result<Pose> {
-    let mut vals: Vec<f64> = Vec::with_capacity(99);
-    for (i, s) in line
-        .split(|c: char| c == ',' || c.is_whitespace())
-        .filter(|s| !s.is_empty())
-        .enumerate()
-    {
-        anyhow::ensure!(
-            i < 99,
-            "stdin:{lineno}: more than 99 values, expected 99 (expmap) or 96 (positions)"
-        );
-        let v = s.parse::<f64>().map_err(|_| {
-            anyhow::anyhow!(
-                "stdin:{lineno}: field {}: `{}` is not a number",
-                i + 1,
-                shown(s)
-            )
-        })?;
-        anyhow::ensure!(
-            v.is_finite(),
-            "stdin:{lineno}: field {}: `{}` is not finite",
-            i + 1,
-            shown(s)
-        );
-        vals.push(v);
-    }
-    let limit = if vals.len() == 99 {
-        motion::format::MAX_ABS_VALUE
-    } else {
-        MAX_POSITION_MM
-    };
-    if let Some(i) = vals.iter().position(|v| v.abs() > limit) {
-        anyhow::bail!(
-            "stdin:{lineno}: field {}: {} is beyond ±{limit:e}",
-            i + 1,
-            vals[i]
-        );
-    }
-    match vals.len() {
-        99 => {
-            let mut f = [0.0; 99];
-            f.copy_from_slice(&vals);
-            Ok(motion::fk::frame_positions(&f, None))
-        }
-        96 => {
-            let mut p = [model::glam::DVec3::ZERO; 32];
-            for (j, q) in p.iter_mut().enumerate() {
-                *q = model::glam::DVec3::new(vals[3 * j], vals[3 * j + 1], vals[3 * j + 2]);
-            }
-            Ok(p)
-        }
-        n => anyhow::bail!("stdin:{lineno}: {n} values, expected 99 (expmap) or 96 (positions)"),
-    }
-}
-
-pub fn predict(a: &PredictArgs) -> anyhow::Result<()> {
-    model::runtime::configure_threads();
-    let pred = Predictor::load(&a.checkpoint)?.on_device(&model::select_device(&a.device)?)?;
-    pred.net().set_eval_threads(a.threads);
-    pred.net()
-        .set_precision(checkpoint_precision(&a.checkpoint, a.precision)?);
-    let period = match a.period {
-        Some(p) => {
-            model::config::check_period(p)?;
-            p
-        }
-        None if pred.config().windows == 1 => 0.0,
-        None => anyhow::bail!(
-            "{}: a {}-window model needs --period (cycle period in 25 Hz frames)",
-            a.checkpoint.display(),
-            pred.config().windows
-        ),
-    };
-    let need = pred.history_frames(period);
-    eprintln!(
-        "{}: reading frames (25 Hz) from stdin; predictions start after {need} frames",
-        pred.config().name()
-    );
-    let stdin = std::io::stdin();
-    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
-    let mut history: std::collections::VecDeque<Pose> =
-        std::collections::VecDeque::with_capacity(need + 1);
-    let mut lat = Vec::new();
-    let mut input = stdin.lock();
-    let mut raw = Vec::new();
-    let mut frames = 0usize;
-    for i in 0.. {
-        // Lines bounded as they are read: an endless line is an error, not memory.
-        raw.clear();
-        let n = (&mut input)
-            .take(MAX_LINE as u64 + 1)
-            .read_until(b'\n', &mut raw)
-            .context("reading stdin")?;
-        if n == 0 {
-            break;
-        }
-        anyhow::ensure!(
-            raw.len() <= MAX_LINE || raw.ends_with(b"\n"),
-            "stdin:{}: longer than {MAX_LINE} bytes; a frame is one line of 96 or 99 numbers",
-            i + 1
-        );
-        let line = std::str::from_utf8(&raw)
-            .map_err(|_| anyhow::anyhow!("stdin:{}: not UTF-8 text", i + 1))?;
-        if line.trim().is_empty() {
-            continue;
-        }
-        history.push_back(parse_frame(line, i + 1)?);
-        frames += 1;
-        if history.len() > need {
-            history.pop_front();
-        }
-        if history.len() == need {
-            let h: Vec<Pose> = history.iter().copied().collect();
-            let t0 = Instant::now();
-            let future = pred.predict(&h, period)?;
-            lat.push(t0.elapsed().as_secs_f64() * 1e3);
-            for p in &future {
-                let flat = motion::fk::flatten(p);
-                let s: Vec<String> = flat.iter().map(|v| format!("{v:.3}")).collect();
-                writeln!(out, "{}", s.join(","))?;
-            }
-            writeln!(out)?;
-        }
-    }
-    out.flush()?;
-    anyhow::ensure!(
-        frames >= need,
-        "stdin ended after {frames} frame(s); the {} model needs {need} before its first prediction, so nothing was predicted",
-        pred.config().name()
-    );
-    lat.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    eprintln!(
-        "{} predictions, latency per frame: median {:.2} ms, p90 {:.2} ms",
-        lat.len(),
-        percentile(&lat, 0.5),
-        percentile(&lat, 0.9)
-    );
-    Ok(())
-}
-
-/// The precision asked for, else the one the checkpoint was trained in (f32
-/// for a folder without a training state).
-pub fn checkpoint_precision(
-    dir: &std::path::Path,
-    asked: Option<model::Precision>,
-) -> anyhow::Result<model::Precision> {
-    Ok(match asked {
-        Some(p) => p,
-        None => model::train::read_state(dir)?
-            .map(|s| s.train.precision)
-            .unwrap_or_default(),
-    })
+    /// The PyTorch reference's figures for the same workloads, as
+    /// `cargo xtask torch-ref --out FILE` writes them: printed beside ours, with
+    /// the ratios. Without it only our figures are printed.
+    #[arg(long)]
+    pub torch_ref: Option<PathBuf>,
 }
 
 /// Random-walk sequences standing in for data (speed does not depend on values).
@@ -385,7 +182,7 @@ fn fma_peaks(train: usize, predict: usize) -> (Option<f64>, Option<f64>) {
     (t, q)
 }
 
-pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
+pub fn run(a: &BenchModelArgs) -> anyhow::Result<()> {
     model::runtime::configure_threads();
     let seqs = bench_sequences(400);
     let configs = [
@@ -402,23 +199,15 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
         },
     ];
     // Fail before any output on a device this build or machine cannot use, or
-    // on a PyTorch interpreter that was asked for but lacks torch.
+    // on a reference file that cannot be read.
     model::select_device(&a.device)?;
-    crate::torch_ref::check_requested_python()?;
+    let torch = a.torch_ref.as_deref().map(read_torch_report).transpose()?;
     let precisions: Vec<model::Precision> = a
         .precision
         .split(',')
         .map(|p| p.trim().parse::<model::Precision>())
         .collect::<anyhow::Result<_>>()
         .context("--precision")?;
-    let known: Vec<&str> = crate::torch_ref::CONFIGS.split(',').collect();
-    for c in a.torch_configs.split(',').map(str::trim) {
-        anyhow::ensure!(
-            known.contains(&c),
-            "--torch-configs: unknown configuration `{c}` (expected a subset of {})",
-            crate::torch_ref::CONFIGS
-        );
-    }
     let wanted: Vec<&str> = a.models.split(',').map(str::trim).collect();
     for w in &wanted {
         anyhow::ensure!(
@@ -496,18 +285,7 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
             rows.push(r);
         }
     }
-    // After the Rust models, so that the two never share the cores.
-    let mut names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
-    names.dedup();
-    match crate::torch_ref::run_reference(
-        &names,
-        a.steps,
-        a.warmup,
-        a.predictions,
-        a.batch,
-        a.workers.max(1),
-        &a.torch_configs,
-    )? {
+    match torch {
         Some(t) => {
             println!(
                 "PyTorch {} reference (bench/torch_bench.py, {} threads, same workloads; eager-bf16 = torch.autocast(\"cpu\", dtype=torch.bfloat16), compile = torch.compile)",
@@ -572,9 +350,57 @@ pub fn bench(a: &BenchModelArgs) -> anyhow::Result<()> {
             }
         }
         None => println!(
-            "(PyTorch not available: no reference ratios; set {}=/path/to/python with torch installed)",
-            crate::torch_ref::PYTHON_VAR
+            "(no PyTorch reference figures: `cargo xtask torch-ref --out FILE` measures them, `--torch-ref FILE` prints them beside ours; `just bench` does both)"
         ),
     }
     Ok(())
+}
+
+/// Figures of one model in one PyTorch configuration, as `bench/torch_bench.py`
+/// prints them.
+#[derive(Clone, Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TorchRow {
+    name: String,
+    /// eager, eager-bf16 (bf16 autocast), compile (torch.compile) or compile-bf16.
+    config: String,
+    parameters: usize,
+    train_samples_per_s: f64,
+    predict_median_ms: f64,
+    predict_p90_ms: f64,
+}
+
+#[derive(Clone, Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TorchReport {
+    torch_version: String,
+    threads: usize,
+    models: Vec<TorchRow>,
+}
+
+fn read_torch_report(path: &std::path::Path) -> anyhow::Result<TorchReport> {
+    let text = motion::format::read_text(path)
+        .with_context(|| format!("--torch-ref {}", path.display()))?;
+    let report: TorchReport = serde_json::from_str(&text).map_err(|e| {
+        anyhow::anyhow!(
+            "--torch-ref {}:{}: not the JSON of `cargo xtask torch-ref`: {e}",
+            path.display(),
+            e.line()
+        )
+    })?;
+    for r in &report.models {
+        anyhow::ensure!(
+            r.train_samples_per_s.is_finite()
+                && r.train_samples_per_s > 0.0
+                && r.predict_median_ms.is_finite()
+                && r.predict_median_ms > 0.0
+                && r.predict_p90_ms.is_finite()
+                && r.predict_p90_ms > 0.0,
+            "--torch-ref {}: model {} ({}): figures must be positive numbers",
+            path.display(),
+            motion::names::shown(&r.name),
+            motion::names::shown(&r.config)
+        );
+    }
+    Ok(report)
 }

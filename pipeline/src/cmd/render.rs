@@ -15,11 +15,9 @@
 //! scene renders only the frames that are missing, and a changed scene (size, body,
 //! inputs, engine) starts its sequence afresh.
 
-mod bench;
 mod clips;
 mod frames;
 
-pub use bench::bench;
 use clips::{load_clips, Clip, Source};
 use frames::FrameSelection;
 
@@ -121,24 +119,6 @@ impl Default for ArtistArgs {
     }
 }
 
-#[derive(clap::Args, Clone, Debug)]
-pub struct BenchRenderArgs {
-    /// Data folder (default: a generated synthetic sequence).
-    #[arg(long)]
-    pub data: Option<PathBuf>,
-    #[arg(long, default_value = "S5/walking_1")]
-    pub sequence: String,
-    /// Image side in pixels, 16 to 4096.
-    #[arg(long, default_value_t = 512, value_parser = clap::value_parser!(u32).range(16..=4096))]
-    pub size: u32,
-    /// Frames rendered per engine (1 to 100000).
-    #[arg(long, default_value_t = 48, value_parser = crate::limits::count(1, 100_000))]
-    pub frames: usize,
-    /// Skip Blender even if it is installed.
-    #[arg(long)]
-    pub no_blender: bool,
-}
-
 fn bar(total: u64, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(total);
     pb.set_style(
@@ -156,27 +136,107 @@ fn frame_file(dir: &Path, f: usize) -> PathBuf {
     dir.join(format!("frame_{f:04}.png"))
 }
 
-/// Remove what a render wrote into the frame folder `dir` (its frames, skeleton
-/// file and temporary frames), for a scene that changed; anything else there
-/// (the user's) stays, and so does the folder.
-fn remove_rendered(dir: &Path) -> Result<()> {
+/// The record, in each frame folder, of the frame files `neft render` wrote
+/// there. Frames are named like files anyone could put there (`frame_0005.png`):
+/// only those the record lists are ever replaced, reused or removed.
+const FRAMES_RECORD: &str = ".neft-frames.json";
+
+/// Whether `name` is a frame file's name (`frame_` four or more digits `.png`).
+fn is_frame_name(name: &str) -> bool {
+    name.strip_prefix("frame_")
+        .and_then(|r| r.strip_suffix(".png"))
+        .is_some_and(|n| n.len() >= 4 && n.bytes().all(|b| b.is_ascii_digit()))
+}
+
+/// The frame files of `dir` that this program wrote. A folder from before the
+/// record was kept (it has our scene file but no record) has its frame files
+/// adopted as ours; a folder without either has none of ours.
+fn rendered_frames(dir: &Path, legacy: bool) -> Result<std::collections::BTreeSet<String>> {
+    let path = dir.join(FRAMES_RECORD);
+    match std::fs::symlink_metadata(&path) {
+        Ok(_) => {
+            let text = motion::format::read_text(&path)?;
+            let names: Vec<String> = serde_json::from_str(&text).map_err(|e| {
+                anyhow::anyhow!(
+                    "{}:{}: not a record of rendered frames: {e}",
+                    path.display(),
+                    e.line()
+                )
+            })?;
+            anyhow::ensure!(
+                names.iter().all(|n| is_frame_name(n)),
+                "{}: not a record of rendered frames (it lists names that are not frame files)",
+                path.display()
+            );
+            Ok(names.into_iter().collect())
+        }
+        Err(_) if !legacy => Ok(Default::default()),
+        Err(_) => {
+            let mut names = std::collections::BTreeSet::new();
+            if let Ok(entries) = std::fs::read_dir(dir) {
+                for e in entries {
+                    let e = e.with_context(|| format!("reading {}", dir.display()))?;
+                    let name = e.file_name().to_string_lossy().into_owned();
+                    if is_frame_name(&name) && e.file_type().is_ok_and(|t| t.is_file()) {
+                        names.insert(name);
+                    }
+                }
+            }
+            Ok(names)
+        }
+    }
+}
+
+fn write_frames_record(dir: &Path, names: &std::collections::BTreeSet<String>) -> Result<()> {
+    let names: Vec<&String> = names.iter().collect();
+    motion::atomic::write_file(
+        &dir.join(FRAMES_RECORD),
+        serde_json::to_string(&names)?.as_bytes(),
+    )?;
+    Ok(())
+}
+
+/// Refuse, before anything changes, a file of someone else's where a frame of
+/// `frames` goes.
+fn check_no_foreign_frames(
+    dir: &Path,
+    frames: &[usize],
+    ours: &std::collections::BTreeSet<String>,
+) -> Result<()> {
+    for &f in frames {
+        let p = frame_file(dir, f);
+        let name = p
+            .file_name()
+            .unwrap_or_default()
+            .to_string_lossy()
+            .into_owned();
+        if std::fs::symlink_metadata(&p).is_ok() && !ours.contains(&name) {
+            anyhow::bail!(
+                "{}: is named like a rendered frame but was not written by neft render; nothing was changed (move it away, or render into another folder)",
+                p.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Remove what a render wrote into the frame folder `dir` (the frames its record
+/// lists, its skeleton file and temporary frames), for a scene that changed;
+/// anything else there (the user's) stays, and so does the folder.
+fn remove_rendered(dir: &Path, ours: &std::collections::BTreeSet<String>) -> Result<()> {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return Ok(());
     };
     for e in entries {
         let e = e.with_context(|| format!("reading {}", dir.display()))?;
         let name = e.file_name().to_string_lossy().into_owned();
-        let frame = name
-            .strip_prefix("frame_")
-            .and_then(|r| r.strip_suffix(".png"))
-            .is_some_and(|n| n.len() >= 4 && n.bytes().all(|b| b.is_ascii_digit()));
-        let ours = frame || name == SKELETON_FILE || name.starts_with(".frame_");
-        if ours && e.file_type().is_ok_and(|t| t.is_file()) {
+        let mine = ours.contains(&name) || name == SKELETON_FILE || name.starts_with(".frame_");
+        if mine && e.file_type().is_ok_and(|t| t.is_file()) {
             std::fs::remove_file(e.path())
                 .with_context(|| format!("removing stale {}", e.path().display()))?;
         }
     }
-    Ok(())
+    write_frames_record(dir, &Default::default())
 }
 
 /// The engine `--engine` asks for: `auto` is Blender where its Python module is installed.
@@ -422,18 +482,29 @@ fn render_clip(
     };
     let scene_text = manifest::to_pretty(&scene_doc)?;
     let scene_path = seq_dir.join("scene.json");
+    let legacy = scene_path.is_file();
+    // What each frame folder holds of ours, and no file of anyone else's where a
+    // frame goes: checked for every source before anything changes.
+    let mut ours = Vec::new();
+    for (s, frames) in clip.sources.iter().zip(clip_frames) {
+        let dir = seq_dir.join(s.kind);
+        let mine = rendered_frames(&dir, legacy)?;
+        check_no_foreign_frames(&dir, frames, &mine)?;
+        ours.push(mine);
+    }
     let same = std::fs::read_to_string(&scene_path)
         .map(|t| t == scene_text)
         .unwrap_or(false);
     if !same {
-        for s in &clip.sources {
-            remove_rendered(&seq_dir.join(s.kind))?;
+        for (s, mine) in clip.sources.iter().zip(ours.iter_mut()) {
+            remove_rendered(&seq_dir.join(s.kind), mine)?;
+            mine.clear();
         }
         motion::atomic::write_file(&scene_path, scene_text.as_bytes())?;
     }
     let bones = bones_of(clip);
     let mut kinds = BTreeMap::new();
-    for (s, frames) in clip.sources.iter().zip(clip_frames) {
+    for ((s, frames), mine) in clip.sources.iter().zip(clip_frames).zip(ours.iter_mut()) {
         let dir = seq_dir.join(s.kind);
         std::fs::create_dir_all(&dir)?;
         // Half-written frames of a killed run.
@@ -443,6 +514,13 @@ fn render_clip(
             .copied()
             .filter(|&f| !export::render::is_whole_frame(&frame_file(&dir, f), a.size))
             .collect();
+        // Recorded before they are written, so that a killed run's frames are
+        // still known as ours when it is rerun.
+        let before = mine.len();
+        mine.extend(todo.iter().map(|&f| format!("frame_{f:04}.png")));
+        if mine.len() != before || !dir.join(FRAMES_RECORD).is_file() {
+            write_frames_record(&dir, mine)?;
+        }
         let pb = bar(frames.len() as u64, &format!("{} {}", clip.name, s.kind));
         pb.set_position((frames.len() - todo.len()) as u64);
         let t = Instant::now();
