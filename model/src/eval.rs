@@ -120,7 +120,7 @@ pub fn predict_samples(
     let mut out = Vec::with_capacity(samples.len());
     for chunk in samples.chunks(64) {
         let (windows, _) = data::gather(seqs, chunk, cfg, false)?;
-        let fwd = net.forward(&windows, Mode::Eval, true)?;
+        let fwd = net.forward(&windows, Mode::Eval)?;
         let v = fwd.frames.flatten_all()?.to_vec1::<f32>()?;
         let per = cfg.subseq() * cfg.features;
         for (k, s) in chunk.iter().enumerate() {

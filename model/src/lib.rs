@@ -6,10 +6,11 @@
 //! Public: the network ([`Net`], [`Mode`]) and its configurations ([`config`]),
 //! [`Predictor`], [`train`], [`eval`], model folders ([`checkpoint`]), the
 //! dataset ([`data`]), the [`Figures`] a caller draws and [`runtime`], where callers
-//! choose threads and learn which units the products run on. `Net`'s fast/plain
-//! switch (`forward(.., fast)`), [`Net::gradients`], [`Net::force_unit`] and
-//! [`Net::set_eval_tiles`] are there so that tests and benchmarks can compare
-//! the two paths and the product units.
+//! choose threads and learn which units the products run on. The switches
+//! between the fast and the plain path and between product units
+//! (`Net::forward_with`, `Net::force_unit`, `Net::set_eval_tiles`,
+//! `train::part_gradients_with`) exist only with the `testing` feature, which
+//! this crate's tests turn on.
 //!
 //! Internal: `kernels` (matrix products, fused rows, the GCN engine) and `mt`
 //! (the protocol's numpy-equal draws). Dependencies point one way:
@@ -150,7 +151,7 @@ impl Predictor {
                 self.net.device(),
             )?);
         }
-        let fwd = self.net.forward(&windows, Mode::Eval, true)?;
+        let fwd = self.net.forward(&windows, Mode::Eval)?;
         let v = fwd.frames.flatten_all()?.to_vec1::<f32>()?;
         let per = v.len() / batch;
         let mut out = Vec::with_capacity(batch);

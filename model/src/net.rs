@@ -13,13 +13,15 @@ use crate::kernels::ops::{BatchStats, Dropout};
 use crate::kernels::unit::{self, Unit};
 use crate::rng::Rng;
 use anyhow::Context;
-use candle_core::{DType, Device, Tensor, Var, D};
+use candle_core::{Device, Tensor, Var, D};
+use params::{Params, Running};
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 mod fast;
 mod infer;
+mod params;
 mod plain;
 
 /// Orthonormal DCT-II matrix of size n: D[k, i] = w_k cos(π (i + ½) k / n).
@@ -61,10 +63,14 @@ pub struct Forward {
 
 pub struct Net {
     pub(crate) cfg: ModelConfig,
-    /// Trainable parameters by name (ordered).
+    /// Trainable parameters, layer by layer: what both paths read.
+    pub(crate) params: Params,
+    /// The same parameters by name, in name order (checkpoints, the optimizer,
+    /// gradients); derived from `params` at construction.
     pub(crate) vars: BTreeMap<String, Var>,
-    /// Batch-norm running statistics by name (`<layer>.running_mean|running_var`), not trained.
-    pub(crate) buffers: Mutex<BTreeMap<String, Vec<f32>>>,
+    /// Batch-norm running statistics per batch-normalised layer, in layer order
+    /// (not trained).
+    pub(crate) running: Mutex<Vec<Running>>,
     /// The GCN's parameters as plain arrays for the fast path; rebuilt after
     /// any parameter or statistics change (see [`Net::invalidate`]).
     gcn_cache: Mutex<Option<Arc<GcnWeights>>>,
@@ -81,95 +87,21 @@ pub struct Net {
     device: Device,
 }
 
-/// Names of the GCN's graph-convolution layers followed by batch norm, in order.
-fn bn_layers(stages: usize) -> Vec<String> {
-    let mut v = vec!["gcn.in".to_string()];
-    for s in 0..stages {
-        v.push(format!("gcn.b{s}.1"));
-        v.push(format!("gcn.b{s}.2"));
-    }
-    v
-}
-
 impl Net {
     /// A freshly initialised network (PyTorch's default initialisations: graph
     /// convolutions uniform ±1/√out, convolutions uniform ±1/√fan_in, BN γ=1, β=0).
     pub fn new(cfg: &ModelConfig, seed: u64) -> anyhow::Result<Net> {
         cfg.validate()?;
-        let mut rng = Rng::new(seed ^ 0x0005_eed0_f9e7);
-        let dev = Device::Cpu;
-        let mut vars = BTreeMap::new();
-        let mut uniform =
-            |name: &str, shape: &[usize], bound: f64, rng: &mut Rng| -> anyhow::Result<()> {
-                let n: usize = shape.iter().product();
-                let v: Vec<f32> = (0..n)
-                    .map(|_| ((rng.next_f64() * 2.0 - 1.0) * bound) as f32)
-                    .collect();
-                vars.insert(
-                    name.to_string(),
-                    Var::from_tensor(&Tensor::from_vec(v, shape, &dev)?)?,
-                );
-                Ok(())
-            };
-        let (c, h, f) = (cfg.conv_channels, cfg.hidden, cfg.features);
-        for part in ["key", "query"] {
-            let fan1 = f * CONV_K1;
-            uniform(
-                &format!("att.{part}.w1"),
-                &[fan1, c],
-                1.0 / (fan1 as f64).sqrt(),
-                &mut rng,
-            )?;
-            let fan2 = c * CONV_K2;
-            uniform(
-                &format!("att.{part}.w2"),
-                &[fan2, c],
-                1.0 / (fan2 as f64).sqrt(),
-                &mut rng,
-            )?;
-        }
-        let nodes = cfg.nodes();
-        let fin = 2 * cfg.dct_n;
-        let mut gc = |name: &str, i: usize, o: usize, rng: &mut Rng| -> anyhow::Result<()> {
-            let s = 1.0 / (o as f64).sqrt();
-            uniform(&format!("{name}.w"), &[i, o], s, rng)?;
-            uniform(&format!("{name}.a"), &[nodes, nodes], s, rng)?;
-            uniform(&format!("{name}.b"), &[1, o], s, rng)
+        let mut fresh = params::Fresh {
+            rng: Rng::new(seed ^ 0x0005_eed0_f9e7),
+            device: Device::Cpu,
         };
-        gc("gcn.in", fin, h, &mut rng)?;
-        for s in 0..cfg.stages {
-            gc(&format!("gcn.b{s}.1"), h, h, &mut rng)?;
-            gc(&format!("gcn.b{s}.2"), h, h, &mut rng)?;
-        }
-        gc("gcn.out", h, fin, &mut rng)?;
-        let mut buffers = BTreeMap::new();
-        for l in bn_layers(cfg.stages) {
-            let n = nodes * h;
-            vars.insert(
-                format!("{l}.bn.gamma"),
-                Var::from_tensor(&Tensor::ones((nodes, h), DType::F32, &dev)?)?,
-            );
-            vars.insert(
-                format!("{l}.bn.beta"),
-                Var::from_tensor(&Tensor::zeros((nodes, h), DType::F32, &dev)?)?,
-            );
-            buffers.insert(format!("{l}.bn.running_mean"), vec![0f32; n]);
-            buffers.insert(format!("{l}.bn.running_var"), vec![1f32; n]);
-        }
-        if cfg.fusion == Fusion::Attend && cfg.windows > 1 {
-            vars.insert(
-                "att.alpha".into(),
-                Var::from_tensor(&Tensor::zeros(cfg.windows, DType::F32, &dev)?)?,
-            );
-        }
-        Self::assemble(cfg.clone(), vars, buffers)
+        let params = Params::build(cfg, &mut fresh)?;
+        let running = Params::build_running(cfg, &mut fresh)?;
+        Self::assemble(cfg.clone(), params, running)
     }
 
-    fn assemble(
-        cfg: ModelConfig,
-        vars: BTreeMap<String, Var>,
-        buffers: BTreeMap<String, Vec<f32>>,
-    ) -> anyhow::Result<Net> {
+    fn assemble(cfg: ModelConfig, params: Params, running: Vec<Running>) -> anyhow::Result<Net> {
         let dev = Device::Cpu;
         let t = cfg.subseq();
         // Without the DCT (an ablation) its matrix is the identity: the values,
@@ -193,8 +125,9 @@ impl Net {
             dct: Tensor::from_vec(dct, (cfg.dct_n, t), &dev)?,
             idct: Tensor::from_vec(idct, (t, cfg.dct_n), &dev)?,
             cfg,
-            vars,
-            buffers: Mutex::new(buffers),
+            vars: params.named(),
+            params,
+            running: Mutex::new(running),
             gcn_cache: Mutex::new(None),
             att_cache: Mutex::new(None),
             pool: Arc::new(BufferPool::default()),
@@ -214,15 +147,11 @@ impl Net {
         if device.same_device(&self.device) {
             return Ok(self);
         }
-        let mut vars = BTreeMap::new();
-        for (k, v) in &self.vars {
-            vars.insert(
-                k.clone(),
-                Var::from_tensor(&v.as_tensor().to_device(device)?)?,
-            );
-        }
-        let buffers = self.buffers.into_inner().unwrap();
-        let mut net = Self::assemble(self.cfg, vars, buffers)?;
+        let params = self
+            .params
+            .try_map(&|v| Ok(Var::from_tensor(&v.as_tensor().to_device(device)?)?))?;
+        let running = self.running.into_inner().unwrap();
+        let mut net = Self::assemble(self.cfg, params, running)?;
         net.dct = net.dct.to_device(device)?;
         net.idct = net.idct.to_device(device)?;
         net.device = device.clone();
@@ -235,43 +164,17 @@ impl Net {
         cfg: &ModelConfig,
         tensors: &BTreeMap<String, Tensor>,
     ) -> anyhow::Result<Net> {
-        let template = Net::new(cfg, 0)?;
-        let mut vars = BTreeMap::new();
-        for (name, v) in &template.vars {
-            let t = tensors
-                .get(name)
-                .with_context(|| format!("weights lack tensor `{name}` required by the config"))?;
-            anyhow::ensure!(
-                t.dims() == v.dims(),
-                "tensor `{name}` has shape {:?} but the config needs {:?}",
-                t.dims(),
-                v.dims()
-            );
-            vars.insert(name.clone(), Var::from_tensor(&t.to_dtype(DType::F32)?)?);
+        cfg.validate()?;
+        let mut saved = params::Saved {
+            tensors,
+            used: Default::default(),
+        };
+        let params = Params::build(cfg, &mut saved)?;
+        let running = Params::build_running(cfg, &mut saved)?;
+        if let Some(name) = saved.unused() {
+            anyhow::bail!("weights hold tensor `{name}` that the config does not use");
         }
-        let mut buffers = BTreeMap::new();
-        for (name, b) in template.buffers.lock().unwrap().iter() {
-            let t = tensors
-                .get(name)
-                .with_context(|| format!("weights lack tensor `{name}` required by the config"))?;
-            anyhow::ensure!(
-                t.elem_count() == b.len(),
-                "tensor `{name}` has {} values but the config needs {}",
-                t.elem_count(),
-                b.len()
-            );
-            buffers.insert(
-                name.clone(),
-                t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?,
-            );
-        }
-        for name in tensors.keys() {
-            anyhow::ensure!(
-                vars.contains_key(name) || buffers.contains_key(name),
-                "weights hold tensor `{name}` that the config does not use"
-            );
-        }
-        Self::assemble(cfg.clone(), vars, buffers)
+        Self::assemble(cfg.clone(), params, running)
     }
 
     /// All tensors to save: parameters and running statistics.
@@ -280,12 +183,18 @@ impl Net {
         for (k, v) in &self.vars {
             out.insert(k.clone(), v.as_tensor().to_device(&Device::Cpu)?);
         }
-        let nodes = self.cfg.nodes();
-        for (k, b) in self.buffers.lock().unwrap().iter() {
-            out.insert(
-                k.clone(),
-                Tensor::from_vec(b.clone(), (nodes, self.cfg.hidden), &Device::Cpu)?,
-            );
+        let shape = (self.cfg.nodes(), self.cfg.hidden);
+        let running = self.running.lock().unwrap();
+        for (l, r) in params::bn_layer_names(self.cfg.stages)
+            .iter()
+            .zip(running.iter())
+        {
+            for (which, values) in [("running_mean", &r.mean), ("running_var", &r.var)] {
+                out.insert(
+                    format!("{l}.bn.{which}"),
+                    Tensor::from_vec(values.clone(), shape, &Device::Cpu)?,
+                );
+            }
         }
         Ok(out)
     }
@@ -308,21 +217,14 @@ impl Net {
         &self.device
     }
 
-    fn var(&self, name: &str) -> &Tensor {
-        self.vars
-            .get(name)
-            .unwrap_or_else(|| panic!("parameter {name}"))
-            .as_tensor()
-    }
-
     /// Update running statistics from the batch statistics of one step (PyTorch's
     /// rule: momentum 0.1, unbiased variance). With data-parallel workers each
     /// worker normalises by its own part's statistics; the parts' statistics are
     /// averaged here.
     pub fn update_running(&self, parts: &[Vec<BatchStats>]) {
         self.invalidate();
-        let mut buf = self.buffers.lock().unwrap();
-        for (li, l) in bn_layers(self.cfg.stages).iter().enumerate() {
+        let mut running = self.running.lock().unwrap();
+        for (li, r) in running.iter_mut().enumerate() {
             let k = parts.len() as f32;
             let mut mean = vec![0f32; parts[0][li].mean.len()];
             let mut var = vec![0f32; mean.len()];
@@ -334,12 +236,12 @@ impl Net {
                     var[i] += s.var[i] * unbias / k;
                 }
             }
-            let rm = buf.get_mut(&format!("{l}.bn.running_mean")).unwrap();
-            rm.iter_mut()
+            r.mean
+                .iter_mut()
                 .zip(&mean)
                 .for_each(|(r, m)| *r = 0.9 * *r + 0.1 * m);
-            let rv = buf.get_mut(&format!("{l}.bn.running_var")).unwrap();
-            rv.iter_mut()
+            r.var
+                .iter_mut()
                 .zip(&var)
                 .for_each(|(r, v)| *r = 0.9 * *r + 0.1 * v);
         }
@@ -377,9 +279,14 @@ impl Net {
 
     /// Two convolutions (k6, k5, no bias) + ReLU over time-major frames [B, L, C]
     /// as im2col matmuls; returns [B, L − 9, channels].
-    fn conv_stack(&self, x: &Tensor, part: &str, fast: bool) -> anyhow::Result<Tensor> {
+    fn conv_stack(
+        &self,
+        x: &Tensor,
+        part: &params::ConvStack,
+        fast: bool,
+    ) -> anyhow::Result<Tensor> {
         let mut h = x.contiguous()?;
-        for (k, w) in [(CONV_K1, "w1"), (CONV_K2, "w2")] {
+        for (k, w) in [(CONV_K1, &part.w1), (CONV_K2, &part.w2)] {
             let (b, l, c) = h.dims3()?;
             let lo = l + 1 - k;
             let col = if fast {
@@ -391,7 +298,7 @@ impl Net {
                 Tensor::cat(&cols, 2)?
             };
             let col = col.reshape((b * lo, k * c))?;
-            let wt = self.var(&format!("att.{part}.{w}"));
+            let wt = w.as_tensor();
             let unit = self.product_unit();
             let prod = if fast && unit != Unit::F32 {
                 col.apply_op2(wt, crate::kernels::bf16::Matmul { unit })?
@@ -431,7 +338,11 @@ impl Net {
         fast: bool,
     ) -> anyhow::Result<(Tensor, Tensor)> {
         let cfg = &self.cfg;
-        let key = self.conv_stack(&x.narrow(1, 0, cfg.history - cfg.future)?, "key", fast)?;
+        let key = self.conv_stack(
+            &x.narrow(1, 0, cfg.history - cfg.future)?,
+            &self.params.key,
+            fast,
+        )?;
         let score = (key.matmul(&query.transpose(1, 2)?)? + 1e-15)?;
         let att = score.broadcast_div(&score.sum_keepdim(1)?)?;
         let (b, _, c) = x.dims3()?;
@@ -466,8 +377,13 @@ impl Net {
             w.len()
         );
         let h = cfg.history;
-        let query_of =
-            |x: &Tensor| self.conv_stack(&x.narrow(1, h - cfg.kernel, cfg.kernel)?, "query", fast);
+        let query_of = |x: &Tensor| {
+            self.conv_stack(
+                &x.narrow(1, h - cfg.kernel, cfg.kernel)?,
+                &self.params.query,
+                fast,
+            )
+        };
         let per_window = |x: &Tensor, q: &Tensor| -> anyhow::Result<Tensor> {
             let (_, s) = self.attend(x, q, fast)?;
             Ok(s)
@@ -481,7 +397,7 @@ impl Net {
             Tensor::cat(&blocks, 2)? // nodes: window 0's 66 first
         } else {
             let q = query_of(&w[0])?;
-            let alpha = candle_nn::ops::softmax(self.var("att.alpha"), 0)?;
+            let alpha = candle_nn::ops::softmax(self.alpha()?, 0)?;
             let mut mixed: Option<Tensor> = None;
             for (i, x) in w.iter().enumerate() {
                 let s = per_window(x, &q)?.broadcast_mul(&alpha.narrow(0, i, 1)?)?;
@@ -537,7 +453,8 @@ impl Net {
 
     /// Whether evaluation-mode GCN products may use the AMX tile unit (default:
     /// yes; used only where [`crate::runtime::amx_available`]). Off, they run on the
-    /// vector units.
+    /// vector units (tests compare the two).
+    #[cfg(any(test, feature = "testing"))]
     pub fn set_eval_tiles(&self, tiles: bool) {
         self.eval_tiles.store(tiles, Ordering::Relaxed);
     }
@@ -551,6 +468,7 @@ impl Net {
 
     /// bf16 products on `unit` (or the best unit below it that this CPU has):
     /// for tests and comparisons of the units.
+    #[cfg(any(test, feature = "testing"))]
     pub fn force_unit(&self, unit: Unit) {
         let unit = [unit, Unit::Avx512Bf16, Unit::F32]
             .into_iter()
@@ -573,13 +491,45 @@ impl Net {
         self.eval_tiles.load(Ordering::Relaxed) && unit::amx_available()
     }
 
-    fn values(&self, name: &str) -> anyhow::Result<Vec<f32>> {
-        Ok(self.var(name).flatten_all()?.to_vec1::<f32>()?)
+    fn values(var: &Var) -> anyhow::Result<Vec<f32>> {
+        Ok(var.as_tensor().flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    /// The `attend` fusion's window logits.
+    fn alpha(&self) -> anyhow::Result<&Tensor> {
+        Ok(self
+            .params
+            .alpha
+            .as_ref()
+            .context("the attend fusion of more than one window has no window weights")?
+            .as_tensor())
     }
 
     /// Forward pass. `windows[i]` = window i (0 = current) as [B, ≥history, 66]
     /// frames, oldest first; only the first `history` frames of each are used.
-    pub fn forward(&self, windows: &[Tensor], mode: Mode, fast: bool) -> anyhow::Result<Forward> {
+    /// The fast path on the CPU, the plain path elsewhere.
+    pub fn forward(&self, windows: &[Tensor], mode: Mode) -> anyhow::Result<Forward> {
+        self.forward_path(windows, mode, true)
+    }
+
+    /// [`Net::forward`] on the path chosen: `fast: false` is the plain path
+    /// everywhere (tests compare the two).
+    #[cfg(any(test, feature = "testing"))]
+    pub fn forward_with(
+        &self,
+        windows: &[Tensor],
+        mode: Mode,
+        fast: bool,
+    ) -> anyhow::Result<Forward> {
+        self.forward_path(windows, mode, fast)
+    }
+
+    pub(crate) fn forward_path(
+        &self,
+        windows: &[Tensor],
+        mode: Mode,
+        fast: bool,
+    ) -> anyhow::Result<Forward> {
         let fast = fast && self.device.is_cpu();
         let windows: Vec<Tensor> = windows
             .iter()

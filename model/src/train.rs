@@ -152,10 +152,34 @@ pub fn part_gradients(
     part: &[Sample],
     batch_offset: usize,
     seed: u64,
+) -> anyhow::Result<PartResult> {
+    part_gradients_path(net, seqs, part, batch_offset, seed, true)
+}
+
+/// [`part_gradients`] on the path chosen (`fast: false`: the plain path; tests
+/// compare the two).
+#[cfg(any(test, feature = "testing"))]
+pub fn part_gradients_with(
+    net: &Net,
+    seqs: &[Sequence],
+    part: &[Sample],
+    batch_offset: usize,
+    seed: u64,
+    fast: bool,
+) -> anyhow::Result<PartResult> {
+    part_gradients_path(net, seqs, part, batch_offset, seed, fast)
+}
+
+fn part_gradients_path(
+    net: &Net,
+    seqs: &[Sequence],
+    part: &[Sample],
+    batch_offset: usize,
+    seed: u64,
     fast: bool,
 ) -> anyhow::Result<PartResult> {
     let (windows, target) = data::gather(seqs, part, &net.cfg, true)?;
-    let fwd = net.forward(&windows, Mode::Train { seed, batch_offset }, fast)?;
+    let fwd = net.forward_path(&windows, Mode::Train { seed, batch_offset }, fast)?;
     let target = target.as_ref().unwrap().to_device(net.device())?;
     let loss = mpjpe_loss(&fwd.frames, &target)?;
     let grads = loss.backward()?;
@@ -194,12 +218,12 @@ pub fn batch_gradients(
             use rayon::prelude::*;
             parts
                 .par_iter()
-                .map(|(off, p)| part_gradients(net, seqs, p, *off, seed, true))
+                .map(|(off, p)| part_gradients(net, seqs, p, *off, seed))
                 .collect()
         }),
         _ => parts
             .iter()
-            .map(|(off, p)| part_gradients(net, seqs, p, *off, seed, true))
+            .map(|(off, p)| part_gradients(net, seqs, p, *off, seed))
             .collect(),
     };
     let results: Vec<PartResult> = results.into_iter().collect::<anyhow::Result<_>>()?;

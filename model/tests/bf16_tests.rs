@@ -165,7 +165,7 @@ fn bf16_predictions_stay_close_to_f32() {
     let x = candle_core::Tensor::from_vec(walk, (3, cfg.history, 66), &candle_core::Device::Cpu)
         .unwrap();
     let predict = |net: &Net| -> Vec<f32> {
-        net.forward(std::slice::from_ref(&x), model::Mode::Eval, true)
+        net.forward_with(std::slice::from_ref(&x), model::Mode::Eval, true)
             .unwrap()
             .frames
             .flatten_all()

@@ -173,7 +173,7 @@ fn forward_is_bitwise_repeatable() {
             .collect();
         let (w, _) = model::data::gather(&seqs, &samples, &cfg, false).unwrap();
         let first = net
-            .forward(&w, model::Mode::Eval, true)
+            .forward_with(&w, model::Mode::Eval, true)
             .unwrap()
             .frames
             .flatten_all()
@@ -182,7 +182,7 @@ fn forward_is_bitwise_repeatable() {
             .unwrap();
         for _ in 0..10 {
             let again = net
-                .forward(&w, model::Mode::Eval, true)
+                .forward_with(&w, model::Mode::Eval, true)
                 .unwrap()
                 .frames
                 .flatten_all()

@@ -3,7 +3,7 @@ mod common;
 use common::*;
 use model::data::{self, Sample};
 use model::net::{mpjpe_loss, Mode, Net};
-use model::train::{batch_gradients, part_gradients, TrainConfig, TrainInputs};
+use model::train::{batch_gradients, part_gradients_with, TrainConfig, TrainInputs};
 use model::{Fusion, ModelConfig};
 
 #[test]
@@ -89,8 +89,8 @@ fn fast_path_matches_plain_path() {
             seed: 99,
             batch_offset: 0,
         };
-        let f = net.forward(&w, mode, true).unwrap();
-        let p = net.forward(&w, mode, false).unwrap();
+        let f = net.forward_with(&w, mode, true).unwrap();
+        let p = net.forward_with(&w, mode, false).unwrap();
         let fv = f.frames.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let pv = p.frames.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert!(
@@ -137,7 +137,7 @@ fn fast_path_matches_plain_path() {
         // Non-trivial running statistics, then evaluation mode.
         net.update_running(&[f.stats]);
         let eval = |w: &[candle_core::Tensor], fast: bool| -> Vec<f32> {
-            net.forward(w, Mode::Eval, fast)
+            net.forward_with(w, Mode::Eval, fast)
                 .unwrap()
                 .frames
                 .flatten_all()
@@ -203,7 +203,7 @@ fn tile_path_keeps_paper_size_predictions() {
         for input in [&single, &w] {
             let eval = |tiles: bool| -> Vec<f32> {
                 net.set_eval_tiles(tiles);
-                net.forward(input, Mode::Eval, true)
+                net.forward_with(input, Mode::Eval, true)
                     .unwrap()
                     .frames
                     .flatten_all()
@@ -249,8 +249,8 @@ fn data_parallel_matches_plain_parts() {
     assert_eq!(loss, loss2);
     assert_eq!(g, g2);
     assert_eq!(stats.len(), 2);
-    let a = part_gradients(&net, &seqs, &batch[..5], 0, 42, true).unwrap();
-    let b = part_gradients(&net, &seqs, &batch[5..], 5, 42, true).unwrap();
+    let a = part_gradients_with(&net, &seqs, &batch[..5], 0, 42, true).unwrap();
+    let b = part_gradients_with(&net, &seqs, &batch[5..], 5, 42, true).unwrap();
     assert!(((a.loss + b.loss) / 2.0 - loss).abs() / loss < 1e-6);
     let global = g
         .iter()
@@ -302,13 +302,13 @@ fn finite_difference_gradient_check() {
             batch_offset: 0,
         };
         let loss_of = |net: &Net| -> f64 {
-            let f = net.forward(&w, mode, true).unwrap();
+            let f = net.forward_with(&w, mode, true).unwrap();
             mpjpe_loss(&f.frames, &t)
                 .unwrap()
                 .to_scalar::<f32>()
                 .unwrap() as f64
         };
-        let f = net.forward(&w, mode, true).unwrap();
+        let f = net.forward_with(&w, mode, true).unwrap();
         let store = mpjpe_loss(&f.frames, &t).unwrap().backward().unwrap();
         let all_grads = net.gradients(&f, &store).unwrap();
         let mut checked = 0;
@@ -504,7 +504,7 @@ fn save_load_gives_identical_outputs() {
         let back = cfg.history_frames(40.0) - cfg.history;
         let (w, _) = windows_of(&seqs, &cfg, &[back, back + 40]);
         let f = net
-            .forward(
+            .forward_with(
                 &w,
                 Mode::Train {
                     seed: 3,
@@ -519,7 +519,7 @@ fn save_load_gives_identical_outputs() {
         let loaded = model::checkpoint::load_model(&dir.path().join("m")).unwrap();
         assert_eq!(*loaded.config(), cfg);
         let a = net
-            .forward(&w, Mode::Eval, true)
+            .forward_with(&w, Mode::Eval, true)
             .unwrap()
             .frames
             .flatten_all()
@@ -527,7 +527,7 @@ fn save_load_gives_identical_outputs() {
             .to_vec1::<f32>()
             .unwrap();
         let b = loaded
-            .forward(&w, Mode::Eval, true)
+            .forward_with(&w, Mode::Eval, true)
             .unwrap()
             .frames
             .flatten_all()
@@ -579,7 +579,7 @@ fn stack_gate_and_control() {
     let (w, _) = windows_of(&seqs, &cfg, &[back]);
     let run = |c: &ModelConfig| {
         let net = Net::new(c, 4).unwrap();
-        net.forward(&w, Mode::Eval, true)
+        net.forward_with(&w, Mode::Eval, true)
             .unwrap()
             .frames
             .flatten_all()
@@ -625,7 +625,7 @@ fn fast_and_plain_training_follow_the_same_loss_curve() {
                 })
                 .collect();
             for (k, fast) in [true, false].into_iter().enumerate() {
-                let r = part_gradients(&nets[k], &seqs, &batch, 0, step as u64, fast).unwrap();
+                let r = part_gradients_with(&nets[k], &seqs, &batch, 0, step as u64, fast).unwrap();
                 let mut g = r.grads;
                 model::train::clip_global_norm(&mut g, 1.0);
                 adams[k].update(&nets[k], &g, 5e-4).unwrap();
@@ -726,7 +726,7 @@ fn exact_prediction_keeps_gradients_finite() {
         batch_offset: 0,
     };
     for fast in [true, false] {
-        let f = net.forward(&w, mode, fast).unwrap();
+        let f = net.forward_with(&w, mode, fast).unwrap();
         let (b, frames, feats) = f.frames.dims3().unwrap();
         // Sample 2, observed frame 3, joint 7: target := prediction.
         let pv = f.frames.flatten_all().unwrap().to_vec1::<f32>().unwrap();

@@ -1,7 +1,7 @@
 //! The fast path's graph network: the GCN's parameters as plain arrays for the
 //! kernels, the GCN as one op, and the gradients it hands back.
 
-use super::{bn_layers, Forward, Mode, Net};
+use super::{Forward, Mode, Net};
 use crate::kernels::gcn::{GcnGrads, GcnTrain, GcnWeights};
 use crate::kernels::ops::{BatchStats, BN_EPS};
 use anyhow::Context;
@@ -17,52 +17,50 @@ impl Net {
         }
         let cfg = &self.cfg;
         let (h, fx) = (cfg.hidden, 2 * cfg.dct_n);
-        let mut names = bn_layers(cfg.stages);
-        names.push("gcn.out".into());
-        let buf = self.buffers.lock().unwrap();
-        let mut layers = Vec::with_capacity(names.len());
-        for (i, name) in names.iter().enumerate() {
+        let running = self.running.lock().unwrap();
+        let typed = self.params.gcn.layers();
+        let mut layers = Vec::with_capacity(typed.len());
+        for (i, (name, gc, bn)) in typed.into_iter().enumerate() {
             let fin = if i == 0 { fx } else { h };
-            let last = i + 1 == names.len();
-            let fout = if last { fx } else { h };
-            let b = self.values(&format!("{name}.b"))?;
-            let bn = if last {
-                None
-            } else {
-                let gamma = self.values(&format!("{name}.bn.gamma"))?;
-                let beta = self.values(&format!("{name}.bn.beta"))?;
-                let rm = &buf[&format!("{name}.bn.running_mean")];
-                let rv = &buf[&format!("{name}.bn.running_var")];
-                let scale: Vec<f32> = gamma
-                    .iter()
-                    .zip(rv)
-                    .map(|(g, v)| g / (v + BN_EPS).sqrt())
-                    .collect();
-                let shift: Vec<f32> = beta
-                    .iter()
-                    .zip(rm)
-                    .zip(&scale)
-                    .enumerate()
-                    .map(|(k, ((be, m), sc))| be + (b[k % fout] - m) * sc)
-                    .collect();
-                Some(crate::kernels::gcn::BnParams {
-                    gamma,
-                    beta,
-                    scale,
-                    shift,
-                })
+            let fout = if bn.is_none() { fx } else { h };
+            let b = Net::values(&gc.b)?;
+            let bn = match bn {
+                None => None,
+                Some(bn) => {
+                    let gamma = Net::values(&bn.gamma)?;
+                    let beta = Net::values(&bn.beta)?;
+                    let r = &running[i];
+                    let scale: Vec<f32> = gamma
+                        .iter()
+                        .zip(&r.var)
+                        .map(|(g, v)| g / (v + BN_EPS).sqrt())
+                        .collect();
+                    let shift: Vec<f32> = beta
+                        .iter()
+                        .zip(&r.mean)
+                        .zip(&scale)
+                        .enumerate()
+                        .map(|(k, ((be, m), sc))| be + (b[k % fout] - m) * sc)
+                        .collect();
+                    Some(crate::kernels::gcn::BnParams {
+                        gamma,
+                        beta,
+                        scale,
+                        shift,
+                    })
+                }
             };
             layers.push(crate::kernels::gcn::Layer {
-                name: name.clone(),
+                name,
                 fin,
                 fout,
-                w: self.values(&format!("{name}.w"))?,
-                a: self.values(&format!("{name}.a"))?,
+                w: Net::values(&gc.w)?,
+                a: Net::values(&gc.a)?,
                 b,
                 bn,
             });
         }
-        drop(buf);
+        drop(running);
         let w = Arc::new(GcnWeights::new(cfg.nodes(), cfg.stages, layers));
         *self.gcn_cache.lock().unwrap() = Some(w.clone());
         Ok(w)

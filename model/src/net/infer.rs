@@ -29,13 +29,19 @@ impl Net {
             return Ok(w.clone());
         }
         let alpha = if self.cfg.fusion == Fusion::Attend && self.cfg.windows > 1 {
-            candle_nn::ops::softmax(self.var("att.alpha"), 0)?.to_vec1::<f32>()?
+            candle_nn::ops::softmax(self.alpha()?, 0)?.to_vec1::<f32>()?
         } else {
             Vec::new()
         };
         let w = Arc::new(AttentionWeights {
-            key: [self.values("att.key.w1")?, self.values("att.key.w2")?],
-            query: [self.values("att.query.w1")?, self.values("att.query.w2")?],
+            key: [
+                Net::values(&self.params.key.w1)?,
+                Net::values(&self.params.key.w2)?,
+            ],
+            query: [
+                Net::values(&self.params.query.w1)?,
+                Net::values(&self.params.query.w2)?,
+            ],
             alpha,
             dct: self.dct.flatten_all()?.to_vec1::<f32>()?,
             idct: self.idct.flatten_all()?.to_vec1::<f32>()?,

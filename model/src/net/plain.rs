@@ -1,13 +1,13 @@
 //! The plain path's graph network: stock candle ops, batch-major, op for op as
-//! the reference writes it, one candle module per layer built from a
-//! `VarBuilder` over the network's parameters.
+//! the reference writes it, one candle module per layer over the network's
+//! typed parameters (the tensors are the variables' own, so gradients reach
+//! them).
 
+use super::params::{self, Running};
 use super::{Mode, Net};
 use crate::config::ModelConfig;
 use crate::kernels::ops::{BatchStats, Dropout, BN_EPS};
-use candle_core::{DType, Module, Tensor};
-use candle_nn::VarBuilder;
-use std::collections::BTreeMap;
+use candle_core::{Module, Tensor};
 
 /// Graph convolution on batch-major h [B, N, F]: H·W, then A·, plus bias.
 struct GraphConv {
@@ -17,12 +17,12 @@ struct GraphConv {
 }
 
 impl GraphConv {
-    fn new(vb: VarBuilder, fin: usize, fout: usize, nodes: usize) -> candle_core::Result<Self> {
-        Ok(GraphConv {
-            w: vb.get((fin, fout), "w")?,
-            a: vb.get((nodes, nodes), "a")?,
-            b: vb.get((1, fout), "b")?,
-        })
+    fn new(p: &params::GraphConv) -> Self {
+        GraphConv {
+            w: p.w.as_tensor().clone(),
+            a: p.a.as_tensor().clone(),
+            b: p.b.as_tensor().clone(),
+        }
     }
 }
 
@@ -44,27 +44,25 @@ struct BatchNormTanh {
 }
 
 impl BatchNormTanh {
-    /// `buffers`: the running statistics by name, where the forward uses them.
+    /// `running`: the layer's running statistics, where the forward uses them.
     fn new(
-        vb: VarBuilder,
+        p: &params::BatchNorm,
         nodes: usize,
         features: usize,
-        buffers: Option<&BTreeMap<String, Vec<f32>>>,
+        running: Option<&Running>,
     ) -> anyhow::Result<Self> {
         let shape = (nodes, features);
-        let running = match buffers {
-            Some(buf) => {
-                let stat = |which: &str| -> anyhow::Result<Tensor> {
-                    let name = format!("{}.{which}", vb.prefix());
-                    Ok(Tensor::from_vec(buf[&name].clone(), shape, vb.device())?)
-                };
-                Some((stat("running_mean")?, stat("running_var")?))
-            }
+        let gamma = p.gamma.as_tensor().clone();
+        let running = match running {
+            Some(r) => Some((
+                Tensor::from_vec(r.mean.clone(), shape, gamma.device())?,
+                Tensor::from_vec(r.var.clone(), shape, gamma.device())?,
+            )),
             None => None,
         };
         Ok(BatchNormTanh {
-            gamma: vb.get(shape, "gamma")?,
-            beta: vb.get(shape, "beta")?,
+            gamma,
+            beta: p.beta.as_tensor().clone(),
             running,
         })
     }
@@ -113,15 +111,14 @@ struct GraphConvBn {
 
 impl GraphConvBn {
     fn new(
-        vb: VarBuilder,
-        fin: usize,
-        fout: usize,
+        p: &params::GraphConvBn,
         nodes: usize,
-        buffers: Option<&BTreeMap<String, Vec<f32>>>,
+        features: usize,
+        running: Option<&Running>,
     ) -> anyhow::Result<Self> {
         Ok(GraphConvBn {
-            gc: GraphConv::new(vb.clone(), fin, fout, nodes)?,
-            bn: BatchNormTanh::new(vb.pp("bn"), nodes, fout, buffers)?,
+            gc: GraphConv::new(&p.gc),
+            bn: BatchNormTanh::new(&p.bn, nodes, features, running)?,
         })
     }
 
@@ -146,24 +143,30 @@ struct Gcn {
 }
 
 impl Gcn {
+    /// `running`: every batch-norm layer's running statistics, in layer order,
+    /// where the forward uses them (evaluation).
     fn new(
-        vb: VarBuilder,
+        p: &params::Gcn,
         cfg: &ModelConfig,
-        buffers: Option<&BTreeMap<String, Vec<f32>>>,
+        running: Option<&[Running]>,
     ) -> anyhow::Result<Self> {
-        let (nodes, fin, h) = (cfg.nodes(), 2 * cfg.dct_n, cfg.hidden);
-        let blocks = (0..cfg.stages)
-            .map(|s| -> anyhow::Result<[GraphConvBn; 2]> {
-                let layer = |part: usize| {
-                    GraphConvBn::new(vb.pp(format!("b{s}.{part}")), h, h, nodes, buffers)
-                };
-                Ok([layer(1)?, layer(2)?])
+        let (nodes, h) = (cfg.nodes(), cfg.hidden);
+        let stat = |layer: usize| running.map(|r| &r[layer]);
+        let blocks = p
+            .blocks
+            .iter()
+            .enumerate()
+            .map(|(s, [a, b])| -> anyhow::Result<[GraphConvBn; 2]> {
+                Ok([
+                    GraphConvBn::new(a, nodes, h, stat(1 + 2 * s))?,
+                    GraphConvBn::new(b, nodes, h, stat(2 + 2 * s))?,
+                ])
             })
             .collect::<anyhow::Result<_>>()?;
         Ok(Gcn {
-            input: GraphConvBn::new(vb.pp("in"), fin, h, nodes, buffers)?,
+            input: GraphConvBn::new(&p.input, nodes, h, stat(0))?,
             blocks,
-            output: GraphConv::new(vb.pp("out"), h, fin, nodes)?,
+            output: GraphConv::new(&p.output),
             features: cfg.features,
             dct_n: cfg.dct_n,
         })
@@ -198,27 +201,16 @@ impl Gcn {
 }
 
 impl Net {
-    /// The parameters as a `VarBuilder` (the tensors are the variables' own, so
-    /// gradients reach them).
-    fn var_builder(&self) -> VarBuilder<'static> {
-        let ts = self
-            .vars
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-            .collect();
-        VarBuilder::from_tensors(ts, DType::F32, &self.device)
-    }
-
     pub(super) fn gcn_plain(
         &self,
         x: &Tensor,
         mode: Mode,
         stats: &mut Vec<BatchStats>,
     ) -> anyhow::Result<Tensor> {
-        let buffers = self.buffers.lock().unwrap();
-        let running = matches!(mode, Mode::Eval).then_some(&*buffers);
-        let gcn = Gcn::new(self.var_builder().pp("gcn"), &self.cfg, running)?;
-        drop(buffers);
+        let running = self.running.lock().unwrap();
+        let used = matches!(mode, Mode::Eval).then_some(running.as_slice());
+        let gcn = Gcn::new(&self.params.gcn, &self.cfg, used)?;
+        drop(running);
         gcn.forward(x, |layer| self.layer_dropout(mode, layer), stats)
     }
 }
