@@ -664,3 +664,54 @@ fn a_clip_beyond_the_render_bound_is_refused() {
     );
     assert!(!out.exists());
 }
+
+/// A valid straight chain of 200 joints (End Site outside the joint count) is a
+/// figure like any other: rendered, no "non-finite joint positions", no
+/// marker-only folder left.
+#[test]
+fn a_straight_chain_of_200_joints_renders() {
+    let dir = tempfile::tempdir().unwrap();
+    let n = 200;
+    let mut t = String::from("HIERARCHY\nROOT j0\n{\n  OFFSET 0 0 0\n  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n");
+    for i in 1..n {
+        t += &format!(
+            "JOINT j{i}\n{{\n  OFFSET 0 1 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n"
+        );
+    }
+    t += "End Site\n{\n  OFFSET 0 1 0\n}\n";
+    t += &"}\n".repeat(n);
+    t += "MOTION\nFrames: 6\nFrame Time: 0.0333333\n";
+    for f in 0..6 {
+        let mut row = vec![0.0f64; 6 + 3 * (n - 1)];
+        row[2] = f as f64;
+        t += &(row
+            .iter()
+            .map(|v| v.to_string())
+            .collect::<Vec<_>>()
+            .join(" ")
+            + "\n");
+    }
+    let bvh = dir.path().join("chain.bvh");
+    std::fs::write(&bvh, t).unwrap();
+    let out = dir.path().join("render");
+    let log = run_ok(
+        neft()
+            .args(["render", "--engine", "builtin", "--size", "32", "--bvh"])
+            .arg(&bvh)
+            .arg("--out")
+            .arg(&out),
+    );
+    assert!(log.contains("201 joints, 6 frames"), "{log}");
+    let frames = out.join("chain/gt");
+    let pngs = std::fs::read_dir(&frames)
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .ends_with(".png")
+        })
+        .count();
+    assert_eq!(pngs, 6, "every frame");
+}

@@ -286,3 +286,58 @@ fn special_and_huge_template_files_are_refused_before_reading() {
     }
     assert!(t.elapsed() < std::time::Duration::from_secs(5));
 }
+
+/// The workflow template reader: the shipped template mutated 10,000 times
+/// (bytes flipped, inserted, deleted, truncation, huge and non-finite numbers).
+/// None may panic; an error names the file; an accepted template fills into a
+/// workflow that passes the structural check, with no placeholder left in it.
+#[test]
+fn mutated_templates_never_panic() {
+    let base = std::fs::read(template_path()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("t.json");
+    let (mut loaded, mut filled, mut rejected) = (0, 0, 0);
+    for (k, m) in testkit::mutations(&base, 10_000, 17)
+        .into_iter()
+        .enumerate()
+    {
+        std::fs::write(&path, &m).unwrap();
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            match Template::load(&path) {
+                Ok(t) => match t.fill(&values()) {
+                    Ok(f) => {
+                        validate_workflow(&f.workflow).unwrap();
+                        let text = f.workflow.to_string();
+                        for p in PLACEHOLDERS {
+                            assert!(
+                                !text.contains(&format!("{{{{{p}}}}}")),
+                                "{p} left in {text}"
+                            );
+                        }
+                        (1, 1)
+                    }
+                    Err(e) => {
+                        assert!(e.to_string().contains("t.json"), "{e}");
+                        (1, 0)
+                    }
+                },
+                Err(e) => {
+                    assert!(format!("{e:#}").contains("t.json"), "{e:#}");
+                    (0, 0)
+                }
+            }
+        }));
+        match r {
+            Ok((l, f)) => {
+                loaded += l;
+                filled += f;
+                rejected += 1 - l;
+            }
+            Err(_) => panic!("case {k} panicked on {:?}", String::from_utf8_lossy(&m)),
+        }
+    }
+    assert!(
+        filled > 100 && rejected > 1000 && loaded > filled,
+        "{loaded} loaded, {filled} filled, {rejected} rejected"
+    );
+}

@@ -73,14 +73,20 @@ impl RetimeManifest {
     pub fn read(dir: &Path) -> Result<Self, motion::DataError> {
         let path = dir.join(MANIFEST_FILE);
         let text = motion::format::read_text(&path).map_err(|e| motion::DataError::io(&path, e))?;
+        Self::parse(&text, &path)
+    }
+
+    /// [`RetimeManifest::read`] of text already read from `path` (named in errors).
+    pub fn parse(text: &str, path: &Path) -> Result<Self, motion::DataError> {
+        let path = path.to_path_buf();
         let m: RetimeManifest =
-            serde_json::from_str(&text).map_err(|e| motion::DataError::Field {
+            serde_json::from_str(text).map_err(|e| motion::DataError::Field {
                 path: path.clone(),
                 line: e.line(),
                 field: "manifest".into(),
                 message: e.to_string(),
             })?;
-        m.check(&path, &text)?;
+        m.check(&path, text)?;
         Ok(m)
     }
 

@@ -114,3 +114,63 @@ fn mutated_anchor_csvs_never_panic_and_retime_in_bounds() {
         "{accepted} accepted, {rejected} rejected"
     );
 }
+
+/// The retime manifest, which `neft train`, `eval` and `export` read for the
+/// periods: a real one (synthetic data retimed by the stage) mutated 10,000
+/// times. None may panic; an error names the file; an accepted manifest has
+/// every period usable (finite, within the stage's bounds) and each sequence once.
+#[test]
+fn mutated_retime_manifests_never_panic() {
+    use retime::manifest::{RetimeManifest, MAX_PERIOD, MIN_PERIOD};
+    let dir = tempfile::tempdir().unwrap();
+    let (syn, ret) = (dir.path().join("syn"), dir.path().join("ret"));
+    retime::synth::write_dataset(
+        &syn,
+        &retime::synth::SynthOptions {
+            subjects: vec![5],
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let opts = RetimeOptions {
+        anchors: AnchorSource::Csv(syn.join("anchors.csv")),
+        ..Default::default()
+    };
+    retime::warp::retime_dataset(&syn, &ret, &opts, &|_| {}).unwrap();
+    let base = std::fs::read(ret.join("manifest.json")).unwrap();
+    RetimeManifest::parse(std::str::from_utf8(&base).unwrap(), Path::new("m.json")).unwrap();
+    let path = Path::new("m.json");
+    let (mut accepted, mut rejected) = (0, 0);
+    for (k, m) in mutations(&base, CASES, 33).into_iter().enumerate() {
+        let text = String::from_utf8_lossy(&m).into_owned();
+        let r = catch_unwind(AssertUnwindSafe(|| {
+            match RetimeManifest::parse(&text, path) {
+                Ok(man) => {
+                    let mut ids = std::collections::HashSet::new();
+                    for s in &man.sequences {
+                        assert!(
+                            s.period.is_finite() && (MIN_PERIOD..=MAX_PERIOD).contains(&s.period)
+                        );
+                        assert!(s.period_25hz().is_finite() && s.period_25hz() > 0.0);
+                        assert!(ids.insert(s.id.clone()), "{} twice", s.id);
+                        assert!(man.sequence(&s.id).is_some());
+                    }
+                    true
+                }
+                Err(e) => {
+                    assert!(e.to_string().contains("m.json"), "{e}");
+                    false
+                }
+            }
+        }));
+        match r {
+            Ok(true) => accepted += 1,
+            Ok(false) => rejected += 1,
+            Err(_) => panic!("case {k} panicked on {text:?}"),
+        }
+    }
+    assert!(
+        accepted > 100 && rejected > 1000,
+        "{accepted} accepted, {rejected} rejected"
+    );
+}
