@@ -265,3 +265,173 @@ fn tpose_rest_keeps_the_motion() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("expected h36m or tpose"));
 }
+
+/// The glb for animators: its default bind pose is a T-pose (arms out to the
+/// sides, hands apart; `--rest h36m` keeps the skeleton's own, hands at one
+/// point), a root-zeroed export stands on the floor (its lowest point over the
+/// clip at y = 0, the lift in the manifest; none with `--keep-root`), its keys
+/// fall on whole frames of the export rate, and its animation reproduces the
+/// ground truth's joint positions (plus the lift). `neft render --input` reads
+/// an export in any units at the figure's size.
+#[test]
+fn glb_for_animators_and_render_input_in_any_units() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_, txt) = export(tmp.path(), "mm");
+    let data = tmp.path().join("data");
+    let run = |name: &str, extra: &[&str]| -> PathBuf {
+        let out = tmp.path().join(name);
+        let mut args = vec![
+            "export",
+            "--data",
+            data.to_str().unwrap(),
+            "--sequence",
+            "S5/walking_1",
+            "--format",
+            "bvh,glb",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend(extra);
+        ok(&neft(&args));
+        out
+    };
+    let truth = motion::fk::positions(
+        &motion::format::read_motion(&txt).unwrap(),
+        motion::fk::FkOptions {
+            every: 2,
+            keep_root: false,
+        },
+    );
+    let manifest = |out: &Path| -> Value {
+        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap()
+    };
+    // The bind pose's joint positions, from the inverse bind matrices (metres).
+    let bind = |glb: &Path| -> Vec<[f64; 3]> {
+        let bytes = std::fs::read(glb).unwrap();
+        let (doc, bin) = export::gltf::read_glb_chunks(&bytes).unwrap();
+        let acc =
+            &doc["accessors"][doc["skins"][0]["inverseBindMatrices"].as_u64().unwrap() as usize];
+        let view = &doc["bufferViews"][acc["bufferView"].as_u64().unwrap() as usize];
+        let start = view["byteOffset"].as_u64().unwrap() as usize;
+        let f = |i: usize| {
+            f32::from_le_bytes(bin[start + 4 * i..start + 4 * i + 4].try_into().unwrap()) as f64
+        };
+        (0..32)
+            .map(|j| [-f(16 * j + 12), -f(16 * j + 13), -f(16 * j + 14)])
+            .collect()
+    };
+    let hand = |b: &[[f64; 3]], name: &str| {
+        b[motion::skeleton::JOINT_NAMES
+            .iter()
+            .position(|n| *n == name)
+            .unwrap()]
+    };
+
+    let default = run("default", &[]);
+    let m = manifest(&default);
+    assert_eq!(m["parameters"]["glb_rest"], "tpose");
+    assert_eq!(m["parameters"]["bvh_rest"], "h36m");
+    let lift = m["parameters"]["glb_lift_mm"].as_f64().unwrap();
+    assert!((700.0..1100.0).contains(&lift), "lift {lift} mm");
+    let glb = default.join("S5/walking_1/gt.glb");
+    let (dt, poses) = export::gltf::read_glb_positions(&glb).unwrap();
+    assert!((dt - 0.04).abs() < 1e-6);
+    assert_eq!(poses.len(), truth.len());
+    let mut worst = 0.0f64;
+    let mut lowest = f64::INFINITY;
+    for (p, t) in poses.iter().zip(&truth) {
+        for (a, b) in p.iter().zip(t) {
+            worst = worst.max((*a - (*b + glam::DVec3::new(0.0, lift, 0.0))).length());
+            lowest = lowest.min(a.y);
+        }
+    }
+    assert!(worst < 0.05, "glb vs ground truth + lift: {worst} mm");
+    assert!(
+        lowest.abs() < 0.05,
+        "lowest point {lowest} mm, expected the floor"
+    );
+    let (l, r) = (
+        hand(&bind(&glb), "LeftHand"),
+        hand(&bind(&glb), "RightHand"),
+    );
+    assert!(
+        l[0] > 0.4 && r[0] < -0.4 && (l[1] - r[1]).abs() < 1e-4,
+        "T-pose hands {l:?} {r:?}"
+    );
+    // Keys at whole frames: key k at k frame times, to f32's precision.
+    let bytes = std::fs::read(&glb).unwrap();
+    let (doc, bin) = export::gltf::read_glb_chunks(&bytes).unwrap();
+    let input = doc["animations"][0]["samplers"][0]["input"]
+        .as_u64()
+        .unwrap() as usize;
+    let view =
+        &doc["bufferViews"][doc["accessors"][input]["bufferView"].as_u64().unwrap() as usize];
+    let start = view["byteOffset"].as_u64().unwrap() as usize;
+    for k in 0..truth.len() {
+        let t = f32::from_le_bytes(bin[start + 4 * k..start + 4 * k + 4].try_into().unwrap());
+        assert_eq!(t, (k as f64 * 0.04) as f32, "key {k}");
+    }
+
+    let own = run("h36m", &["--rest", "h36m"]);
+    let b = bind(&own.join("S5/walking_1/gt.glb"));
+    let (l, r) = (hand(&b, "LeftHand"), hand(&b, "RightHand"));
+    assert!(
+        (glam::DVec3::from(l) - glam::DVec3::from(r)).length() < 1e-4,
+        "the skeleton's own rest: hands at one point"
+    );
+
+    let kept = run("kept", &["--keep-root"]);
+    assert_eq!(
+        manifest(&kept)["parameters"]["glb_lift_mm"]
+            .as_f64()
+            .unwrap(),
+        0.0
+    );
+
+    // render --input of exports in mm and in m: the same figure.
+    let metres = run("metres", &["--units", "m"]);
+    let mut images = Vec::new();
+    for (name, out) in [("mm", &default), ("m", &metres)] {
+        let r = tmp.path().join(format!("render-{name}"));
+        ok(&neft(&[
+            "render",
+            "--input",
+            out.to_str().unwrap(),
+            "--engine",
+            "builtin",
+            "--size",
+            "48",
+            "--frames",
+            "60..62",
+            "--out",
+            r.to_str().unwrap(),
+        ]));
+        images.push(
+            export::render::DepthImage::read_png(&r.join("S5/walking_1/gt/frame_0060.png"))
+                .unwrap(),
+        );
+    }
+    let iou = export::render::silhouette_iou(&images[0], &images[1]);
+    assert!(iou > 0.99, "mm and m exports render alike: IoU {iou}");
+    let bad = tmp.path().join("bad");
+    std::fs::create_dir_all(bad.join("S5/walking_1")).unwrap();
+    let text = std::fs::read_to_string(default.join("S5/walking_1/gt.bvh")).unwrap();
+    assert!(text.contains("OFFSET 0.000000 -442"));
+    let scaled: String = text.replace("OFFSET 0.000000 -442", "OFFSET 0.000000 -44200");
+    std::fs::write(bad.join("S5/walking_1/gt.bvh"), scaled).unwrap();
+    let o = neft(&[
+        "render",
+        "--input",
+        bad.to_str().unwrap(),
+        "--engine",
+        "builtin",
+        "--out",
+        tmp.path().join("rb").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("none of mm, cm or m"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

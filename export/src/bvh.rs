@@ -185,7 +185,7 @@ pub struct WriteOptions {
 /// Per joint, the rotation `B[j]` from the written rest frame to the skeleton's:
 /// the written offset of a child `c` is `B[j]⁻¹ · offset[c]` and the written local
 /// rotation `B[parent]⁻¹ · R · B[j]`, so every world position is unchanged.
-fn rest_frames(rest: Rest) -> [DQuat; NUM_JOINTS] {
+pub(crate) fn rest_frames(rest: Rest) -> [DQuat; NUM_JOINTS] {
     let mut b = [DQuat::IDENTITY; NUM_JOINTS];
     if rest == Rest::TPose {
         // The arms hang from the shoulders along +Y (up) in the skeleton's rest;

@@ -5,11 +5,14 @@
 //! mesh of the depth renderer's body (capsules and ellipsoids, [`crate::mesh`]),
 //! every part rigidly bound (weight 1) to one joint. One animation (`motion`) holds, per joint
 //! with a child, a rotation channel and, for the root, a translation channel,
-//! keyed at every frame (LINEAR). glTF's units and axes: metres, +Y up — the data
-//! is already Y up, so positions are the data's millimetres × 0.001 and rotations
-//! are the skeletal ones unchanged. The bind pose is the skeleton's rest pose
-//! (every rotation the identity; note that the H3.6M rest pose has the arms up).
+//! keyed at every frame (LINEAR), key k at exactly k frame times. glTF's units and
+//! axes: metres, +Y up — the data is already Y up, so positions are the data's
+//! millimetres × 0.001. The bind pose is the written rest pose ([`GlbOptions`]):
+//! the H3.6M skeleton's own (arms straight up, both hands at one point), or a
+//! T-pose (arms out to the sides), with offsets, rotations and the mesh's bind
+//! rewritten so that every world position is the same (as the BVH writer does).
 
+use crate::bvh::{rest_frames, Rest};
 use crate::mesh::body_mesh;
 use crate::skeletal::{has_children, rest_positions, SkeletalMotion};
 use glam::{DQuat, DVec3};
@@ -97,9 +100,41 @@ fn quat_f32(q: DQuat) -> [f32; 4] {
     [q.x as f32, q.y as f32, q.z as f32, q.w as f32]
 }
 
-/// The .glb bytes of `motion`.
+/// How a .glb is written.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct GlbOptions {
+    /// The bind (rest) pose of the skin and the joints' offsets.
+    pub rest: Rest,
+    /// Added to the root's height in every frame (mm): a root-zeroed motion
+    /// lifted so that its feet stand on y = 0 ([`crate::skeletal::floor_lift_mm`]).
+    pub lift_mm: f64,
+}
+
+/// The .glb bytes of `motion` (the H3.6M rest, as the data).
 pub fn to_glb(motion: &SkeletalMotion) -> Vec<u8> {
+    to_glb_with(motion, &GlbOptions::default())
+}
+
+/// The .glb bytes of `motion` written with `opts`.
+pub fn to_glb_with(motion: &SkeletalMotion, opts: &GlbOptions) -> Vec<u8> {
     assert!(!motion.is_empty(), "an animation needs at least one frame");
+    // Per joint, the rotation B[j] from the written rest frame to the skeleton's:
+    // offset of j written as B[parent]⁻¹·offset, local rotation as
+    // B[parent]⁻¹·R·B[j], so every world position is unchanged.
+    let b_rest = rest_frames(opts.rest);
+    let parent_frame = |j: usize| PARENTS[j].map_or(DQuat::IDENTITY, |p| b_rest[p]);
+    let offset_of = |j: usize| parent_frame(j).inverse() * DVec3::from(OFFSETS_MM[j]);
+    let rest = rest_positions();
+    // The joints' rest positions in the written rest pose (every local rotation
+    // the identity).
+    let mut written_rest = [DVec3::ZERO; NUM_JOINTS];
+    for j in 0..NUM_JOINTS {
+        written_rest[j] = match PARENTS[j] {
+            None => rest[j],
+            Some(p) => written_rest[p] + offset_of(j),
+        };
+    }
+    let lift = DVec3::new(0.0, opts.lift_mm, 0.0);
     let mut b = Builder {
         bin: Vec::new(),
         views: Vec::new(),
@@ -107,8 +142,26 @@ pub fn to_glb(motion: &SkeletalMotion) -> Vec<u8> {
     };
     // Mesh.
     let mesh = body_mesh();
-    let pos: Vec<f32> = mesh.positions.iter().flatten().copied().collect();
-    let nrm: Vec<f32> = mesh.normals.iter().flatten().copied().collect();
+    // Each vertex is bound to one joint: in the written rest it keeps its place
+    // relative to that joint's frame, v' = rest'_j + B[j]⁻¹·(v − rest_j).
+    let mut pos: Vec<f32> = Vec::with_capacity(mesh.positions.len() * 3);
+    let mut nrm: Vec<f32> = Vec::with_capacity(mesh.normals.len() * 3);
+    for ((p, n), &j) in mesh.positions.iter().zip(&mesh.normals).zip(&mesh.joints) {
+        let j = j as usize;
+        if b_rest[j] == DQuat::IDENTITY {
+            // The skeleton's own rest: the mesh as it is.
+            pos.extend(p);
+            nrm.extend(n);
+            continue;
+        }
+        let inv = b_rest[j].inverse();
+        let v = DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        let rest_mm = rest[j] * METRES_PER_MM;
+        let v = written_rest[j] * METRES_PER_MM + inv * (v - rest_mm);
+        let n = inv * DVec3::new(n[0] as f64, n[1] as f64, n[2] as f64);
+        pos.extend(v.as_vec3().to_array());
+        nrm.extend(n.as_vec3().to_array());
+    }
     let a_pos = b.floats(&pos, 3, "VEC3", Some(ARRAY_BUFFER), true);
     let a_nrm = b.floats(&nrm, 3, "VEC3", Some(ARRAY_BUFFER), false);
     let joints: Vec<u8> = mesh.joints.iter().flat_map(|&j| [j, 0, 0, 0]).collect();
@@ -148,11 +201,10 @@ pub fn to_glb(motion: &SkeletalMotion) -> Vec<u8> {
             ELEMENT_ARRAY_BUFFER,
         )
     };
-    // Inverse bind matrices: the rest pose has identity rotations, so each is a
-    // translation by minus the joint's rest position (column-major 4×4).
-    let rest = rest_positions();
+    // Inverse bind matrices: the written rest pose has identity rotations, so
+    // each is a translation by minus the joint's rest position (column-major 4×4).
     let mut ibm = Vec::with_capacity(NUM_JOINTS * 16);
-    for p in rest.iter() {
+    for p in written_rest.iter() {
         let t = -*p * METRES_PER_MM;
         ibm.extend([1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
         ibm.extend([t.x as f32, t.y as f32, t.z as f32, 1.0]);
@@ -168,7 +220,11 @@ pub fn to_glb(motion: &SkeletalMotion) -> Vec<u8> {
     let root_t: Vec<f32> = motion
         .frames
         .iter()
-        .flat_map(|f| (f.root_translation * METRES_PER_MM).as_vec3().to_array())
+        .flat_map(|f| {
+            ((f.root_translation + lift) * METRES_PER_MM)
+                .as_vec3()
+                .to_array()
+        })
         .collect();
     let a_rt = b.floats(&root_t, 3, "VEC3", None, false);
     samplers.push(json!({"input": a_time, "output": a_rt, "interpolation": "LINEAR"}));
@@ -179,7 +235,7 @@ pub fn to_glb(motion: &SkeletalMotion) -> Vec<u8> {
         for f in &motion.frames {
             // Keep consecutive keys in the same hemisphere: viewers interpolate
             // component-wise / by slerp without taking the shorter way themselves.
-            let mut r = f.rotations[j].normalize();
+            let mut r = (parent_frame(j).inverse() * f.rotations[j] * b_rest[j]).normalize();
             if r.dot(prev) < 0.0 {
                 r = -r;
             }
@@ -197,14 +253,14 @@ pub fn to_glb(motion: &SkeletalMotion) -> Vec<u8> {
     let mut nodes = Vec::new();
     for j in 0..NUM_JOINTS {
         let t = if j == 0 {
-            first.root_translation * METRES_PER_MM
+            (first.root_translation + lift) * METRES_PER_MM
         } else {
-            DVec3::from(OFFSETS_MM[j]) * METRES_PER_MM
+            offset_of(j) * METRES_PER_MM
         };
         let mut n = json!({
             "name": JOINT_NAMES[j],
             "translation": t.as_vec3().to_array(),
-            "rotation": quat_f32(first.rotations[j]),
+            "rotation": quat_f32(parent_frame(j).inverse() * first.rotations[j] * b_rest[j]),
         });
         let kids = children(j);
         if !kids.is_empty() {
@@ -263,7 +319,16 @@ fn glb_bytes(json: &[u8], mut bin: Vec<u8>) -> Vec<u8> {
 
 /// Write `motion` as .glb to `path` atomically.
 pub fn write_glb(path: &Path, motion: &SkeletalMotion) -> std::io::Result<()> {
-    motion::atomic::write_file(path, &to_glb(motion))
+    write_glb_with(path, motion, &GlbOptions::default())
+}
+
+/// Write `motion` as .glb to `path` atomically, with `opts`.
+pub fn write_glb_with(
+    path: &Path,
+    motion: &SkeletalMotion,
+    opts: &GlbOptions,
+) -> std::io::Result<()> {
+    motion::atomic::write_file(path, &to_glb_with(motion, opts))
 }
 
 // ---------------------------------------------------------------------------

@@ -115,6 +115,23 @@ pub fn from_motion(motion: &Motion, every: usize, keep_root: bool) -> SkeletalMo
 
 pub use motion::fk::rest_positions;
 
+/// How far a motion must be raised (mm, along +Y) for its lowest point over the
+/// whole clip to touch y = 0: a root-zeroed motion has its hips at the origin and
+/// its feet about 0.9 m below it. 0 for a motion that never goes below y = 0.
+pub fn floor_lift_mm(motion: &SkeletalMotion) -> f64 {
+    let lowest = motion
+        .positions()
+        .iter()
+        .flat_map(|p| p.iter().map(|v| v.y))
+        .filter(|y| y.is_finite())
+        .fold(f64::INFINITY, f64::min);
+    if lowest.is_finite() {
+        (-lowest).max(0.0)
+    } else {
+        0.0
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

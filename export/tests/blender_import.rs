@@ -103,11 +103,65 @@ fn blender_import_matches_our_fk() {
         dir.path(),
         "prediction",
     );
+    // What `neft export` writes for animators: a T-pose bind and, root zeroed,
+    // lifted to stand on the floor. Blender's importers see the same motion,
+    // the glb raised by the lift.
+    let (s, files) = export_ground_truth(
+        &m,
+        2,
+        false,
+        &dir.path().join("tpose"),
+        &[Format::Bvh, Format::Glb],
+    )
+    .unwrap();
+    let lift_mm = export::skeletal::floor_lift_mm(&s);
+    assert!(lift_mm > 500.0, "lift {lift_mm}");
+    export::bvh::write_bvh_with(
+        &files[0],
+        &s,
+        &export::bvh::WriteOptions {
+            rest: export::bvh::Rest::TPose,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    export::gltf::write_glb_with(
+        &files[1],
+        &s,
+        &export::gltf::GlbOptions {
+            rest: export::bvh::Rest::TPose,
+            lift_mm,
+        },
+    )
+    .unwrap();
+    let lifted: Vec<Pose> = s
+        .positions()
+        .iter()
+        .map(|p| p.map(|v| v + DVec3::new(0.0, lift_mm, 0.0)))
+        .collect();
+    check_in_blender_each(
+        &python,
+        &files,
+        &[&s.positions(), &lifted],
+        dir.path(),
+        "T-pose, lifted",
+    );
 }
 
 /// Import `files` (bvh, glb) in Blender and compare its bone heads with `ours`.
 fn check_in_blender(python: &Path, files: &[PathBuf], ours: &[Pose], dir: &Path, what: &str) {
-    let n = ours.len();
+    check_in_blender_each(python, files, &[ours, ours], dir, what);
+}
+
+/// [`check_in_blender`] with the expected positions of the BVH and of the glb.
+fn check_in_blender_each(
+    python: &Path,
+    files: &[PathBuf],
+    expected: &[&[Pose]; 2],
+    dir: &Path,
+    what: &str,
+) {
+    let n = expected[0].len();
     let frames = [0, 1, n / 3, n / 2, n - 1];
     let out = dir.join("blender.json");
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../blender_scripts/import_check.py");
@@ -132,7 +186,7 @@ fn check_in_blender(python: &Path, files: &[PathBuf], ours: &[Pose], dir: &Path,
         String::from_utf8_lossy(&res.stderr)
     );
     let v: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
-    for kind in ["bvh", "glb"] {
+    for (kind, ours) in ["bvh", "glb"].into_iter().zip(expected) {
         let r = &v[kind];
         assert!(
             (r["fps"].as_f64().unwrap() - 25.0).abs() < 1e-6,

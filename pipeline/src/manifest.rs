@@ -122,6 +122,11 @@ pub struct ExportParameters {
     pub keep_root: bool,
     pub bvh_units: String,
     pub bvh_rest: String,
+    /// The glb's bind pose (`h36m` or `tpose`).
+    pub glb_rest: String,
+    /// Added to the glb's root height in every frame (mm): a root-zeroed export
+    /// stands on y = 0.
+    pub glb_lift_mm: f64,
     pub units: String,
     pub bvh_rotation_order: String,
 }

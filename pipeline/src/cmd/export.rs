@@ -61,10 +61,41 @@ pub struct ExportArgs {
     /// expects by default), cm, or m (Blender's importer at its default scale).
     #[arg(long, default_value = "mm")]
     pub units: export::bvh::Units,
-    /// Rest pose of the BVH hierarchy: h36m (the skeleton's own, arms up) or tpose
-    /// (arms out to the sides, for retargeting); the motion is the same in world space.
-    #[arg(long, default_value = "h36m")]
-    pub rest: export::bvh::Rest,
+    /// Rest (bind) pose of the files: h36m (the skeleton's own: arms straight up,
+    /// both hands at one point) or tpose (arms out to the sides, for retargeting
+    /// and skinning); the motion is the same in world space. Default: h36m for
+    /// the BVH (the data's own offsets), tpose for the glb.
+    #[arg(long)]
+    pub rest: Option<export::bvh::Rest>,
+}
+
+impl ExportArgs {
+    fn bvh_rest(&self) -> export::bvh::Rest {
+        self.rest.unwrap_or(export::bvh::Rest::H36m)
+    }
+
+    fn glb_rest(&self) -> export::bvh::Rest {
+        self.rest.unwrap_or(export::bvh::Rest::TPose)
+    }
+}
+
+/// Rewrite the glb among `files` with the chosen options.
+fn rewrite_glb(
+    files: &[PathBuf],
+    motion: &export::skeletal::SkeletalMotion,
+    opts: &export::gltf::GlbOptions,
+) -> Result<()> {
+    if *opts == export::gltf::GlbOptions::default() {
+        return Ok(());
+    }
+    for f in files
+        .iter()
+        .filter(|f| f.extension().is_some_and(|e| e == "glb"))
+    {
+        export::gltf::write_glb_with(f, motion, opts)
+            .with_context(|| format!("writing {}", f.display()))?;
+    }
+    Ok(())
 }
 
 /// Rewrite the BVH among `files` with the chosen options (the shared writers write mm).
@@ -252,7 +283,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
     std::fs::create_dir_all(&seq_dir)?;
     let bvh_opts = export::bvh::WriteOptions {
         units: a.units,
-        rest: a.rest,
+        rest: a.bvh_rest(),
     };
     let (gt, gt_files) = export_ground_truth(
         &motion,
@@ -262,16 +293,20 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         &formats,
     )?;
     rewrite_bvh(&gt_files, &gt, &bvh_opts)?;
-    let mut files = Vec::new();
-    for f in &gt_files {
-        files.push(file_entry(&root, f, gt.len())?);
-    }
+    // A root-zeroed glb stands on the floor (y = 0) for viewers and animators;
+    // the BVH keeps the protocol's coordinates, which `neft check-bvh` compares.
+    let mut lift_mm = if a.keep_root {
+        0.0
+    } else {
+        export::skeletal::floor_lift_mm(&gt)
+    };
     let mut inputs = vec![input_file(&src, Some(InputKind::Sequence))?];
     if a.data.join(MANIFEST_FILE).is_file() {
         let p = a.data.join(MANIFEST_FILE);
         inputs.push(input_file(&p, Some(InputKind::RetimingManifest))?);
     }
     let mut prediction = None;
+    let mut pred = None;
     if let (Some((model, (period, period_source))), Some(ckpt)) = (&predictor, &a.checkpoint) {
         inputs.extend(checkpoint_inputs(ckpt)?);
         let observed = positions(
@@ -322,9 +357,11 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         let (solved, pred_files) =
             export_prediction(&poses, 0.04, &seq_dir.join(Kind::Prediction), &formats)?;
         rewrite_bvh(&pred_files, &solved.motion, &bvh_opts)?;
-        for f in &pred_files {
-            files.push(file_entry(&root, f, poses.len())?);
+        if !a.keep_root {
+            // One height for both, so that they stand side by side.
+            lift_mm = lift_mm.max(export::skeletal::floor_lift_mm(&solved.motion));
         }
+        pred = Some((solved.motion.clone(), pred_files, poses.len()));
         let copied = rolled.horizon.iter().take_while(|h| **h == 0).count();
         eprintln!(
             "prediction: {} frames ({} copied from ground truth), rotations reproduce the predicted positions to {:.3} mm mean, {:.3} mm max",
@@ -347,6 +384,21 @@ pub fn run(a: &ExportArgs) -> Result<()> {
             fit_note: "skeleton FK of the solved rotations vs the predicted positions (bone lengths fixed)".into(),
         });
     }
+    let glb_opts = export::gltf::GlbOptions {
+        rest: a.glb_rest(),
+        lift_mm,
+    };
+    rewrite_glb(&gt_files, &gt, &glb_opts)?;
+    let mut files = Vec::new();
+    for f in &gt_files {
+        files.push(file_entry(&root, f, gt.len())?);
+    }
+    if let Some((motion, pred_files, frames)) = &pred {
+        rewrite_glb(pred_files, motion, &glb_opts)?;
+        for f in pred_files {
+            files.push(file_entry(&root, f, *frames)?);
+        }
+    }
     let manifest = ExportManifest {
         stage: "export".into(),
         version: env!("CARGO_PKG_VERSION").into(),
@@ -358,7 +410,9 @@ pub fn run(a: &ExportArgs) -> Result<()> {
             formats: formats.iter().map(|f| f.extension().to_string()).collect(),
             keep_root: a.keep_root,
             bvh_units: a.units.name().to_string(),
-            bvh_rest: a.rest.to_string(),
+            bvh_rest: a.bvh_rest().to_string(),
+            glb_rest: a.glb_rest().to_string(),
+            glb_lift_mm: lift_mm,
             units: format!("{}, Y up (BVH); m, Y up (glTF)", a.units),
             bvh_rotation_order: "ZXY (Zrotation Xrotation Yrotation, R = Rz·Rx·Ry)".into(),
         },
@@ -421,7 +475,7 @@ mod tests {
             period: None,
             keep_root: false,
             units: export::bvh::Units::Mm,
-            rest: export::bvh::Rest::H36m,
+            rest: None,
         }
     }
 

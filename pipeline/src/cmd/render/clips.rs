@@ -94,13 +94,39 @@ fn find_bvh(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
     Ok(())
 }
 
-/// Poses of a BVH file, with the root zeroed unless `keep_root`.
+/// Poses of an export's BVH file in millimetres, with the root zeroed unless
+/// `keep_root`. `neft export --units` writes mm, cm or m: the file's unit is
+/// read from its own bone lengths, which are the Human3.6M skeleton's.
 fn bvh_poses(path: &Path, keep_root: bool) -> Result<Vec<Pose>> {
     let mut bvh = Bvh::read(path)?;
     if !keep_root {
         bvh.zero_root();
     }
-    Ok(bvh.h36m_positions()?)
+    let map = bvh.h36m_joints()?;
+    let length =
+        |offsets: &mut dyn Iterator<Item = DVec3>| offsets.map(|o| o.length()).sum::<f64>();
+    let ours = length(&mut (1..motion::skeleton::NUM_JOINTS).map(|j| bvh.joints[map[j]].offset));
+    let h36m = length(
+        &mut motion::skeleton::OFFSETS_MM[1..]
+            .iter()
+            .map(|&o| DVec3::from(o)),
+    );
+    let per_mm = ours / h36m;
+    let unit = [export::bvh::Units::Mm, export::bvh::Units::Cm, export::bvh::Units::M]
+        .into_iter()
+        .find(|u| (per_mm / u.per_mm() - 1.0).abs() < 0.02)
+        .with_context(|| {
+            format!(
+                "{}: its bones are {per_mm:.4} times the Human3.6M skeleton's in millimetres, which is none of mm, cm or m: not a `neft export` file",
+                path.display()
+            )
+        })?;
+    let scale = 1.0 / unit.per_mm();
+    Ok(bvh
+        .h36m_positions()?
+        .into_iter()
+        .map(|p| p.map(|v| v * scale))
+        .collect())
 }
 
 fn to_vecs(poses: Vec<Pose>) -> Vec<Vec<DVec3>> {
