@@ -419,7 +419,8 @@ fn blender_crash_mid_render_is_reported_and_rerun_completes() {
         .unwrap()
         .flatten()
         .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| n.starts_with('.') && !n.ends_with(".tmp.png"))
+        // `.neft-frames.json` is the folder's record of the frames it wrote.
+        .filter(|n| n.starts_with('.') && !n.ends_with(".tmp.png") && n != ".neft-frames.json")
         .collect();
     assert!(
         hidden.is_empty(),
@@ -523,33 +524,37 @@ fn killed_render_takes_its_blender_with_it() {
     assert!(!orphaned, "Blender outlived the killed render by 10 s");
 }
 
-/// A PyTorch interpreter that was asked for but lacks torch, an unknown model,
-/// or a device this build cannot use, fails `neft bench model` before it
-/// measures anything.
+/// A PyTorch reference file that is missing or not what `cargo xtask torch-ref`
+/// writes, an unknown model, or a device this build cannot use, fails `neft
+/// bench model` before it measures anything.
 #[test]
 fn bench_model_rejects_what_it_cannot_use_up_front() {
     // Fails, prints nothing on stdout, and returns what it said on stderr.
-    let fails_up_front = |args: &[&str], python: Option<&str>| -> String {
-        let mut cmd = neft();
-        cmd.args(["bench", "model"]).args(args);
-        match python {
-            Some(p) => cmd.env("NEFT_TORCH_PYTHON", p),
-            None => cmd.env_remove("NEFT_TORCH_PYTHON"),
-        };
-        let out = cmd.output().unwrap();
+    let fails_up_front = |args: &[&str]| -> String {
+        let out = neft().args(["bench", "model"]).args(args).output().unwrap();
         assert!(!out.status.success(), "{args:?} succeeded");
         assert!(out.stdout.is_empty(), "{args:?} printed before failing");
         String::from_utf8_lossy(&out.stderr).into_owned()
     };
-    let err = fails_up_front(&["--models", "1w"], Some("/bin/false"));
-    assert!(err.contains("NEFT_TORCH_PYTHON=/bin/false"), "{err}");
-    let err = fails_up_front(&["--models", "1w,2w"], None);
+    let tmp = tempfile::tempdir().unwrap();
+    let missing = tmp.path().join("none.json");
+    let err = fails_up_front(&["--models", "1w", "--torch-ref", missing.to_str().unwrap()]);
+    assert!(err.contains("none.json"), "{err}");
+    let wrong = tmp.path().join("wrong.json");
+    std::fs::write(
+        &wrong,
+        r#"{"torch_version": "2", "threads": 2, "models": [{"name": "1w"}]}"#,
+    )
+    .unwrap();
+    let err = fails_up_front(&["--models", "1w", "--torch-ref", wrong.to_str().unwrap()]);
+    assert!(
+        err.contains("wrong.json:1: not the JSON of `cargo xtask torch-ref`"),
+        "{err}"
+    );
+    let err = fails_up_front(&["--models", "1w,2w"]);
     assert!(err.contains("unknown model `2w`"), "{err}");
-    // Even where no PyTorch would run.
-    let err = fails_up_front(&["--models", "1w", "--torch-configs", "eager,fast"], None);
-    assert!(err.contains("unknown configuration `fast`"), "{err}");
     if !cfg!(feature = "cuda") {
-        let err = fails_up_front(&["--models", "1w", "--device", "cuda"], None);
+        let err = fails_up_front(&["--models", "1w", "--device", "cuda"]);
         assert!(err.contains("no CUDA support"), "{err}");
     }
 }

@@ -194,6 +194,9 @@ pub struct Performer {
     history: VecDeque<Sample>,
     grid_frames: u64,
     prediction: Option<Prediction>,
+    /// A frame waiting for the next batched forecast ([`Server::flush`]): its
+    /// sender time, sample and datagram.
+    due: Option<(f64, Sample, Vec<u8>)>,
     velocity: (DVec3, DVec3),
     last_arrival: f64,
     tokens: f64,
@@ -216,6 +219,7 @@ impl Performer {
             history: VecDeque::new(),
             grid_frames: 0,
             prediction: None,
+            due: None,
             velocity: (DVec3::ZERO, DVec3::ZERO),
             last_arrival: now,
             tokens: rate,
@@ -233,6 +237,7 @@ impl Performer {
         self.history.clear();
         self.grid_frames = 0;
         self.prediction = None;
+        self.due = None;
         self.velocity = (DVec3::ZERO, DVec3::ZERO);
     }
 
@@ -333,13 +338,41 @@ impl Server {
     }
 
     /// One datagram from `from`, arriving at `now` (Unix seconds, or the bench's
-    /// virtual clock). Returns what to send.
+    /// virtual clock), forecast at once where a new 25 Hz frame needs it.
+    /// Returns what to send.
     pub fn receive(
         &mut self,
         from: SocketAddr,
         bytes: &[u8],
         now: f64,
         forecaster: &dyn Forecaster,
+    ) -> Option<Output> {
+        let out = self.ingest(from, bytes, now, forecaster.history_frames());
+        if out.is_some() {
+            return out;
+        }
+        self.flush(forecaster)
+            .into_iter()
+            .find(|o| o.performer == from)
+    }
+
+    /// Performers whose frame waits for a forecast.
+    pub fn due(&self) -> usize {
+        self.performers.values().filter(|p| p.due.is_some()).count()
+    }
+
+    /// One datagram from `from`, arriving at `now`, with `need` 25 Hz frames of
+    /// history per forecast. Returns what to send now: a pass-through, or the
+    /// answer from the performer's current prediction. A frame that needs a new
+    /// forecast waits for [`Server::flush`] (a later frame of the same performer
+    /// before the flush takes its place), so that the forecasts of every
+    /// performer due are one batched forward pass.
+    pub fn ingest(
+        &mut self,
+        from: SocketAddr,
+        bytes: &[u8],
+        now: f64,
+        need: usize,
     ) -> Option<Output> {
         let d = match vmc::decode(bytes) {
             Ok(d) => d,
@@ -381,7 +414,7 @@ impl Server {
         for (r, what) in &d.refused {
             self.refuse(*r, from, what);
         }
-        self.frame(from, &d, bytes, now, forecaster)
+        self.frame(from, &d, bytes, now, need)
     }
 
     fn frame(
@@ -390,7 +423,7 @@ impl Server {
         d: &Datagram,
         bytes: &[u8],
         now: f64,
-        forecaster: &dyn Forecaster,
+        need: usize,
     ) -> Option<Output> {
         let p = self.performers.get_mut(&from).expect("admitted");
         p.bones.merge(d);
@@ -437,7 +470,6 @@ impl Server {
         let p = self.performers.get_mut(&from).expect("admitted");
         p.frames += 1;
         let cur = Sample::of(t, &p.bones);
-        let need = forecaster.history_frames();
         let mut new_grid = false;
         if p.last.is_none() {
             p.grid_origin = t;
@@ -474,29 +506,75 @@ impl Server {
             let every = self.cfg.predict_every.max(1) as u64;
             // (`checked_rem`: `is_multiple_of` is newer than the workspace's Rust 1.85.)
             if p.prediction.is_none() || p.grid_frames.checked_rem(every) == Some(0) {
-                let history = p.history();
-                match forecaster.forecast(&[&history]) {
-                    Ok(mut f) => {
-                        let mut frames = vec![*history.last().expect("history is full")];
-                        frames.append(&mut f[0]);
-                        p.prediction = Some(Prediction {
-                            base_t: p.history.back().expect("full").t,
-                            frames,
-                        });
-                    }
-                    Err(e) => {
-                        p.prediction = None;
-                        p.passed += 1;
-                        self.refuse(Reason::PredictionFailed, from, &format!("{e:#}"));
-                        return Some(Output {
-                            performer: from,
-                            bytes: bytes.to_vec(),
-                            predicted: false,
-                        });
-                    }
+                p.due = Some((t, cur, bytes.to_vec()));
+                return None;
+            }
+        }
+        if p.due.is_some() {
+            // A forecast is already due: this frame is answered by it instead.
+            p.due = Some((t, cur, bytes.to_vec()));
+            return None;
+        }
+        self.answer(from, t, cur, bytes)
+    }
+
+    /// Forecast every performer whose frame waits ([`Server::ingest`]), all in
+    /// one call of `forecaster` (one batched forward pass), and answer their
+    /// frames; in address order.
+    pub fn flush(&mut self, forecaster: &dyn Forecaster) -> Vec<Output> {
+        let mut due: Vec<SocketAddr> = self
+            .performers
+            .values()
+            .filter(|p| p.due.is_some())
+            .map(|p| p.addr)
+            .collect();
+        if due.is_empty() {
+            return Vec::new();
+        }
+        due.sort();
+        let histories: Vec<Vec<Pose>> = due.iter().map(|a| self.performers[a].history()).collect();
+        let refs: Vec<&[Pose]> = histories.iter().map(|h| h.as_slice()).collect();
+        let forecasts = forecaster.forecast(&refs);
+        let mut outs = Vec::with_capacity(due.len());
+        match forecasts {
+            Ok(f) if f.len() == due.len() => {
+                for ((addr, history), mut future) in due.iter().zip(&histories).zip(f) {
+                    let p = self.performers.get_mut(addr).expect("listed above");
+                    let (t, cur, bytes) = p.due.take().expect("due");
+                    let mut frames = vec![*history.last().expect("history is full")];
+                    frames.append(&mut future);
+                    p.prediction = Some(Prediction {
+                        base_t: p.history.back().expect("full").t,
+                        frames,
+                    });
+                    outs.extend(self.answer(*addr, t, cur, &bytes));
+                }
+            }
+            result => {
+                let what = match result {
+                    Err(e) => format!("{e:#}"),
+                    Ok(f) => format!("{} forecasts for {} performers", f.len(), due.len()),
+                };
+                for addr in &due {
+                    let p = self.performers.get_mut(addr).expect("listed above");
+                    let (_, _, bytes) = p.due.take().expect("due");
+                    p.prediction = None;
+                    p.passed += 1;
+                    self.refuse(Reason::PredictionFailed, *addr, &what);
+                    outs.push(Output {
+                        performer: *addr,
+                        bytes,
+                        predicted: false,
+                    });
                 }
             }
         }
+        outs
+    }
+
+    /// The answer to the frame at sender time `t` from the current prediction.
+    fn answer(&mut self, from: SocketAddr, t: f64, cur: Sample, bytes: &[u8]) -> Option<Output> {
+        let p = self.performers.get_mut(&from).expect("admitted");
         let ahead = match self.cfg.ahead {
             Ahead::Fixed(a) => a,
             Ahead::Auto { fallback } => p.delay_s.unwrap_or(fallback),

@@ -268,3 +268,67 @@ fn ahead_auto_follows_the_measured_delay_of_stamped_bundles() {
     let (t, out) = last.unwrap();
     assert!((vmc::decode(&out.bytes).unwrap().time.unwrap() - (t + 0.1)).abs() < 1e-3);
 }
+
+/// A forecaster that counts its calls and the histories in each.
+struct Counting<'a> {
+    inner: &'a DeadReckoning,
+    calls: std::cell::RefCell<Vec<usize>>,
+}
+
+impl live::forecast::Forecaster for Counting<'_> {
+    fn history_frames(&self) -> usize {
+        live::forecast::Forecaster::history_frames(self.inner)
+    }
+    fn future_frames(&self) -> usize {
+        live::forecast::Forecaster::future_frames(self.inner)
+    }
+    fn forecast(&self, h: &[&[motion::fk::Pose]]) -> anyhow::Result<Vec<Vec<motion::fk::Pose>>> {
+        self.calls.borrow_mut().push(h.len());
+        self.inner.forecast(h)
+    }
+}
+
+/// Several performers' frames taken together (`ingest`) and forecast in one
+/// batched call (`flush`) are answered exactly as one at a time (`receive`):
+/// the same datagrams out, in address order, and one forecast call per round.
+#[test]
+fn batched_forecasts_answer_as_one_at_a_time() {
+    use live::forecast::Forecaster;
+    let fs = frames(160);
+    let performers = 5u16;
+    let (mut one, mut batched) = (Server::new(cfg(0.1)), Server::new(cfg(0.1)));
+    let counting = Counting {
+        inner: &DR,
+        calls: Default::default(),
+    };
+    let need = DR.history_frames();
+    let (mut answered, mut rounds) = (0, 0);
+    for (i, f) in fs.iter().enumerate() {
+        let t = i as f64 * 0.02;
+        let mut want = Vec::new();
+        let mut got = Vec::new();
+        for k in 0..performers {
+            // Each performer on its own clock and its own part of the walk.
+            let g = &fs[(i + 7 * k as usize) % fs.len()];
+            let bytes = packet(if k == 0 { f } else { g }, t + k as f64);
+            want.extend(one.receive(addr(10 + k), &bytes, t, &DR));
+            got.extend(batched.ingest(addr(10 + k), &bytes, t, need));
+        }
+        if batched.due() > 0 {
+            assert_eq!(batched.due(), performers as usize);
+            rounds += 1;
+        }
+        got.extend(batched.flush(&counting));
+        want.sort_by_key(|o| o.performer);
+        got.sort_by_key(|o| o.performer);
+        assert_eq!(got, want, "frame {i}");
+        answered += got.iter().filter(|o| o.predicted).count();
+    }
+    assert!(
+        answered > 100 && rounds > 20,
+        "{answered} answered in {rounds} rounds"
+    );
+    let calls = counting.calls.borrow();
+    assert_eq!(calls.len(), rounds, "one forecast call per round");
+    assert!(calls.iter().all(|&n| n == performers as usize), "{calls:?}");
+}

@@ -7,7 +7,7 @@
 use crate::cmd::stream::{resolve, sender_socket};
 use crate::stats::percentile;
 use anyhow::Context;
-use live::forecast::ModelForecaster;
+use live::forecast::{Forecaster, ModelForecaster};
 use live::server::{Ahead, Server, ServerConfig};
 use live::vmc::{Reason, MAX_DATAGRAM};
 use std::collections::HashMap;
@@ -102,6 +102,27 @@ pub fn load_predictor(
     Ok((pred, period))
 }
 
+/// Datagrams taken before the forecasts due are run, at most: the wait a
+/// performer's answer may have behind others'.
+const MAX_DRAIN: usize = 256;
+
+/// Send `out` from its performer's own socket (made on first use).
+fn send_out(
+    outs: &mut HashMap<SocketAddr, UdpSocket>,
+    send: &SocketAddr,
+    out: &live::server::Output,
+) -> anyhow::Result<()> {
+    let sock = match outs.entry(out.performer) {
+        std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+        std::collections::hash_map::Entry::Vacant(e) => e.insert(sender_socket(send, None)?),
+    };
+    // A receiver that is not there is not the performer's fault.
+    if let Err(e) = sock.send_to(&out.bytes, send) {
+        tracing::debug!("sending to {send}: {e}");
+    }
+    Ok(())
+}
+
 pub fn run(a: &ServeArgs) -> anyhow::Result<()> {
     let listen = resolve("--listen", &a.listen)?;
     let send = resolve("--send", &a.send)?;
@@ -135,30 +156,27 @@ pub fn run(a: &ServeArgs) -> anyhow::Result<()> {
     let mut costs: Vec<f64> = Vec::new();
     let mut last_datagram = Instant::now();
     let mut datagrams = 0u64;
+    // Datagrams are taken as they come until none is waiting (at most
+    // MAX_DRAIN), then the forecasts of every performer due run as one batched
+    // forward pass and the answers go out.
+    let mut drained = 0usize;
+    let mut cycle_start: Option<Instant> = None;
     loop {
-        match socket.recv_from(&mut buf) {
+        let received = socket.recv_from(&mut buf);
+        let mut idle = false;
+        match received {
             Ok((n, from)) => {
                 datagrams += 1;
                 last_datagram = Instant::now();
+                cycle_start.get_or_insert_with(Instant::now);
+                drained += 1;
+                let need = forecaster.history_frames();
                 let t0 = Instant::now();
-                let out = server.receive(from, &buf[..n], unix_now(), &forecaster);
-                if let Some(out) = out {
-                    let sock = match outs.entry(out.performer) {
-                        std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-                        std::collections::hash_map::Entry::Vacant(e) => {
-                            e.insert(sender_socket(&send, None)?)
-                        }
-                    };
-                    // A receiver that is not there is not the performer's fault.
-                    if let Err(e) = sock.send_to(&out.bytes, send) {
-                        tracing::debug!("sending to {send}: {e}");
-                    }
+                if let Some(out) = server.ingest(from, &buf[..n], unix_now(), need) {
+                    send_out(&mut outs, &send, &out)?;
                     if out.predicted {
+                        // Answered from the performer's current prediction.
                         costs.push(t0.elapsed().as_secs_f64() * 1e3);
-                        // Bounded: the latest million costs.
-                        if costs.len() > 1_000_000 {
-                            costs.drain(..500_000);
-                        }
                     }
                 }
             }
@@ -166,11 +184,36 @@ pub fn run(a: &ServeArgs) -> anyhow::Result<()> {
                 if matches!(
                     e.kind(),
                     std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) => {}
+                ) =>
+            {
+                idle = true
+            }
             // ICMP errors of earlier sends surface here on some systems.
             Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => {}
             Err(e) => return Err(e).context(format!("receiving on {listen}")),
         }
+        if server.due() > 0 && (idle || drained >= MAX_DRAIN) {
+            let flushed = server.flush(&forecaster);
+            let ms = cycle_start
+                .take()
+                .map_or(0.0, |t| t.elapsed().as_secs_f64() * 1e3);
+            for out in &flushed {
+                send_out(&mut outs, &send, out)?;
+                if out.predicted {
+                    costs.push(ms);
+                }
+            }
+            // Bounded: the latest million costs.
+            if costs.len() > 1_000_000 {
+                costs.drain(..500_000);
+            }
+            drained = 0;
+        } else if idle {
+            cycle_start = None;
+            drained = 0;
+        }
+        // Waiting for the next datagram only when nothing is due.
+        socket.set_nonblocking(server.due() > 0)?;
         for gone in server.expire(unix_now()) {
             outs.remove(&gone);
         }

@@ -377,9 +377,10 @@ pub fn run(a: &BenchServeArgs) -> anyhow::Result<()> {
     // Batched forward passes: predictions per second, and performers at 25 Hz.
     println!("{name0}, {} thread(s): batched predictions", a.threads);
     println!();
+    let mut allowed = Vec::new();
     println!("| batch | median per batch (ms) | predictions/s | performers at 25 Hz (÷ 25) |");
     println!("|---|---|---|---|");
-    for b in [1usize, 2, 4, 8, 16, 32] {
+    for b in [1usize, 2, 4, 8, 16, 32, 64] {
         let hs: Vec<&[Pose]> = (0..b).map(|_| history.as_slice()).collect();
         let mut times = Vec::new();
         let reps = (200 / b).max(10);
@@ -394,6 +395,117 @@ pub fn run(a: &BenchServeArgs) -> anyhow::Result<()> {
         let med = percentile(&times, 0.5);
         let per_s = b as f64 / (med / 1e3);
         println!("| {b} | {med:.3} | {per_s:.0} | {:.0} |", per_s / 25.0);
+        allowed.push((b, per_s / 25.0));
+    }
+    println!();
+    performers_sustained(&truths, &f0, &allowed, name0, a.threads)?;
+    Ok(())
+}
+
+/// 40 ms ticks of `performers` performers, each sending one frame per tick
+/// (virtual clock, each on its own stretch of a sequence; performer k starts at
+/// tick k mod 4, so that with prediction on every n-th frame they take turns):
+/// per tick the server takes every datagram, then runs the forecasts due as one
+/// batched forward pass. Returns the processing time of each tick after the
+/// histories are full (ms), and the frames answered with a prediction.
+fn ticks(
+    truths: &[(SequenceId, Truth)],
+    forecaster: &dyn Forecaster,
+    performers: usize,
+    every: usize,
+    measured: usize,
+) -> (Vec<f64>, usize) {
+    let mut server = Server::new(ServerConfig {
+        ahead: Ahead::Fixed(0.2),
+        max_performers: performers,
+        silence_s: 1e9,
+        max_rate_hz: 1e6,
+        predict_every: every,
+    });
+    let need = forecaster.history_frames();
+    let warm = need + 4;
+    let (mut times, mut answered) = (Vec::new(), 0);
+    for tick in 0..warm + measured {
+        let t0 = Instant::now();
+        let mut outs = Vec::new();
+        for k in 0..performers {
+            if tick < k % 4 {
+                continue;
+            }
+            let tr = &truths[k % truths.len()].1;
+            let frames = tr.bytes.len() / 2;
+            let start = (17 * k) % frames.saturating_sub(warm + measured + 4).max(1);
+            let i = 2 * ((start + tick) % frames);
+            let from = SocketAddr::from(([127, 0, 0, 1], 10_000 + k as u16));
+            outs.extend(server.ingest(from, &tr.bytes[i], tick as f64 * 0.04, need));
+        }
+        outs.extend(server.flush(forecaster));
+        std::hint::black_box(&outs);
+        if tick >= warm {
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
+            answered += outs.iter().filter(|o| o.predicted).count();
+        }
+    }
+    (times, answered)
+}
+
+/// The most performers at 25 Hz the server keeps on time (p99 of a tick's
+/// processing under one 40 ms frame), predicting every 1st, 2nd and 4th frame,
+/// against what the batched forward pass's throughput allows.
+fn performers_sustained(
+    truths: &[(SequenceId, Truth)],
+    forecaster: &dyn Forecaster,
+    allowed: &[(usize, f64)],
+    name: &str,
+    threads: usize,
+) -> anyhow::Result<()> {
+    println!("{name}, {threads} thread(s): performers at 25 Hz through the server, forecasts batched across performers (100 ticks of 40 ms after the histories fill; on time: p99 of a tick under 40 ms)");
+    println!();
+    println!("| predict every | performers on time | tick p50 / p99 (ms) at that count | answered with a prediction | batched forward allows (predictions/s ÷ 25 × every) | share |");
+    println!("|---|---|---|---|---|---|");
+    for every in [1usize, 2, 4] {
+        let (mut best, mut at) = (0usize, (f64::NAN, f64::NAN, 0usize));
+        let mut n = 1usize;
+        while n <= 1024 {
+            let (mut times, answered) = ticks(truths, forecaster, n, every, 100);
+            times.sort_by(f64::total_cmp);
+            let p99 = percentile(&times, 0.99);
+            if p99 >= 40.0 {
+                break;
+            }
+            best = n;
+            at = (percentile(&times, 0.5), p99, answered);
+            n *= 2;
+        }
+        // Refine between the last count on time and the first late one.
+        let mut step = best / 2;
+        while step >= 1 && best > 0 {
+            let n = best + step;
+            let (mut times, answered) = ticks(truths, forecaster, n, every, 100);
+            times.sort_by(f64::total_cmp);
+            let p99 = percentile(&times, 0.99);
+            if p99 < 40.0 {
+                best = n;
+                at = (percentile(&times, 0.5), p99, answered);
+            }
+            step /= 2;
+        }
+        // The throughput at the largest measured batch not above the count due
+        // per tick (performers ÷ every).
+        let per_tick = (best / every).max(1);
+        let allow = allowed
+            .iter()
+            .rfind(|(b, _)| *b <= per_tick)
+            .or(allowed.first())
+            .map(|(_, p)| p * every as f64)
+            .unwrap_or(f64::NAN);
+        println!(
+            "| {every} | {best} | {:.2} / {:.2} | {} | {allow:.0} | {:.0} % |",
+            at.0,
+            at.1,
+            at.2,
+            100.0 * best as f64 / allow
+        );
     }
     Ok(())
 }
