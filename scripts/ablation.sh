@@ -49,6 +49,27 @@ run() { # name skip precision flags...
   echo "$(date -u +%FT%TZ) $name: finished"
 }
 
+# A retimed run's checkpoint evaluated on the original (not re-timed) S5, periods
+# from the anchor CSV: the paired half of the re-timing comparison, collected as
+# docs/results/<run>-on-orig/ beside the run. Needs the run's checkpoint in $RUNS.
+paired() { # name
+  local name=$1 out="docs/results/$1-on-orig"
+  if [ -n "${ONLY:-}" ] && [[ " $ONLY " != *" $name-on-orig "* ]]; then return; fi
+  if [ -f "$out/mpjpe.json" ]; then echo "$name-on-orig: collected"; return; fi
+  local ck="$RUNS/train/$name" ev="$RUNS/eval/$name-on-orig" cmds="$RUNS/cmds/$name-on-orig.txt"
+  if [ ! -f "$ck/model.safetensors" ] || [ ! -f "docs/results/$name/mpjpe.json" ]; then
+    echo "$name-on-orig: no finished checkpoint of $name in $RUNS/train; skipped"; return
+  fi
+  {
+    cat "$RUNS/cmds/$name.txt" 2>/dev/null | grep -v '^neft eval '
+    echo "neft eval --checkpoint $ck --data $H36M --anchors $ANCHORS --out $ev"
+  } > "$cmds"
+  "$NEFT" eval --checkpoint "$ck" --data "$H36M" --anchors "$ANCHORS" --out "$ev" || return 1
+  "$XTASK" results collect --checkpoint "$ck" --eval "$ev" --commands "$cmds" --out "$out" || return 1
+  "$XTASK" results report || return 1
+  echo "$(date -u +%FT%TZ) $name-on-orig: finished"
+}
+
 run 1w-e50s4-seed2 4 f32 --windows 1 --seed 2
 run 1w-e50s4-bf16-seed2 4 bf16 --windows 1 --seed 2
 run 3w-attend-e50s4-seed2 4 f32 --windows 3 --fusion attend --seed 2
@@ -75,3 +96,7 @@ RUN_DATA=$H36M run orig-1w-e50s4 4 f32 --windows 1
 RUN_DATA=$H36M run orig-3w-attend-e50s4 4 f32 --windows 3 --fusion attend
 # The DCT: the identity in its place.
 run 1w-nodct-e50s4 4 f32 --windows 1 --no-dct
+# The paired comparison: the retimed models on the original S5.
+paired 1w-e50s4
+paired 3w-attend-e50s4
+paired 2w-stack-e50s4-seed2
