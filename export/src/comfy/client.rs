@@ -773,3 +773,87 @@ mod tests {
         assert_eq!(encode_query("a b/ü&.png"), "a%20b%2F%C3%BC%26.png");
     }
 }
+
+#[cfg(test)]
+mod mutation_tests {
+    use super::*;
+
+    /// No control character (ESC, CR, BEL…) reaches the terminal from a server.
+    fn printable_only(s: &str) -> bool {
+        !s.chars().any(char::is_control)
+    }
+
+    /// A server's replies mutated 10,000 times each (a `/history` entry of
+    /// ComfyUI's shape, and a refused prompt's error reply): none panics; what
+    /// is accepted is bounded (at most the images a prompt may list) and every
+    /// text that reaches a message is printable and bounded.
+    #[test]
+    fn mutated_server_replies_never_panic() {
+        let history = r#"{"prompt": [3, "x", {}, {}, ["9"]], "outputs": {"9": {"images": [{"filename": "neft_S5_walking_1_sheet_0000_seed1_00001_.png", "subfolder": "", "type": "output"}, {"filename": "b.png", "subfolder": "sub", "type": "temp"}]}}, "status": {"status_str": "success", "completed": true, "messages": [["execution_start", {"prompt_id": "x", "timestamp": 1}], ["execution_cached", {"nodes": [], "prompt_id": "x", "timestamp": 2}], ["execution_error", {"prompt_id": "x", "node_id": "3", "node_type": "KSampler", "exception_message": "out of memory", "exception_type": "torch.OutOfMemoryError"}], ["execution_success", {"prompt_id": "x", "timestamp": 3}]]}}"#;
+        let error = r#"{"error": {"type": "prompt_outputs_failed_validation", "message": "Prompt outputs failed validation", "details": "", "extra_info": {}}, "node_errors": {"4": {"errors": [{"type": "value_not_in_list", "message": "Value not in list", "details": "ckpt_name: 'x.safetensors' not in []", "extra_info": {}}], "dependent_outputs": ["9"], "class_type": "CheckpointLoaderSimple"}}}"#;
+        let (mut parsed, mut outcomes) = (0, 0);
+        for (k, m) in testkit::mutations(history.as_bytes(), 10_000, 41)
+            .into_iter()
+            .enumerate()
+        {
+            let text = String::from_utf8_lossy(&m).into_owned();
+            let r = std::panic::catch_unwind(|| {
+                let Ok(v) = serde_json::from_str::<Value>(&text) else {
+                    return (0, 0);
+                };
+                match parse_history_entry(&v) {
+                    Ok(Some(Outcome::Success(images))) => {
+                        assert!(images.len() <= MAX_IMAGES_PER_PROMPT);
+                        (1, 1)
+                    }
+                    Ok(Some(Outcome::Failed {
+                        node,
+                        node_type,
+                        message,
+                    })) => {
+                        for s in [&node, &node_type, &message] {
+                            assert!(printable_only(s), "{s:?}");
+                        }
+                        (1, 1)
+                    }
+                    Ok(None) => (1, 0),
+                    Err(e) => {
+                        assert!(printable_only(&format!("{e:#}")), "{e:#}");
+                        (1, 0)
+                    }
+                }
+            });
+            match r {
+                Ok((p, o)) => {
+                    parsed += p;
+                    outcomes += o;
+                }
+                Err(_) => panic!("history case {k} panicked on {text:?}"),
+            }
+        }
+        assert!(
+            parsed > 1000 && outcomes > 500,
+            "{parsed} parsed, {outcomes} outcomes"
+        );
+        for (k, m) in testkit::mutations(error.as_bytes(), 10_000, 42)
+            .into_iter()
+            .enumerate()
+        {
+            let text = String::from_utf8_lossy(&m).into_owned();
+            let r = std::panic::catch_unwind(|| {
+                let v = serde_json::from_str::<Value>(&text).ok();
+                let d = describe_error(v.as_ref(), &text);
+                assert!(printable_only(&d), "{d:?}");
+                // 2000 characters, each escaped to at most 10 (`\u{10ffff}`), and the ellipsis.
+                assert!(
+                    d.chars().count() <= 20_001,
+                    "{} characters",
+                    d.chars().count()
+                );
+            });
+            if r.is_err() {
+                panic!("error case {k} panicked on {text:?}");
+            }
+        }
+    }
+}
