@@ -504,8 +504,7 @@ impl Server {
         if new_grid {
             p.velocity = root_velocity(&p.history);
             let every = self.cfg.predict_every.max(1) as u64;
-            // (`checked_rem`: `is_multiple_of` is newer than the workspace's Rust 1.85.)
-            if p.prediction.is_none() || p.grid_frames.checked_rem(every) == Some(0) {
+            if p.prediction.is_none() || p.grid_frames.is_multiple_of(every) {
                 p.due = Some((t, cur, bytes.to_vec()));
                 return None;
             }
