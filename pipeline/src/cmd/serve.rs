@@ -161,6 +161,7 @@ pub fn run(a: &ServeArgs) -> anyhow::Result<()> {
     // forward pass and the answers go out.
     let mut drained = 0usize;
     let mut cycle_start: Option<Instant> = None;
+    let mut nonblocking = false;
     loop {
         let received = socket.recv_from(&mut buf);
         let mut idle = false;
@@ -212,8 +213,13 @@ pub fn run(a: &ServeArgs) -> anyhow::Result<()> {
             cycle_start = None;
             drained = 0;
         }
-        // Waiting for the next datagram only when nothing is due.
-        socket.set_nonblocking(server.due() > 0)?;
+        // Waiting for the next datagram only when nothing is due (the mode
+        // changed only when that does).
+        let due = server.due() > 0;
+        if due != nonblocking {
+            socket.set_nonblocking(due)?;
+            nonblocking = due;
+        }
         for gone in server.expire(unix_now()) {
             outs.remove(&gone);
         }
