@@ -30,6 +30,8 @@ struct Clip {
     fps: f64,
     stride: Option<f64>,
     walking: Option<[usize; 2]>,
+    /// The left and right thigh joints' names.
+    hips: [String; 2],
 }
 
 fn corpus() -> PathBuf {
@@ -227,4 +229,180 @@ fn every_corpus_file_renders_a_standing_framed_body_over_its_true_cycle() {
         );
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+/// The names of a BVH file's joints in the file's order, an End Site as
+/// `"<parent> End Site"` (as `neft render`'s skeleton file lists them).
+fn joint_names(bvh: &Path) -> Vec<String> {
+    let mut names = Vec::new();
+    let mut open: Vec<Option<String>> = Vec::new();
+    let mut last: Option<String> = None;
+    for line in std::fs::read_to_string(bvh).unwrap().lines() {
+        let t: Vec<&str> = line.split_whitespace().collect();
+        match t.first().copied() {
+            Some("ROOT" | "JOINT") => {
+                names.push(t[1].to_string());
+                last = Some(t[1].to_string());
+            }
+            Some("End") => {
+                let parent = open.last().cloned().flatten().unwrap();
+                names.push(format!("{parent} End Site"));
+                last = None;
+            }
+            Some("{") => open.push(last.take()),
+            Some("}") => {
+                open.pop();
+            }
+            Some("MOTION") => break,
+            _ => {}
+        }
+    }
+    names
+}
+
+/// Per rendered frame, the horizontal distance (pixels) between the two hip joints
+/// in the skeleton file of `dir` (`…/gt`).
+fn hip_gaps(dir: &Path, hips: [usize; 2]) -> Vec<(usize, f64)> {
+    let sk: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("skeleton.json")).unwrap()).unwrap();
+    let mut gaps: Vec<(usize, f64)> = sk["joints2d"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .map(|(f, joints)| {
+            let x = |j: usize| joints[j][0].as_f64().unwrap();
+            (f.parse().unwrap(), (x(hips[0]) - x(hips[1])).abs())
+        })
+        .collect();
+    gaps.sort_by_key(|g| g.0);
+    gaps
+}
+
+/// The side view sees every walk from its side on every sheet, also where the walk
+/// turns (a curve, a figure of eight, a start-walk-stop that turns): the hip joints,
+/// which stand a hip's width apart across the walker, nearly overlap in the side
+/// view. Per sheet (the K = 4 frames of one gait cycle), the median of the side
+/// view's hip gap over the front view's is at most tan 35° (the camera within 35° of
+/// the walker's side); a camera fixed over a quarter turn sees the front (a ratio
+/// near 1).
+#[test]
+fn the_side_view_follows_a_turning_walk_cycle_by_cycle() {
+    let t = truth();
+    let walks: Vec<&Clip> = t.clip.iter().filter(|c| c.kind != "other").collect();
+    let dir = tempfile::tempdir().unwrap();
+    let render = |view: &str| -> PathBuf {
+        let out = dir.path().join(view);
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_neft"));
+        cmd.args(["render", "--engine", "builtin", "--size", "96"]);
+        cmd.args(["--frames", "cycle", "--view", view, "--bvh"]);
+        for c in &walks {
+            cmd.arg(corpus().join(&c.file));
+        }
+        cmd.arg("--out").arg(&out);
+        let o = cmd.output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        out
+    };
+    let (side, front) = (render("side"), render("front"));
+    let limit = 35f64.to_radians().tan();
+    let mut failures = Vec::new();
+    let mut turning = 0;
+    for c in &walks {
+        let name = c.file.trim_end_matches(".bvh");
+        let names = joint_names(&corpus().join(&c.file));
+        let at = |n: &str| names.iter().position(|x| x == n).unwrap();
+        let hips = [at(&c.hips[0]), at(&c.hips[1])];
+        let s = hip_gaps(&side.join(name).join("gt"), hips);
+        let f = hip_gaps(&front.join(name).join("gt"), hips);
+        assert_eq!(
+            s.len(),
+            f.len(),
+            "{name}: the two views rendered different frames"
+        );
+        let ratios: Vec<f64> = s.iter().zip(&f).map(|(a, b)| a.1 / b.1.max(1e-9)).collect();
+        for (k, sheet) in ratios.chunks(4).enumerate() {
+            let mut r = sheet.to_vec();
+            r.sort_by(f64::total_cmp);
+            let median = r[r.len() / 2];
+            if median > limit {
+                failures.push(format!(
+                    "{}: sheet {k} (frames from {}): side/front hip gap {median:.2} (at most {limit:.2})",
+                    c.file,
+                    s[4 * k].0
+                ));
+            }
+        }
+        let m: Value =
+            serde_json::from_str(&std::fs::read_to_string(side.join("manifest.json")).unwrap())
+                .unwrap();
+        let seq = m["sequences"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|q| q["name"] == name)
+            .unwrap();
+        if seq.get("turns").is_some() {
+            turning += 1;
+        }
+        // A straight walk keeps one camera over the clip.
+        if c.kind == "walk" && seq.get("turns").is_some() {
+            failures.push(format!(
+                "{}: a straight walk got one camera per cycle",
+                c.file
+            ));
+        }
+    }
+    assert!(turning >= 2, "only {turning} clips followed a turn");
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+/// Blender renders a turning walk with the same per-cycle cameras as the built-in
+/// renderer: the same silhouettes on every frame (one Blender run per camera).
+/// Skipped without bpy unless CI=true.
+#[test]
+fn blender_follows_the_turn_as_the_builtin_renderer_does() {
+    if !export::blender::available() {
+        let ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
+        assert!(!ci, "CI=true but Blender's bpy is not available");
+        eprintln!("skipping: bpy not available");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let clip = corpus().join("bandai2_walk_turn_left.bvh");
+    let render = |engine: &str| -> PathBuf {
+        let out = dir.path().join(engine);
+        let o = Command::new(env!("CARGO_BIN_EXE_neft"))
+            .args([
+                "render", "--engine", engine, "--size", "48", "--frames", "cycle=2",
+            ])
+            .args(["--threads", "2", "--bvh"])
+            .arg(&clip)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        out
+    };
+    let (blender, builtin) = (render("blender"), render("builtin"));
+    let m: Value =
+        serde_json::from_str(&std::fs::read_to_string(blender.join("manifest.json")).unwrap())
+            .unwrap();
+    let seq = &m["sequences"][0];
+    assert!(
+        seq["turns"].as_array().is_some_and(|t| t.len() >= 3),
+        "{seq}"
+    );
+    let frames = seq["kinds"]["gt"]["frame_list"].as_array().unwrap();
+    assert!(frames.len() >= 6, "{frames:?}");
+    for f in frames {
+        let name = format!(
+            "bandai2_walk_turn_left/gt/frame_{:04}.png",
+            f.as_u64().unwrap()
+        );
+        let a = export::render::DepthImage::read_png(&blender.join(&name)).unwrap();
+        let b = export::render::DepthImage::read_png(&builtin.join(&name)).unwrap();
+        let iou = export::render::silhouette_iou(&a, &b);
+        assert!(iou >= 0.95, "{name}: IoU {iou}");
+    }
 }

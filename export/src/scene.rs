@@ -6,7 +6,9 @@
 //! sequence (ground truth and prediction together) with one fixed box, the subject
 //! centred and its larger side filling [`FILL`] of the image, and the depth range
 //! (near, far) is fixed for the whole sequence, so nothing moves or flickers from
-//! frame to frame except the body. Orthographic projection keeps the
+//! frame to frame except the body ([`Scene::frame_spans`]: for a walk that turns,
+//! one such camera per gait cycle, each along its own heading, at one scale and
+//! depth range). Orthographic projection keeps the
 //! scale of the figure independent of its distance and makes the built-in renderer
 //! and Blender agree pixel for pixel.
 //!
@@ -37,6 +39,9 @@ pub struct Camera {
     pub width_px: u32,
     pub height_px: u32,
 }
+
+/// A camera's image right, image up and viewing direction.
+pub type Axes = (DVec3, DVec3, DVec3);
 
 /// Everything both renderers need.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -202,6 +207,39 @@ impl Scene {
         scene.camera.width_mm = side;
         scene.camera.height_mm = side;
         Ok(scene)
+    }
+
+    /// One camera per span of frames, given its camera axes: each frames every
+    /// pose of the clip, as [`Scene::frame_axes`] does, seen along its span's axes,
+    /// and all share one scale and one depth range (the largest), so that cells of
+    /// different spans compare: only the viewing direction differs. (The whole clip
+    /// in each box, not the span's poses alone: a span that crouches or reaches
+    /// out would otherwise shift the figure in its cells.)
+    pub fn frame_spans<P: AsRef<[DVec3]>>(
+        body: &BodySpec,
+        joints: Option<Vec<String>>,
+        clips: &[&[P]],
+        size: u32,
+        spans: &[Axes],
+    ) -> anyhow::Result<Vec<Scene>> {
+        anyhow::ensure!(!spans.is_empty(), "the sequence has no frames to render");
+        let mut scenes = Vec::with_capacity(spans.len());
+        for axes in spans {
+            scenes.push(Scene::frame_axes(body, joints.clone(), clips, size, *axes)?);
+        }
+        let side = scenes.iter().map(|s| s.camera.width_mm).fold(0.0, f64::max);
+        let near = scenes.iter().map(|s| s.near).fold(f64::INFINITY, f64::min);
+        let far = scenes
+            .iter()
+            .map(|s| s.far)
+            .fold(f64::NEG_INFINITY, f64::max);
+        for s in &mut scenes {
+            s.camera.width_mm = side;
+            s.camera.height_mm = side;
+            s.near = near;
+            s.far = far;
+        }
+        Ok(scenes)
     }
 
     /// The 16-bit value of a surface at depth `z` (near = bright; never 0, which is background).

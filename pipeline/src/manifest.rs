@@ -230,6 +230,17 @@ pub struct RenderedSequence {
     pub near: f64,
     pub far: f64,
     pub camera: Option<export::scene::Camera>,
+    /// For a walk that turns: one camera per gait cycle, following its heading
+    /// (`camera` is the first); absent where one camera sees the whole clip.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub turns: Option<Vec<CameraSpan>>,
+}
+
+/// The camera that sees frames `[first, end)` of a sequence.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraSpan {
+    pub frames: [usize; 2],
+    pub camera: export::scene::Camera,
 }
 
 /// The frames rendered of one kind of a sequence.
@@ -307,6 +318,8 @@ pub struct SkeletonFile {
 pub struct SceneFile<'a> {
     pub engine: &'static str,
     pub scene: &'a export::scene::Scene,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub turns: Option<Vec<CameraSpan>>,
     pub inputs: BTreeMap<Kind, String>,
     pub keep_root: bool,
     pub units: Option<&'static str>,

@@ -22,10 +22,12 @@ use motion::skeleton::JOINT_NAMES;
 use std::collections::BTreeMap;
 
 mod body;
+mod heading;
 mod naming;
 mod topology;
 
 use body::build_body;
+pub use heading::{turn_deg, HeadingSpan, FOLLOW_HEADING_DEG};
 use naming::role_of_name;
 pub(crate) use naming::split_side;
 pub use naming::{Role, Side};

@@ -3,7 +3,8 @@
 //!
 //! Inputs: an export folder (`--input`), a Human3.6M data folder (`--data`), and/or
 //! BVH files of any rig (`--bvh`, see [`export::rig`]: units, body from the
-//! hierarchy, root travel removed). The camera ([`View`]) frames the whole clip;
+//! hierarchy, root travel removed). The camera ([`View`]) frames the whole clip
+//! (one per gait cycle, following the heading, where a --bvh walk turns);
 //! `--frames cycle` picks K frames over each gait cycle (retiming period, else foot
 //! contacts).
 //!
@@ -38,6 +39,7 @@ use motion::manifest::{sha256_file, sha256_hex, MANIFEST_FILE};
 use rayon::prelude::*;
 use serde_json::json;
 use std::collections::BTreeMap;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -71,7 +73,7 @@ pub struct RenderArgs {
     /// Frames to render: `cycle` (or `cycle=K`: K frames spread evenly over each
     /// whole gait cycle, K = 4 by default), `every=N`, a..b (b excluded), a..=b or a
     /// single index (25 Hz indices for exports and data, the file's own frames for
-    /// --bvh). Default: every frame. Camera and depth range always cover the whole sequence.
+    /// --bvh). Default: every frame. Camera and depth range always cover the whole sequence (for a walk that turns, one camera per gait cycle, following its heading)
     #[arg(long)]
     pub frames: Option<String>,
     /// Keep the root trajectory (default: root zeroed, the walker stays in place
@@ -268,20 +270,20 @@ impl Engine {
     }
 }
 
-/// The camera of a clip: framing every pose of every source.
-fn clip_scene(clip: &Clip, view: &View, size: u32) -> Result<Scene> {
+/// The cameras of a clip, each with the frames it sees: one framing every pose of
+/// every source, or, for a walk that turns, one per gait cycle following its
+/// heading (at one scale and depth range).
+fn clip_scenes(clip: &Clip, view: &View, size: u32) -> Result<Vec<(Range<usize>, Scene)>> {
     let all: Vec<&[Vec<DVec3>]> = clip.sources.iter().map(|s| s.poses.as_slice()).collect();
+    let n = all.iter().map(|c| c.len()).max().unwrap_or(0);
     match &clip.rig {
         Some(rig) => {
             // By name: a Human3.6M file lists its joints in its own order.
             let joints = Some(rig.names());
-            Scene::frame_axes(
-                &rig.body(),
-                joints,
-                &all,
-                size,
-                view.axes(rig.up, rig.forward),
-            )
+            let spans = heading_spans(clip);
+            let axes: Vec<_> = spans.iter().map(|h| view.axes(rig.up, h.forward)).collect();
+            let scenes = Scene::frame_spans(&rig.body(), joints, &all, size, &axes)?;
+            Ok::<_, anyhow::Error>(spans.into_iter().map(|h| h.frames).zip(scenes).collect())
         }
         None => {
             let poses: Vec<&Pose> = all
@@ -291,16 +293,43 @@ fn clip_scene(clip: &Clip, view: &View, size: u32) -> Result<Scene> {
                 .collect();
             // The side view's image right is the walker's facing.
             let (right, up, _) = side_view_axes(&poses);
-            Scene::frame_axes(
+            let scene = Scene::frame_axes(
                 &BodySpec::h36m_default(),
                 None,
                 &all,
                 size,
                 view.axes(up, right),
-            )
+            )?;
+            Ok(vec![(0..n, scene)])
         }
     }
     .with_context(|| format!("sequence {}", clip.name))
+}
+
+/// Where a rig clip's camera follows the walk (see [`export::rig::Rig::heading_spans`]).
+fn heading_spans(clip: &Clip) -> Vec<export::rig::HeadingSpan> {
+    match &clip.rig {
+        Some(rig) => rig.heading_spans(clip.cycle.as_ref().map(|(s, p, _)| (*s, *p))),
+        None => Vec::new(),
+    }
+}
+
+/// The frames of `frames` inside `span`.
+fn within(frames: &[usize], span: &Range<usize>) -> Vec<usize> {
+    frames
+        .iter()
+        .copied()
+        .filter(|f| span.contains(f))
+        .collect()
+}
+
+/// The scene of frame `f`: the span that holds it (the last one past the end).
+fn scene_of(scenes: &[(Range<usize>, Scene)], f: usize) -> &Scene {
+    &scenes
+        .iter()
+        .find(|(r, _)| r.contains(&f))
+        .unwrap_or(&scenes[scenes.len() - 1])
+        .1
 }
 
 /// Bones of a clip's skeleton as (parent, child) joint indices.
@@ -360,9 +389,10 @@ fn render_frames(
                 threads: a.threads,
                 rig,
             };
+            let base = pb.position();
             blender::render(&job, |e| {
                 if let blender::Event::Frame { done, .. } = e {
-                    pb.set_position(*done as u64);
+                    pb.set_position(base + *done as u64);
                 }
             })?;
         }
@@ -385,7 +415,7 @@ fn render_frames(
 /// The skeleton seen by the same camera, for the prediction/ground-truth overlay.
 fn write_skeleton(
     dir: &Path,
-    scene: &Scene,
+    scenes: &[(Range<usize>, Scene)],
     s: &Source,
     frames: &[usize],
     bones: &[(usize, usize)],
@@ -394,6 +424,7 @@ fn write_skeleton(
     let joints2d = frames
         .iter()
         .map(|&f| {
+            let scene = scene_of(scenes, f);
             let pts: Vec<[f64; 2]> = s.poses[f]
                 .iter()
                 .map(|p| {
@@ -456,7 +487,21 @@ fn render_clip(
     inputs: &mut Vec<RenderInput>,
     tally: &mut Tally,
 ) -> Result<RenderedSequence> {
-    let scene = clip_scene(clip, view, a.size)?;
+    let scenes = clip_scenes(clip, view, a.size)?;
+    let scene = &scenes[0].1;
+    if scenes.len() > 1 {
+        let h = heading_spans(clip);
+        let up = clip.rig.as_ref().map_or(DVec3::Y, |r| r.up);
+        let turn: f64 = h
+            .windows(2)
+            .map(|w| export::rig::turn_deg(w[0].forward, w[1].forward, up))
+            .sum();
+        eprintln!(
+            "{}: the walk turns {turn:+.0}° (left +) over its {} gait cycles; the camera follows its heading cycle by cycle",
+            clip.name,
+            h.len()
+        );
+    }
     let seq_dir = a.out.join(&clip.name);
     std::fs::create_dir_all(&seq_dir)?;
     motion::atomic::remove_stale_temp_files(&seq_dir);
@@ -474,7 +519,8 @@ fn render_clip(
     // Frames on disk are valid only for the very same scene, inputs and engine.
     let scene_doc = SceneFile {
         engine: engine.name(),
-        scene: &scene,
+        scene,
+        turns: (scenes.len() > 1).then(|| scene_spans(&scenes)),
         inputs: hashes,
         keep_root: a.keep_root,
         units: clip.rig.as_ref().map(|r| r.units_name()),
@@ -524,11 +570,26 @@ fn render_clip(
         let pb = bar(frames.len() as u64, &format!("{} {}", clip.name, s.kind));
         pb.set_position((frames.len() - todo.len()) as u64);
         let t = Instant::now();
-        render_frames(a, engine, &scene, clip, s, frames, &todo, &dir, &pb)?;
+        for (span, scene) in &scenes {
+            let todo = within(&todo, span);
+            if !todo.is_empty() {
+                render_frames(
+                    a,
+                    engine,
+                    scene,
+                    clip,
+                    s,
+                    &within(frames, span),
+                    &todo,
+                    &dir,
+                    &pb,
+                )?;
+            }
+        }
         tally.secs += t.elapsed().as_secs_f64();
         tally.frames += todo.len();
         pb.finish_and_clear();
-        write_skeleton(&dir, &scene, s, frames, &bones, a.size)?;
+        write_skeleton(&dir, &scenes, s, frames, &bones, a.size)?;
         let contiguous = frames.windows(2).all(|w| w[1] == w[0] + 1);
         let mut entry = RenderedFrames {
             frame_list: Some(frames.clone()),
@@ -561,7 +622,19 @@ fn render_clip(
         near: scene.near,
         far: scene.far,
         camera: Some(scene.camera.clone()),
+        turns: (scenes.len() > 1).then(|| scene_spans(&scenes)),
     })
+}
+
+/// Each span's frames and camera, for the scene file and the manifest.
+fn scene_spans(scenes: &[(Range<usize>, Scene)]) -> Vec<manifest::CameraSpan> {
+    scenes
+        .iter()
+        .map(|(r, s)| manifest::CameraSpan {
+            frames: [r.start, r.end],
+            camera: s.camera.clone(),
+        })
+        .collect()
 }
 
 /// The checks of `neft render`'s flags that need no input but its named files (for
