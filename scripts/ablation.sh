@@ -51,18 +51,41 @@ run() { # name skip precision flags...
 
 # A retimed run's checkpoint evaluated on the original (not re-timed) S5, periods
 # from the anchor CSV: the paired half of the re-timing comparison, collected as
-# docs/results/<run>-on-orig/ beside the run. Needs the run's checkpoint in $RUNS.
+# docs/results/<run>-on-orig/ beside the run. Where the run's checkpoint is no
+# longer in $RUNS, it is trained again by the run's own command (same data, seed
+# and schedule), and its re-timed S5 result is set beside the committed one in
+# the commands file, so a reader sees whether the weights were reproduced.
 paired() { # name
   local name=$1 out="docs/results/$1-on-orig"
   if [ -n "${ONLY:-}" ] && [[ " $ONLY " != *" $name-on-orig "* ]]; then return; fi
   if [ -f "$out/mpjpe.json" ]; then echo "$name-on-orig: collected"; return; fi
   local ck="$RUNS/train/$name" ev="$RUNS/eval/$name-on-orig" cmds="$RUNS/cmds/$name-on-orig.txt"
-  if [ ! -f "$ck/model.safetensors" ] || [ ! -f "docs/results/$name/mpjpe.json" ]; then
-    echo "$name-on-orig: no finished checkpoint of $name in $RUNS/train; skipped"; return
+  if [ ! -f "docs/results/$name/mpjpe.json" ]; then
+    echo "$name-on-orig: $name is not collected; skipped"; return
+  fi
+  local again=()
+  if [ ! -f "$ck/model.safetensors" ] || [ -f "$ck/.retraining" ]; then
+    local line
+    line=$(grep '^RAYON_NUM_THREADS=1 neft train ' "docs/results/$name/commands.txt") || {
+      echo "$name-on-orig: no checkpoint and no train command in docs/results/$name/commands.txt; skipped"; return; }
+    read -r -a again <<< "${line#RAYON_NUM_THREADS=1 neft }"
+    local resume=()
+    [ -f "$ck/state.json" ] && resume=(--resume)
+    mkdir -p "$ck" && touch "$ck/.retraining"
+    echo "$(date -u +%FT%TZ) $name-on-orig: training $name again ${resume[*]}"
+    "$NEFT" "${again[@]}" "${resume[@]}" || { echo "$name-on-orig: training failed"; return 1; }
+    "$NEFT" eval --checkpoint "$ck" --data "$RUNS/retimed" --out "$RUNS/eval/$name-again" || return 1
+    rm -f "$ck/.retraining"
   fi
   {
-    cat "$RUNS/cmds/$name.txt" 2>/dev/null | grep -v '^neft eval '
+    cat "docs/results/$name/commands.txt" | grep -v '^neft eval '
     echo "neft eval --checkpoint $ck --data $H36M --anchors $ANCHORS --out $ev"
+    if [ ${#again[@]} -gt 0 ]; then
+      echo "# the checkpoint was trained again by the command above; re-timed S5 at 400 ms:"
+      local last='import json, sys; print(round(json.load(open(sys.argv[1]))["average"][-1], 2))'
+      echo "# again $(python3 -c "$last" "$RUNS/eval/$name-again/mpjpe.json") mm," \
+        "committed $(python3 -c "$last" "docs/results/$name/mpjpe.json") mm"
+    fi
   } > "$cmds"
   "$NEFT" eval --checkpoint "$ck" --data "$H36M" --anchors "$ANCHORS" --out "$ev" || return 1
   "$XTASK" results collect --checkpoint "$ck" --eval "$ev" --commands "$cmds" --out "$out" || return 1
@@ -97,6 +120,6 @@ RUN_DATA=$H36M run orig-3w-attend-e50s4 4 f32 --windows 3 --fusion attend
 # The DCT: the identity in its place.
 run 1w-nodct-e50s4 4 f32 --windows 1 --no-dct
 # The paired comparison: the retimed models on the original S5.
-paired 1w-e50s4
-paired 3w-attend-e50s4
+paired 1w-e50s4-seed1
+paired 3w-attend-e50s4-seed1
 paired 2w-stack-e50s4-seed2

@@ -8,6 +8,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod questions;
 mod results;
 mod torch_ref;
 

@@ -1,0 +1,333 @@
+//! The ablation's questions (docs/results.md, "What would let history help"), each
+//! answered in two sentences from the run folders: the numbers at 400 ms with the
+//! seed spread beside them, and the runs still to finish named, never guessed.
+
+use crate::results::{Group, PAPER, TABLE1_FRAMES};
+use std::fmt::Write;
+
+/// The last predicted frame (400 ms): the frame the ablation compares at.
+const LAST: usize = 10;
+
+/// Mean, lowest and highest over a group's seeds at future frame `f` (1-based).
+fn at(g: &Group, f: usize) -> Option<(f64, f64, f64)> {
+    let v: Vec<f64> = g
+        .runs
+        .iter()
+        .filter_map(|r| r.report.average.get(f - 1).copied())
+        .collect();
+    if v.is_empty() {
+        return None;
+    }
+    let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    Some((v.iter().sum::<f64>() / v.len() as f64, lo, hi))
+}
+
+fn find<'a>(groups: &'a [Group<'a>], name: &str) -> Option<&'a Group<'a>> {
+    groups.iter().find(|g| g.name == name)
+}
+
+/// "42.47 mm (2 seeds, 42.03–42.92)" or "42.95 mm (1 seed)".
+fn value(g: &Group) -> String {
+    let (m, lo, hi) = at(g, LAST).unwrap_or((f64::NAN, f64::NAN, f64::NAN));
+    match g.runs.len() {
+        1 => format!("{m:.2} mm (1 seed)"),
+        n => format!("{m:.2} mm ({n} seeds, {lo:.2}–{hi:.2})"),
+    }
+}
+
+/// The largest range between seeds at 400 ms among the groups with several seeds,
+/// and which group it is.
+fn seed_spread<'a>(groups: &'a [Group<'a>]) -> Option<(f64, &'a str)> {
+    groups
+        .iter()
+        .filter(|g| g.runs.len() > 1 && !g.name.ends_with("-on-orig"))
+        .filter_map(|g| at(g, LAST).map(|(_, lo, hi)| (hi - lo, g.name.as_str())))
+        .max_by(|a, b| a.0.total_cmp(&b.0))
+}
+
+/// "Still to finish: `a`, `b`." for the runs not collected yet, or nothing.
+fn missing(groups: &[Group], names: &[&str]) -> String {
+    let m: Vec<String> = names
+        .iter()
+        .filter(|n| find(groups, n).is_none())
+        .map(|n| format!("`{n}`"))
+        .collect();
+    if m.is_empty() {
+        String::new()
+    } else {
+        format!(" Still to finish: {}.", m.join(", "))
+    }
+}
+
+fn list(frames: &[usize]) -> String {
+    if frames.is_empty() {
+        return "none".into();
+    }
+    frames
+        .iter()
+        .map(|f| f.to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// One variant against a reference: "τ = 50 mm: 43.10 mm (1 seed), −0.09 mm against …".
+fn against(groups: &[Group], label: &str, name: &str, reference: (f64, &str)) -> Option<String> {
+    let g = find(groups, name)?;
+    let (m, _, _) = at(g, LAST)?;
+    Some(format!(
+        "{label} gives {}, {:+.2} mm against {}",
+        value(g),
+        m - reference.0,
+        reference.1
+    ))
+}
+
+/// The generated section: a subsection per question.
+pub fn questions(groups: &[Group]) -> String {
+    let mut s = String::new();
+    let spread = seed_spread(groups);
+    let spread_text = match spread {
+        Some((d, g)) => format!("the largest seed spread measured, {d:.2} mm (`{g}`)"),
+        None => "no seed spread (no group has two seeds yet)".into(),
+    };
+    let beyond = |d: f64| spread.is_some_and(|(s, _)| d.abs() > s);
+    let neft_last = PAPER[2].1[TABLE1_FRAMES.len() - 1];
+
+    // 1. Seeds for the best model.
+    let _ = writeln!(s, "### 1. Is `2w-stack` below NeFT-Net as a seed mean?\n");
+    match find(groups, "2w-stack-e50s4") {
+        Some(g) => {
+            let mut below = Vec::new();
+            let mut above = Vec::new();
+            let mut every_seed = true;
+            for (k, &f) in TABLE1_FRAMES.iter().enumerate() {
+                let Some((m, _, hi)) = at(g, f) else { continue };
+                if m < PAPER[2].1[k] {
+                    below.push(f);
+                } else {
+                    above.push(f);
+                }
+                every_seed &= hi < PAPER[2].1[k];
+            }
+            let base = find(groups, "1w-e50s4")
+                .map(|b| format!(" and the 1-window baseline's {}", value(b)))
+                .unwrap_or_default();
+            let _ = writeln!(
+                s,
+                "At 400 ms `2w-stack` gives {}, against NeFT-Net's {neft_last:.2} mm (paper){base}. \
+                 As a seed mean it is below the paper's NeFT-Net row at Table 1 frames {} and above it at {}{}.{}\n",
+                value(g),
+                list(&below),
+                list(&above),
+                if every_seed && above.is_empty() {
+                    "; every seed is below it at every frame"
+                } else {
+                    ""
+                },
+                {
+                    let absent: Vec<&str> = [("seed 2", "2w-stack-e50s4-seed2"), ("seed 3", "2w-stack-e50s4-seed3")]
+                        .into_iter()
+                        .filter(|(_, n)| !g.runs.iter().any(|r| r.name == *n))
+                        .map(|(l, _)| l)
+                        .collect();
+                    if absent.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" Still to finish: {}.", absent.join(", "))
+                    }
+                }
+            );
+        }
+        None => {
+            let _ = writeln!(s, "No `2w-stack-e50s4` run is collected yet.\n");
+        }
+    }
+
+    // 2. A gate that opens.
+    let _ = writeln!(s, "### 2. Does history help once the gate lets it in?\n");
+    let taus = [
+        ("τ = 1 mm (the faithful gate)", "3w-stack-e50s4"),
+        ("τ = 50 mm", "3w-stack-tau50-e50s4"),
+        ("τ = 200 mm", "3w-stack-tau200-e50s4"),
+        ("τ = 1000 mm", "3w-stack-tau1000-e50s4"),
+    ];
+    match find(groups, "3w-stack-zeroed-e50s4").and_then(|c| Some((c, at(c, LAST)?))) {
+        Some((c, (cm, _, _))) => {
+            let reference = (cm, "the zeroed control");
+            let parts: Vec<String> = taus
+                .iter()
+                .filter_map(|(label, name)| against(groups, label, name, reference))
+                .collect();
+            let helped: Vec<&str> = taus
+                .iter()
+                .filter(|(_, n)| {
+                    find(groups, n)
+                        .and_then(|g| at(g, LAST))
+                        .is_some_and(|(m, _, _)| cm - m > 0.0 && beyond(cm - m))
+                })
+                .map(|(l, _)| *l)
+                .collect();
+            let opened = taus[1..].iter().any(|(_, n)| find(groups, n).is_some());
+            let verdict = if !opened {
+                "No gate that opens (τ ≥ 50 mm) has finished yet.".to_string()
+            } else if helped.is_empty() {
+                format!(
+                    "No gate setting beats the control by more than {spread_text}, so at this budget history does not help even let in."
+                )
+            } else {
+                format!(
+                    "{} beats the control by more than {spread_text}: history helps once it is let in.",
+                    helped.join(" and ")
+                )
+            };
+            let _ = writeln!(
+                s,
+                "At 400 ms the zeroed control (older windows set to zero) gives {}; {}. {verdict}{}\n",
+                value(c),
+                parts.join("; "),
+                missing(groups, &taus.map(|t| t.1))
+            );
+        }
+        None => {
+            let _ = writeln!(
+                s,
+                "The zeroed control `3w-stack-zeroed-e50s4` is not collected yet.\n"
+            );
+        }
+    }
+
+    // 3. The offset.
+    let _ = writeln!(s, "### 3. Is the window offset sensitive?\n");
+    let offsets = [
+        ("offset −2 frames", "3w-attend-offm2-e50s4"),
+        ("offset +2 frames", "3w-attend-offp2-e50s4"),
+    ];
+    match find(groups, "3w-attend-e50s4").and_then(|b| Some((b, at(b, LAST)?))) {
+        Some((b, (bm, blo, bhi))) => {
+            let reference = (bm, "offset 0's seed mean");
+            let parts: Vec<String> = offsets
+                .iter()
+                .filter_map(|(label, name)| against(groups, label, name, reference))
+                .collect();
+            let outside: Vec<&str> = offsets
+                .iter()
+                .filter(|(_, n)| {
+                    find(groups, n)
+                        .and_then(|g| at(g, LAST))
+                        .is_some_and(|(m, _, _)| m < blo || m > bhi)
+                })
+                .map(|(l, _)| *l)
+                .collect();
+            let done = offsets.iter().any(|(_, n)| find(groups, n).is_some());
+            let verdict = if !done {
+                String::new()
+            } else if outside.is_empty() {
+                " The shifted offsets end inside offset 0's seed range: at this budget the offset matters less than the seed.".to_string()
+            } else {
+                format!(
+                    " {} ends outside offset 0's seed range.",
+                    outside.join(" and ")
+                )
+            };
+            let _ = writeln!(
+                s,
+                "`3w-attend` with offset 0 gives {} at 400 ms{}{}.{verdict}{}\n",
+                value(b),
+                if parts.is_empty() { "" } else { "; " },
+                parts.join("; "),
+                missing(groups, &offsets.map(|o| o.1))
+            );
+        }
+        None => {
+            let _ = writeln!(s, "`3w-attend-e50s4` is not collected yet.\n");
+        }
+    }
+
+    // 4. Re-timing.
+    let _ = writeln!(s, "### 4. What does the re-timing buy?\n");
+    let pairs = [
+        ("1w", "1w-e50s4", "orig-1w-e50s4"),
+        ("3w-attend", "3w-attend-e50s4", "orig-3w-attend-e50s4"),
+    ];
+    let mut own = Vec::new();
+    for (label, retimed, orig) in pairs {
+        if let (Some(r), Some(o)) = (find(groups, retimed), find(groups, orig)) {
+            own.push(format!(
+                "`{label}` trained and tested on the re-timed data gives {}, on the original data {}",
+                value(r),
+                value(o)
+            ));
+        }
+    }
+    let paired: Vec<String> = groups
+        .iter()
+        .filter_map(|g| {
+            let run = g.name.strip_suffix("-on-orig")?;
+            Some(format!(
+                "`{run}` (trained re-timed) on the original S5: {}",
+                value(g)
+            ))
+        })
+        .collect();
+    let orig_runs: Vec<String> = pairs
+        .iter()
+        .filter_map(|(label, _, orig)| {
+            Some(format!(
+                "`{label}` trained on the original: {}",
+                value(find(groups, orig)?)
+            ))
+        })
+        .collect();
+    let _ = writeln!(
+        s,
+        "{} {}{}\n",
+        if own.is_empty() {
+            "No model trained on the original data is collected yet, so the unpaired comparison (each on its own test frames) has no second half.".to_string()
+        } else {
+            format!("{} (each on its own test frames).", own.join("; "))
+        },
+        if paired.is_empty() {
+            "No re-timed model has been evaluated on the original S5 yet.".to_string()
+        } else {
+            format!(
+                "Paired, on the original S5's test frames: {}{}.",
+                paired.join("; "),
+                if orig_runs.is_empty() {
+                    ", with no model trained on the original data to set beside it yet".to_string()
+                } else {
+                    format!(", against {}", orig_runs.join("; "))
+                }
+            )
+        },
+        missing(groups, &pairs.map(|p| p.2))
+    );
+
+    // 5. The DCT.
+    let _ = writeln!(s, "### 5. What does the DCT do?\n");
+    match (find(groups, "1w-nodct-e50s4"), find(groups, "1w-e50s4")) {
+        (Some(n), Some(b)) => {
+            let (nm, _, _) = at(n, LAST).unwrap_or_default();
+            let (bm, _, _) = at(b, LAST).unwrap_or_default();
+            let _ = writeln!(
+                s,
+                "`1w` with the identity in place of the DCT gives {}, against {} with it ({:+.2} mm). \
+                 The difference is {} {spread_text}.\n",
+                value(n),
+                value(b),
+                nm - bm,
+                if beyond(nm - bm) { "beyond" } else { "within" }
+            );
+        }
+        _ => {
+            let _ = writeln!(
+                s,
+                "The run without the DCT is not collected yet.{}\n",
+                missing(groups, &["1w-nodct-e50s4"])
+            );
+        }
+    }
+    s.truncate(s.trim_end().len());
+    s.push('\n');
+    s
+}
