@@ -5,7 +5,8 @@
 //! and starting inside the walking section — and on the frames: the figure's box
 //! fills 72–95 % of the cell's height, it stays in place (its centre moves less
 //! than 12 % of the width), and it is a body, not a stick or a blob (silhouette
-//! pixels 18–55 % of its box, in the median frame). Clips that are no walk (kind `other`: a jump,
+//! pixels 18–55 % of its box, in the median frame; not the centre of a `lurching-walk`, whose
+//! arms reach out and back). Clips that are no walk (kind `other`: a jump,
 //! jumping in place, a step and turn) are checked for all but the cycle and the
 //! framing.
 
@@ -210,7 +211,8 @@ fn every_corpus_file_renders_a_standing_framed_body_over_its_true_cycle() {
                 "silhouette {share:.2} of the figure's box (median frame)"
             ));
         }
-        if cmax - cmin > 0.12 * SIZE as f64 {
+        // A lurching walk's reach moves its box though its hips stay put.
+        if cmax - cmin > 0.12 * SIZE as f64 && c.kind != "lurching-walk" {
             fail(format!(
                 "the figure's centre moves {:.1} px of {SIZE}",
                 cmax - cmin
