@@ -3,6 +3,7 @@
 #   - `just` (PyPI package rust-just, pinned) and Blender's Python module `bpy`
 #     (pinned, Python 3.11) into the project's virtual environment .venv/
 #   - the Khronos glTF validator (npm, pinned in package.json) into node_modules/
+#   - a headless Chromium (Debian's chromium-headless-shell) for the live view's test
 #   - the release build of `neft`
 # Options: --no-blender skips bpy (the built-in renderer is used instead);
 #          --no-build skips the cargo build.
@@ -53,6 +54,17 @@ if [ -f package.json ]; then
   if ! node -e "require('./node_modules/gltf-validator')" 2>/dev/null; then
     echo "setup: installing the glTF validator (npm)"
     npm ci --no-audit --no-fund --loglevel=error
+  fi
+fi
+
+# A headless Chromium, for the live view's browser test (Debian's package).
+if ! command -v chromium-headless-shell >/dev/null 2>&1 && ! command -v chromium >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing chromium-headless-shell (apt)"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium-headless-shell >/dev/null
+  else
+    echo "setup: no headless Chromium, and no apt-get as root to install one: the live view's browser test is skipped (and fails under CI=true)" >&2
   fi
 fi
 

@@ -603,3 +603,203 @@ fn bad_flags_are_named_before_anything_listens() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--loss"));
 }
+
+/// One HTTP/1.1 exchange with the live view: the status line and the body.
+fn http(addr: SocketAddr, request: &[u8]) -> (String, Vec<u8>) {
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    s.write_all(request).unwrap();
+    let mut reply = Vec::new();
+    std::io::Read::read_to_end(&mut s, &mut reply).unwrap();
+    let split = reply
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("a whole head");
+    let head = String::from_utf8_lossy(&reply[..split]).to_string();
+    (
+        head.lines().next().unwrap_or("").to_string(),
+        reply[split + 4..].to_vec(),
+    )
+}
+
+/// A headless Chromium where one is installed (`scripts/setup.sh` installs
+/// Debian's chromium-headless-shell).
+fn chromium() -> Option<PathBuf> {
+    ["chromium-headless-shell", "chromium", "chromium-browser"]
+        .iter()
+        .find_map(|name| {
+            std::env::var_os("PATH").and_then(|paths| {
+                std::env::split_paths(&paths)
+                    .map(|d| d.join(name))
+                    .find(|p| p.is_file())
+            })
+        })
+}
+
+/// `neft serve --view`: the page and its JSON show each performer as it arrived,
+/// as shown without prediction (the frame of T − ahead) and as predicted for T,
+/// with the running errors over the last 2 s; bad requests are refused; and a
+/// headless Chromium draws the three skeletons, each in its own panel and colour.
+/// Without Chromium the drawing is skipped, unless CI=true.
+#[test]
+fn the_live_view_draws_arrived_delayed_and_predicted_poses() {
+    let rx = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut serve = Serve::start(
+        rx.local_addr().unwrap(),
+        &[
+            "--ahead",
+            "200",
+            "--max-rate",
+            "5000",
+            "--view",
+            "127.0.0.1:0",
+        ],
+    );
+    let line = serve.stderr.recv_timeout(Duration::from_secs(30)).unwrap();
+    let view: SocketAddr = line
+        .strip_prefix("live view on http://")
+        .and_then(|r| r.strip_suffix('/'))
+        .unwrap_or_else(|| panic!("no view address in {line:?}"))
+        .parse()
+        .unwrap();
+    // Before any performer: an empty list.
+    let (status, body) = http(view, b"GET /state HTTP/1.1\r\nHost: x\r\n\r\n");
+    assert_eq!(status, "HTTP/1.1 200 OK");
+    let empty: serde_json::Value = serde_json::from_slice(&body).unwrap_or_default();
+    assert!(
+        empty.is_null() || empty["performers"].as_array().is_some_and(|p| p.is_empty()),
+        "{empty}"
+    );
+
+    let sender = stream(serve.addr, "S5/walking_1", &["--frames", "300"])
+        .join()
+        .unwrap();
+    let _ = receive_all(&rx, Duration::from_secs(1));
+    // The snapshot is renewed every 40 ms: wait for the last frame (5.98 s).
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let state = loop {
+        let (_, body) = http(view, b"GET /state HTTP/1.1\r\nHost: x\r\n\r\n");
+        let v: serde_json::Value = serde_json::from_slice(&body).unwrap_or_default();
+        if v["performers"][0]["t"].as_f64().is_some_and(|t| t > 5.9) {
+            break v;
+        }
+        assert!(Instant::now() < deadline, "no full snapshot: {v}");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let parents = state["parents"].as_array().unwrap();
+    assert_eq!(parents.len(), 32);
+    assert_eq!(parents[0], -1);
+    let perf = &state["performers"][0];
+    assert_eq!(perf["performer"], sender.to_string());
+    assert!(
+        (perf["ahead_s"].as_f64().unwrap() - 0.2).abs() < 1e-9,
+        "{perf}"
+    );
+    let pose = |k: &str| -> Vec<[f64; 3]> {
+        perf[k]
+            .as_array()
+            .unwrap_or_else(|| panic!("no {k} pose: {perf}"))
+            .iter()
+            .map(|p| {
+                let c: Vec<f64> = p
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap())
+                    .collect();
+                [c[0], c[1], c[2]]
+            })
+            .collect()
+    };
+    let (arrived, delayed, predicted) = (pose("arrived"), pose("delayed"), pose("predicted"));
+    for p in [&arrived, &delayed, &predicted] {
+        assert_eq!(p.len(), 32);
+        assert!(p.iter().flatten().all(|v| v.is_finite()));
+    }
+    // Upright (y up, the head well above the feet), and three different poses.
+    let head = arrived[15][1];
+    let feet = arrived.iter().map(|p| p[1]).fold(f64::INFINITY, f64::min);
+    assert!(head - feet > 1000.0, "head {head}, feet {feet}");
+    let gap = |a: &[[f64; 3]], b: &[[f64; 3]]| {
+        a.iter()
+            .zip(b)
+            .map(|(p, q)| {
+                ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+            })
+            .sum::<f64>()
+            / 32.0
+    };
+    assert!(gap(&arrived, &delayed) > 1.0 && gap(&arrived, &predicted) > 1.0);
+    // Two seconds of frames at 50 Hz in the running errors.
+    let n = perf["error_frames"].as_u64().unwrap();
+    assert!((95..=101).contains(&n), "{n} frames in the running error");
+    for k in ["error_predicted_mm", "error_delayed_mm"] {
+        let e = perf[k].as_f64().unwrap();
+        assert!(e > 1.0 && e < 500.0, "{k} {e}");
+    }
+
+    // The page, and what is refused.
+    let (status, page) = http(view, b"GET / HTTP/1.1\r\nHost: x\r\n\r\n");
+    assert_eq!(status, "HTTP/1.1 200 OK");
+    assert!(String::from_utf8_lossy(&page).contains("<canvas"));
+    assert_eq!(
+        http(view, b"GET /nope HTTP/1.1\r\n\r\n").0,
+        "HTTP/1.1 404 Not Found"
+    );
+    assert_eq!(
+        http(view, b"POST /state HTTP/1.1\r\nContent-Length: 0\r\n\r\n").0,
+        "HTTP/1.1 405 Method Not Allowed"
+    );
+    let mut long = b"GET / HTTP/1.1\r\nX: ".to_vec();
+    long.extend(std::iter::repeat_n(b'a', 20_000));
+    assert_eq!(
+        http(view, &long).0,
+        "HTTP/1.1 431 Request Header Fields Too Large"
+    );
+    assert_eq!(
+        http(view, b"\x00\x01 garbage\r\n\r\n").0,
+        "HTTP/1.1 400 Bad Request"
+    );
+
+    // Drawn by a real browser: each panel's skeleton in its colour.
+    match chromium() {
+        None => {
+            let ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
+            assert!(
+                !ci,
+                "CI=true but no headless Chromium (scripts/setup.sh installs it)"
+            );
+            eprintln!("skipping the browser: no headless Chromium");
+        }
+        Some(browser) => {
+            let dir = tempfile::tempdir().unwrap();
+            let shot = dir.path().join("view.png");
+            let o = Command::new(&browser)
+                .args(["--no-sandbox", "--disable-gpu", "--window-size=960,420"])
+                .arg("--virtual-time-budget=3000")
+                .arg(format!("--screenshot={}", shot.display()))
+                .arg(format!("http://{view}/"))
+                .output()
+                .unwrap();
+            assert!(shot.is_file(), "{}", String::from_utf8_lossy(&o.stderr));
+            let img = image::open(&shot).unwrap().into_rgb8();
+            let third = img.width() / 3;
+            let count = |panel: u32, want: fn(&image::Rgb<u8>) -> bool| {
+                img.enumerate_pixels()
+                    .filter(|(x, _, p)| x / third == panel && want(p))
+                    .count()
+            };
+            let green = count(0, |p| p[1] > 150 && p[0] < 120 && p[2] < 140);
+            let orange = count(1, |p| {
+                p[0] > 180 && (110..=200).contains(&p[1]) && p[2] < 90
+            });
+            let red = count(2, |p| p[0] > 180 && p[1] < 90 && p[2] < 90);
+            assert!(
+                green > 300 && orange > 300 && red > 300,
+                "pixels: {green} green, {orange} orange, {red} red"
+            );
+        }
+    }
+    let _ = serve.child.kill();
+    let _ = serve.child.wait();
+}

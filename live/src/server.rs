@@ -279,7 +279,20 @@ pub struct Server {
     pub performers_seen: u64,
     /// The last answer given (for the bench).
     pub last_answer: Option<Answer>,
+    /// What a watcher is shown (see [`Server::watch`]).
+    watching: bool,
+    seen: Vec<(SocketAddr, Seen)>,
 }
+
+/// A frame received or an answer given, for a watcher (the live view).
+#[derive(Clone, Debug)]
+pub enum Seen {
+    Frame(Sample),
+    Answer(Answer),
+}
+
+/// Events kept for a watcher that does not take them, at most.
+const SEEN_MAX: usize = 4096;
 
 fn log_reason(counts: &mut Counts, r: Reason, from: SocketAddr, what: &str) {
     let n = counts.add(r);
@@ -297,6 +310,28 @@ impl Server {
             counts: Counts::default(),
             performers_seen: 0,
             last_answer: None,
+            watching: false,
+            seen: Vec::new(),
+        }
+    }
+
+    /// Keep each frame received and each answer given for [`Server::take_seen`].
+    pub fn watch(&mut self) {
+        self.watching = true;
+    }
+
+    /// The frames and answers since the last call (oldest first; at most the
+    /// latest 4096).
+    pub fn take_seen(&mut self) -> Vec<(SocketAddr, Seen)> {
+        std::mem::take(&mut self.seen)
+    }
+
+    fn show(&mut self, from: SocketAddr, what: Seen) {
+        if self.watching {
+            if self.seen.len() >= SEEN_MAX {
+                self.seen.drain(..SEEN_MAX / 2);
+            }
+            self.seen.push((from, what));
         }
     }
 
@@ -493,6 +528,8 @@ impl Server {
             new_grid = true;
         }
         p.last = Some(cur);
+        self.show(from, Seen::Frame(cur));
+        let p = self.performers.get_mut(&from).expect("admitted");
         if p.history.len() < need {
             p.passed += 1;
             return Some(Output {
@@ -598,12 +635,14 @@ impl Server {
                     target,
                     None,
                 );
-                self.last_answer = Some(Answer {
+                let answer = Answer {
                     t,
                     target_t: target,
                     rel,
                     hips,
-                });
+                };
+                self.show(from, Seen::Answer(answer.clone()));
+                self.last_answer = Some(answer);
                 Some(Output {
                     performer: from,
                     bytes,

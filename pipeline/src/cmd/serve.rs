@@ -3,6 +3,9 @@
 //!
 //! Each performer's output leaves from a socket of its own, so that a receiver
 //! tells performers apart by source address exactly as this server does.
+//! `--view ADDR` serves a web page of each performer (see [`view`]).
+
+mod view;
 
 use crate::cmd::stream::{resolve, sender_socket};
 use crate::stats::percentile;
@@ -51,6 +54,11 @@ pub struct ServeArgs {
     /// Precision of the matrix products (default: the checkpoint's).
     #[arg(long)]
     pub precision: Option<model::Precision>,
+    /// Serve a live view on this address (HOST:PORT, e.g. 127.0.0.1:8080): a web
+    /// page drawing each performer as it arrived, as shown without prediction and
+    /// as predicted, with the running errors.
+    #[arg(long)]
+    pub view: Option<String>,
     /// Stop after this many seconds with no datagram, printing a JSON summary
     /// (above 0, at most 1e6; default: run until interrupted).
     #[arg(long, value_parser = crate::limits::positive(1e6))]
@@ -102,6 +110,9 @@ pub fn load_predictor(
     Ok((pred, period))
 }
 
+/// How often the live view's snapshot is renewed.
+const VIEW_EVERY: Duration = Duration::from_millis(40);
+
 /// Datagrams taken before the forecasts due are run, at most: the wait a
 /// performer's answer may have behind others'.
 const MAX_DRAIN: usize = 256;
@@ -150,6 +161,19 @@ pub fn run(a: &ServeArgs) -> anyhow::Result<()> {
             Ahead::Auto { .. } => "auto".into(),
         }
     );
+    // The live view: the loop hands it what the server saw, and a snapshot at
+    // most every VIEW_EVERY for the page's thread to serve.
+    let mut live_view = match &a.view {
+        Some(addr) => {
+            let addr = resolve("--view", addr)?;
+            let shared = view::Shared::default();
+            let bound = view::start(addr, shared.clone())?;
+            server.watch();
+            eprintln!("live view on http://{bound}/");
+            Some((live::view::View::default(), shared, Instant::now()))
+        }
+        None => None,
+    };
     let mut outs: HashMap<SocketAddr, UdpSocket> = HashMap::new();
     // One byte more than a datagram may hold, so that an oversized one is seen.
     let mut buf = vec![0u8; MAX_DATAGRAM + 1];
@@ -220,8 +244,24 @@ pub fn run(a: &ServeArgs) -> anyhow::Result<()> {
             socket.set_nonblocking(due)?;
             nonblocking = due;
         }
-        for gone in server.expire(unix_now()) {
-            outs.remove(&gone);
+        let gone = server.expire(unix_now());
+        for g in &gone {
+            outs.remove(g);
+        }
+        if let Some((v, shared, last)) = live_view.as_mut() {
+            for (from, seen) in server.take_seen() {
+                match seen {
+                    live::server::Seen::Frame(s) => v.received(from, &s),
+                    live::server::Seen::Answer(a) => v.answered(from, &a),
+                }
+            }
+            for g in &gone {
+                v.forget(g);
+            }
+            if last.elapsed() >= VIEW_EVERY || !gone.is_empty() {
+                shared.set(serde_json::to_string(&v.snapshot())?);
+                *last = Instant::now();
+            }
         }
         if let Some(idle) = a.stop_after_idle {
             if last_datagram.elapsed().as_secs_f64() >= idle {
