@@ -61,8 +61,9 @@ fi
 if ! command -v chromium-headless-shell >/dev/null 2>&1 && ! command -v chromium >/dev/null 2>&1; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     echo "setup: installing chromium-headless-shell (apt)"
-    apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium-headless-shell >/dev/null
+    if ! { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium-headless-shell >/dev/null; }; then
+      echo "setup: installing chromium-headless-shell failed: the live view's browser test is skipped (and fails under CI=true)" >&2
+    fi
   else
     echo "setup: no headless Chromium, and no apt-get as root to install one: the live view's browser test is skipped (and fails under CI=true)" >&2
   fi
