@@ -36,6 +36,29 @@ struct Track {
     errors: VecDeque<(f64, f64, f64)>,
 }
 
+impl Track {
+    /// How far ahead the latest answer predicted (s).
+    fn ahead(&self) -> Option<f64> {
+        self.answered.back().map(|a| a.2)
+    }
+
+    /// The answer predicted for time `t`.
+    fn predicted_for(&self, t: f64) -> Option<Pose> {
+        nearest(&self.answered, t, MATCH_S, |e| e.0).map(|e| e.1)
+    }
+
+    /// What a viewer without prediction showed while `t` happened: the frame of
+    /// `t − ahead`, or the last one before it.
+    fn shown_at(&self, t: f64) -> Option<Pose> {
+        let a = self.ahead()?;
+        self.received
+            .iter()
+            .rev()
+            .find(|(u, _)| *u <= t - a + 1e-9)
+            .map(|e| e.1)
+    }
+}
+
 fn trim<T>(q: &mut VecDeque<T>, newest: f64, time: impl Fn(&T) -> f64) {
     while q.len() > KEEP_MAX || q.front().is_some_and(|e| newest - time(e) > KEEP_S) {
         q.pop_front();
@@ -102,17 +125,7 @@ impl View {
         tr.received.push_back((s.t, s.rel));
         trim(&mut tr.received, s.t, |e| e.0);
         // The prediction made for this moment, and the delayed pose shown then.
-        let ahead = tr.answered.back().map(|a| a.2);
-        let predicted = nearest(&tr.answered, s.t, MATCH_S, |e| e.0).map(|e| e.1);
-        let delayed = ahead.and_then(|a| {
-            // The frame of T − ahead, or the last one before it.
-            tr.received
-                .iter()
-                .rev()
-                .find(|(t, _)| *t <= s.t - a + 1e-9)
-                .map(|e| e.1)
-        });
-        if let (Some(p), Some(d)) = (predicted, delayed) {
+        if let (Some(p), Some(d)) = (tr.predicted_for(s.t), tr.shown_at(s.t)) {
             tr.errors
                 .push_back((s.t, mpjpe(&p, &s.rel), mpjpe(&d, &s.rel)));
         }
@@ -144,15 +157,9 @@ impl View {
             .iter()
             .filter_map(|(addr, tr)| {
                 let (t, arrived) = tr.received.back()?;
-                let ahead = tr.answered.back().map(|a| a.2);
-                let predicted = nearest(&tr.answered, *t, MATCH_S, |e| e.0).map(|e| points(&e.1));
-                let delayed = ahead.and_then(|a| {
-                    tr.received
-                        .iter()
-                        .rev()
-                        .find(|(u, _)| *u <= t - a + 1e-9)
-                        .map(|e| points(&e.1))
-                });
+                let ahead = tr.ahead();
+                let predicted = tr.predicted_for(*t).map(|p| points(&p));
+                let delayed = tr.shown_at(*t).map(|p| points(&p));
                 let n = tr.errors.len();
                 let mean = |k: usize| {
                     (n > 0).then(|| {
