@@ -10,7 +10,8 @@
 //! sees). Methods: the latest received pose as it is, constant-velocity
 //! extrapolation of every joint (dead reckoning) and the model, both of the
 //! latter through the same server (same resampling, root extrapolation and IK),
-//! with `ahead` the link's nominal delay.
+//! with `ahead` the link's nominal delay; and the first model again with `--ahead
+//! auto`, the delay measured from the bundles' time tags (the sender's clock).
 
 use crate::cmd::serve::load_predictor;
 use crate::stats::percentile;
@@ -62,6 +63,14 @@ pub struct BenchServeArgs {
     pub predictions: usize,
 }
 
+/// The first checkpoint's forecaster.
+fn models_f0(models: &[(String, model::Predictor, f64)]) -> ModelForecaster<'_> {
+    ModelForecaster {
+        predictor: &models[0].1,
+        period_25hz: models[0].2,
+    }
+}
+
 /// Display ticks start here (s): the model's 2 s history, the largest delay and margin.
 const FIRST_TICK_S: f64 = 3.0;
 const TICK_S: f64 = 0.02;
@@ -84,6 +93,9 @@ fn mpjpe(a: &Pose, b: &Pose) -> f64 {
 /// The sequence's 50 Hz truth: the frames as sent, and their samples.
 struct Truth {
     bytes: Vec<Vec<u8>>,
+    /// The same frames with the sender's clock in each bundle's time tag (the
+    /// sequence time), which `--ahead auto` measures the one-way delay from.
+    stamped: Vec<Vec<u8>>,
     samples: Vec<Sample>,
 }
 
@@ -91,6 +103,7 @@ fn truth(data: &std::path::Path, seq: &SequenceId) -> anyhow::Result<Truth> {
     let m = motion::format::read_motion(&seq.path_in(data))?;
     let skel = export::skeletal::from_motion(&m, 1, true);
     let mut bytes = Vec::with_capacity(skel.len());
+    let mut stamped = Vec::with_capacity(skel.len());
     let mut samples = Vec::with_capacity(skel.len());
     for (i, f) in skel.frames.iter().enumerate() {
         let t = i as f64 * skel.frame_time;
@@ -104,9 +117,20 @@ fn truth(data: &std::path::Path, seq: &SequenceId) -> anyhow::Result<Truth> {
         let mut state = BoneState::default();
         state.merge(&vmc::decode(&b).map_err(|(_, e)| anyhow::anyhow!(e))?);
         samples.push(Sample::of(t, &state));
+        stamped.push(vmc::encode_frame(
+            "root",
+            &Transform::IDENTITY,
+            &Bones::from_skeletal(f),
+            t,
+            Some(t),
+        ));
         bytes.push(b);
     }
-    Ok(Truth { bytes, samples })
+    Ok(Truth {
+        bytes,
+        stamped,
+        samples,
+    })
 }
 
 /// What the viewer shows from a time on.
@@ -177,16 +201,21 @@ fn latest(truth: &Truth, arrivals: &[(f64, usize)]) -> Run {
     }
 }
 
-/// Through the server with `forecaster`.
+/// Through the server with `forecaster`, `ahead_s` ahead (None: `--ahead auto`,
+/// the delay measured from the stamped bundles).
 fn served(
     truth: &Truth,
     arrivals: &[(f64, usize)],
     forecaster: &dyn Forecaster,
-    ahead_s: f64,
+    ahead_s: Option<f64>,
     predict_every: usize,
 ) -> Run {
+    let (ahead, bytes) = match ahead_s {
+        Some(s) => (Ahead::Fixed(s), &truth.bytes),
+        None => (Ahead::Auto { fallback: 0.1 }, &truth.stamped),
+    };
     let mut server = Server::new(ServerConfig {
-        ahead: Ahead::Fixed(ahead_s),
+        ahead,
         max_performers: 1,
         silence_s: 1e9,
         max_rate_hz: 1e6,
@@ -197,7 +226,7 @@ fn served(
     let mut costs = Vec::new();
     for &(a, i) in arrivals {
         let t0 = Instant::now();
-        let out = server.receive(from, &truth.bytes[i], a, forecaster);
+        let out = server.receive(from, &bytes[i], a, forecaster);
         let cost = t0.elapsed().as_secs_f64() * 1e3;
         if let (Some(o), Some(ans)) = (out, &server.last_answer) {
             if o.predicted {
@@ -262,8 +291,9 @@ pub fn run(a: &BenchServeArgs) -> anyhow::Result<()> {
     for (name, _, _) in &models {
         header += &format!(" {name}: pose / world |");
     }
+    header += &format!(" {}, --ahead auto: pose / world |", models[0].0);
     println!("{header}");
-    println!("|---|---|---|{}", "---|".repeat(models.len()));
+    println!("|---|---|---|{}", "---|".repeat(models.len() + 1));
     let mut first_costs = Vec::new();
     let timed_delay = if a.delays.contains(&200.0) {
         200.0
@@ -271,21 +301,23 @@ pub fn run(a: &BenchServeArgs) -> anyhow::Result<()> {
         a.delays[0]
     };
     for &d in &a.delays {
-        let mut sums = vec![(0.0, 0.0, 0usize); 2 + models.len()];
+        let mut sums = vec![(0.0, 0.0, 0usize); 3 + models.len()];
         for (k, (_, tr)) in truths.iter().enumerate() {
             let sent: Vec<f64> = (0..tr.samples.len()).map(|i| i as f64 * 0.02).collect();
             let arrivals = schedule(&mut link(a, d, k), &sent, 0.02);
             let mut runs = vec![
                 latest(tr, &arrivals),
-                served(tr, &arrivals, &dr, d / 1e3, 1),
+                served(tr, &arrivals, &dr, Some(d / 1e3), 1),
             ];
             for (_, p, period) in &models {
                 let f = ModelForecaster {
                     predictor: p,
                     period_25hz: *period,
                 };
-                runs.push(served(tr, &arrivals, &f, d / 1e3, 1));
+                runs.push(served(tr, &arrivals, &f, Some(d / 1e3), 1));
             }
+            // The first model again, its `ahead` measured from the link.
+            runs.push(served(tr, &arrivals, &models_f0(&models), None, 1));
             // The costs at 200 ms (else at the first delay), over every sequence.
             if d == timed_delay {
                 first_costs.extend_from_slice(&runs[2].costs_ms);
@@ -321,7 +353,7 @@ pub fn run(a: &BenchServeArgs) -> anyhow::Result<()> {
         for (k, (_, tr)) in truths.iter().enumerate() {
             let sent: Vec<f64> = (0..tr.samples.len()).map(|i| i as f64 * 0.02).collect();
             let arrivals = schedule(&mut link(a, 200.0, k), &sent, 0.02);
-            let r = served(tr, &arrivals, &f0, 0.2, every);
+            let r = served(tr, &arrivals, &f0, Some(0.2), every);
             rel += r.rel * r.ticks as f64;
             world += r.world * r.ticks as f64;
             n += r.ticks;
