@@ -300,15 +300,14 @@ fn served_predictions_equal_neft_predict_through_the_same_ik() {
                     "{sequence} frame {i}: T {t}"
                 );
                 if i % 2 == 0 {
-                    let mut rel = bone_positions(d);
-                    let hips = rel[0];
-                    for p in rel.iter_mut() {
-                        *p -= hips;
-                    }
-                    // Root-relative translation only: compare bone lengths' worth.
+                    // A body: the right leg's chain (hip, knee, ankle) is a
+                    // leg's length whatever its pose (a bent knee brings the
+                    // foot nearer the hips, not the chain shorter).
+                    let p = bone_positions(d);
+                    let leg: f64 = (0..3).map(|j| (p[j + 1] - p[j]).length()).sum();
                     assert!(
-                        (rel[3] - rel[0]).length() > 800.0,
-                        "{sequence} frame {i}: not a body"
+                        leg > 800.0,
+                        "{sequence} frame {i}: not a body (leg {leg} mm)"
                     );
                 }
                 continue;
