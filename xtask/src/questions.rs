@@ -260,23 +260,29 @@ pub fn questions(groups: &[Group]) -> String {
             ));
         }
     }
+    // Each re-timed model on the original S5 beside the model of its kind
+    // trained on the original data, where there is one.
     let paired: Vec<String> = groups
         .iter()
         .filter_map(|g| {
             let run = g.name.strip_suffix("-on-orig")?;
-            Some(format!(
-                "`{run}` (trained re-timed) on the original S5: {}",
-                value(g)
-            ))
-        })
-        .collect();
-    let orig_runs: Vec<String> = pairs
-        .iter()
-        .filter_map(|(label, _, orig)| {
-            Some(format!(
-                "`{label}` trained on the original: {}",
-                value(find(groups, orig)?)
-            ))
+            let kind = g.runs[0].model.name();
+            let orig = groups
+                .iter()
+                .find(|o| o.name.starts_with("orig-") && o.runs[0].model.name() == kind);
+            Some(match orig.and_then(|o| Some((o, at(o, LAST)?, at(g, LAST)?))) {
+                Some((o, (om, _, _), (rm, _, _))) => format!(
+                    "`{run}` (trained re-timed) gives {}, `{}` (trained on the original) {} ({:+.2} mm for the re-timing)",
+                    value(g),
+                    o.name,
+                    value(o),
+                    rm - om
+                ),
+                None => format!(
+                    "`{run}` (trained re-timed) gives {}, with no `{kind}` trained on the original data to set beside it yet",
+                    value(g)
+                ),
+            })
         })
         .collect();
     let _ = writeln!(
@@ -291,13 +297,8 @@ pub fn questions(groups: &[Group]) -> String {
             "No re-timed model has been evaluated on the original S5 yet.".to_string()
         } else {
             format!(
-                "Paired, on the original S5's test frames: {}{}.",
-                paired.join("; "),
-                if orig_runs.is_empty() {
-                    ", with no model trained on the original data to set beside it yet".to_string()
-                } else {
-                    format!(", against {}", orig_runs.join("; "))
-                }
+                "Paired, on the original S5's test frames: {}.",
+                paired.join("; ")
             )
         },
         missing(groups, &pairs.map(|p| p.2))

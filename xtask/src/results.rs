@@ -167,7 +167,7 @@ fn collect(a: &CollectArgs) -> anyhow::Result<()> {
 /// One collected run.
 pub(crate) struct Run {
     pub(crate) name: String,
-    model: ModelConfig,
+    pub(crate) model: ModelConfig,
     state: TrainState,
     pub(crate) report: MpjpeReport,
     /// (phase, mean MPJPE over the future frames) per test point, where known.

@@ -327,6 +327,19 @@ fn the_questions_answer_from_the_runs_there_are() {
         &runs.join("3w-attend-offp2-e50s4"),
         Some(44.0),
     );
+    // The re-timing, paired on the original S5: a 1w against a 1w trained on the
+    // original data, and a 2w-stack with no such partner.
+    copy_run(
+        "1w-e50s4-seed1",
+        &runs.join("1w-e50s4-seed1-on-orig"),
+        Some(46.0),
+    );
+    copy_run("1w-e50s4-seed2", &runs.join("orig-1w-e50s4"), Some(45.0));
+    copy_run(
+        "2w-stack-e50s4-seed2-on-orig",
+        &runs.join("2w-stack-e50s4-seed2-on-orig"),
+        None,
+    );
     let figs = t.path().join("figs");
     std::fs::create_dir(&figs).unwrap();
     let doc = t.path().join("results.md");
@@ -364,6 +377,18 @@ fn the_questions_answer_from_the_runs_there_are() {
     );
     assert!(text.contains("2 seeds, 42.03–42.92") && text.contains("Still to finish: seed 3."));
     assert!(text.contains("The run without the DCT is not collected yet."));
+    assert!(
+        text.contains("`1w-e50s4-seed1` (trained re-timed) gives 46.00 mm (1 seed), `orig-1w-e50s4` (trained on the original) 45.00 mm (1 seed) (+1.00 mm for the re-timing)"),
+        "{text}"
+    );
+    assert!(
+        text.contains("`2w-stack-e50s4-seed2` (trained re-timed) gives 46.68 mm (1 seed), with no `2w-stack` trained on the original data to set beside it yet"),
+        "{text}"
+    );
+    assert!(
+        text.contains("Still to finish: `orig-3w-attend-e50s4`."),
+        "{text}"
+    );
 
     // By less than the spread: no help.
     copy_run(
