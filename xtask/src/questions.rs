@@ -116,10 +116,13 @@ pub fn questions(groups: &[Group]) -> String {
             let _ = writeln!(
                 s,
                 "At 400 ms `2w-stack` gives {}, against NeFT-Net's {neft_last:.2} mm (paper){base}. \
-                 As a seed mean it is below the paper's NeFT-Net row at Table 1 frames {} and above it at {}{}.{}\n",
+                 As a seed mean it is below the paper's NeFT-Net row at {}{}.{}\n",
                 value(g),
-                list(&below),
-                list(&above),
+                if above.is_empty() {
+                    format!("every Table 1 frame ({})", list(&below))
+                } else {
+                    format!("Table 1 frames {} and above it at {}", list(&below), list(&above))
+                },
                 if every_seed && above.is_empty() {
                     "; every seed is below it at every frame"
                 } else {
