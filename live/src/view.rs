@@ -119,8 +119,10 @@ impl View {
     /// A frame received from `from` (after the server's checks).
     pub fn received(&mut self, from: SocketAddr, s: &Sample) {
         let tr = self.tracks.entry(from).or_default();
+        // The server passes frames in order: one older than the last is the
+        // performer's clock starting over (the server started it over too).
         if tr.received.back().is_some_and(|(t, _)| s.t <= *t) {
-            return;
+            *tr = Track::default();
         }
         tr.received.push_back((s.t, s.rel));
         trim(&mut tr.received, s.t, |e| e.0);
@@ -244,9 +246,13 @@ mod tests {
         assert!((p.error_delayed_mm.unwrap() - 200.0).abs() < 1e-6);
         // Two seconds of frames at 50 Hz (both ends in).
         assert_eq!(p.error_frames, 101);
-        // A frame older than the latest is ignored; a forgotten performer is gone.
+        // A clock that starts over starts the track over; a forgotten performer
+        // is gone.
         v.received(who, &sample(1.0, 0.0));
-        assert!((v.snapshot().performers[0].t - t).abs() < 1e-9);
+        let again = &v.snapshot().performers[0];
+        assert_eq!(again.t, 1.0);
+        assert!(again.predicted.is_none() && again.delayed.is_none());
+        assert_eq!(again.error_frames, 0);
         v.forget(&who);
         assert!(v.snapshot().performers.is_empty());
     }
