@@ -664,11 +664,10 @@ fn the_live_view_draws_arrived_delayed_and_predicted_poses() {
     // Before any performer: an empty list.
     let (status, body) = http(view, b"GET /state HTTP/1.1\r\nHost: x\r\n\r\n");
     assert_eq!(status, "HTTP/1.1 200 OK");
-    let empty: serde_json::Value = serde_json::from_slice(&body).unwrap_or_default();
-    assert!(
-        empty.is_null() || empty["performers"].as_array().is_some_and(|p| p.is_empty()),
-        "{empty}"
-    );
+    let empty: serde_json::Value = serde_json::from_slice(&body)
+        .unwrap_or_else(|e| panic!("no JSON before any performer ({e}): {body:?}"));
+    assert_eq!(empty["performers"], serde_json::json!([]), "{empty}");
+    assert_eq!(empty["parents"].as_array().map(|p| p.len()), Some(32));
 
     let sender = stream(serve.addr, "S5/walking_1", &["--frames", "300"])
         .join()

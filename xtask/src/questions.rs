@@ -83,6 +83,23 @@ fn against(groups: &[Group], label: &str, name: &str, reference: (f64, &str)) ->
     ))
 }
 
+/// The labels of the `variants` (label, run) collected whose 400 ms mean passes `keep`.
+fn labels_where<'a>(
+    groups: &[Group],
+    variants: &[(&'a str, &str)],
+    keep: impl Fn(f64) -> bool,
+) -> Vec<&'a str> {
+    variants
+        .iter()
+        .filter(|(_, n)| {
+            find(groups, n)
+                .and_then(|g| at(g, LAST))
+                .is_some_and(|(m, _, _)| keep(m))
+        })
+        .map(|(l, _)| *l)
+        .collect()
+}
+
 /// The generated section: a subsection per question.
 pub fn questions(groups: &[Group]) -> String {
     let mut s = String::new();
@@ -162,15 +179,7 @@ pub fn questions(groups: &[Group]) -> String {
                 .iter()
                 .filter_map(|(label, name)| against(groups, label, name, reference))
                 .collect();
-            let helped: Vec<&str> = taus
-                .iter()
-                .filter(|(_, n)| {
-                    find(groups, n)
-                        .and_then(|g| at(g, LAST))
-                        .is_some_and(|(m, _, _)| cm - m > 0.0 && beyond(cm - m))
-                })
-                .map(|(l, _)| *l)
-                .collect();
+            let helped = labels_where(groups, &taus, |m| cm - m > 0.0 && beyond(cm - m));
             let opened = taus[1..].iter().any(|(_, n)| find(groups, n).is_some());
             let verdict = if !opened {
                 "No gate that opens (τ ≥ 50 mm) has finished yet.".to_string()
@@ -213,15 +222,7 @@ pub fn questions(groups: &[Group]) -> String {
                 .iter()
                 .filter_map(|(label, name)| against(groups, label, name, reference))
                 .collect();
-            let outside: Vec<&str> = offsets
-                .iter()
-                .filter(|(_, n)| {
-                    find(groups, n)
-                        .and_then(|g| at(g, LAST))
-                        .is_some_and(|(m, _, _)| m < blo || m > bhi)
-                })
-                .map(|(l, _)| *l)
-                .collect();
+            let outside = labels_where(groups, &offsets, |m| m < blo || m > bhi);
             let done = offsets.iter().any(|(_, n)| find(groups, n).is_some());
             let verdict = if !done {
                 String::new()

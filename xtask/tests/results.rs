@@ -359,36 +359,21 @@ fn the_questions_answer_from_the_runs_there_are() {
     };
     let both = format!("{BEGIN}\n{END}\n\n{BEGIN_QUESTIONS}\n{END_QUESTIONS}\n");
     let text = report(&both);
-    assert!(
-        text.contains("τ = 50 mm gives 42.00 mm (1 seed), -1.19 mm against the zeroed control")
-            && text.contains(
-                "τ = 50 mm beats the control by more than the largest seed spread measured, 0.89 mm (`2w-stack-e50s4`): history helps once it is let in."
-            ),
-        "{text}"
-    );
-    assert!(text.contains("Still to finish: `3w-stack-tau200-e50s4`, `3w-stack-tau1000-e50s4`."));
-    assert!(
-        text.contains("offset +2 frames ends outside offset 0's seed range."),
-        "{text}"
-    );
-    assert!(
-        text.contains("Still to finish: `3w-attend-offm2-e50s4`."),
-        "{text}"
-    );
-    assert!(text.contains("2 seeds, 42.03–42.92") && text.contains("Still to finish: seed 3."));
-    assert!(text.contains("The run without the DCT is not collected yet."));
-    assert!(
-        text.contains("`1w-e50s4-seed1` (trained re-timed) gives 46.00 mm (1 seed), `orig-1w-e50s4` (trained on the original) 45.00 mm (1 seed) (+1.00 mm for the re-timing)"),
-        "{text}"
-    );
-    assert!(
-        text.contains("`2w-stack-e50s4-seed2` (trained re-timed) gives 46.68 mm (1 seed), with no `2w-stack` trained on the original data to set beside it yet"),
-        "{text}"
-    );
-    assert!(
-        text.contains("Still to finish: `orig-3w-attend-e50s4`."),
-        "{text}"
-    );
+    for want in [
+        "τ = 50 mm gives 42.00 mm (1 seed), -1.19 mm against the zeroed control",
+        "τ = 50 mm beats the control by more than the largest seed spread measured, 0.89 mm (`2w-stack-e50s4`): history helps once it is let in.",
+        "Still to finish: `3w-stack-tau200-e50s4`, `3w-stack-tau1000-e50s4`.",
+        "offset +2 frames ends outside offset 0's seed range.",
+        "Still to finish: `3w-attend-offm2-e50s4`.",
+        "2 seeds, 42.03–42.92",
+        "Still to finish: seed 3.",
+        "The run without the DCT is not collected yet.",
+        "`1w-e50s4-seed1` (trained re-timed) gives 46.00 mm (1 seed), `orig-1w-e50s4` (trained on the original) 45.00 mm (1 seed) (+1.00 mm for the re-timing)",
+        "`2w-stack-e50s4-seed2` (trained re-timed) gives 46.68 mm (1 seed), with no `2w-stack` trained on the original data to set beside it yet",
+        "Still to finish: `orig-3w-attend-e50s4`.",
+    ] {
+        assert!(text.contains(want), "no {want:?} in\n{text}");
+    }
 
     // By less than the spread: no help.
     copy_run(

@@ -490,16 +490,19 @@ fn render_clip(
     let scenes = clip_scenes(clip, view, a.size)?;
     let scene = &scenes[0].1;
     if scenes.len() > 1 {
-        let h = heading_spans(clip);
-        let up = clip.rig.as_ref().map_or(DVec3::Y, |r| r.up);
-        let turn: f64 = h
+        // Each camera stands at one azimuth from its cycle's heading: the cameras
+        // turn as the walk does.
+        let turn: f64 = scenes
             .windows(2)
-            .map(|w| export::rig::turn_deg(w[0].forward, w[1].forward, up))
+            .map(|w| {
+                let (a, b) = (&w[0].1.camera, &w[1].1.camera);
+                export::rig::turn_deg(a.view, b.view, a.up)
+            })
             .sum();
         eprintln!(
             "{}: the walk turns {turn:+.0}° (left +) over its {} gait cycles; the camera follows its heading cycle by cycle",
             clip.name,
-            h.len()
+            scenes.len()
         );
     }
     let seq_dir = a.out.join(&clip.name);

@@ -166,11 +166,14 @@ pub fn run(a: &ServeArgs) -> anyhow::Result<()> {
     let mut live_view = match &a.view {
         Some(addr) => {
             let addr = resolve("--view", addr)?;
+            let v = live::view::View::default();
+            // The page has JSON to read before the first performer arrives.
             let shared = view::Shared::default();
+            shared.set(serde_json::to_string(&v.snapshot())?);
             let bound = view::start(addr, shared.clone())?;
             server.watch();
             eprintln!("live view on http://{bound}/");
-            Some((live::view::View::default(), shared, Instant::now()))
+            Some((v, shared, Instant::now()))
         }
         None => None,
     };
