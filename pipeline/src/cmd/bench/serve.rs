@@ -481,9 +481,35 @@ fn ticks(
     (times, answered)
 }
 
+/// Trials of each performer count: a shared host's stalls land in a tick's
+/// tail at random, so one run of 100 ticks decides a count by chance near the
+/// limit; a count is on time when most of its trials are.
+const TRIALS: usize = 3;
+
+/// A count's trials: how many were on time (p99 of a tick under 40 ms), and
+/// the median trial's tick p50, p99 (ms) and frames answered with a prediction.
+fn trials(
+    truths: &[(SequenceId, Truth)],
+    forecaster: &dyn Forecaster,
+    performers: usize,
+    every: usize,
+) -> (usize, (f64, f64, usize)) {
+    let mut runs: Vec<(f64, f64, usize)> = (0..TRIALS)
+        .map(|_| {
+            let (mut times, answered) = ticks(truths, forecaster, performers, every, 100);
+            times.sort_by(f64::total_cmp);
+            (percentile(&times, 0.5), percentile(&times, 0.99), answered)
+        })
+        .collect();
+    let on_time = runs.iter().filter(|r| r.1 < 40.0).count();
+    runs.sort_by(|a, b| a.1.total_cmp(&b.1));
+    (on_time, runs[TRIALS / 2])
+}
+
 /// The most performers at 25 Hz the server keeps on time (p99 of a tick's
-/// processing under one 40 ms frame), predicting every 1st, 2nd and 4th frame,
-/// against what the batched forward pass's throughput allows.
+/// processing under one 40 ms frame in most of [`TRIALS`] runs), predicting
+/// every 1st, 2nd and 4th frame, against what the batched forward pass's
+/// throughput allows.
 fn performers_sustained(
     truths: &[(SequenceId, Truth)],
     forecaster: &dyn Forecaster,
@@ -491,37 +517,42 @@ fn performers_sustained(
     name: &str,
     threads: usize,
 ) -> anyhow::Result<()> {
-    println!("{name}, {threads} thread(s): performers at 25 Hz through the server, forecasts batched across performers (100 ticks of 40 ms after the histories fill; on time: p99 of a tick under 40 ms)");
+    println!("{name}, {threads} thread(s): performers at 25 Hz through the server, forecasts batched across performers (100 ticks of 40 ms after the histories fill, {TRIALS} trials per count; on time: p99 of a tick under 40 ms in most trials)");
     println!();
-    println!("| predict every | performers on time | tick p50 / p99 (ms) at that count | answered with a prediction | batched forward allows (predictions/s ÷ 25 × every) | share |");
-    println!("|---|---|---|---|---|---|");
+    println!("| predict every | performers on time | trials on time at that count / at one more | tick p50 / p99 (ms) at that count (median trial) | answered with a prediction | batched forward allows (predictions/s ÷ 25 × every) | share |");
+    println!("|---|---|---|---|---|---|---|");
+    let majority = TRIALS / 2 + 1;
     for every in [1usize, 2, 4] {
-        let (mut best, mut at) = (0usize, (f64::NAN, f64::NAN, 0usize));
+        let (mut best, mut at) = (0usize, (0usize, (f64::NAN, f64::NAN, 0usize)));
+        let mut late = None;
         let mut n = 1usize;
         while n <= 1024 {
-            let (mut times, answered) = ticks(truths, forecaster, n, every, 100);
-            times.sort_by(f64::total_cmp);
-            let p99 = percentile(&times, 0.99);
-            if p99 >= 40.0 {
+            let t = trials(truths, forecaster, n, every);
+            if t.0 < majority {
+                late = Some((n, t.0));
                 break;
             }
-            best = n;
-            at = (percentile(&times, 0.5), p99, answered);
+            (best, at) = (n, t);
             n *= 2;
         }
         // Refine between the last count on time and the first late one.
         let mut step = best / 2;
         while step >= 1 && best > 0 {
             let n = best + step;
-            let (mut times, answered) = ticks(truths, forecaster, n, every, 100);
-            times.sort_by(f64::total_cmp);
-            let p99 = percentile(&times, 0.99);
-            if p99 < 40.0 {
-                best = n;
-                at = (percentile(&times, 0.5), p99, answered);
+            let t = trials(truths, forecaster, n, every);
+            if t.0 >= majority {
+                (best, at) = (n, t);
+            } else if late.is_none_or(|(l, _)| n < l) {
+                late = Some((n, t.0));
             }
             step /= 2;
         }
+        // The next count's trials, as measured (where the search did not reach
+        // it, it is run now).
+        let next = match late {
+            Some((l, k)) if l == best + 1 => k,
+            _ => trials(truths, forecaster, best + 1, every).0,
+        };
         // The throughput at the largest measured batch not above the count due
         // per tick (performers ÷ every).
         let per_tick = (best / every).max(1);
@@ -531,11 +562,9 @@ fn performers_sustained(
             .or(allowed.first())
             .map(|(_, p)| p * every as f64)
             .unwrap_or(f64::NAN);
+        let (k, (p50, p99, answered)) = at;
         println!(
-            "| {every} | {best} | {:.2} / {:.2} | {} | {allow:.0} | {:.0} % |",
-            at.0,
-            at.1,
-            at.2,
+            "| {every} | {best} | {k} / {next} of {TRIALS} | {p50:.2} / {p99:.2} | {answered} | {allow:.0} | {:.0} % |",
             100.0 * best as f64 / allow
         );
     }
