@@ -420,7 +420,11 @@ mod tests {
         let check = |name: &str, got: &[f32]| {
             for i in 0..n {
                 let want = (y[i] * a[i] + c[i]).tanh();
-                assert!((got[i] - want).abs() < 2e-6, "{name} {i}: {} vs {want}", got[i]);
+                assert!(
+                    (got[i] - want).abs() < 2e-6,
+                    "{name} {i}: {} vs {want}",
+                    got[i]
+                );
             }
         };
         let mut portable = y.clone();
@@ -443,7 +447,10 @@ mod tests {
                 check("avx512", &out);
                 tried += 1;
             }
-            assert!(tried >= usize::from(simd_level()), "a detected kernel went untested");
+            assert!(
+                tried >= usize::from(simd_level()),
+                "a detected kernel went untested"
+            );
         }
     }
 

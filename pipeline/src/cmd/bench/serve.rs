@@ -430,7 +430,7 @@ pub fn run(a: &BenchServeArgs) -> anyhow::Result<()> {
         allowed.push((b, per_s / 25.0));
     }
     println!();
-    performers_sustained(&truths, &f0, &allowed, name0, a.threads)?;
+    performers_sustained(&truths, &f0, &history, &allowed, name0, a.threads)?;
     Ok(())
 }
 
@@ -443,10 +443,11 @@ pub fn run(a: &BenchServeArgs) -> anyhow::Result<()> {
 fn ticks(
     truths: &[(SequenceId, Truth)],
     forecaster: &dyn Forecaster,
+    history: &[Pose],
     performers: usize,
     every: usize,
     measured: usize,
-) -> (Vec<f64>, usize) {
+) -> Ticks {
     let mut server = Server::new(ServerConfig {
         ahead: Ahead::Fixed(0.2),
         max_performers: performers,
@@ -456,7 +457,7 @@ fn ticks(
     });
     let need = forecaster.history_frames();
     let warm = need + 4;
-    let (mut times, mut answered) = (Vec::new(), 0);
+    let (mut times, mut alone, mut answered) = (Vec::new(), Vec::new(), 0);
     for tick in 0..warm + measured {
         let t0 = Instant::now();
         let mut outs = Vec::new();
@@ -476,9 +477,30 @@ fn ticks(
         if tick >= warm {
             times.push(t0.elapsed().as_secs_f64() * 1e3);
             answered += outs.iter().filter(|o| o.predicted).count();
+            // The batched forward pass alone for as many performers as were
+            // due this tick (every performer's, or with `every` > 1 the next
+            // tick's turn), right after the tick: the same moment of the host.
+            let due = performers.div_ceil(every.max(1)).max(1);
+            let hs: Vec<&[Pose]> = (0..due).map(|_| history).collect();
+            let t1 = Instant::now();
+            std::hint::black_box(forecaster.forecast(&hs).ok());
+            alone.push(t1.elapsed().as_secs_f64() * 1e3);
         }
     }
-    (times, answered)
+    Ticks {
+        server: times,
+        alone,
+        answered,
+    }
+}
+
+/// One trial of [`ticks`]: each measured tick's processing through the
+/// server and the batched forward pass alone for the performers due, timed
+/// right after it (ms), and the frames answered with a prediction.
+struct Ticks {
+    server: Vec<f64>,
+    alone: Vec<f64>,
+    answered: usize,
 }
 
 /// Trials of each performer count: a shared host's stalls land in a tick's
@@ -486,73 +508,98 @@ fn ticks(
 /// limit; a count is on time when most of its trials are.
 const TRIALS: usize = 3;
 
-/// A count's trials: how many were on time (p99 of a tick under 40 ms), and
-/// the median trial's tick p50, p99 (ms) and frames answered with a prediction.
-fn trials(
-    truths: &[(SequenceId, Truth)],
-    forecaster: &dyn Forecaster,
-    performers: usize,
-    every: usize,
-) -> (usize, (f64, f64, usize)) {
-    let mut runs: Vec<(f64, f64, usize)> = (0..TRIALS)
-        .map(|_| {
-            let (mut times, answered) = ticks(truths, forecaster, performers, every, 100);
-            times.sort_by(f64::total_cmp);
-            (percentile(&times, 0.5), percentile(&times, 0.99), answered)
-        })
-        .collect();
-    let on_time = runs.iter().filter(|r| r.1 < 40.0).count();
-    runs.sort_by(|a, b| a.1.total_cmp(&b.1));
-    (on_time, runs[TRIALS / 2])
+/// A count's trials, each as p50 and p99 of a tick (ms) through the server
+/// and of the forward pass alone in the same ticks, and the frames answered.
+struct Trials {
+    runs: Vec<((f64, f64), (f64, f64), usize)>,
+}
+
+impl Trials {
+    fn run(
+        truths: &[(SequenceId, Truth)],
+        forecaster: &dyn Forecaster,
+        history: &[Pose],
+        performers: usize,
+        every: usize,
+    ) -> Trials {
+        let stats = |mut v: Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            (percentile(&v, 0.5), percentile(&v, 0.99))
+        };
+        let runs = (0..TRIALS)
+            .map(|_| {
+                let t = ticks(truths, forecaster, history, performers, every, 100);
+                (stats(t.server), stats(t.alone), t.answered)
+            })
+            .collect();
+        Trials { runs }
+    }
+    /// Trials on time through the server (p99 of a tick under 40 ms).
+    fn server_on_time(&self) -> usize {
+        self.runs.iter().filter(|r| r.0 .1 < 40.0).count()
+    }
+    /// Trials whose forward pass alone was on time.
+    fn alone_on_time(&self) -> usize {
+        self.runs.iter().filter(|r| r.1 .1 < 40.0).count()
+    }
+    /// The median trial by the server's p99.
+    fn median(&self) -> ((f64, f64), (f64, f64), usize) {
+        let mut r = self.runs.clone();
+        r.sort_by(|a, b| a.0 .1.total_cmp(&b.0 .1));
+        r[TRIALS / 2]
+    }
 }
 
 /// The most performers at 25 Hz the server keeps on time (p99 of a tick's
 /// processing under one 40 ms frame in most of [`TRIALS`] runs), predicting
 /// every 1st, 2nd and 4th frame, against what the batched forward pass's
-/// throughput allows.
+/// throughput allows, and against the most performers whose forward pass
+/// alone, timed in the same ticks, is on time by the same rule (a host whose
+/// speed changes for seconds at a time moves both alike).
 fn performers_sustained(
     truths: &[(SequenceId, Truth)],
     forecaster: &dyn Forecaster,
+    history: &[Pose],
     allowed: &[(usize, f64)],
     name: &str,
     threads: usize,
 ) -> anyhow::Result<()> {
-    println!("{name}, {threads} thread(s): performers at 25 Hz through the server, forecasts batched across performers (100 ticks of 40 ms after the histories fill, {TRIALS} trials per count; on time: p99 of a tick under 40 ms in most trials)");
+    println!("{name}, {threads} thread(s): performers at 25 Hz through the server, forecasts batched across performers (100 ticks of 40 ms after the histories fill, {TRIALS} trials per count; on time: p99 of a tick under 40 ms in most trials); beside it the batched forward pass alone for the performers due, timed right after each tick, on time by the same rule");
     println!();
-    println!("| predict every | performers on time | trials on time at that count / at one more | tick p50 / p99 (ms) at that count (median trial) | answered with a prediction | batched forward allows (predictions/s ÷ 25 × every) | share |");
-    println!("|---|---|---|---|---|---|---|");
+    println!("| predict every | performers on time | trials on time at that count / at one more | tick p50 / p99 (ms) at that count (median trial) | forward alone p50 / p99 (ms), same ticks | answered with a prediction | batched forward allows (predictions/s ÷ 25 × every) | share | forward alone on time up to | server / forward alone |");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     let majority = TRIALS / 2 + 1;
     for every in [1usize, 2, 4] {
-        let (mut best, mut at) = (0usize, (0usize, (f64::NAN, f64::NAN, 0usize)));
-        let mut late = None;
-        let mut n = 1usize;
-        while n <= 1024 {
-            let t = trials(truths, forecaster, n, every);
-            if t.0 < majority {
-                late = Some((n, t.0));
-                break;
+        let mut measured: Vec<(usize, Trials)> = Vec::new();
+        let at = |n: usize, measured: &mut Vec<(usize, Trials)>| -> (usize, usize) {
+            if let Some((_, t)) = measured.iter().find(|(m, _)| *m == n) {
+                return (t.server_on_time(), t.alone_on_time());
             }
-            (best, at) = (n, t);
-            n *= 2;
-        }
-        // Refine between the last count on time and the first late one.
-        let mut step = best / 2;
-        while step >= 1 && best > 0 {
-            let n = best + step;
-            let t = trials(truths, forecaster, n, every);
-            if t.0 >= majority {
-                (best, at) = (n, t);
-            } else if late.is_none_or(|(l, _)| n < l) {
-                late = Some((n, t.0));
-            }
-            step /= 2;
-        }
-        // The next count's trials, as measured (where the search did not reach
-        // it, it is run now).
-        let next = match late {
-            Some((l, k)) if l == best + 1 => k,
-            _ => trials(truths, forecaster, best + 1, every).0,
+            let t = Trials::run(truths, forecaster, history, n, every);
+            let r = (t.server_on_time(), t.alone_on_time());
+            measured.push((n, t));
+            r
         };
+        // The largest count for which `ok` holds, by doubling, then bisection.
+        // (Counts measured once serve both searches.)
+        let search = |ok: &dyn Fn((usize, usize)) -> bool, measured: &mut Vec<(usize, Trials)>| {
+            let (mut best, mut n) = (0, 1);
+            while n <= 1024 && ok(at(n, measured)) {
+                best = n;
+                n *= 2;
+            }
+            let mut step = best / 2;
+            while step >= 1 && best > 0 {
+                if ok(at(best + step, measured)) {
+                    best += step;
+                }
+                step /= 2;
+            }
+            best
+        };
+        let best = search(&|r| r.0 >= majority, &mut measured);
+        let alone_best = search(&|r| r.1 >= majority, &mut measured);
+        let next = at(best + 1, &mut measured).0;
         // The throughput at the largest measured batch not above the count due
         // per tick (performers ÷ every).
         let per_tick = (best / every).max(1);
@@ -562,10 +609,15 @@ fn performers_sustained(
             .or(allowed.first())
             .map(|(_, p)| p * every as f64)
             .unwrap_or(f64::NAN);
-        let (k, (p50, p99, answered)) = at;
+        let (k, ((p50, p99), (a50, a99), answered)) =
+            match measured.iter().find(|(m, _)| *m == best) {
+                Some((_, t)) => (t.server_on_time(), t.median()),
+                None => (0, ((f64::NAN, f64::NAN), (f64::NAN, f64::NAN), 0)),
+            };
         println!(
-            "| {every} | {best} | {k} / {next} of {TRIALS} | {p50:.2} / {p99:.2} | {answered} | {allow:.0} | {:.0} % |",
-            100.0 * best as f64 / allow
+            "| {every} | {best} | {k} / {next} of {TRIALS} | {p50:.2} / {p99:.2} | {a50:.2} / {a99:.2} | {answered} | {allow:.0} | {:.0} % | {alone_best} | {:.0} % |",
+            100.0 * best as f64 / allow,
+            100.0 * best as f64 / alone_best.max(1) as f64
         );
     }
     Ok(())
