@@ -508,10 +508,18 @@ struct Ticks {
 /// limit; a count is on time when most of its trials are.
 const TRIALS: usize = 3;
 
-/// A count's trials, each as p50 and p99 of a tick (ms) through the server
-/// and of the forward pass alone in the same ticks, and the frames answered.
+/// One trial's p50 and p99 of a tick (ms) through the server and of the
+/// forward pass alone in the same ticks, and the frames answered.
+#[derive(Clone, Copy)]
+struct Trial {
+    server: (f64, f64),
+    alone: (f64, f64),
+    answered: usize,
+}
+
+/// A count's trials.
 struct Trials {
-    runs: Vec<((f64, f64), (f64, f64), usize)>,
+    runs: Vec<Trial>,
 }
 
 impl Trials {
@@ -529,23 +537,27 @@ impl Trials {
         let runs = (0..TRIALS)
             .map(|_| {
                 let t = ticks(truths, forecaster, history, performers, every, 100);
-                (stats(t.server), stats(t.alone), t.answered)
+                Trial {
+                    server: stats(t.server),
+                    alone: stats(t.alone),
+                    answered: t.answered,
+                }
             })
             .collect();
         Trials { runs }
     }
     /// Trials on time through the server (p99 of a tick under 40 ms).
     fn server_on_time(&self) -> usize {
-        self.runs.iter().filter(|r| r.0 .1 < 40.0).count()
+        self.runs.iter().filter(|r| r.server.1 < 40.0).count()
     }
     /// Trials whose forward pass alone was on time.
     fn alone_on_time(&self) -> usize {
-        self.runs.iter().filter(|r| r.1 .1 < 40.0).count()
+        self.runs.iter().filter(|r| r.alone.1 < 40.0).count()
     }
     /// The median trial by the server's p99.
-    fn median(&self) -> ((f64, f64), (f64, f64), usize) {
+    fn median(&self) -> Trial {
         let mut r = self.runs.clone();
-        r.sort_by(|a, b| a.0 .1.total_cmp(&b.0 .1));
+        r.sort_by(|a, b| a.server.1.total_cmp(&b.server.1));
         r[TRIALS / 2]
     }
 }
@@ -609,11 +621,16 @@ fn performers_sustained(
             .or(allowed.first())
             .map(|(_, p)| p * every as f64)
             .unwrap_or(f64::NAN);
-        let (k, ((p50, p99), (a50, a99), answered)) =
-            match measured.iter().find(|(m, _)| *m == best) {
-                Some((_, t)) => (t.server_on_time(), t.median()),
-                None => (0, ((f64::NAN, f64::NAN), (f64::NAN, f64::NAN), 0)),
-            };
+        let none = Trial {
+            server: (f64::NAN, f64::NAN),
+            alone: (f64::NAN, f64::NAN),
+            answered: 0,
+        };
+        let (k, m) = match measured.iter().find(|(m, _)| *m == best) {
+            Some((_, t)) => (t.server_on_time(), t.median()),
+            None => (0, none),
+        };
+        let ((p50, p99), (a50, a99), answered) = (m.server, m.alone, m.answered);
         println!(
             "| {every} | {best} | {k} / {next} of {TRIALS} | {p50:.2} / {p99:.2} | {a50:.2} / {a99:.2} | {answered} | {allow:.0} | {:.0} % | {alone_best} | {:.0} % |",
             100.0 * best as f64 / allow,
