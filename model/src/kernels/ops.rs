@@ -63,11 +63,13 @@ multiversion! {
     }
 }
 
-/// Evaluation row in place: y ← tanh(y·scale + shift). With AVX-512 (AVX2)
-/// the rational tanh's division is a 14-bit (12-bit) reciprocal estimate
-/// refined by one Newton step (full f32 precision at a fraction of a
-/// division's cost: the division was the slowest part of batch-1 prediction's
-/// elementwise work).
+/// Evaluation row in place: y ← tanh(y·scale + shift). With AVX-512 the
+/// rational tanh's division is a 14-bit reciprocal estimate refined by one
+/// Newton step (full f32 precision at a fraction of a division's cost: the
+/// division was the slowest part of batch-1 prediction's elementwise work).
+/// On AVX2 the same trick bought too little to keep (the row's share of a
+/// profile of `neft bench serve` went from 9.1 % to 8.6 %), so the compiled
+/// portable form runs there.
 pub(crate) fn affine_tanh_inplace(y: &mut [f32], a: &[f32], c: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     if simd_level() == 2 {
@@ -75,14 +77,6 @@ pub(crate) fn affine_tanh_inplace(y: &mut [f32], a: &[f32], c: &[f32]) {
         let p = y.as_mut_ptr();
         // SAFETY: AVX-512F is available (detected); p covers n values.
         unsafe { affine_tanh_avx512(p, p, n, a, c) };
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    if simd_level() == 1 {
-        let n = y.len().min(a.len()).min(c.len());
-        let p = y.as_mut_ptr();
-        // SAFETY: AVX2 and FMA are available (detected); p covers n values.
-        unsafe { affine_tanh_avx2(p, p, n, a, c) };
         return;
     }
     affine_tanh_rows(y, a, c);
@@ -96,13 +90,6 @@ pub(crate) fn affine_tanh_into(src: &[f32], dst: &mut [f32], a: &[f32], c: &[f32
         let n = src.len().min(dst.len()).min(a.len()).min(c.len());
         // SAFETY: AVX-512F is available (detected); both cover n values.
         unsafe { affine_tanh_avx512(src.as_ptr(), dst.as_mut_ptr(), n, a, c) };
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    if simd_level() == 1 {
-        let n = src.len().min(dst.len()).min(a.len()).min(c.len());
-        // SAFETY: AVX2 and FMA are available (detected); both cover n values.
-        unsafe { affine_tanh_avx2(src.as_ptr(), dst.as_mut_ptr(), n, a, c) };
         return;
     }
     dst.copy_from_slice(src);
@@ -151,54 +138,6 @@ unsafe fn affine_tanh_avx512(src: *const f32, dst: *mut f32, n: usize, a: &[f32]
         let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(q, r, k(2.0)));
         _mm512_storeu_ps(dst.add(i), _mm512_mul_ps(p, r));
         i += 16;
-    }
-    for j in full..n {
-        *dst.add(j) = fast_tanh(*src.add(j) * a[j] + c[j]);
-    }
-}
-
-/// [`affine_tanh_avx512`] eight lanes at a time, for CPUs with AVX2 and FMA.
-///
-/// # Safety
-/// AVX2 and FMA available; src readable and dst writable over n values.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::excessive_precision)]
-unsafe fn affine_tanh_avx2(src: *const f32, dst: *mut f32, n: usize, a: &[f32], c: &[f32]) {
-    use std::arch::x86_64::*;
-    assert!(n <= a.len() && n <= c.len());
-    let full = n / 8 * 8;
-    let k = |v: f32| _mm256_set1_ps(v);
-    let mut i = 0;
-    while i < full {
-        // SAFETY: i + 8 <= n, within src, dst, a and c.
-        let yv = _mm256_loadu_ps(src.add(i));
-        let av = _mm256_loadu_ps(a.as_ptr().add(i));
-        let cv = _mm256_loadu_ps(c.as_ptr().add(i));
-        let x = _mm256_fmadd_ps(yv, av, cv);
-        let x = _mm256_min_ps(_mm256_max_ps(x, k(-7.905_311)), k(7.905_311));
-        let x2 = _mm256_mul_ps(x, x);
-        let mut p = k(-2.760_768_5e-16);
-        for coef in [
-            2.000_187_9e-13,
-            -8.604_671_5e-11,
-            5.122_297e-8,
-            1.485_722_4e-5,
-            6.372_619_3e-4,
-            4.893_524_6e-3,
-        ] {
-            p = _mm256_fmadd_ps(p, x2, k(coef));
-        }
-        p = _mm256_mul_ps(p, x);
-        let mut q = k(1.198_258_4e-6);
-        for coef in [1.185_347_1e-4, 2.268_434_6e-3, 4.893_525_2e-3] {
-            q = _mm256_fmadd_ps(q, x2, k(coef));
-        }
-        let r = _mm256_rcp_ps(q);
-        // r ← r·(2 − q·r)
-        let r = _mm256_mul_ps(r, _mm256_fnmadd_ps(q, r, k(2.0)));
-        _mm256_storeu_ps(dst.add(i), _mm256_mul_ps(p, r));
-        i += 8;
     }
     for j in full..n {
         *dst.add(j) = fast_tanh(*src.add(j) * a[j] + c[j]);
@@ -409,8 +348,9 @@ mod tests {
         assert_eq!(into, fast);
     }
 
-    /// Every vector form this CPU has, called directly (the dispatch picks only
-    /// the widest), against libm over the clamp's range and a ragged tail.
+    /// The portable form (compiled for this CPU's widest units) and, where the
+    /// CPU has it, the AVX-512 form, each called directly (the dispatch picks
+    /// only one), against libm over the clamp's range and a ragged tail.
     #[test]
     fn each_affine_tanh_kernel_matches_libm() {
         let n = 16 * 40 + 13;
@@ -431,26 +371,11 @@ mod tests {
         affine_tanh_rows(&mut portable, &a, &c);
         check("portable", &portable);
         #[cfg(target_arch = "x86_64")]
-        {
-            let mut tried = 0;
-            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-                let mut out = vec![f32::NAN; n];
-                // SAFETY: AVX2 and FMA detected; both buffers hold n values.
-                unsafe { affine_tanh_avx2(y.as_ptr(), out.as_mut_ptr(), n, &a, &c) };
-                check("avx2", &out);
-                tried += 1;
-            }
-            if simd_level() == 2 {
-                let mut out = vec![f32::NAN; n];
-                // SAFETY: AVX-512F detected; both buffers hold n values.
-                unsafe { affine_tanh_avx512(y.as_ptr(), out.as_mut_ptr(), n, &a, &c) };
-                check("avx512", &out);
-                tried += 1;
-            }
-            assert!(
-                tried >= usize::from(simd_level()),
-                "a detected kernel went untested"
-            );
+        if simd_level() == 2 {
+            let mut out = vec![f32::NAN; n];
+            // SAFETY: AVX-512F detected; both buffers hold n values.
+            unsafe { affine_tanh_avx512(y.as_ptr(), out.as_mut_ptr(), n, &a, &c) };
+            check("avx512", &out);
         }
     }
 
