@@ -69,6 +69,15 @@ paired() { # name
     line=$(grep '^RAYON_NUM_THREADS=1 neft train ' "docs/results/$name/commands.txt") || {
       echo "$name-on-orig: no checkpoint and no train command in docs/results/$name/commands.txt; skipped"; return; }
     read -r -a again <<< "${line#RAYON_NUM_THREADS=1 neft }"
+    # The committed command names the folders of the machine it ran on: train
+    # on this $RUNS's retimed data, into this $RUNS's checkpoint folder.
+    local i
+    for ((i = 0; i + 1 < ${#again[@]}; i++)); do
+      case ${again[i]} in
+        --data) again[i+1]="$RUNS/retimed" ;;
+        --out) again[i+1]="$ck" ;;
+      esac
+    done
     local resume=()
     [ -f "$ck/state.json" ] && resume=(--resume)
     mkdir -p "$ck" && touch "$ck/.retraining"

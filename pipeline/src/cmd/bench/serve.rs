@@ -477,9 +477,10 @@ fn ticks(
         if tick >= warm {
             times.push(t0.elapsed().as_secs_f64() * 1e3);
             answered += outs.iter().filter(|o| o.predicted).count();
-            // The batched forward pass alone for as many performers as were
-            // due this tick (every performer's, or with `every` > 1 the next
-            // tick's turn), right after the tick: the same moment of the host.
+            // The batched forward pass alone for as many performers as are
+            // due per tick (all of them, or with `every` > 1 their turn:
+            // performers ÷ every, rounded up), right after the tick: the same
+            // moment of the host.
             let due = performers.div_ceil(every.max(1)).max(1);
             let hs: Vec<&[Pose]> = (0..due).map(|_| history).collect();
             let t1 = Instant::now();
