@@ -661,8 +661,18 @@ fn the_live_view_draws_arrived_delayed_and_predicted_poses() {
         .unwrap_or_else(|| panic!("no view address in {line:?}"))
         .parse()
         .unwrap();
+    // A connection that sends nothing (as a browser's spare one) holds up no
+    // other: the request below is answered while it is still open.
+    let idle = std::net::TcpStream::connect(view).unwrap();
     // Before any performer: an empty list.
     let (status, body) = http(view, b"GET /state HTTP/1.1\r\nHost: x\r\n\r\n");
+    idle.set_nonblocking(true).unwrap();
+    let still_open = std::io::Read::read(&mut &idle, &mut [0u8; 1]);
+    assert!(
+        matches!(&still_open, Err(e) if e.kind() == std::io::ErrorKind::WouldBlock),
+        "the idle connection was closed before another was answered: {still_open:?}"
+    );
+    drop(idle);
     assert_eq!(status, "HTTP/1.1 200 OK");
     let empty: serde_json::Value = serde_json::from_slice(&body)
         .unwrap_or_else(|e| panic!("no JSON before any performer ({e}): {body:?}"));
