@@ -269,6 +269,12 @@ fn served_predictions_equal_neft_predict_through_the_same_ik() {
             .push(vmc::decode(bytes).unwrap());
     }
     assert_eq!(by_source.len(), 2, "{summary}");
+    // A frame waiting for its forecast that the same performer's next frame
+    // overtakes (a busy machine) is counted and answered by the later one.
+    let superseded = summary["counts"]["superseded"]
+        .as_u64()
+        .unwrap_or_else(|| panic!("no superseded count: {summary}")) as usize;
+    let mut answered = 0;
     for (sequence, start) in [("S5/walking_1", 0.0), ("S5/walking_2", 100.0)] {
         // The source whose frames carry this performer's clock.
         let outs = by_source
@@ -280,7 +286,7 @@ fn served_predictions_equal_neft_predict_through_the_same_ik() {
                 .all(|d| (d.time.unwrap() - start) > -1e-3 && d.time.unwrap() - start < 5.0),
             "{sequence}: frames of the other performer mixed in"
         );
-        assert_eq!(outs.len(), FRAMES, "{sequence}: every frame answered");
+        answered += outs.len();
         let fk = fk_lines(sequence);
         let truth: Vec<Pose> = fk
             .lines()
@@ -290,16 +296,31 @@ fn served_predictions_equal_neft_predict_through_the_same_ik() {
             })
             .collect();
         let blocks = predictions(&fk, FRAMES / 2);
-        let mut compared = 0;
-        for (i, d) in outs.iter().enumerate() {
+        let (mut compared, mut last) = (0, None);
+        for d in outs {
             let t = d.time.unwrap() - start;
-            if i < 98 {
-                // Passed through unchanged: the sender's own time and pose.
-                assert!(
-                    (t - i as f64 * 0.02).abs() < 1e-4,
-                    "{sequence} frame {i}: T {t}"
-                );
-                if i % 2 == 0 {
+            // Which frame this answers: passed through, T is the sender's own
+            // time (frames 0–97, T < 1.96 s); predicted, T is the frame's time
+            // plus ahead (from 2.16 s on).
+            let through = t < 2.0;
+            let k = if through {
+                t / 0.02
+            } else {
+                (t - AHEAD_MS / 1e3) / 0.02
+            };
+            let i = k.round() as usize;
+            assert!(
+                (k - i as f64).abs() < 1e-3,
+                "{sequence}: T {t} is no frame's"
+            );
+            assert!(
+                last.is_none_or(|l| i > l),
+                "{sequence} frame {i}: out of order"
+            );
+            last = Some(i);
+            if through {
+                assert!(i < 98, "{sequence} frame {i}: passed through");
+                if i.is_multiple_of(2) {
                     // A body: the right leg's chain (hip, knee, ankle) is a
                     // leg's length whatever its pose (a bent knee brings the
                     // foot nearer the hips, not the chain shorter).
@@ -312,11 +333,8 @@ fn served_predictions_equal_neft_predict_through_the_same_ik() {
                 }
                 continue;
             }
-            // The pose for T + ahead.
-            let sent = t - AHEAD_MS / 1e3;
-            let k = sent / 0.02;
-            assert!((k - i as f64).abs() < 1e-3, "{sequence} frame {i}: T {t}");
-            if i % 2 != 0 {
+            assert!((98..FRAMES).contains(&i), "{sequence} frame {i}: predicted");
+            if !i.is_multiple_of(2) {
                 continue;
             }
             // History ends at 25 Hz frame i/2; the first full one ends at 49.
@@ -330,8 +348,27 @@ fn served_predictions_equal_neft_predict_through_the_same_ik() {
             assert!(worst(&expected, &truth[i / 2 + 5]) > 1.0);
             compared += 1;
         }
-        assert_eq!(compared, (FRAMES - 98) / 2);
+        // Every frame passed through (none waits for a forecast), and at
+        // least half the predicted ones compared even on a busy machine.
+        let passed = outs
+            .iter()
+            .filter(|d| d.time.unwrap() - start < 2.0)
+            .count();
+        assert_eq!(
+            passed, 98,
+            "{sequence}: every frame before the history is full"
+        );
+        assert!(
+            compared >= (FRAMES - 98) / 4,
+            "{sequence}: {compared} of {} predictions compared ({superseded} superseded)",
+            (FRAMES - 98) / 2
+        );
     }
+    assert_eq!(
+        answered + superseded,
+        2 * FRAMES,
+        "every frame answered or counted superseded: {summary}"
+    );
     // Both dropped after 2 s of silence, and said so.
     assert_eq!(summary["performers_seen"], 2, "{summary}");
     assert_eq!(summary["counts"]["dropped"], 2, "{summary}");

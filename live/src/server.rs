@@ -538,17 +538,22 @@ impl Server {
                 predicted: false,
             });
         }
+        let mut forecast = false;
         if new_grid {
             p.velocity = root_velocity(&p.history);
             let every = self.cfg.predict_every.max(1) as u64;
-            if p.prediction.is_none() || p.grid_frames.is_multiple_of(every) {
-                p.due = Some((t, cur, bytes.to_vec()));
-                return None;
-            }
+            forecast = p.prediction.is_none() || p.grid_frames.is_multiple_of(every);
         }
-        if p.due.is_some() {
-            // A forecast is already due: this frame is answered by it instead.
-            p.due = Some((t, cur, bytes.to_vec()));
+        // A frame that needs a forecast waits for the flush; so does one that
+        // comes while a forecast is already due, which the forecast answers
+        // instead of the earlier frame.
+        if forecast || p.due.is_some() {
+            if let Some((was, ..)) = p.due.replace((t, cur, bytes.to_vec())) {
+                let what = format!(
+                    "frame at {was:.3} s replaced by the one at {t:.3} s before its forecast ran (the server is behind)"
+                );
+                self.refuse(Reason::Superseded, from, &what);
+            }
             return None;
         }
         self.answer(from, t, cur, bytes)

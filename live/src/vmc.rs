@@ -327,10 +327,14 @@ pub enum Reason {
     Dropped,
     /// The model refused the history or predicted a non-finite pose (the frame was passed through).
     PredictionFailed,
+    /// A frame waiting for its performer's forecast, replaced by the same
+    /// performer's next frame before the forecast ran (the server was behind):
+    /// the later frame is answered instead, the earlier one not at all.
+    Superseded,
 }
 
 impl Reason {
-    pub const ALL: [Reason; 15] = [
+    pub const ALL: [Reason; 16] = [
         Reason::Malformed,
         Reason::TooLarge,
         Reason::UnknownBone,
@@ -346,6 +350,7 @@ impl Reason {
         Reason::BeyondHorizon,
         Reason::Dropped,
         Reason::PredictionFailed,
+        Reason::Superseded,
     ];
     pub fn name(self) -> &'static str {
         match self {
@@ -364,6 +369,7 @@ impl Reason {
             Reason::BeyondHorizon => "beyond_horizon",
             Reason::Dropped => "dropped",
             Reason::PredictionFailed => "prediction_failed",
+            Reason::Superseded => "superseded",
         }
     }
 }
