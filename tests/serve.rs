@@ -230,6 +230,9 @@ const AHEAD_MS: f64 = 200.0;
 /// Raw 50 Hz frames sent per performer: 98 before the history of 50 frames at
 /// 25 Hz is full, then 62 predicted.
 const FRAMES: usize = 160;
+/// Answers with T before this are passed through (the last at 1.94 s); the
+/// first predicted one is for 1.96 s + ahead.
+const THROUGH_BEFORE_S: f64 = 2.0;
 
 #[test]
 fn served_predictions_equal_neft_predict_through_the_same_ik() {
@@ -296,13 +299,13 @@ fn served_predictions_equal_neft_predict_through_the_same_ik() {
             })
             .collect();
         let blocks = predictions(&fk, FRAMES / 2);
-        let (mut compared, mut last) = (0, None);
+        let (mut compared, mut passed, mut last) = (0, 0, None);
         for d in outs {
             let t = d.time.unwrap() - start;
             // Which frame this answers: passed through, T is the sender's own
             // time (frames 0–97, T < 1.96 s); predicted, T is the frame's time
             // plus ahead (from 2.16 s on).
-            let through = t < 2.0;
+            let through = t < THROUGH_BEFORE_S;
             let k = if through {
                 t / 0.02
             } else {
@@ -320,6 +323,7 @@ fn served_predictions_equal_neft_predict_through_the_same_ik() {
             last = Some(i);
             if through {
                 assert!(i < 98, "{sequence} frame {i}: passed through");
+                passed += 1;
                 if i.is_multiple_of(2) {
                     // A body: the right leg's chain (hip, knee, ankle) is a
                     // leg's length whatever its pose (a bent knee brings the
@@ -350,10 +354,6 @@ fn served_predictions_equal_neft_predict_through_the_same_ik() {
         }
         // Every frame passed through (none waits for a forecast), and at
         // least half the predicted ones compared even on a busy machine.
-        let passed = outs
-            .iter()
-            .filter(|d| d.time.unwrap() - start < 2.0)
-            .count();
         assert_eq!(
             passed, 98,
             "{sequence}: every frame before the history is full"

@@ -331,28 +331,12 @@ mod tests {
         assert!((fast_tanh(50.0) - 1.0).abs() < 1e-6);
     }
 
+    /// The dispatched form (in place and into), the portable form (compiled
+    /// for this CPU's widest units) and, where the CPU has it, the AVX-512
+    /// form, each against libm over the clamp's range and a ragged tail (the
+    /// dispatch alone runs only one of the last two).
     #[test]
     fn affine_tanh_paths_agree() {
-        let n = 16 * 7 + 5;
-        let y: Vec<f32> = (0..n).map(|i| (i as f32 - 60.0) * 0.09).collect();
-        let a: Vec<f32> = (0..n).map(|i| 0.5 + (i % 7) as f32 * 0.3).collect();
-        let c: Vec<f32> = (0..n).map(|i| (i % 5) as f32 * 0.1 - 0.2).collect();
-        let mut fast = y.clone();
-        affine_tanh_inplace(&mut fast, &a, &c);
-        for i in 0..n {
-            let want = (y[i] * a[i] + c[i]).tanh();
-            assert!((fast[i] - want).abs() < 2e-6, "{i}: {} vs {want}", fast[i]);
-        }
-        let mut into = vec![f32::NAN; n];
-        affine_tanh_into(&y, &mut into, &a, &c);
-        assert_eq!(into, fast);
-    }
-
-    /// The portable form (compiled for this CPU's widest units) and, where the
-    /// CPU has it, the AVX-512 form, each called directly (the dispatch picks
-    /// only one), against libm over the clamp's range and a ragged tail.
-    #[test]
-    fn each_affine_tanh_kernel_matches_libm() {
         let n = 16 * 40 + 13;
         let y: Vec<f32> = (0..n).map(|i| (i as f32 - 330.0) * 0.031).collect();
         let a: Vec<f32> = (0..n).map(|i| 0.25 + (i % 9) as f32 * 0.2).collect();
@@ -367,6 +351,12 @@ mod tests {
                 );
             }
         };
+        let mut fast = y.clone();
+        affine_tanh_inplace(&mut fast, &a, &c);
+        check("dispatched", &fast);
+        let mut into = vec![f32::NAN; n];
+        affine_tanh_into(&y, &mut into, &a, &c);
+        assert_eq!(into, fast);
         let mut portable = y.clone();
         affine_tanh_rows(&mut portable, &a, &c);
         check("portable", &portable);

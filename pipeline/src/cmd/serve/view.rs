@@ -94,7 +94,6 @@ impl Drop for Slot {
 
 /// Read one request head (at most [`MAX_HEAD`] bytes) and answer it.
 fn answer(mut stream: TcpStream, shared: &Shared) -> anyhow::Result<()> {
-    stream.set_read_timeout(Some(IO_TIMEOUT))?;
     stream.set_write_timeout(Some(IO_TIMEOUT))?;
     let mut head = Vec::with_capacity(1024);
     let mut buf = [0u8; 1024];
