@@ -305,7 +305,15 @@ pub fn questions(groups: &[Group]) -> String {
                 paired.join("; ")
             )
         },
-        missing(groups, &pairs.map(|p| p.2))
+        missing(
+            groups,
+            &[
+                "orig-1w-e50s4",
+                "orig-3w-attend-e50s4",
+                "1w-e50s4-seed1-on-orig",
+                "3w-attend-e50s4-seed1-on-orig",
+            ]
+        )
     );
 
     // 5. The DCT.
@@ -313,11 +321,20 @@ pub fn questions(groups: &[Group]) -> String {
     match (find(groups, "1w-nodct-e50s4"), find(groups, "1w-e50s4")) {
         (Some(n), Some(b)) => {
             let (nm, _, _) = at(n, LAST).unwrap_or_default();
-            let (bm, _, _) = at(b, LAST).unwrap_or_default();
+            let (bm, blo, bhi) = at(b, LAST).unwrap_or_default();
+            // Judged as the offsets are, against the same model's own seeds, and
+            // against the largest spread of any model.
+            let range = if b.runs.len() < 2 {
+                "(the DCT model has one seed, so no range of its own)".to_string()
+            } else if nm < blo || nm > bhi {
+                format!("outside the DCT model's seed range ({blo:.2}–{bhi:.2})")
+            } else {
+                format!("inside the DCT model's seed range ({blo:.2}–{bhi:.2})")
+            };
             let _ = writeln!(
                 s,
                 "`1w` with the identity in place of the DCT gives {}, against {} with it ({:+.2} mm). \
-                 The difference is {} {spread_text}.\n",
+                 It ends {range}, and the difference is {} {spread_text}.\n",
                 value(n),
                 value(b),
                 nm - bm,

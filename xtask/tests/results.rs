@@ -335,6 +335,12 @@ fn the_questions_answer_from_the_runs_there_are() {
         Some(46.0),
     );
     copy_run("1w-e50s4-seed2", &runs.join("orig-1w-e50s4"), Some(45.0));
+    // The DCT's question: the 1w seeds 1 and 2 (42.70 and 42.82 mm) and a run
+    // without the DCT above their range by less than the largest spread.
+    for r in ["1w-e50s4-seed1", "1w-e50s4-seed2"] {
+        copy_run(r, &runs.join(r), None);
+    }
+    copy_run("1w-e50s4-seed3", &runs.join("1w-nodct-e50s4"), Some(43.2));
     copy_run(
         "2w-stack-e50s4-seed2-on-orig",
         &runs.join("2w-stack-e50s4-seed2-on-orig"),
@@ -367,10 +373,10 @@ fn the_questions_answer_from_the_runs_there_are() {
         "Still to finish: `3w-attend-offm2-e50s4`.",
         "2 seeds, 42.03–42.92",
         "Still to finish: seed 3.",
-        "The run without the DCT is not collected yet.",
+        "`1w` with the identity in place of the DCT gives 43.20 mm (1 seed), against 42.76 mm (2 seeds, 42.70–42.82) with it (+0.44 mm). It ends outside the DCT model's seed range (42.70–42.82), and the difference is within the largest seed spread measured, 0.89 mm (`2w-stack-e50s4`).",
         "`1w-e50s4-seed1` (trained re-timed) gives 46.00 mm (1 seed), `orig-1w-e50s4` (trained on the original) 45.00 mm (1 seed) (+1.00 mm for the re-timing)",
         "`2w-stack-e50s4-seed2` (trained re-timed) gives 46.68 mm (1 seed), with no `2w-stack` trained on the original data to set beside it yet",
-        "Still to finish: `orig-3w-attend-e50s4`.",
+        "Still to finish: `orig-3w-attend-e50s4`, `3w-attend-e50s4-seed1-on-orig`.",
     ] {
         assert!(text.contains(want), "no {want:?} in\n{text}");
     }
