@@ -141,17 +141,32 @@ where
     DB::ErrorType: 'static,
 {
     for (k, (label, ys)) in series.iter().enumerate() {
-        let c = COLORS[k % COLORS.len()];
-        chart
-            .draw_series(LineSeries::new(
-                xs.iter().copied().zip(ys.iter().copied()),
-                c.stroke_width(2),
-            ))
+        let (c, dashed) = line_style(k);
+        let points = xs.iter().copied().zip(ys.iter().copied());
+        let drawn = if dashed {
+            chart.draw_series(DashedLineSeries::new(points, 8, 4, c.stroke_width(2)))
+        } else {
+            chart.draw_series(LineSeries::new(points, c.stroke_width(2)))
+        };
+        // The legend's sample: one stroke, or two with a gap for a dashed line.
+        let second = if dashed { 12 } else { 8 };
+        drawn
             .map_err(plot_err)?
             .label(label.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+            .legend(move |(x, y)| {
+                EmptyElement::at((x, y))
+                    + PathElement::new(vec![(0, 0), (8, 0)], c.stroke_width(2))
+                    + PathElement::new(vec![(second, 0), (20, 0)], c.stroke_width(2))
+            });
     }
     Ok(())
+}
+
+/// The colour of series `k`, and whether it is dashed: the palette's ten colours
+/// solid, then the same ten dashed, so up to twenty series are told apart (a
+/// figure with eleven groups drew two of them in one colour).
+fn line_style(k: usize) -> (RGBColor, bool) {
+    (COLORS[k % COLORS.len()], (k / COLORS.len()) % 2 == 1)
 }
 
 /// The legend box, at `position`.
@@ -385,6 +400,20 @@ mod tests {
             .chunks(3)
             .filter(|p| p.iter().all(|&c| c < 64))
             .count()
+    }
+
+    /// Twenty series get twenty different strokes.
+    #[test]
+    fn twenty_series_are_told_apart() {
+        let styles: Vec<_> = (0..20)
+            .map(|k| {
+                let (c, dashed) = super::line_style(k);
+                (c.0, c.1, c.2, dashed)
+            })
+            .collect();
+        for (i, a) in styles.iter().enumerate() {
+            assert!(!styles[i + 1..].contains(a), "series {i} repeats {a:?}");
+        }
     }
 
     /// The embedded font draws text (no system font is looked up): a longer

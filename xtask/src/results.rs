@@ -469,9 +469,11 @@ fn figures(groups: &[Group], dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     if groups.is_empty() {
         return Ok(written);
     }
-    // Fig. 4: seed-mean curves.
+    // Fig. 4: seed-mean curves. A `-on-orig` group is its run's checkpoint
+    // evaluated again, so its curves are that run's: drawn once.
     let series: Vec<(String, Vec<f64>, Vec<f64>)> = groups
         .iter()
+        .filter(|g| !g.name.ends_with("-on-orig"))
         .map(|g| {
             let n = g
                 .runs
