@@ -325,7 +325,7 @@ pub fn questions(groups: &[Group]) -> String {
             // Judged as the offsets are, against the same model's own seeds, and
             // against the largest spread of any model.
             let range = if b.runs.len() < 2 {
-                "(the DCT model has one seed, so no range of its own)".to_string()
+                "with no seed range of the DCT model to set it against (one seed)".to_string()
             } else if nm < blo || nm > bhi {
                 format!("outside the DCT model's seed range ({blo:.2}–{bhi:.2})")
             } else {
