@@ -41,7 +41,7 @@ fn value(g: &Group) -> String {
 fn seed_spread<'a>(groups: &'a [Group<'a>]) -> Option<(f64, &'a str)> {
     groups
         .iter()
-        .filter(|g| g.runs.len() > 1 && !g.name.ends_with("-on-orig"))
+        .filter(|g| g.runs.len() > 1 && g.evaluates_again().is_none())
         .filter_map(|g| at(g, LAST).map(|(_, lo, hi)| (hi - lo, g.name.as_str())))
         .max_by(|a, b| a.0.total_cmp(&b.0))
 }
@@ -254,6 +254,8 @@ pub fn questions(groups: &[Group]) -> String {
         ("1w", "1w-e50s4", "orig-1w-e50s4"),
         ("3w-attend", "3w-attend-e50s4", "orig-3w-attend-e50s4"),
     ];
+    // Their re-timed checkpoints (seed 1) evaluated on the original S5.
+    const PAIRED: [&str; 2] = ["1w-e50s4-seed1-on-orig", "3w-attend-e50s4-seed1-on-orig"];
     let mut own = Vec::new();
     for (label, retimed, orig) in pairs {
         if let (Some(r), Some(o)) = (find(groups, retimed), find(groups, orig)) {
@@ -269,7 +271,7 @@ pub fn questions(groups: &[Group]) -> String {
     let paired: Vec<String> = groups
         .iter()
         .filter_map(|g| {
-            let run = g.name.strip_suffix("-on-orig")?;
+            let run = g.evaluates_again()?;
             let kind = g.runs[0].model.name();
             let orig = groups
                 .iter()
@@ -305,15 +307,7 @@ pub fn questions(groups: &[Group]) -> String {
                 paired.join("; ")
             )
         },
-        missing(
-            groups,
-            &[
-                "orig-1w-e50s4",
-                "orig-3w-attend-e50s4",
-                "1w-e50s4-seed1-on-orig",
-                "3w-attend-e50s4-seed1-on-orig",
-            ]
-        )
+        missing(groups, &[pairs.map(|p| p.2), PAIRED].concat())
     );
 
     // 5. The DCT.

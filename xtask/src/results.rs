@@ -181,6 +181,14 @@ pub(crate) struct Group<'a> {
     pub(crate) runs: Vec<&'a Run>,
 }
 
+impl Group<'_> {
+    /// The run a `<run>-on-orig` group evaluates again on the original S5 (its
+    /// checkpoint and training are that run's), or `None` for a training run.
+    pub(crate) fn evaluates_again(&self) -> Option<&str> {
+        self.name.strip_suffix("-on-orig")
+    }
+}
+
 fn read_json<T: serde::de::DeserializeOwned>(p: &Path) -> anyhow::Result<T> {
     let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{}: unexpected contents", p.display()))
@@ -473,7 +481,7 @@ fn figures(groups: &[Group], dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     // evaluated again, so its curves are that run's: drawn once.
     let series: Vec<(String, Vec<f64>, Vec<f64>)> = groups
         .iter()
-        .filter(|g| !g.name.ends_with("-on-orig"))
+        .filter(|g| g.evaluates_again().is_none())
         .map(|g| {
             let n = g
                 .runs
