@@ -63,8 +63,11 @@ paired() { # name
   if [ ! -f "docs/results/$name/mpjpe.json" ]; then
     echo "$name-on-orig: $name is not collected; skipped"; return
   fi
-  local again=()
-  if [ ! -f "$ck/model.safetensors" ] || [ -f "$ck/.retraining" ]; then
+  # The marker says a training again has not reached its re-timed eval; it lies
+  # beside the checkpoint, not in it: `neft train` takes over only a folder it
+  # wrote, so the checkpoint folder must not exist before its first start.
+  local again=() marker="$RUNS/cmds/$name.retraining"
+  if [ ! -f "$ck/model.safetensors" ] || [ -f "$marker" ]; then
     local line
     line=$(grep '^RAYON_NUM_THREADS=1 neft train ' "docs/results/$name/commands.txt") || {
       echo "$name-on-orig: no checkpoint and no train command in docs/results/$name/commands.txt; skipped"; return; }
@@ -80,11 +83,11 @@ paired() { # name
     done
     local resume=()
     [ -f "$ck/state.json" ] && resume=(--resume)
-    mkdir -p "$ck" && touch "$ck/.retraining"
+    mkdir -p "$RUNS/cmds" && touch "$marker"
     echo "$(date -u +%FT%TZ) $name-on-orig: training $name again ${resume[*]}"
     "$NEFT" "${again[@]}" "${resume[@]}" || { echo "$name-on-orig: training failed"; return 1; }
     "$NEFT" eval --checkpoint "$ck" --data "$RUNS/retimed" --out "$RUNS/eval/$name-again" || return 1
-    rm -f "$ck/.retraining"
+    rm -f "$marker"
   fi
   {
     cat "docs/results/$name/commands.txt" | grep -v '^neft eval '
