@@ -94,7 +94,7 @@ paired() { # name
     echo "neft eval --checkpoint $ck --data $H36M --anchors $ANCHORS --out $ev"
     if [ ${#again[@]} -gt 0 ]; then
       echo "# the checkpoint was trained again by the command above; re-timed S5 at 400 ms:"
-      local last='import json, sys; print(round(json.load(open(sys.argv[1]))["average"][-1], 2))'
+      local last='import json, sys; print("%.2f" % json.load(open(sys.argv[1]))["average"][-1])'
       echo "# again $(python3 -c "$last" "$RUNS/eval/$name-again/mpjpe.json") mm," \
         "committed $(python3 -c "$last" "docs/results/$name/mpjpe.json") mm"
     fi
