@@ -83,6 +83,61 @@ fn against(groups: &[Group], label: &str, name: &str, reference: (f64, &str)) ->
     ))
 }
 
+/// "3–9" or "1, 3–5": frames (ascending) with consecutive runs joined.
+fn spans(frames: &[usize]) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < frames.len() {
+        let mut j = i;
+        while j + 1 < frames.len() && frames[j + 1] == frames[j] + 1 {
+            j += 1;
+        }
+        parts.push(if j == i {
+            frames[i].to_string()
+        } else {
+            format!("{}–{}", frames[i], frames[j])
+        });
+        i = j + 1;
+    }
+    parts.join(", ")
+}
+
+/// Where a one-seed variant leaves a reference group's seed range before 400 ms:
+/// "offset +2 frames is below it at frames 3–9 (by up to 0.17 mm)", or None when it
+/// stays inside at every earlier frame.
+fn leaves_range_before_last(label: &str, variant: &Group, reference: &Group) -> Option<String> {
+    let (mut below, mut above) = (Vec::new(), Vec::new());
+    let mut most: f64 = 0.0;
+    for f in 1..LAST {
+        let (Some((m, _, _)), Some((_, lo, hi))) = (at(variant, f), at(reference, f)) else {
+            continue;
+        };
+        if m < lo {
+            below.push(f);
+            most = most.max(lo - m);
+        } else if m > hi {
+            above.push(f);
+            most = most.max(m - hi);
+        }
+    }
+    let side = |name: &str, frames: &[usize]| {
+        let noun = if frames.len() == 1 { "frame" } else { "frames" };
+        format!("{name} it at {noun} {}", spans(frames))
+    };
+    let sides: Vec<String> = [("below", &below), ("above", &above)]
+        .into_iter()
+        .filter(|(_, f)| !f.is_empty())
+        .map(|(n, f)| side(n, f))
+        .collect();
+    if sides.is_empty() {
+        return None;
+    }
+    Some(format!(
+        "{label} is {} (by up to {most:.2} mm)",
+        sides.join(" and ")
+    ))
+}
+
 /// The labels of the `variants` (label, run) collected whose 400 ms mean passes `keep`.
 fn labels_where<'a>(
     groups: &[Group],
@@ -224,13 +279,26 @@ pub fn questions(groups: &[Group]) -> String {
                 .collect();
             let outside = labels_where(groups, &offsets, |m| m < blo || m > bhi);
             let done = offsets.iter().any(|(_, n)| find(groups, n).is_some());
+            // The 400 ms verdict alone would hide a variant that leaves the seed
+            // range at the earlier frames, so those are named too.
+            let earlier: Vec<String> = offsets
+                .iter()
+                .filter_map(|(label, name)| leaves_range_before_last(label, find(groups, name)?, b))
+                .collect();
+            let earlier = if earlier.is_empty() {
+                String::new()
+            } else {
+                format!(" Before 400 ms, {}.", earlier.join("; "))
+            };
             let verdict = if !done {
                 String::new()
+            } else if outside.is_empty() && earlier.is_empty() {
+                " The shifted offsets stay inside offset 0's seed range at every frame: at this budget the offset matters less than the seed.".to_string()
             } else if outside.is_empty() {
-                " The shifted offsets end inside offset 0's seed range: at this budget the offset matters less than the seed.".to_string()
+                format!(" The shifted offsets end inside offset 0's seed range.{earlier}")
             } else {
                 format!(
-                    " {} ends outside offset 0's seed range.",
+                    " {} ends outside offset 0's seed range.{earlier}",
                     outside.join(" and ")
                 )
             };

@@ -393,6 +393,44 @@ fn the_questions_answer_from_the_runs_there_are() {
         "{text}"
     );
 
+    // Seed 1 moved at 400 ms only leaves offset 0's range there and nowhere earlier.
+    assert!(!text.contains("Before 400 ms"), "{text}");
+
+    // The real offset runs: inside offset 0's range at 400 ms, +2 below it earlier.
+    copy_run(
+        "3w-attend-offm2-e50s4",
+        &runs.join("3w-attend-offm2-e50s4"),
+        None,
+    );
+    copy_run(
+        "3w-attend-offp2-e50s4",
+        &runs.join("3w-attend-offp2-e50s4"),
+        None,
+    );
+    let text = report(&both);
+    let want = "The shifted offsets end inside offset 0's seed range. Before 400 ms, \
+                offset −2 frames is above it at frame 9 (by up to 0.01 mm); \
+                offset +2 frames is below it at frames 3–9 (by up to 0.17 mm).";
+    assert!(text.contains(want), "no {want:?} in\n{text}");
+    assert!(!text.contains("Still to finish: `3w-attend-off"), "{text}");
+
+    // Two of offset 0's own seeds as the shifted ones: inside at every frame.
+    copy_run(
+        "3w-attend-e50s4-seed2",
+        &runs.join("3w-attend-offm2-e50s4"),
+        None,
+    );
+    copy_run(
+        "3w-attend-e50s4-seed3",
+        &runs.join("3w-attend-offp2-e50s4"),
+        None,
+    );
+    let text = report(&both);
+    assert!(
+        text.contains("The shifted offsets stay inside offset 0's seed range at every frame: at this budget the offset matters less than the seed."),
+        "{text}"
+    );
+
     // No questions' markers: the tables only, nothing else touched.
     let text = report(&format!("prose\n{BEGIN}\n{END}\ntail\n"));
     assert!(text.contains("| 3w-stack-tau50-e50s4 |") && !text.contains("### 2."));
