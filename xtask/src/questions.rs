@@ -102,7 +102,7 @@ fn spans(frames: &[usize]) -> String {
     parts.join(", ")
 }
 
-/// Where a one-seed variant leaves a reference group's seed range before 400 ms:
+/// Where a variant's seed mean leaves a reference group's seed range before 400 ms:
 /// "offset +2 frames is below it at frames 3–9 (by up to 0.17 mm)", or None when it
 /// stays inside at every earlier frame.
 fn leaves_range_before_last(label: &str, variant: &Group, reference: &Group) -> Option<String> {
