@@ -397,16 +397,11 @@ fn the_questions_answer_from_the_runs_there_are() {
     assert!(!text.contains("Before 400 ms"), "{text}");
 
     // The real offset runs: inside offset 0's range at 400 ms, +2 below it earlier.
-    copy_run(
-        "3w-attend-offm2-e50s4",
-        &runs.join("3w-attend-offm2-e50s4"),
-        None,
-    );
-    copy_run(
-        "3w-attend-offp2-e50s4",
-        &runs.join("3w-attend-offp2-e50s4"),
-        None,
-    );
+    let offsets = |m2: &str, p2: &str| {
+        copy_run(m2, &runs.join("3w-attend-offm2-e50s4"), None);
+        copy_run(p2, &runs.join("3w-attend-offp2-e50s4"), None);
+    };
+    offsets("3w-attend-offm2-e50s4", "3w-attend-offp2-e50s4");
     let text = report(&both);
     let want = "The shifted offsets end inside offset 0's seed range. Before 400 ms, \
                 offset −2 frames is above it at frame 9 (by up to 0.01 mm); \
@@ -415,16 +410,7 @@ fn the_questions_answer_from_the_runs_there_are() {
     assert!(!text.contains("Still to finish: `3w-attend-off"), "{text}");
 
     // Two of offset 0's own seeds as the shifted ones: inside at every frame.
-    copy_run(
-        "3w-attend-e50s4-seed2",
-        &runs.join("3w-attend-offm2-e50s4"),
-        None,
-    );
-    copy_run(
-        "3w-attend-e50s4-seed3",
-        &runs.join("3w-attend-offp2-e50s4"),
-        None,
-    );
+    offsets("3w-attend-e50s4-seed2", "3w-attend-e50s4-seed3");
     let text = report(&both);
     assert!(
         text.contains("The shifted offsets stay inside offset 0's seed range at every frame: at this budget the offset matters less than the seed."),
