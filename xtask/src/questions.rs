@@ -76,11 +76,22 @@ fn against(groups: &[Group], label: &str, name: &str, reference: (f64, &str)) ->
     let g = find(groups, name)?;
     let (m, _, _) = at(g, LAST)?;
     Some(format!(
-        "{label} gives {}, {:+.2} mm against {}",
+        "{label} gives {}, {} mm against {}",
         value(g),
-        m - reference.0,
+        signed(m - reference.0),
         reference.1
     ))
+}
+
+/// A difference in mm to two places with its sign, "+0.13" or "−0.10": the
+/// minus sign, not a hyphen, as in the labels ("offset −2 frames").
+fn signed(x: f64) -> String {
+    let hundredths = (x * 100.0).round();
+    if hundredths < 0.0 {
+        format!("\u{2212}{:.2}", -hundredths / 100.0)
+    } else {
+        format!("+{:.2}", hundredths.abs() / 100.0)
+    }
 }
 
 /// "3–9" or "1, 3–5": frames (ascending) with consecutive runs joined.
@@ -346,11 +357,11 @@ pub fn questions(groups: &[Group]) -> String {
                 .find(|o| o.name.starts_with("orig-") && o.runs[0].model.name() == kind);
             Some(match orig.and_then(|o| Some((o, at(o, LAST)?, at(g, LAST)?))) {
                 Some((o, (om, _, _), (rm, _, _))) => format!(
-                    "`{run}` (trained re-timed) gives {}, `{}` (trained on the original) {} ({:+.2} mm for the re-timing)",
+                    "`{run}` (trained re-timed) gives {}, `{}` (trained on the original) {} ({} mm for the re-timing)",
                     value(g),
                     o.name,
                     value(o),
-                    rm - om
+                    signed(rm - om)
                 ),
                 None => format!(
                     "`{run}` (trained re-timed) gives {}, with no `{kind}` trained on the original data to set beside it yet",
@@ -395,11 +406,11 @@ pub fn questions(groups: &[Group]) -> String {
             };
             let _ = writeln!(
                 s,
-                "`1w` with the identity in place of the DCT gives {}, against {} with it ({:+.2} mm). \
+                "`1w` with the identity in place of the DCT gives {}, against {} with it ({} mm). \
                  It ends {range}, and the difference is {} {spread_text}.\n",
                 value(n),
                 value(b),
-                nm - bm,
+                signed(nm - bm),
                 if beyond(nm - bm) { "beyond" } else { "within" }
             );
         }
@@ -414,4 +425,19 @@ pub fn questions(groups: &[Group]) -> String {
     s.truncate(s.trim_end().len());
     s.push('\n');
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::signed;
+
+    #[test]
+    fn signed_differences_use_the_minus_sign_and_never_show_minus_zero() {
+        assert_eq!(signed(0.134), "+0.13");
+        assert_eq!(signed(-0.104), "\u{2212}0.10");
+        assert_eq!(signed(-1.186), "\u{2212}1.19");
+        // Rounds to zero: no "−0.00".
+        assert_eq!(signed(-0.004), "+0.00");
+        assert_eq!(signed(0.0), "+0.00");
+    }
 }

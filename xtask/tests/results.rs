@@ -366,7 +366,7 @@ fn the_questions_answer_from_the_runs_there_are() {
     let both = format!("{BEGIN}\n{END}\n\n{BEGIN_QUESTIONS}\n{END_QUESTIONS}\n");
     let text = report(&both);
     for want in [
-        "τ = 50 mm gives 42.00 mm (1 seed), -1.19 mm against the zeroed control",
+        "τ = 50 mm gives 42.00 mm (1 seed), −1.19 mm against the zeroed control",
         "τ = 50 mm beats the control by more than the largest seed spread measured, 0.89 mm (`2w-stack-e50s4`): history helps once it is let in.",
         "Still to finish: `3w-stack-tau200-e50s4`, `3w-stack-tau1000-e50s4`.",
         "offset +2 frames ends outside offset 0's seed range.",
