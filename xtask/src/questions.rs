@@ -346,7 +346,9 @@ pub fn questions(groups: &[Group]) -> String {
         }
     }
     // Each re-timed model on the original S5 beside the model of its kind
-    // trained on the original data, where there is one.
+    // trained on the original data, where there is one, judged against the seed
+    // spread of its re-timed group (the run's seeds) at 400 ms.
+    let mut judged: Vec<(String, f64, f64)> = Vec::new();
     let paired: Vec<String> = groups
         .iter()
         .filter_map(|g| {
@@ -355,14 +357,32 @@ pub fn questions(groups: &[Group]) -> String {
             let orig = groups
                 .iter()
                 .find(|o| o.name.starts_with("orig-") && o.runs[0].model.name() == kind);
+            let seeds = groups
+                .iter()
+                .find(|h| h.evaluates_again().is_none() && h.runs.iter().any(|r| r.name == run))
+                .filter(|h| h.runs.len() > 1)
+                .and_then(|h| at(h, LAST).map(|(_, lo, hi)| (h.name.as_str(), hi - lo)));
             Some(match orig.and_then(|o| Some((o, at(o, LAST)?, at(g, LAST)?))) {
-                Some((o, (om, _, _), (rm, _, _))) => format!(
-                    "`{run}` (trained re-timed) gives {}, `{}` (trained on the original) {} ({} mm for the re-timing)",
-                    value(g),
-                    o.name,
-                    value(o),
-                    signed(rm - om)
-                ),
+                Some((o, (om, _, _), (rm, _, _))) => {
+                    let d = rm - om;
+                    let spread = match seeds {
+                        Some((h, w)) => {
+                            judged.push((kind.to_string(), d, w));
+                            format!(
+                                ", {} `{h}`'s seed spread of {w:.2} mm",
+                                if d.abs() > w { "beyond" } else { "within" }
+                            )
+                        }
+                        None => ", with no seed spread of its own to set it against".to_string(),
+                    };
+                    format!(
+                        "`{run}` (trained re-timed) gives {}, `{}` (trained on the original) {} ({} mm for the re-timing{spread})",
+                        value(g),
+                        o.name,
+                        value(o),
+                        signed(d)
+                    )
+                }
                 None => format!(
                     "`{run}` (trained re-timed) gives {}, with no `{kind}` trained on the original data to set beside it yet",
                     value(g)
@@ -370,9 +390,34 @@ pub fn questions(groups: &[Group]) -> String {
             })
         })
         .collect();
+    let named = |pick: &dyn Fn(f64, f64) -> bool| -> Vec<String> {
+        judged
+            .iter()
+            .filter(|(_, d, w)| pick(*d, *w))
+            .map(|(k, _, _)| format!("`{k}`"))
+            .collect()
+    };
+    let (lowered, raised) = (named(&|d, w| d < -w), named(&|d, w| d > w));
+    let verdict = if judged.is_empty() {
+        String::new()
+    } else if lowered.is_empty() {
+        format!(
+            " Trained re-timed, no model is ahead of its original-trained pair on the original S5 by more than its seed spread{}: on the original frames the re-timing buys nothing.",
+            if raised.is_empty() {
+                String::new()
+            } else {
+                format!(", and {} is behind it by more", raised.join(" and "))
+            }
+        )
+    } else {
+        format!(
+            " Trained re-timed, {} is ahead of its original-trained pair on the original S5 by more than its seed spread: the re-timing helps on the original frames too.",
+            lowered.join(" and ")
+        )
+    };
     let _ = writeln!(
         s,
-        "{} {}{}\n",
+        "{} {}{verdict}{}\n",
         if own.is_empty() {
             "No model trained on the original data is collected yet, so the unpaired comparison (each on its own test frames) has no second half.".to_string()
         } else {

@@ -374,12 +374,33 @@ fn the_questions_answer_from_the_runs_there_are() {
         "2 seeds, 42.03–42.92",
         "Still to finish: seed 3.",
         "`1w` with the identity in place of the DCT gives 43.20 mm (1 seed), against 42.76 mm (2 seeds, 42.70–42.82) with it (+0.44 mm). It ends outside the DCT model's seed range (42.70–42.82), and the difference is within the largest seed spread measured, 0.89 mm (`2w-stack-e50s4`).",
-        "`1w-e50s4-seed1` (trained re-timed) gives 46.00 mm (1 seed), `orig-1w-e50s4` (trained on the original) 45.00 mm (1 seed) (+1.00 mm for the re-timing)",
+        "`1w-e50s4-seed1` (trained re-timed) gives 46.00 mm (1 seed), `orig-1w-e50s4` (trained on the original) 45.00 mm (1 seed) (+1.00 mm for the re-timing, beyond `1w-e50s4`'s seed spread of 0.13 mm)",
+        "Trained re-timed, no model is ahead of its original-trained pair on the original S5 by more than its seed spread, and `1w` is behind it by more: on the original frames the re-timing buys nothing.",
         "`2w-stack-e50s4-seed2` (trained re-timed) gives 46.68 mm (1 seed), with no `2w-stack` trained on the original data to set beside it yet",
         "Still to finish: `orig-3w-attend-e50s4`, `3w-attend-e50s4-seed1-on-orig`.",
     ] {
         assert!(text.contains(want), "no {want:?} in\n{text}");
     }
+
+    // The re-timed 1w ahead of the original-trained one by more than its seeds'
+    // spread (0.13 mm), then by less.
+    copy_run("1w-e50s4-seed2", &runs.join("orig-1w-e50s4"), Some(47.0));
+    let text = report(&both);
+    for want in [
+        "(\u{2212}1.00 mm for the re-timing, beyond `1w-e50s4`'s seed spread of 0.13 mm)",
+        "Trained re-timed, `1w` is ahead of its original-trained pair on the original S5 by more than its seed spread: the re-timing helps on the original frames too.",
+    ] {
+        assert!(text.contains(want), "no {want:?} in\n{text}");
+    }
+    copy_run("1w-e50s4-seed2", &runs.join("orig-1w-e50s4"), Some(46.05));
+    let text = report(&both);
+    for want in [
+        "(\u{2212}0.05 mm for the re-timing, within `1w-e50s4`'s seed spread of 0.13 mm)",
+        "Trained re-timed, no model is ahead of its original-trained pair on the original S5 by more than its seed spread: on the original frames the re-timing buys nothing.",
+    ] {
+        assert!(text.contains(want), "no {want:?} in\n{text}");
+    }
+    copy_run("1w-e50s4-seed2", &runs.join("orig-1w-e50s4"), Some(45.0));
 
     // By less than the spread: no help.
     copy_run(
