@@ -1,6 +1,7 @@
 //! The ablation's questions (docs/results.md, "What would let history help"), each
-//! answered in two sentences from the run folders: the numbers at 400 ms with the
-//! seed spread beside them, and the runs still to finish named, never guessed.
+//! answered in two or three sentences from the run folders: the numbers at 400 ms
+//! with the seed spread beside them, and the runs still to finish named, never
+//! guessed.
 
 use crate::results::{Group, PAPER, TABLE1_FRAMES};
 use std::fmt::Write;
