@@ -135,3 +135,7 @@ run 1w-nodct-e50s4 4 f32 --windows 1 --no-dct
 paired 1w-e50s4-seed1
 paired 3w-attend-e50s4-seed1
 paired 2w-stack-e50s4-seed2
+# Seeds for the original-data runs: 3w-attend is ahead of 1w there by less than
+# the largest seed spread measured, on one seed each.
+RUN_DATA=$H36M run orig-1w-e50s4-seed2 4 f32 --windows 1 --seed 2
+RUN_DATA=$H36M run orig-3w-attend-e50s4-seed2 4 f32 --windows 3 --fusion attend --seed 2
