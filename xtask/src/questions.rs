@@ -38,11 +38,14 @@ fn value(g: &Group) -> String {
 }
 
 /// The largest range between seeds at 400 ms among the groups with several seeds,
-/// and which group it is.
+/// and which group it is. Only re-timed S5 results count: the questions it judges
+/// compare on them, and the original S5 is other test frames.
 fn seed_spread<'a>(groups: &'a [Group<'a>]) -> Option<(f64, &'a str)> {
     groups
         .iter()
-        .filter(|g| g.runs.len() > 1 && g.evaluates_again().is_none())
+        .filter(|g| {
+            g.runs.len() > 1 && g.evaluates_again().is_none() && !g.name.starts_with("orig-")
+        })
         .filter_map(|g| at(g, LAST).map(|(_, lo, hi)| (hi - lo, g.name.as_str())))
         .max_by(|a, b| a.0.total_cmp(&b.0))
 }

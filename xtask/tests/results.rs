@@ -438,6 +438,22 @@ fn the_questions_answer_from_the_runs_there_are() {
         "{text}"
     );
 
+    // Two seeds trained on the original data far apart (45.00 and 47.00 mm on the
+    // original S5): not a spread that judges the re-timed comparisons.
+    copy_run(
+        "1w-e50s4-seed3",
+        &runs.join("orig-1w-e50s4-seed2"),
+        Some(47.0),
+    );
+    let text = report(&both);
+    for want in [
+        "on the original data 46.00 mm (2 seeds, 45.00–47.00)",
+        "No gate setting beats the control by more than the largest seed spread measured, 0.89 mm (`2w-stack-e50s4`)",
+        "the difference is within the largest seed spread measured, 0.89 mm (`2w-stack-e50s4`).",
+    ] {
+        assert!(text.contains(want), "no {want:?} in\n{text}");
+    }
+
     // No questions' markers: the tables only, nothing else touched.
     let text = report(&format!("prose\n{BEGIN}\n{END}\ntail\n"));
     assert!(text.contains("| 3w-stack-tau50-e50s4 |") && !text.contains("### 2."));
