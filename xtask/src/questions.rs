@@ -352,57 +352,54 @@ pub fn questions(groups: &[Group]) -> String {
     // Each re-timed model on the original S5 beside the model of its kind
     // trained on the original data, where there is one, judged against the seed
     // spread of its re-timed group (the run's seeds) at 400 ms.
-    let mut judged: Vec<(String, f64, f64)> = Vec::new();
-    let paired: Vec<String> = groups
-        .iter()
-        .filter_map(|g| {
-            let run = g.evaluates_again()?;
-            let kind = g.runs[0].model.name();
-            let orig = groups
-                .iter()
-                .find(|o| o.name.starts_with("orig-") && o.runs[0].model.name() == kind);
-            let seeds = groups
-                .iter()
-                .find(|h| h.evaluates_again().is_none() && h.runs.iter().any(|r| r.name == run))
-                .filter(|h| h.runs.len() > 1)
-                .and_then(|h| at(h, LAST).map(|(_, lo, hi)| (h.name.as_str(), hi - lo)));
-            Some(match orig.and_then(|o| Some((o, at(o, LAST)?, at(g, LAST)?))) {
-                Some((o, (om, _, _), (rm, _, _))) => {
-                    let d = rm - om;
-                    let spread = match seeds {
-                        Some((h, w)) => {
-                            judged.push((kind.to_string(), d, w));
-                            format!(
-                                ", {} `{h}`'s seed spread of {w:.2} mm",
-                                if d.abs() > w { "beyond" } else { "within" }
-                            )
-                        }
-                        None => ", with no seed spread of its own to set it against".to_string(),
-                    };
-                    format!(
-                        "`{run}` (trained re-timed) gives {}, `{}` (trained on the original) {} ({} mm for the re-timing{spread})",
-                        value(g),
-                        o.name,
-                        value(o),
-                        signed(d)
-                    )
-                }
-                None => format!(
-                    "`{run}` (trained re-timed) gives {}, with no `{kind}` trained on the original data to set beside it yet",
-                    value(g)
-                ),
-            })
-        })
-        .collect();
-    let named = |pick: &dyn Fn(f64, f64) -> bool| -> Vec<String> {
-        judged
+    let (mut paired, mut lowered, mut raised, mut judged) = (Vec::new(), Vec::new(), Vec::new(), 0);
+    for g in groups {
+        let Some(run) = g.evaluates_again() else {
+            continue;
+        };
+        let kind = g.runs[0].model.name();
+        let orig = groups
             .iter()
-            .filter(|(_, d, w)| pick(*d, *w))
-            .map(|(k, _, _)| format!("`{k}`"))
-            .collect()
-    };
-    let (lowered, raised) = (named(&|d, w| d < -w), named(&|d, w| d > w));
-    let verdict = if judged.is_empty() {
+            .find(|o| o.name.starts_with("orig-") && o.runs[0].model.name() == kind);
+        let Some((o, (om, _, _), (rm, _, _))) =
+            orig.and_then(|o| Some((o, at(o, LAST)?, at(g, LAST)?)))
+        else {
+            paired.push(format!(
+                "`{run}` (trained re-timed) gives {}, with no `{kind}` trained on the original data to set beside it yet",
+                value(g)
+            ));
+            continue;
+        };
+        let d = rm - om;
+        let seeds = groups
+            .iter()
+            .find(|h| h.evaluates_again().is_none() && h.runs.iter().any(|r| r.name == run))
+            .filter(|h| h.runs.len() > 1)
+            .and_then(|h| at(h, LAST).map(|(_, lo, hi)| (h.name.as_str(), hi - lo)));
+        let spread = match seeds {
+            Some((h, w)) => {
+                judged += 1;
+                if d < -w {
+                    lowered.push(format!("`{kind}`"));
+                } else if d > w {
+                    raised.push(format!("`{kind}`"));
+                }
+                format!(
+                    ", {} `{h}`'s seed spread of {w:.2} mm",
+                    if d.abs() > w { "beyond" } else { "within" }
+                )
+            }
+            None => ", with no seed spread of its own to set it against".to_string(),
+        };
+        paired.push(format!(
+            "`{run}` (trained re-timed) gives {}, `{}` (trained on the original) {} ({} mm for the re-timing{spread})",
+            value(g),
+            o.name,
+            value(o),
+            signed(d)
+        ));
+    }
+    let verdict = if judged == 0 {
         String::new()
     } else if lowered.is_empty() {
         format!(
