@@ -10,7 +10,6 @@ mod common;
 use common::*;
 use model::checkpoint::{load_model, save_model, WEIGHTS_FILE};
 use model::{Fusion, Mode, Net};
-use std::panic::{catch_unwind, AssertUnwindSafe};
 
 #[test]
 fn mutated_weight_headers_never_panic() {
@@ -25,11 +24,7 @@ fn mutated_weight_headers_never_panic() {
     let seqs = synth_subject(5, 300);
     let sample = model::data::Sample { seq: 0, start: 120 };
     let (windows, _) = model::data::gather(&seqs, &[sample], &cfg, false).unwrap();
-    let (mut accepted, mut rejected) = (0, 0);
-    for (k, h) in testkit::mutations(header, 10_000, 9)
-        .into_iter()
-        .enumerate()
-    {
+    testkit::tally_mutations(header, 10_000, 9, |k, h| {
         let stated = match k % 10 {
             // The length as it was (now wrong wherever the header changed size).
             0 => len as u64,
@@ -39,10 +34,10 @@ fn mutated_weight_headers_never_panic() {
             _ => h.len() as u64,
         };
         let mut bytes = stated.to_le_bytes().to_vec();
-        bytes.extend(&h);
+        bytes.extend(h);
         bytes.extend(data);
         std::fs::write(ck.join(WEIGHTS_FILE), &bytes).unwrap();
-        let r = catch_unwind(AssertUnwindSafe(|| match load_model(&ck) {
+        match load_model(&ck) {
             Ok(loaded) => {
                 assert_eq!(loaded.parameter_count(), net.parameter_count());
                 let out = loaded.forward(&windows, Mode::Eval).unwrap().frames;
@@ -54,18 +49,7 @@ fn mutated_weight_headers_never_panic() {
                 assert!(format!("{e:#}").contains(WEIGHTS_FILE), "{e:#}");
                 false
             }
-        }));
-        match r {
-            Ok(true) => accepted += 1,
-            Ok(false) => rejected += 1,
-            Err(_) => panic!(
-                "case {k} panicked on header {:?}",
-                String::from_utf8_lossy(&h)
-            ),
         }
-    }
-    assert!(
-        accepted > 50 && rejected > 5000,
-        "{accepted} accepted, {rejected} rejected"
-    );
+    })
+    .assert_more_than(50, 5000);
 }

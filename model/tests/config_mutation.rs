@@ -6,7 +6,6 @@
 use model::checkpoint::parse_config;
 use model::config::{MAX_STAGES, MAX_WIDTH, MAX_WINDOWS};
 use model::ModelConfig;
-use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
 
 #[test]
@@ -17,13 +16,8 @@ fn mutated_checkpoint_configs_never_panic() {
     };
     let base = serde_json::to_string_pretty(&cfg).unwrap();
     let path = Path::new("ckpt/config.json");
-    let (mut accepted, mut rejected) = (0, 0);
-    for (k, m) in testkit::mutations(base.as_bytes(), 10_000, 3)
-        .into_iter()
-        .enumerate()
-    {
-        let text = String::from_utf8_lossy(&m).into_owned();
-        let r = catch_unwind(AssertUnwindSafe(|| match parse_config(&text, path) {
+    testkit::tally_mutations(base.as_bytes(), 10_000, 3, |_, m| {
+        match parse_config(&String::from_utf8_lossy(m), path) {
             Ok(c) => {
                 assert!((1..=MAX_WINDOWS).contains(&c.windows));
                 assert!((1..=MAX_WIDTH).contains(&c.hidden));
@@ -41,15 +35,7 @@ fn mutated_checkpoint_configs_never_panic() {
                 assert!(e.to_string().contains("config.json"), "{e}");
                 false
             }
-        }));
-        match r {
-            Ok(true) => accepted += 1,
-            Ok(false) => rejected += 1,
-            Err(_) => panic!("case {k} panicked on {text:?}"),
         }
-    }
-    assert!(
-        accepted > 20 && rejected > 500,
-        "{accepted} accepted, {rejected} rejected"
-    );
+    })
+    .assert_more_than(20, 500);
 }

@@ -5,8 +5,7 @@
 //! accepted frame holds only finite positions.
 
 use crate::config::Config;
-use std::panic::{catch_unwind, AssertUnwindSafe};
-use testkit::mutations;
+use testkit::tally_mutations;
 
 const CASES: usize = 10_000;
 
@@ -16,13 +15,8 @@ fn mutated_configurations_never_panic_and_accepted_ones_parse_as_flags() {
         "{}\n[retime]\nstrict = false\n[render]\nsize = 256\nthreads = 2\n",
         crate::config::DEFAULT_CONFIG
     );
-    let (mut accepted, mut rejected) = (0, 0);
-    for (k, m) in mutations(base.as_bytes(), CASES, 21)
-        .into_iter()
-        .enumerate()
-    {
-        let text = String::from_utf8_lossy(&m).into_owned();
-        let r = catch_unwind(AssertUnwindSafe(|| match Config::parse(&text, "m.toml") {
+    tally_mutations(base.as_bytes(), CASES, 21, |_, m| {
+        match Config::parse(&String::from_utf8_lossy(m), "m.toml") {
             Ok(mut cfg) => {
                 motion::names::safe_component(&cfg.run.name, "name").unwrap();
                 // Every stage's full argument list, as `neft all` would run it.
@@ -47,17 +41,9 @@ fn mutated_configurations_never_panic_and_accepted_ones_parse_as_flags() {
                 assert!(e.to_string().contains("m.toml"), "{e}");
                 false
             }
-        }));
-        match r {
-            Ok(true) => accepted += 1,
-            Ok(false) => rejected += 1,
-            Err(_) => panic!("case {k} panicked on {text:?}"),
         }
-    }
-    assert!(
-        accepted > 50 && rejected > 300,
-        "{accepted} accepted, {rejected} rejected"
-    );
+    })
+    .assert_more_than(50, 300);
 }
 
 #[test]
@@ -68,35 +54,20 @@ fn mutated_predict_frames_never_panic() {
     let positions: Vec<String> = (0..96)
         .map(|c| format!("{:.3}", 100.0 * (c as f64).cos()))
         .collect();
-    let (mut accepted, mut rejected) = (0, 0);
-    for (seed, base) in [(1, expmap.join(",")), (2, positions.join(" "))] {
-        for (k, m) in mutations(base.as_bytes(), CASES / 2, seed)
-            .into_iter()
-            .enumerate()
-        {
-            let text = String::from_utf8_lossy(&m).into_owned();
-            let line = text.lines().next().unwrap_or("");
-            let r = catch_unwind(AssertUnwindSafe(
-                || match crate::cmd::predict::parse_frame(line, 7) {
-                    Ok(p) => {
-                        assert!(p.iter().all(|q| q.is_finite()));
-                        true
-                    }
-                    Err(e) => {
-                        assert!(e.to_string().starts_with("stdin:7:"), "{e}");
-                        false
-                    }
-                },
-            ));
-            match r {
-                Ok(true) => accepted += 1,
-                Ok(false) => rejected += 1,
-                Err(_) => panic!("case {k} panicked on {line:?}"),
+    let check = |_, m: &[u8]| {
+        let text = String::from_utf8_lossy(m);
+        match crate::cmd::predict::parse_frame(text.lines().next().unwrap_or(""), 7) {
+            Ok(p) => {
+                assert!(p.iter().all(|q| q.is_finite()));
+                true
+            }
+            Err(e) => {
+                assert!(e.to_string().starts_with("stdin:7:"), "{e}");
+                false
             }
         }
-    }
-    assert!(
-        accepted > 50 && rejected > 500,
-        "{accepted} accepted, {rejected} rejected"
-    );
+    };
+    let tally = tally_mutations(expmap.join(",").as_bytes(), CASES / 2, 1, check)
+        + tally_mutations(positions.join(" ").as_bytes(), CASES / 2, 2, check);
+    tally.assert_more_than(50, 500);
 }

@@ -9,9 +9,8 @@ use motion::format::{format_motion, parse_motion, Motion, MAX_ABS_VALUE};
 use motion::skeleton::COLUMNS;
 use retime::anchors::{parse_csv, MAX_FRAME, MAX_PERIOD};
 use retime::warp::{retime_sequence, AnchorSource, RetimeOptions};
-use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
-use testkit::mutations;
+use testkit::tally_mutations;
 
 const CASES: usize = 10_000;
 
@@ -35,40 +34,26 @@ fn motion(frames: usize) -> Motion {
 fn mutated_expmap_files_never_panic() {
     let base = format_motion(&motion(4));
     let path = Path::new("m.txt");
-    let (mut accepted, mut rejected) = (0, 0);
-    for (k, m) in mutations(base.as_bytes(), CASES, 12)
-        .into_iter()
-        .enumerate()
-    {
-        let r = catch_unwind(AssertUnwindSafe(|| {
-            let parsed = parse_motion(&m, path);
-            if let Ok(mo) = &parsed {
-                for f in &mo.frames {
-                    assert!(f.iter().all(|v| v.is_finite() && v.abs() <= MAX_ABS_VALUE));
-                }
-                // What was accepted goes through forward kinematics and detection.
-                let p = motion::fk::positions(
-                    mo,
-                    motion::fk::FkOptions {
-                        every: 1,
-                        keep_root: true,
-                    },
-                );
-                assert!(p.iter().all(|q| q.iter().all(|x| x.is_finite())));
-                let _ = retime::anchors::detect(mo, Default::default());
+    tally_mutations(base.as_bytes(), CASES, 12, |_, m| {
+        let parsed = parse_motion(m, path);
+        if let Ok(mo) = &parsed {
+            for f in &mo.frames {
+                assert!(f.iter().all(|v| v.is_finite() && v.abs() <= MAX_ABS_VALUE));
             }
-            parsed.is_ok()
-        }));
-        match r {
-            Ok(true) => accepted += 1,
-            Ok(false) => rejected += 1,
-            Err(_) => panic!("case {k} panicked on {:?}", String::from_utf8_lossy(&m)),
+            // What was accepted goes through forward kinematics and detection.
+            let p = motion::fk::positions(
+                mo,
+                motion::fk::FkOptions {
+                    every: 1,
+                    keep_root: true,
+                },
+            );
+            assert!(p.iter().all(|q| q.iter().all(|x| x.is_finite())));
+            let _ = retime::anchors::detect(mo, Default::default());
         }
-    }
-    assert!(
-        accepted > 50 && rejected > 500,
-        "{accepted} accepted, {rejected} rejected"
-    );
+        parsed.is_ok()
+    })
+    .assert_more_than(50, 500);
 }
 
 #[test]
@@ -83,36 +68,24 @@ fn mutated_anchor_csvs_never_panic_and_retime_in_bounds() {
         anchors: AnchorSource::Csv(path.to_path_buf()),
         ..Default::default()
     };
-    let (mut accepted, mut rejected) = (0, 0);
-    for (k, m) in mutations(base.as_bytes(), CASES, 7).into_iter().enumerate() {
-        let text = String::from_utf8_lossy(&m).into_owned();
-        let r = catch_unwind(AssertUnwindSafe(|| {
-            let Ok(table) = parse_csv(&text, path) else {
-                return false;
-            };
-            for e in &table.entries {
-                assert!(e.period.is_finite() && e.period > 0.0 && e.period <= MAX_PERIOD);
-                assert!(e.start <= MAX_FRAME && e.anchors.iter().all(|&a| a <= MAX_FRAME));
-                let id = SequenceId::new(5, "walking", 1);
-                if let Ok((_, out)) =
-                    retime_sequence(&id, Path::new("m.txt"), &bytes, &mo, Some((e, path)), &opts)
-                {
-                    assert!(!out.is_empty() && out.len() <= 10 * mo.len() + 10_000);
-                    assert!(out.frames.iter().all(|f| f.iter().all(|v| v.is_finite())));
-                }
+    tally_mutations(base.as_bytes(), CASES, 7, |_, m| {
+        let Ok(table) = parse_csv(&String::from_utf8_lossy(m), path) else {
+            return false;
+        };
+        for e in &table.entries {
+            assert!(e.period.is_finite() && e.period > 0.0 && e.period <= MAX_PERIOD);
+            assert!(e.start <= MAX_FRAME && e.anchors.iter().all(|&a| a <= MAX_FRAME));
+            let id = SequenceId::new(5, "walking", 1);
+            if let Ok((_, out)) =
+                retime_sequence(&id, Path::new("m.txt"), &bytes, &mo, Some((e, path)), &opts)
+            {
+                assert!(!out.is_empty() && out.len() <= 10 * mo.len() + 10_000);
+                assert!(out.frames.iter().all(|f| f.iter().all(|v| v.is_finite())));
             }
-            true
-        }));
-        match r {
-            Ok(true) => accepted += 1,
-            Ok(false) => rejected += 1,
-            Err(_) => panic!("case {k} panicked on {text:?}"),
         }
-    }
-    assert!(
-        accepted > 50 && rejected > 200,
-        "{accepted} accepted, {rejected} rejected"
-    );
+        true
+    })
+    .assert_more_than(50, 200);
 }
 
 /// The retime manifest, which `neft train`, `eval` and `export` read for the
@@ -140,37 +113,23 @@ fn mutated_retime_manifests_never_panic() {
     let base = std::fs::read(ret.join("manifest.json")).unwrap();
     RetimeManifest::parse(std::str::from_utf8(&base).unwrap(), Path::new("m.json")).unwrap();
     let path = Path::new("m.json");
-    let (mut accepted, mut rejected) = (0, 0);
-    for (k, m) in mutations(&base, CASES, 33).into_iter().enumerate() {
-        let text = String::from_utf8_lossy(&m).into_owned();
-        let r = catch_unwind(AssertUnwindSafe(|| {
-            match RetimeManifest::parse(&text, path) {
-                Ok(man) => {
-                    let mut ids = std::collections::HashSet::new();
-                    for s in &man.sequences {
-                        assert!(
-                            s.period.is_finite() && (MIN_PERIOD..=MAX_PERIOD).contains(&s.period)
-                        );
-                        assert!(s.period_25hz().is_finite() && s.period_25hz() > 0.0);
-                        assert!(ids.insert(s.id.clone()), "{} twice", s.id);
-                        assert!(man.sequence(&s.id).is_some());
-                    }
-                    true
+    tally_mutations(&base, CASES, 33, |_, m| {
+        match RetimeManifest::parse(&String::from_utf8_lossy(m), path) {
+            Ok(man) => {
+                let mut ids = std::collections::HashSet::new();
+                for s in &man.sequences {
+                    assert!(s.period.is_finite() && (MIN_PERIOD..=MAX_PERIOD).contains(&s.period));
+                    assert!(s.period_25hz().is_finite() && s.period_25hz() > 0.0);
+                    assert!(ids.insert(s.id.clone()), "{} twice", s.id);
+                    assert!(man.sequence(&s.id).is_some());
                 }
-                Err(e) => {
-                    assert!(e.to_string().contains("m.json"), "{e}");
-                    false
-                }
+                true
             }
-        }));
-        match r {
-            Ok(true) => accepted += 1,
-            Ok(false) => rejected += 1,
-            Err(_) => panic!("case {k} panicked on {text:?}"),
+            Err(e) => {
+                assert!(e.to_string().contains("m.json"), "{e}");
+                false
+            }
         }
-    }
-    assert!(
-        accepted > 100 && rejected > 1000,
-        "{accepted} accepted, {rejected} rejected"
-    );
+    })
+    .assert_more_than(100, 1000);
 }

@@ -161,3 +161,91 @@ pub fn mutations(base: &[u8], count: usize, seed: u64) -> Vec<Vec<u8>> {
 fn is_number_byte(b: u8) -> bool {
     b.is_ascii_digit() || matches!(b, b'.' | b'e' | b'E' | b'+' | b'-')
 }
+
+/// What a reader made of seeded mutations of one input: how many it accepted and
+/// how many it refused.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Tally {
+    pub accepted: usize,
+    pub rejected: usize,
+}
+
+impl Tally {
+    /// Fails unless more than `accepted` were accepted and more than `rejected`
+    /// refused: the mutations must reach both sides of the reader for the test to
+    /// say anything about either.
+    pub fn assert_more_than(self, accepted: usize, rejected: usize) {
+        assert!(
+            self.accepted > accepted && self.rejected > rejected,
+            "{} accepted, {} rejected (wanted more than {accepted} and {rejected})",
+            self.accepted,
+            self.rejected
+        );
+    }
+}
+
+impl std::ops::Add for Tally {
+    type Output = Tally;
+    fn add(self, o: Tally) -> Tally {
+        Tally {
+            accepted: self.accepted + o.accepted,
+            rejected: self.rejected + o.rejected,
+        }
+    }
+}
+
+/// Runs `check` on `count` seeded [`mutations`] of `base`, with each case's number,
+/// and counts the cases it accepted (`true`) and refused (`false`). A panic in
+/// `check`, the reader's or one of its assertions, fails the test with the case's
+/// number, seed and input, so the failure can be reproduced.
+pub fn tally_mutations(
+    base: &[u8],
+    count: usize,
+    seed: u64,
+    mut check: impl FnMut(usize, &[u8]) -> bool,
+) -> Tally {
+    let mut tally = Tally::default();
+    for (k, m) in mutations(base, count, seed).into_iter().enumerate() {
+        match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| check(k, &m))) {
+            Ok(true) => tally.accepted += 1,
+            Ok(false) => tally.rejected += 1,
+            Err(_) => panic!(
+                "case {k} of seed {seed} panicked on {:?}",
+                String::from_utf8_lossy(&m)
+            ),
+        }
+    }
+    tally
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tally_counts_both_sides_and_names_a_panicking_case() {
+        let base = b"1,2,3\n4,5,6\n";
+        let t = tally_mutations(base, 200, 5, |_, m| m == base);
+        assert_eq!(t.accepted + t.rejected, 200);
+        // Every mutation changes at least one byte or line, or truncates; a few may
+        // come back unchanged (a flip undone, a number replaced by itself).
+        assert!(t.rejected > 150, "{t:?}");
+        let r = std::panic::catch_unwind(|| {
+            tally_mutations(base, 50, 5, |k, _| {
+                assert!(k != 7);
+                true
+            })
+        });
+        let msg = r.unwrap_err();
+        let msg = msg.downcast_ref::<String>().unwrap();
+        assert!(msg.starts_with("case 7 of seed 5 panicked on "), "{msg}");
+        let both = t + Tally {
+            accepted: 1,
+            rejected: 2,
+        };
+        assert_eq!(
+            (both.accepted, both.rejected),
+            (t.accepted + 1, t.rejected + 2)
+        );
+    }
+}
