@@ -43,9 +43,7 @@ fn value(g: &Group) -> String {
 fn seed_spread<'a>(groups: &'a [Group<'a>]) -> Option<(f64, &'a str)> {
     groups
         .iter()
-        .filter(|g| {
-            g.runs.len() > 1 && g.evaluates_again().is_none() && !g.name.starts_with("orig-")
-        })
+        .filter(|g| g.runs.len() > 1 && g.tested_on_retimed())
         .filter_map(|g| at(g, LAST).map(|(_, lo, hi)| (hi - lo, g.name.as_str())))
         .max_by(|a, b| a.0.total_cmp(&b.0))
 }

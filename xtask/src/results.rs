@@ -187,6 +187,12 @@ impl Group<'_> {
     pub(crate) fn evaluates_again(&self) -> Option<&str> {
         self.name.strip_suffix("-on-orig")
     }
+
+    /// Whether every run was tested on re-timed frames: `neft eval` gives test
+    /// points a gait phase (`phase.json`) only there.
+    pub(crate) fn tested_on_retimed(&self) -> bool {
+        self.runs.iter().all(|r| r.phase.is_some())
+    }
 }
 
 fn read_json<T: serde::de::DeserializeOwned>(p: &Path) -> anyhow::Result<T> {

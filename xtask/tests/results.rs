@@ -302,6 +302,13 @@ fn copy_run(from: &str, to: &Path, mm: Option<f64>) {
     }
 }
 
+/// [`copy_run`] of a re-timed run standing in for one tested on the original S5:
+/// without `phase.json`, which `neft eval` writes only for re-timed frames.
+fn copy_run_as_original(from: &str, to: &Path, mm: Option<f64>) {
+    copy_run(from, to, mm);
+    std::fs::remove_file(to.join("phase.json")).unwrap();
+}
+
 /// The questions' section answers from the runs there are: a gate that beats its
 /// zeroed control by more than the largest seed spread is said to help, one that
 /// beats it by less is not, a shifted offset outside the seed range is named, and
@@ -336,12 +343,12 @@ fn the_questions_answer_from_the_runs_there_are() {
     );
     // The re-timing, paired on the original S5: a 1w against a 1w trained on the
     // original data, and a 2w-stack with no such partner.
-    copy_run(
+    copy_run_as_original(
         "1w-e50s4-seed1",
         &runs.join("1w-e50s4-seed1-on-orig"),
         Some(46.0),
     );
-    copy_run("1w-e50s4-seed2", &runs.join("orig-1w-e50s4"), Some(45.0));
+    copy_run_as_original("1w-e50s4-seed2", &runs.join("orig-1w-e50s4"), Some(45.0));
     // The DCT's question: the 1w seeds 1 and 2 (42.70 and 42.82 mm) and a run
     // without the DCT above their range by less than the largest spread.
     for r in ["1w-e50s4-seed1", "1w-e50s4-seed2"] {
@@ -392,7 +399,7 @@ fn the_questions_answer_from_the_runs_there_are() {
 
     // The re-timed 1w ahead of the original-trained one by more than its seeds'
     // spread (0.13 mm), then by less.
-    copy_run("1w-e50s4-seed2", &runs.join("orig-1w-e50s4"), Some(47.0));
+    copy_run_as_original("1w-e50s4-seed2", &runs.join("orig-1w-e50s4"), Some(47.0));
     let text = report(&both);
     contains_all(
         &text,
@@ -401,7 +408,7 @@ fn the_questions_answer_from_the_runs_there_are() {
             "Trained re-timed, `1w` is ahead of its original-trained pair on the original S5 by more than its seed spread: the re-timing helps on the original frames too.",
         ],
     );
-    copy_run("1w-e50s4-seed2", &runs.join("orig-1w-e50s4"), Some(46.05));
+    copy_run_as_original("1w-e50s4-seed2", &runs.join("orig-1w-e50s4"), Some(46.05));
     let text = report(&both);
     contains_all(
         &text,
@@ -410,7 +417,7 @@ fn the_questions_answer_from_the_runs_there_are() {
             "Trained re-timed, no model is ahead of its original-trained pair on the original S5 by more than its seed spread: on the original frames the re-timing buys nothing.",
         ],
     );
-    copy_run("1w-e50s4-seed2", &runs.join("orig-1w-e50s4"), Some(45.0));
+    copy_run_as_original("1w-e50s4-seed2", &runs.join("orig-1w-e50s4"), Some(45.0));
 
     // By less than the spread: no help.
     copy_run(
@@ -450,7 +457,7 @@ fn the_questions_answer_from_the_runs_there_are() {
 
     // Two seeds trained on the original data far apart (45.00 and 47.00 mm on the
     // original S5): not a spread that judges the re-timed comparisons.
-    copy_run(
+    copy_run_as_original(
         "1w-e50s4-seed3",
         &runs.join("orig-1w-e50s4-seed2"),
         Some(47.0),
